@@ -1,0 +1,4 @@
+"""Warp kernels of warp_rheo (installed as ``warp_rheo.kernels``): one module per element type.
+
+Each kernel is built by a cached factory for one scalar type and one feature set (``wp.static`` flags).
+"""

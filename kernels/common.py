@@ -1,0 +1,175 @@
+"""Shared layout constants and ``@wp.func`` helpers for the warp_rheo kernels.
+
+Every kernel is built by a small factory for one scalar type (``wp.float32`` or ``wp.float64``) and one set
+of scene features (``wp.static`` flags), so a scene without a texture never pays for texture lookups.
+
+World batching: state arrays have a leading world dimension ``W``; parameter and rest-state arrays have a
+leading dimension of either ``W`` or 1 and are read at ``w % shape[0]`` (broadcast when 1).
+"""
+
+import functools
+from types import SimpleNamespace
+
+import warp as wp
+
+# Columns of the per-world parameter table ``world_params`` [W or 1, PARAM_COUNT].
+PARAM_NAMES = (
+    "kv", "cv", "cd", "k_area", "k_volume",
+    "floor_y", "k_floor", "c_floor", "mu_floor",
+    "k_contact", "c_contact", "height_scale", "normal_on",
+    "gravity_x", "gravity_y", "gravity_z",
+)
+P = {name: i for i, name in enumerate(PARAM_NAMES)}
+PARAM_COUNT = len(PARAM_NAMES)
+P_KV = wp.constant(P["kv"])
+P_CV = wp.constant(P["cv"])
+P_CD = wp.constant(P["cd"])
+P_K_AREA = wp.constant(P["k_area"])
+P_K_VOLUME = wp.constant(P["k_volume"])
+P_FLOOR_Y = wp.constant(P["floor_y"])
+P_K_FLOOR = wp.constant(P["k_floor"])
+P_C_FLOOR = wp.constant(P["c_floor"])
+P_MU_FLOOR = wp.constant(P["mu_floor"])
+P_K_CONTACT = wp.constant(P["k_contact"])
+P_C_CONTACT = wp.constant(P["c_contact"])
+P_HEIGHT_SCALE = wp.constant(P["height_scale"])
+P_NORMAL_ON = wp.constant(P["normal_on"])
+P_GX = wp.constant(P["gravity_x"])
+
+# Columns of the per-sphere parameter table ``sphere_params`` [(W or 1) * S, SPHERE_PARAM_COUNT].
+SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
+SPHERE_PARAM_COUNT = len(SPHERE_PARAM_NAMES)
+S_RADIUS = wp.constant(0)
+S_INV_MASS = wp.constant(1)
+S_GRAVITY_ON = wp.constant(2)
+S_K_COUPLING = wp.constant(3)
+S_C_COUPLING = wp.constant(4)
+
+# Watchdog codes in ``fail_kind`` (the first element kind that produced a non-finite or runaway value).
+FAIL_NONE = 0
+FAIL_EDGE = 1
+FAIL_TRIANGLE = 2
+FAIL_TET = 3
+FAIL_CONTACT = 4
+FAIL_POINT = 5
+FAIL_SPHERE = 6
+FAIL_NAMES = {FAIL_NONE: "none", FAIL_EDGE: "edge", FAIL_TRIANGLE: "surface triangle", FAIL_TET: "tet",
+              FAIL_CONTACT: "contact", FAIL_POINT: "mass point", FAIL_SPHERE: "sphere"}
+NO_FAILURE = 2**31 - 1  # fail_step value of a world that is fine
+
+@functools.cache
+def types(scalar):
+    """(vec2, vec3) Warp vector types of ``scalar``."""
+    return wp.types.vector(2, scalar), wp.types.vector(3, scalar)
+
+@functools.cache
+def helpers(scalar):
+    """``@wp.func`` helpers specialised to one scalar type, returned as a namespace."""
+    vec2, vec3 = types(scalar)
+
+    @wp.func
+    def param_row(table: wp.array2d(dtype=scalar), w: int):
+        return w % table.shape[0]
+
+    @wp.func
+    def record_failure(fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+                       world_step: wp.array(dtype=wp.int32), w: int, kind: int):
+        old = wp.atomic_min(fail_step, w, world_step[w])
+        if old > world_step[w]:
+            fail_kind[w] = kind
+
+    @wp.func
+    def bad_vec(v: vec3, limit: scalar):
+        # NaN fails every comparison, so "not (|v| <= limit)" catches NaN, inf and runaway values at once
+        return not (wp.abs(v[0]) <= limit and wp.abs(v[1]) <= limit and wp.abs(v[2]) <= limit)
+
+    @wp.func
+    def texel_coords(n: int, t: scalar):
+        # clamp to the edge texels, then split into a lower index and a weight
+        x = wp.clamp(t, scalar(0.0), scalar(n - 1))
+        i0 = wp.min(int(wp.floor(x)), n - 1)
+        return i0, wp.min(i0 + 1, n - 1), x - scalar(i0)
+
+    @wp.func
+    def sample_grey(img: wp.array2d(dtype=scalar), uv: vec2):
+        """Bilinear lookup of raw 8-bit values; uv (0, 0) is the image's bottom-left corner."""
+        h = img.shape[0]
+        w = img.shape[1]
+        x0, x1, fx = texel_coords(w, uv[0] * scalar(w) - scalar(0.5))
+        y0, y1, fy = texel_coords(h, (scalar(1.0) - uv[1]) * scalar(h) - scalar(0.5))
+        top = img[y0, x0] * (scalar(1.0) - fx) + img[y0, x1] * fx
+        bottom = img[y1, x0] * (scalar(1.0) - fx) + img[y1, x1] * fx
+        return top * (scalar(1.0) - fy) + bottom * fy
+
+    @wp.func
+    def sample_rgb(img: wp.array2d(dtype=vec3), uv: vec2):
+        h = img.shape[0]
+        w = img.shape[1]
+        x0, x1, fx = texel_coords(w, uv[0] * scalar(w) - scalar(0.5))
+        y0, y1, fy = texel_coords(h, (scalar(1.0) - uv[1]) * scalar(h) - scalar(0.5))
+        top = img[y0, x0] * (scalar(1.0) - fx) + img[y0, x1] * fx
+        bottom = img[y1, x0] * (scalar(1.0) - fx) + img[y1, x1] * fx
+        return top * (scalar(1.0) - fy) + bottom * fy
+
+    @wp.func
+    def plane_barycentric(p: vec3, a: vec3, b: vec3, c: vec3):
+        """Barycentric weights of the projection of p on the plane of (a, b, c)."""
+        v0 = b - a
+        v1 = c - a
+        v2 = p - a
+        d00 = wp.dot(v0, v0)
+        d01 = wp.dot(v0, v1)
+        d11 = wp.dot(v1, v1)
+        d20 = wp.dot(v2, v0)
+        d21 = wp.dot(v2, v1)
+        denom = d00 * d11 - d01 * d01
+        b1 = (d11 * d20 - d01 * d21) / denom
+        b2 = (d00 * d21 - d01 * d20) / denom
+        return vec3(scalar(1.0) - b1 - b2, b1, b2)
+
+    @wp.func
+    def closest_point_region(p: vec3, a: vec3, b: vec3, c: vec3):
+        """Ericson, Real-Time Collision Detection 5.1.5: the closest point of triangle (a, b, c) to p.
+
+        Returns (barycentric weights, region): region 0 = face, 1/2/3 = vertex a/b/c,
+        4 = edge ab, 5 = edge bc, 6 = edge ca.
+        """
+        zero = scalar(0.0)
+        one = scalar(1.0)
+        ab = b - a
+        ac = c - a
+        ap = p - a
+        d1 = wp.dot(ab, ap)
+        d2 = wp.dot(ac, ap)
+        if d1 <= zero and d2 <= zero:
+            return vec3(one, zero, zero), 1
+        bp = p - b
+        d3 = wp.dot(ab, bp)
+        d4 = wp.dot(ac, bp)
+        if d3 >= zero and d4 <= d3:
+            return vec3(zero, one, zero), 2
+        vc = d1 * d4 - d3 * d2
+        if vc <= zero and d1 >= zero and d3 <= zero:
+            t = d1 / (d1 - d3)
+            return vec3(one - t, t, zero), 4
+        cp = p - c
+        d5 = wp.dot(ab, cp)
+        d6 = wp.dot(ac, cp)
+        if d6 >= zero and d5 <= d6:
+            return vec3(zero, zero, one), 3
+        vb = d5 * d2 - d1 * d6
+        if vb <= zero and d2 >= zero and d6 <= zero:
+            t = d2 / (d2 - d6)
+            return vec3(one - t, zero, t), 6
+        va = d3 * d6 - d5 * d4
+        if va <= zero and (d4 - d3) >= zero and (d5 - d6) >= zero:
+            t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+            return vec3(zero, one - t, t), 5
+        denom = one / (va + vb + vc)
+        v = vb * denom
+        w = vc * denom
+        return vec3(one - v - w, v, w), 0
+
+    return SimpleNamespace(param_row=param_row, record_failure=record_failure, bad_vec=bad_vec,
+                           sample_grey=sample_grey, sample_rgb=sample_rgb, plane_barycentric=plane_barycentric,
+                           closest_point_region=closest_point_region)

@@ -1,0 +1,322 @@
+"""Sphere vs. object contact (MODEL.md section 5): textured face contacts, edge and vertex contacts.
+
+Face contacts: one thread per (world, sphere, surface triangle); the height-map and normal-map lookups
+happen inside this kernel. Edge contacts: one thread per (world, sphere, surface edge); vertex contacts:
+one thread per (world, sphere, surface point), so every feature is counted once. Reactions are scattered
+atomically into the points with the contact's weights; the sphere's share into ``sphere_f``.
+"""
+
+import functools
+
+import warp as wp
+
+from .common import (
+    FAIL_CONTACT,
+    P_C_CONTACT,
+    P_HEIGHT_SCALE,
+    P_K_CONTACT,
+    P_NORMAL_ON,
+    S_RADIUS,
+    helpers,
+    types,
+)
+
+@functools.cache
+def contact_funcs(scalar, textured: bool, bary_tol: float):
+    """Shared pieces of the face contact: the candidate test and the texture-lowered contact point."""
+    vec2, vec3 = types(scalar)
+    h = helpers(scalar)
+    plane_barycentric, sample_grey = h.plane_barycentric, h.sample_grey
+
+    @wp.func
+    def face_candidate(
+        p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, tex_on: bool,
+        height_scale: scalar, height_map: wp.array2d(dtype=scalar),
+    ):
+        """Plane point c, weights b, outward unit normal n, uv, lowering delta; ok = a face contact."""
+        n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+        dist = wp.dot(p - x0, n)
+        c = p - dist * n
+        b = plane_barycentric(c, x0, x1, x2)
+        tol = scalar(-bary_tol)
+        uv = uv0 * b[0] + uv1 * b[1] + uv2 * b[2]
+        delta = scalar(0.0)
+        inside = b[0] >= tol and b[1] >= tol and b[2] >= tol
+        if wp.static(textured):
+            if inside and tex_on and height_scale > scalar(0.0):
+                delta = height_scale * (scalar(255.0) - sample_grey(height_map, uv)) / scalar(255.0)
+        # outer side of the lowered surface: (p - c') . n = dist + delta > 0
+        ok = inside and dist + delta > scalar(0.0)
+        return ok, c, b, n, uv, delta
+
+    return face_candidate
+
+@functools.cache
+def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool):
+    """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in."""
+    vec2, vec3 = types(scalar)
+    h = helpers(scalar)
+    param_row, sample_rgb, bad_vec, record_failure = h.param_row, h.sample_rgb, h.bad_vec, h.record_failure
+    face_candidate = contact_funcs(scalar, textured, bary_tol)
+
+    @wp.kernel(module="unique")
+    def face_contacts(
+        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
+        tri_uv: wp.array2d(dtype=vec2),  # [F, 3]
+        tri_textured: wp.array(dtype=wp.int32),  # [F] 1 where the face carries the texture
+        tri_nbr_offsets: wp.array(dtype=wp.int32),  # [F + 1] CSR of lower-index vertex neighbours
+        tri_nbr: wp.array(dtype=wp.int32),
+        height_map: wp.array2d(dtype=scalar),  # [H, W] raw 0..255
+        normal_map: wp.array2d(dtype=vec3),  # [H, W] raw RGB 0..255
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),  # [(W or 1) * S, K]
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),  # [W, S]
+        sphere_qd: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, s, t = wp.tid()
+        sphere_count = sphere_q.shape[1]
+        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        radius = sphere_params[srow, S_RADIUS]
+        p = sphere_q[w, s]
+        i0 = tri_indices[t, 0]
+        i1 = tri_indices[t, 1]
+        i2 = tri_indices[t, 2]
+        x0 = particle_q[w, i0]
+        x1 = particle_q[w, i1]
+        x2 = particle_q[w, i2]
+        row = param_row(world_params, w)
+        height_scale = world_params[row, P_HEIGHT_SCALE]
+        # cheap rejection before anything else: farther than r above the plane, or deeper than h_max below
+        n_quick = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+        dist_quick = wp.dot(p - x0, n_quick)
+        tex_on = tri_textured[t] != 0
+        reach = scalar(0.0)
+        if wp.static(textured):
+            if tex_on:
+                reach = height_scale
+        if dist_quick <= -reach:
+            return
+        if dist_quick >= radius and not (wp.static(textured) and tex_on):
+            return
+        uv0 = tri_uv[t, 0]
+        uv1 = tri_uv[t, 1]
+        uv2 = tri_uv[t, 2]
+        ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, tex_on, height_scale, height_map)
+        if not ok:
+            return
+        # a contact point shared with a lower-index triangle (flat face, centre over a shared edge) is one contact
+        for k in range(tri_nbr_offsets[t], tri_nbr_offsets[t + 1]):
+            o = tri_nbr[k]
+            ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(
+                p, particle_q[w, tri_indices[o, 0]], particle_q[w, tri_indices[o, 1]],
+                particle_q[w, tri_indices[o, 2]], tri_uv[o, 0], tri_uv[o, 1], tri_uv[o, 2],
+                tri_textured[o] != 0, height_scale, height_map)
+            if ok_o and wp.length(c_o - c) <= scalar(coincide_tol):
+                return
+        c_low = c - delta * n
+        nc = n
+        if wp.static(textured):
+            if tex_on and world_params[row, P_NORMAL_ON] > scalar(0.0):
+                rgb = sample_rgb(normal_map, uv)
+                nt = (rgb - vec3(scalar(128.0))) / scalar(127.0)
+                if wp.length(nt) > scalar(0.0):
+                    nt = wp.normalize(nt)
+                    edge_p = x1 - x0
+                    edge_q = x2 - x0
+                    s1 = uv1[0] - uv0[0]
+                    t1 = uv1[1] - uv0[1]
+                    s2 = uv2[0] - uv0[0]
+                    t2 = uv2[1] - uv0[1]
+                    inv_det = scalar(1.0) / (s1 * t2 - s2 * t1)
+                    tangent = (t2 * edge_p - t1 * edge_q) * inv_det
+                    bitangent_raw = (-s2 * edge_p + s1 * edge_q) * inv_det
+                    tangent = wp.normalize(tangent - wp.dot(tangent, n) * n)
+                    nxt = wp.cross(n, tangent)
+                    bitangent = wp.sign(wp.dot(nxt, bitangent_raw)) * nxt
+                    nc = wp.normalize(nt[0] * tangent + nt[1] * bitangent + nt[2] * n)
+        phi = radius - wp.dot(p - c_low, nc)
+        if phi <= scalar(0.0):
+            return
+        vc = particle_qd[w, i0] * b[0] + particle_qd[w, i1] * b[1] + particle_qd[w, i2] * b[2]
+        magnitude = world_params[row, P_K_CONTACT] * phi - world_params[row, P_C_CONTACT] * wp.dot(
+            sphere_qd[w, s] - vc, nc)
+        force = wp.max(magnitude, scalar(0.0)) * nc
+        if wp.static(watchdog):
+            if bad_vec(force, force_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
+        wp.atomic_add(sphere_f, w, s, force)
+        wp.atomic_sub(particle_f, w, i0, force * b[0])
+        wp.atomic_sub(particle_f, w, i1, force * b[1])
+        wp.atomic_sub(particle_f, w, i2, force * b[2])
+
+    return face_contacts
+
+@functools.cache
+def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
+    """Edge and vertex contacts (untextured), each computed once per feature."""
+    vec2, vec3 = types(scalar)
+    h = helpers(scalar)
+    param_row, plane_barycentric, closest_point_region = h.param_row, h.plane_barycentric, h.closest_point_region
+    bad_vec, record_failure = h.bad_vec, h.record_failure
+
+    @wp.func
+    def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
+        b = plane_barycentric(p, x0, x1, x2)
+        tol = scalar(-bary_tol)
+        return b[0] >= tol and b[1] >= tol and b[2] >= tol
+
+    @wp.func
+    def edge_region_of(tri: int, tri_indices: wp.array2d(dtype=wp.int32), i: int, j: int, region: int):
+        # region 4 = edge (v0, v1), 5 = (v1, v2), 6 = (v2, v0) -> is it the surface edge {i, j}?
+        a = tri_indices[tri, 0]
+        b = tri_indices[tri, 1]
+        c = tri_indices[tri, 2]
+        ea = a
+        eb = b
+        if region == 5:
+            ea = b
+            eb = c
+        if region == 6:
+            ea = c
+            eb = a
+        return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
+
+    @wp.func
+    def apply_contact(
+        w: int, s: int, p: vec3, q: vec3, vq: vec3, radius: scalar, k_contact: scalar, c_contact: scalar,
+        sphere_qd: wp.array2d(dtype=vec3), sphere_f: wp.array2d(dtype=vec3),
+    ):
+        gap = p - q
+        dist = wp.length(gap)
+        phi = radius - dist
+        force = vec3(scalar(0.0))
+        if phi > scalar(0.0) and dist > scalar(0.0):
+            normal = gap / dist
+            magnitude = k_contact * phi - c_contact * wp.dot(sphere_qd[w, s] - vq, normal)
+            force = wp.max(magnitude, scalar(0.0)) * normal
+            wp.atomic_add(sphere_f, w, s, force)
+        return force
+
+    @wp.kernel(module="unique")
+    def edge_contacts(
+        tri_indices: wp.array2d(dtype=wp.int32),
+        sedge: wp.array2d(dtype=wp.int32),  # [SE, 2] surface edges
+        sedge_tris: wp.array2d(dtype=wp.int32),  # [SE, 2] the two triangles sharing each
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, s, e = wp.tid()
+        sphere_count = sphere_q.shape[1]
+        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        radius = sphere_params[srow, S_RADIUS]
+        p = sphere_q[w, s]
+        i = sedge[e, 0]
+        j = sedge[e, 1]
+        xi = particle_q[w, i]
+        xj = particle_q[w, j]
+        seg = xj - xi
+        t_seg = wp.dot(p - xi, seg) / wp.dot(seg, seg)
+        if t_seg <= scalar(0.0) or t_seg >= scalar(1.0):
+            return
+        q = xi + t_seg * seg
+        if wp.length(p - q) >= radius:
+            return
+        for side in range(2):
+            tri = sedge_tris[e, side]
+            x0 = particle_q[w, tri_indices[tri, 0]]
+            x1 = particle_q[w, tri_indices[tri, 1]]
+            x2 = particle_q[w, tri_indices[tri, 2]]
+            n = wp.cross(x1 - x0, x2 - x0)
+            if wp.dot(p - q, n) <= scalar(0.0):
+                return
+            if counts_as_face(p, x0, x1, x2):
+                return
+            b, region = closest_point_region(p, x0, x1, x2)
+            if not edge_region_of(tri, tri_indices, i, j, region):
+                return
+        vq = particle_qd[w, i] * (scalar(1.0) - t_seg) + particle_qd[w, j] * t_seg
+        row = param_row(world_params, w)
+        force = apply_contact(w, s, p, q, vq, radius, world_params[row, P_K_CONTACT],
+                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f)
+        if wp.static(watchdog):
+            if bad_vec(force, force_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
+        wp.atomic_sub(particle_f, w, i, force * (scalar(1.0) - t_seg))
+        wp.atomic_sub(particle_f, w, j, force * t_seg)
+
+    @wp.kernel(module="unique")
+    def vertex_contacts(
+        tri_indices: wp.array2d(dtype=wp.int32),
+        svert: wp.array(dtype=wp.int32),  # [SV] surface points
+        svert_offsets: wp.array(dtype=wp.int32),  # [SV + 1] CSR of the triangles around each
+        svert_tris: wp.array(dtype=wp.int32),
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, s, k = wp.tid()
+        sphere_count = sphere_q.shape[1]
+        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        radius = sphere_params[srow, S_RADIUS]
+        p = sphere_q[w, s]
+        v = svert[k]
+        xv = particle_q[w, v]
+        if wp.length(p - xv) >= radius:
+            return
+        for m in range(svert_offsets[k], svert_offsets[k + 1]):
+            tri = svert_tris[m]
+            a = tri_indices[tri, 0]
+            b = tri_indices[tri, 1]
+            c = tri_indices[tri, 2]
+            x0 = particle_q[w, a]
+            x1 = particle_q[w, b]
+            x2 = particle_q[w, c]
+            n = wp.cross(x1 - x0, x2 - x0)
+            if wp.dot(p - xv, n) <= scalar(0.0):
+                return
+            if counts_as_face(p, x0, x1, x2):
+                return
+            bary, region = closest_point_region(p, x0, x1, x2)
+            expected = 1
+            if v == b:
+                expected = 2
+            if v == c:
+                expected = 3
+            if region != expected:
+                return
+        row = param_row(world_params, w)
+        force = apply_contact(w, s, p, xv, particle_qd[w, v], radius, world_params[row, P_K_CONTACT],
+                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f)
+        if wp.static(watchdog):
+            if bad_vec(force, force_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
+        wp.atomic_sub(particle_f, w, v, force)
+
+    return edge_contacts, vertex_contacts

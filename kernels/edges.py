@@ -1,0 +1,76 @@
+"""Three-element edges (MODEL.md section 2): a Voigt element (kv || cv) in series with a damper cd.
+
+One thread per (world, edge); the edge force is scattered atomically into both end points.
+"""
+
+import functools
+
+import warp as wp
+
+from .common import FAIL_EDGE, P_CD, P_CV, P_KV, helpers, types
+
+@functools.cache
+def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
+    """Build the edge kernel.
+
+    Args:
+        axial: ``voigt_damping = "axial"`` (f2 along the edge only) instead of the paper's full relative velocity.
+        force_clamp: ``paper_force_clamp``: F = 0 when |f1| < |f2| and |f2| > 1e-6 N.
+        update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
+        apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
+    """
+    _, vec3 = types(scalar)
+    h = helpers(scalar)
+    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+
+    @wp.kernel(module="unique")
+    def edge_forces(
+        edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
+        edge_rest_voigt_length: wp.array2d(dtype=scalar),  # [W or 1, E] L_e [m]
+        world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),  # [W, N] [m]
+        particle_qd: wp.array2d(dtype=vec3),  # [W, N] [m/s]
+        dt: scalar,
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        edge_voigt_fraction: wp.array2d(dtype=scalar),  # [W, E] a, updated in place
+        particle_f: wp.array2d(dtype=vec3),  # [W, N] [N], accumulated
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, e = wp.tid()
+        i = edge_indices[e, 0]
+        j = edge_indices[e, 1]
+        row = param_row(world_params, w)
+        kv = world_params[row, P_KV]
+        cv = world_params[row, P_CV]
+        cd = world_params[row, P_CD]
+        rest = edge_rest_voigt_length[param_row(edge_rest_voigt_length, w), e]
+        d = particle_q[w, j] - particle_q[w, i]
+        length = wp.length(d)
+        e1 = d / length
+        rel_v = particle_qd[w, j] - particle_qd[w, i]
+        length_rate = wp.dot(rel_v, e1)  # signed Xdot
+        a = edge_voigt_fraction[w, e]
+        stretch = a * length - rest
+        da = (-kv * stretch - length_rate * (cv * a - cd * (scalar(1.0) - a))) / (length * (cv + cd))
+        if wp.static(apply_force):
+            f1 = kv * stretch * e1
+            if wp.static(axial):
+                f2 = cv * (da * length + a * length_rate) * e1
+            else:
+                f2 = cv * (da * length * e1 + a * rel_v)
+            force = f1 + f2
+            if wp.static(force_clamp):
+                f2_norm = wp.length(f2)
+                if wp.length(f1) < f2_norm and f2_norm > scalar(1.0e-6):
+                    force = vec3(scalar(0.0))
+            if wp.static(watchdog):
+                if bad_vec(force, force_limit):
+                    record_failure(fail_step, fail_kind, world_step, w, FAIL_EDGE)
+            wp.atomic_add(particle_f, w, i, force)
+            wp.atomic_sub(particle_f, w, j, force)
+        if wp.static(update_state):
+            edge_voigt_fraction[w, e] = a + dt * da
+
+    return edge_forces

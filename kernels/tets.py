@@ -1,0 +1,70 @@
+"""Volume preservation on every tet (MODEL.md section 4), either sign of V0. One thread per (world, tet)."""
+
+import functools
+
+import warp as wp
+
+from .common import FAIL_TET, P_K_VOLUME, helpers, types
+
+@functools.cache
+def volume_kernel(scalar, gradient: bool, watchdog: bool):
+    """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""
+    _, vec3 = types(scalar)
+    h = helpers(scalar)
+    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+
+    @wp.kernel(module="unique")
+    def volume_forces(
+        tet_indices: wp.array2d(dtype=wp.int32),  # [T, 4]
+        tet_rest_volume: wp.array2d(dtype=scalar),  # [W or 1, T] signed V0 [m^3]
+        tet_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, T] mean rest |dV/dx_k| [m^2] (gradient mode)
+        world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, t = wp.tid()
+        ia = tet_indices[t, 0]
+        ib = tet_indices[t, 1]
+        ic = tet_indices[t, 2]
+        id = tet_indices[t, 3]
+        xd = particle_q[w, id]
+        ra = particle_q[w, ia] - xd
+        rb = particle_q[w, ib] - xd
+        rc = particle_q[w, ic] - xd
+        sixth = scalar(1.0) / scalar(6.0)
+        da = wp.cross(rb, rc) * sixth  # dV/dA
+        db = wp.cross(rc, ra) * sixth
+        dc = wp.cross(ra, rb) * sixth
+        dd = -(da + db + dc)
+        volume = wp.dot(ra, da)
+        rest = tet_rest_volume[param_row(tet_rest_volume, w), t]
+        s = world_params[param_row(world_params, w), P_K_VOLUME] * (volume - rest) / wp.abs(rest)
+        if wp.static(gradient):
+            scale = -s / tet_rest_grad[param_row(tet_rest_grad, w), t]
+            fa = scale * da
+            fb = scale * db
+            fc = scale * dc
+            fd = scale * dd
+        else:
+            ga = wp.normalize(da)
+            gb = wp.normalize(db)
+            gc = wp.normalize(dc)
+            gd = wp.normalize(dd)
+            third = scalar(1.0) / scalar(3.0)
+            fa = -s * (ga - (gb + gc + gd) * third)
+            fb = -s * (gb - (gc + gd + ga) * third)
+            fc = -s * (gc - (gd + ga + gb) * third)
+            fd = -s * (gd - (ga + gb + gc) * third)
+        if wp.static(watchdog):
+            if bad_vec(fa, force_limit) or bad_vec(fd, force_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_TET)
+        wp.atomic_add(particle_f, w, ia, fa)
+        wp.atomic_add(particle_f, w, ib, fb)
+        wp.atomic_add(particle_f, w, ic, fc)
+        wp.atomic_add(particle_f, w, id, fd)
+
+    return volume_forces

@@ -1,0 +1,73 @@
+"""Result files: the sphere trajectory CSV and the run summary JSON."""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+
+CSV_HEADER = "step,t,x,y,z,vx,vy,vz"
+
+
+class OutputError(UserError):
+    """An output path that cannot be written; the message names it."""
+
+
+def ensure_dir(path: str | Path) -> Path:
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create output folder {path}: {e.strerror}") from None
+    if not path.is_dir():
+        raise OutputError(f"output path {path} is not a folder")
+    probe = path / ".warp_rheo_write_test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise OutputError(f"output folder {path} is not writable: {e.strerror}") from None
+    return path
+
+
+def write_sphere_csv(path: str | Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> None:
+    """Write ``step,t,x,y,z,vx,vy,vz``; row 0 is the initial state. q, qd: [rows, 3]."""
+    rows = np.column_stack([np.arange(len(t)), t, q, qd])
+    fmt = ["%d", "%.6f"] + ["%.9g"] * 6
+    np.savetxt(path, rows, delimiter=",", header=CSV_HEADER, comments="", fmt=fmt)
+
+
+def read_sphere_csv(path: str | Path) -> np.ndarray:
+    """[rows, 8] array of a sphere CSV written by :func:`write_sphere_csv`."""
+    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
+def machine_info(device) -> dict:
+    from ._warp import wp
+
+    d = wp.get_device(device)
+    info = {"platform": platform.platform(), "python": platform.python_version(), "warp": wp.config.version,
+            "device": str(d), "device_name": d.name}
+    try:
+        info["cpu"] = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if "model name" in line)
+    except (OSError, StopIteration):
+        info["cpu"] = platform.processor()
+    return info
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    Path(path).write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))

@@ -1,0 +1,302 @@
+"""Scene files: TOML load, overrides by dotted name, and validation against one schema.
+
+Every entry point (CLI, Python API, sweeps, haptics, benchmarks) starts from a :class:`Scene`; nothing
+re-parses TOML or re-derives defaults. Defaults are the readings of ``MODEL.md``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import UserError
+
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "SCHEMA", "parse_value"]
+
+
+class SceneError(UserError):
+    """A scene that cannot be run; the message is one line naming the key and the problem."""
+
+
+@dataclass(frozen=True)
+class Field:
+    kind: str  # float | int | bool | str | vec3 | int3 | path | faces
+    default: Any
+    check: str = ""  # "" | "positive" | "nonneg" | "fraction"
+    choices: tuple = ()
+    doc: str = ""
+
+
+_FACES = ("+x", "-x", "+y", "-y", "+z", "-z")
+
+SCHEMA: dict[str, dict[str, Field]] = {
+    "simulation": {
+        "dt": Field("float", 1e-3, "positive", doc="time step [s]"),
+        "steps": Field("int", 1000, "positive", doc="steps of `warp-rheo run`"),
+        "precision": Field("str", "float32", choices=("float32", "float64")),
+        "gravity": Field("vec3", (0.0, -9.8, 0.0), doc="[m/s^2]"),
+        "substeps": Field("int", 1, "positive", doc="solver substeps per step"),
+        "edge_state_update": Field("str", "start_of_step", choices=("start_of_step", "end_of_step")),
+    },
+    "object": {
+        "points_per_side": Field("int3", (6, 6, 6), doc="nx, ny, nz (each >= 2)"),
+        "spacing": Field("float", 0.6, "positive", doc="[m]"),
+        "center": Field("vec3", (-1.0, 0.0, 0.0), doc="[m] bounding-box centre"),
+        "mass": Field("float", 100.0, "positive", doc="[kg] total"),
+        "mass_distribution": Field("str", "equal", choices=("equal", "volume")),
+    },
+    "material": {
+        "kv": Field("float", 1000.0, "nonneg", doc="Voigt spring K_v [N/m]"),
+        "cv": Field("float", 0.8, "nonneg", doc="Voigt damper D_v [N s/m]"),
+        "cd": Field("float", 100000.0, "positive", doc="series damper D_d [N s/m]"),
+        "a0": Field("float", 0.5, "fraction", doc="initial Voigt fraction"),
+        "k_area": Field("float", 100.0, "nonneg", doc="[N]"),
+        "k_volume": Field("float", 100.0, "nonneg", doc="[N]"),
+        "voigt_damping": Field("str", "paper", choices=("paper", "axial")),
+        "paper_force_clamp": Field("bool", False),
+        "shape_forces": Field("str", "unit", choices=("unit", "gradient")),
+    },
+    "floor": {
+        "enabled": Field("bool", True),
+        "y": Field("float", -2.0, doc="[m]"),
+        "stiffness": Field("float", 1.0e5, "nonneg", doc="k_floor [N/m]"),
+        "damping": Field("float", 1.0e2, "nonneg", doc="c_floor [N s/m]"),
+        "friction": Field("float", 0.0, "nonneg", doc="Coulomb mu_floor"),
+    },
+    "contact": {
+        "stiffness": Field("float", 1.0e4, "nonneg", doc="k_contact [N/m]"),
+        "damping": Field("float", 10.0, "nonneg", doc="c_contact [N s/m]"),
+    },
+    "sphere": {
+        "enabled": Field("bool", True),
+        "radius": Field("float", 0.5, "positive", doc="[m]"),
+        "mass": Field("float", 1.0, "positive", doc="[kg]"),
+        "position": Field("vec3", (-1.7, 2.5, 0.0), doc="[m]"),
+        "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s]"),
+    },
+    "pointer": {
+        "enabled": Field("bool", False),
+        "radius": Field("float", 0.1, "positive", doc="[m] proxy sphere"),
+        "mass": Field("float", 0.05, "positive", doc="[kg] proxy sphere"),
+        "position": Field("vec3", (-1.0, 1.2, 0.0), doc="[m] initial proxy centre"),
+        "coupling_stiffness": Field("float", 2000.0, "nonneg", doc="k_vc [N/m]"),
+        "coupling_damping": Field("float", 5.0, "nonneg", doc="c_vc [N s/m]"),
+        "max_force": Field("float", 9.0, "positive", doc="[N] device limit"),
+    },
+    "texture": {
+        "enabled": Field("bool", False),
+        "faces": Field("faces", ("+y",)),
+        "height_map": Field("path", None),
+        "normal_map": Field("path", None),
+        "height_scale": Field("float", 0.3, "nonneg", doc="h_max [m]"),
+        "use_height": Field("bool", True),
+        "use_normal": Field("bool", True),
+    },
+}
+
+
+class Section:
+    """Attribute access to one validated table of a scene."""
+
+    def __init__(self, name: str, values: dict[str, Any]):
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_values", values)
+
+    def __getattr__(self, key):
+        try:
+            return self._values[key]
+        except KeyError:
+            raise AttributeError(f"scene section [{self._name}] has no key '{key}'") from None
+
+    def __setattr__(self, key, value):
+        raise AttributeError("a Scene is immutable; use Scene.with_overrides()")
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self._values)
+
+
+class Scene:
+    """A validated scene. Sections are attributes: ``scene.material.kv``, ``scene.sphere.radius``.
+
+    ``path`` is the scene file (or None); relative texture paths were resolved against its folder.
+    """
+
+    def __init__(self, values: dict[str, dict[str, Any]], path: Path | None, raw: dict):
+        self._values = values
+        self.path = path
+        self._raw = raw  # the user's tables before defaults, kept for with_overrides()
+        for name, table in values.items():
+            setattr(self, name, Section(name, table))
+
+    @property
+    def dt(self) -> float:
+        return self.simulation.dt
+
+    @property
+    def name(self) -> str:
+        return self.path.stem if self.path else "scene"
+
+    def get(self, dotted: str) -> Any:
+        section, key = _split(dotted)
+        return self._values[section][key]
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Every value, defaults filled in, paths as strings: what USD stages and summaries record."""
+        out = {}
+        for name, table in self._values.items():
+            out[name] = {k: (str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v))
+                         for k, v in table.items()}
+        return out
+
+    def flat(self) -> dict[str, Any]:
+        return {f"{s}.{k}": v for s, t in self.to_dict().items() for k, v in t.items()}
+
+    def with_overrides(self, overrides: dict[str, Any]) -> Scene:
+        raw = copy.deepcopy(self._raw)
+        _apply_overrides(raw, overrides)
+        return _validate(raw, self.path)
+
+
+def _split(dotted: str) -> tuple[str, str]:
+    parts = dotted.split(".")
+    if len(parts) != 2 or parts[0] not in SCHEMA:
+        raise SceneError(f"unknown scene key '{dotted}' (expected section.key, sections: {', '.join(SCHEMA)})")
+    if parts[1] not in SCHEMA[parts[0]]:
+        raise SceneError(f"unknown scene key '{dotted}' (keys of [{parts[0]}]: {', '.join(SCHEMA[parts[0]])})")
+    return parts[0], parts[1]
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: TOML syntax (``1e3``, ``true``, ``[1, 2, 3]``, ``"paper"``), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _apply_overrides(raw: dict, overrides: dict[str, Any] | None) -> None:
+    for dotted, value in (overrides or {}).items():
+        section, key = _split(dotted)
+        if isinstance(value, str) and SCHEMA[section][key].kind not in ("str", "path"):
+            value = parse_value(value)
+        raw.setdefault(section, {})[key] = value
+
+
+def _number(where: str, value: Any, integer: bool) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise SceneError(f"{where}: expected {'an integer' if integer else 'a number'}, got {value!r}")
+    if integer and not isinstance(value, int):
+        raise SceneError(f"{where}: expected an integer, got {value!r}")
+    if not math.isfinite(value):
+        raise SceneError(f"{where}: must be finite, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _check_field(where: str, f: Field, value: Any, base: Path | None) -> Any:
+    if f.kind in ("float", "int"):
+        v = _number(where, value, f.kind == "int")
+        if f.check == "positive" and not v > 0:
+            raise SceneError(f"{where}: must be positive, got {value!r}")
+        if f.check == "nonneg" and v < 0:
+            raise SceneError(f"{where}: must not be negative, got {value!r}")
+        if f.check == "fraction" and not 0.0 < v < 1.0:
+            raise SceneError(f"{where}: must lie strictly between 0 and 1, got {value!r}")
+        return v
+    if f.kind == "bool":
+        if not isinstance(value, bool):
+            raise SceneError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if f.kind == "str":
+        if not isinstance(value, str) or value not in f.choices:
+            raise SceneError(f"{where}: expected one of {', '.join(map(repr, f.choices))}, got {value!r}")
+        return value
+    if f.kind in ("vec3", "int3"):
+        if not isinstance(value, list | tuple) or len(value) != 3:
+            raise SceneError(f"{where}: expected a list of 3 numbers, got {value!r}")
+        v = tuple(_number(f"{where}[{i}]", x, f.kind == "int3") for i, x in enumerate(value))
+        if f.kind == "int3" and min(v) < 2:
+            raise SceneError(f"{where}: a lattice needs at least 2 points per side, got {list(v)}")
+        return v
+    if f.kind == "faces":
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list | tuple) or not all(isinstance(x, str) and x in _FACES for x in value):
+            raise SceneError(f"{where}: expected a list of faces among {', '.join(_FACES)}, got {value!r}")
+        return tuple(dict.fromkeys(value))
+    if f.kind == "path":
+        if value is None:
+            return None
+        if not isinstance(value, str | Path) or str(value) == "":
+            raise SceneError(f"{where}: expected a file path, got {value!r}")
+        p = Path(value)
+        if not p.is_absolute() and base is not None:
+            p = base / p
+        return p.resolve()
+    raise AssertionError(f.kind)
+
+
+def _validate(raw: dict, path: Path | None) -> Scene:
+    base = path.parent if path is not None else Path.cwd()
+    values: dict[str, dict[str, Any]] = {}
+    for section in raw:
+        if section not in SCHEMA:
+            raise SceneError(f"unknown scene section [{section}] (sections: {', '.join(SCHEMA)})")
+        if not isinstance(raw[section], dict):
+            raise SceneError(f"[{section}] must be a table, got {raw[section]!r}")
+        for key in raw[section]:
+            if key not in SCHEMA[section]:
+                raise SceneError(f"unknown scene key '{section}.{key}' (keys of [{section}]: "
+                                 f"{', '.join(SCHEMA[section])})")
+    for section, fields in SCHEMA.items():
+        given = raw.get(section, {})
+        table = {}
+        for key, f in fields.items():
+            table[key] = _check_field(f"{section}.{key}", f, given[key], base) if key in given else f.default
+        values[section] = table
+    # textures given in a scene file default to enabled, as a user would expect
+    if "texture" in raw and "enabled" not in raw["texture"]:
+        values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"])
+    _cross_checks(values)
+    return Scene(values, path, raw)
+
+
+def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
+    tex = v["texture"]
+    if tex["enabled"]:
+        if tex["use_height"] and tex["height_map"] is None:
+            raise SceneError("texture.height_map: required when texture.enabled and texture.use_height are true")
+        if tex["use_normal"] and tex["normal_map"] is None:
+            raise SceneError("texture.normal_map: required when texture.enabled and texture.use_normal are true")
+        for key in ("height_map", "normal_map"):
+            p = tex[key]
+            if p is not None and tex["use_" + key.split("_")[0]] and not p.is_file():
+                raise SceneError(f"texture.{key}: file not found: {p}")
+        if not tex["faces"]:
+            raise SceneError("texture.faces: an enabled texture needs at least one face")
+    if v["material"]["kv"] == 0 and v["material"]["cv"] == 0:
+        raise SceneError("material.kv, material.cv: an edge needs kv > 0 or cv > 0")
+
+
+def scene_from_dict(tables: dict, path: str | Path | None = None, overrides: dict | None = None) -> Scene:
+    """Build a Scene from TOML-like tables (missing keys take MODEL.md defaults)."""
+    raw = copy.deepcopy(tables)
+    _apply_overrides(raw, overrides)
+    return _validate(raw, Path(path).resolve() if path is not None else None)
+
+
+def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Scene:
+    """Load and validate a scene TOML file; ``overrides`` maps dotted keys to values."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"scene file not found: {path}")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: not valid TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{path}: not a text (UTF-8) file") from None
+    return scene_from_dict(raw, path, overrides)

@@ -1,0 +1,301 @@
+"""The Simulator: the step built from what a scene needs, captured as a graph, and the run loop.
+
+Example::
+
+    import warp_rheo as wr
+    scene = wr.load_scene("scenes/paper_sphere_drop.toml", overrides={"material.kv": 500.0})
+    sim = wr.Simulator(scene, device="cpu")
+    result = sim.run(1000)              # records the sphere after every step
+    print(result.sphere_q[-1, 0, 0])    # final sphere centre of world 0 [m]
+    points = sim.points()               # [N, 3] object points of world 0 [m]
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from ._warp import wp
+
+from .kernels.common import FAIL_NAMES, NO_FAILURE, types
+from .kernels.contact import face_contact_kernel, feature_contact_kernels
+from .kernels.edges import edge_kernel
+from .kernels.faces import area_kernel
+from .kernels.integrate import advance_world_step, point_kernel, sphere_kernel
+from .kernels.tets import volume_kernel
+from .model import Model, State, build_model
+from .scene import Scene
+
+__all__ = ["Simulator", "RunResult", "Launch"]
+
+@dataclass
+class Launch:
+    name: str
+    kernel: object
+    dim: tuple
+    inputs: list
+
+    def __call__(self, device):
+        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, device=device)
+
+
+@dataclass
+class RunResult:
+    """What a run recorded. Arrays are [steps + 1, W, S, 3] with row 0 the state before the first step."""
+
+    time: np.ndarray
+    sphere_q: np.ndarray
+    sphere_qd: np.ndarray
+    steps_done: np.ndarray  # [W] steps each world completed in this run
+    failures: list[dict]  # one entry per failed world: world, step, kind
+    wall_seconds: float
+
+    @property
+    def finite(self) -> bool:
+        return not self.failures and bool(np.isfinite(self.sphere_q).all() and np.isfinite(self.sphere_qd).all())
+
+
+class Simulator:
+    """Advance one scene, or W worlds of scenes that share their structure, on one Warp device.
+
+    Args:
+        scenes: a Scene, or a list of Scenes (one per world; see ``model.STRUCTURAL_KEYS``).
+        device: Warp device ("cpu", "cuda:0"); default the Warp default device.
+        use_graph: capture the step as a graph and replay it (CPU too).
+        watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
+    """
+
+    position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
+    force_limit = 1.0e12  # [N]
+
+    def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True):
+        self.model: Model
+        self.state: State
+        self.model, self.state = build_model(scenes, device)
+        self.device = self.model.device
+        self.use_graph = use_graph
+        self.watchdog = watchdog
+        self._graphs: dict = {}
+        _, self._vec3 = types(self.model.scalar)
+        W, S = self.model.worlds, self.model.features.spheres
+        self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
+        self._no_history = (wp.zeros((1, W, S), dtype=self._vec3, device=self.device),
+                            wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
+
+    # ---- the step -------------------------------------------------------------------------------------
+    def launches(self, history=None) -> list[Launch]:
+        """The kernel launches of one step (all substeps), chosen from the scene's features."""
+        m, s, f = self.model, self.state, self.model.features
+        sc = f.scalar
+        W, N, S = m.worlds, m.lattice.point_count, f.spheres
+        dt = sc(m.dt / f.substeps)
+        flim, plim = sc(self.force_limit), sc(self.position_limit)
+        hq, hqd = history if history is not None else self._no_history
+        fail = [s.fail_step, s.fail_kind]
+        wd = self.watchdog
+        out: list[Launch] = []
+        bary_tol = 1e-9 if sc == wp.float64 else 1e-6
+        coincide_tol = 1e-9 if sc == wp.float64 else 1e-5
+        for sub in range(f.substeps):
+            if f.edges:
+                k = edge_kernel(sc, f.axial, f.force_clamp, not f.end_of_step_edges, True, wd)
+                out.append(Launch("edge_forces", k, (W, len(m.lattice.edges)),
+                                  [m.edge_indices, m.edge_rest_voigt_length, m.world_params, s.particle_q,
+                                   s.particle_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f, *fail]))
+            if f.area:
+                out.append(Launch("area_forces", area_kernel(sc, f.gradient, wd), (W, len(m.lattice.tris)),
+                                  [m.tri_indices, m.tri_rest_area, m.tri_rest_grad, m.world_params, s.particle_q,
+                                   flim, s.world_step, s.particle_f, *fail]))
+            if f.volume:
+                out.append(Launch("volume_forces", volume_kernel(sc, f.gradient, wd), (W, len(m.lattice.tets)),
+                                  [m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, m.world_params, s.particle_q,
+                                   flim, s.world_step, s.particle_f, *fail]))
+            if S:
+                name = "face_contacts_textured" if f.textured else "face_contacts"
+                out.append(Launch(name, face_contact_kernel(sc, f.textured, bary_tol, coincide_tol, wd),
+                                  (W, S, len(m.lattice.tris)),
+                                  [m.tri_indices, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr,
+                                   m.height_map, m.normal_map, m.world_params, m.sphere_params, s.particle_q,
+                                   s.particle_qd, s.sphere_q, s.sphere_qd, flim, s.world_step, s.particle_f,
+                                   s.sphere_f, *fail]))
+                ek, vk = feature_contact_kernels(sc, bary_tol, wd)
+                common = [m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, flim,
+                          s.world_step, s.particle_f, s.sphere_f, *fail]
+                out.append(Launch("edge_contacts", ek, (W, S, len(m.sedge)),
+                                  [m.tri_indices, m.sedge, m.sedge_tris, *common]))
+                out.append(Launch("vertex_contacts", vk, (W, S, len(m.svert)),
+                                  [m.tri_indices, m.svert, m.svert_offsets, m.svert_tris, *common]))
+            point_args = [m.particle_inv_mass, m.world_params, dt, plim, s.world_step, s.particle_q, s.particle_qd,
+                          s.particle_f, *fail]
+            if f.end_of_step_edges:
+                out.append(Launch("integrate_velocities", point_kernel(sc, f.floor, f.friction, wd, 1), (W, N),
+                                  point_args))
+                if f.edges:
+                    k = edge_kernel(sc, f.axial, f.force_clamp, True, False, wd)
+                    out.append(Launch("edge_state_end_of_step", k, (W, len(m.lattice.edges)),
+                                      [m.edge_indices, m.edge_rest_voigt_length, m.world_params, s.particle_q,
+                                       s.particle_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
+                                       *fail]))
+                out.append(Launch("integrate_positions", point_kernel(sc, f.floor, f.friction, wd, 2), (W, N),
+                                  point_args))
+            else:
+                out.append(Launch("integrate_points", point_kernel(sc, f.floor, f.friction, wd, 0), (W, N),
+                                  point_args))
+            if S:
+                last = sub == f.substeps - 1
+                out.append(Launch("integrate_spheres", sphere_kernel(sc, f.floor, wd, last), (W, S),
+                                  [m.sphere_params, m.world_params, s.sphere_target_q, s.sphere_target_qd, dt, plim,
+                                   s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd, *fail]))
+        out.append(Launch("advance_world_step", advance_world_step, (W,), [s.fail_step, s.world_step]))
+        return out
+
+    def explain(self) -> list[str]:
+        """One line per kernel launch of a step: name and launch dimensions."""
+        return [f"{ln.name} {list(ln.dim)}" for ln in self.launches()]
+
+    def _step_fn(self, history, steps_per_call: int):
+        key = (id(history[0]) if history else None, steps_per_call)
+        if key in self._graphs:
+            return self._graphs[key]
+        launches = self.launches(history)
+        device = self.device
+
+        def run_direct():
+            for _ in range(steps_per_call):
+                for ln in launches:
+                    ln(device)
+
+        fn = run_direct
+        if self.use_graph:
+            try:
+                with wp.ScopedCapture(device=device, force_module_load=True) as cap:
+                    run_direct()
+                graph = cap.graph
+
+                def fn():
+                    wp.capture_launch(graph)
+            except Exception:  # pragma: no cover - graph capture unsupported here: launch directly
+                fn = run_direct
+                self.use_graph = False
+        self._graphs[key] = fn
+        return fn
+
+    def _record_origin_update(self, history):
+        """Sphere kernel writes history[world_step - origin + 1]: origin is the worlds' step counts now."""
+        wp.copy(self._record_origin, self.state.world_step)
+        if history is None:
+            # nothing to record: push the origin far ahead so no slot is ever in range
+            wp.copy(self._record_origin, wp.array(self.state.world_step.numpy() + 2, dtype=wp.int32,
+                                                  device=self.device))
+
+    def step(self, n: int = 1) -> None:
+        """Advance every world by n steps without recording (interactive use, haptics)."""
+        if not getattr(self, "_plain_ready", False):
+            self._record_origin_update(None)
+            self._plain_ready = True
+        fn = self._step_fn(None, 1)
+        for _ in range(int(n)):
+            fn()
+
+    def run(self, steps: int, progress: bool = False, chunk: int = 50, stop_on_failure: bool | None = None,
+            on_chunk=None) -> RunResult:
+        """Advance ``steps`` steps, recording the spheres after every step.
+
+        Stops early when a world fails and ``stop_on_failure`` (default: True for a single world); the
+        result then holds every step up to the failure.
+        """
+        m = self.model
+        W, S = m.worlds, m.features.spheres
+        steps = int(steps)
+        if stop_on_failure is None:
+            stop_on_failure = W == 1
+        hq = wp.zeros((steps + 1, W, S), dtype=self._vec3, device=self.device)
+        hqd = wp.zeros((steps + 1, W, S), dtype=self._vec3, device=self.device)
+        if S:
+            wp.copy(hq, self.state.sphere_q, count=W * S)
+            wp.copy(hqd, self.state.sphere_qd, count=W * S)
+        self._record_origin_update((hq, hqd))
+        self._plain_ready = False
+        start_steps = self.state.world_step.numpy().copy()
+        fn = self._step_fn((hq, hqd), 1)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps, unit="step", leave=False)
+        wp.synchronize_device(self.device)
+        t0 = time.perf_counter()
+        done = 0
+        while done < steps:
+            n = min(chunk, steps - done)
+            for _ in range(n):
+                fn()
+            done += n
+            if bar is not None:
+                bar.update(n)
+            if on_chunk is not None:
+                on_chunk(done)
+            if self.watchdog and stop_on_failure and (self.state.fail_step.numpy() != NO_FAILURE).any():
+                break
+        wp.synchronize_device(self.device)
+        wall = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        self._graphs.pop((id(hq), 1), None)
+        steps_done = self.state.world_step.numpy() - start_steps
+        n_rows = int(steps_done.max()) + 1 if W else 1
+        q = hq.numpy()[:n_rows].reshape(n_rows, W, S, 3).astype(np.float64)
+        qd = hqd.numpy()[:n_rows].reshape(n_rows, W, S, 3).astype(np.float64)
+        # a failed world's rows after its failure repeat its last good state as NaN markers
+        for w in range(W):
+            if steps_done[w] + 1 < n_rows:
+                q[steps_done[w] + 1:, w] = np.nan
+                qd[steps_done[w] + 1:, w] = np.nan
+        t = (start_steps.min() + np.arange(n_rows)) * m.dt
+        return RunResult(t, q, qd, steps_done, self.failures(), wall)
+
+    # ---- state access -------------------------------------------------------------------------------
+    def failures(self) -> list[dict]:
+        """Worlds the watchdog stopped: world index, step (1-based), and the element kind that failed."""
+        fs, fk = self.state.fail_step.numpy(), self.state.fail_kind.numpy()
+        return [{"world": int(w), "step": int(fs[w]) + 1, "kind": FAIL_NAMES.get(int(fk[w]), "unknown")}
+                for w in np.nonzero(fs != NO_FAILURE)[0]]
+
+    @property
+    def time(self) -> float:
+        return float(self.state.world_step.numpy()[0]) * self.model.dt
+
+    def points(self, world: int = 0) -> np.ndarray:
+        """Object points of one world [m], shape [N, 3]."""
+        return self.state.particle_q.numpy()[world].astype(np.float64)
+
+    def velocities(self, world: int = 0) -> np.ndarray:
+        return self.state.particle_qd.numpy()[world].astype(np.float64)
+
+    def voigt_fraction(self, world: int = 0) -> np.ndarray:
+        return self.state.edge_voigt_fraction.numpy()[world].astype(np.float64)
+
+    def sphere_state(self, name: str = "sphere", world: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Centre [m] and velocity [m/s] of the named sphere ("sphere" or "pointer")."""
+        k = self._sphere_index(name)
+        return (self.state.sphere_q.numpy()[world, k].astype(np.float64),
+                self.state.sphere_qd.numpy()[world, k].astype(np.float64))
+
+    def _sphere_index(self, name: str) -> int:
+        if name not in self.model.sphere_names:
+            raise ValueError(f"this scene has no {name} (enable [{name}] in the scene)")
+        return self.model.sphere_names.index(name)
+
+    # ---- haptic pointer -------------------------------------------------------------------------------
+    def set_pointer_target(self, position, velocity=(0.0, 0.0, 0.0), world: int = 0) -> None:
+        """Device pose for the virtual coupling of the proxy sphere: position [m], velocity [m/s]."""
+        k = self._sphere_index("pointer")
+        tq, tqd = self.state.sphere_target_q.numpy(), self.state.sphere_target_qd.numpy()
+        tq[world, k] = position
+        tqd[world, k] = velocity
+        self.state.sphere_target_q.assign(tq)
+        self.state.sphere_target_qd.assign(tqd)
+
+    def pointer_state(self, world: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        return self.sphere_state("pointer", world)
