@@ -21,6 +21,7 @@ from .common import (
     types,
 )
 
+
 @functools.cache
 def contact_funcs(scalar, textured: bool, bary_tol: float):
     """Shared pieces of the face contact: the candidate test and the texture-lowered contact point."""
@@ -78,6 +79,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         world_step: wp.array(dtype=wp.int32),
         particle_f: wp.array2d(dtype=vec3),
         sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),  # [W, S] deepest penetration phi so far [m]
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
@@ -145,6 +147,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         phi = radius - wp.dot(p - c_low, nc)
         if phi <= scalar(0.0):
             return
+        wp.atomic_max(sphere_depth_max, w, s, phi)
         vc = particle_qd[w, i0] * b[0] + particle_qd[w, i1] * b[1] + particle_qd[w, i2] * b[2]
         magnitude = world_params[row, P_K_CONTACT] * phi - world_params[row, P_C_CONTACT] * wp.dot(
             sphere_qd[w, s] - vc, nc)
@@ -193,6 +196,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
     def apply_contact(
         w: int, s: int, p: vec3, q: vec3, vq: vec3, radius: scalar, k_contact: scalar, c_contact: scalar,
         sphere_qd: wp.array2d(dtype=vec3), sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),
     ):
         gap = p - q
         dist = wp.length(gap)
@@ -203,6 +207,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
             magnitude = k_contact * phi - c_contact * wp.dot(sphere_qd[w, s] - vq, normal)
             force = wp.max(magnitude, scalar(0.0)) * normal
             wp.atomic_add(sphere_f, w, s, force)
+            wp.atomic_max(sphere_depth_max, w, s, phi)
         return force
 
     @wp.kernel(module="unique")
@@ -220,6 +225,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         world_step: wp.array(dtype=wp.int32),
         particle_f: wp.array2d(dtype=vec3),
         sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
@@ -255,7 +261,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         vq = particle_qd[w, i] * (scalar(1.0) - t_seg) + particle_qd[w, j] * t_seg
         row = param_row(world_params, w)
         force = apply_contact(w, s, p, q, vq, radius, world_params[row, P_K_CONTACT],
-                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f)
+                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f, sphere_depth_max)
         if wp.static(watchdog):
             if bad_vec(force, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
@@ -278,6 +284,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         world_step: wp.array(dtype=wp.int32),
         particle_f: wp.array2d(dtype=vec3),
         sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
@@ -313,7 +320,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
                 return
         row = param_row(world_params, w)
         force = apply_contact(w, s, p, xv, particle_qd[w, v], radius, world_params[row, P_K_CONTACT],
-                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f)
+                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f, sphere_depth_max)
         if wp.static(watchdog):
             if bad_vec(force, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)

@@ -9,6 +9,7 @@ import warp as wp
 
 from .common import FAIL_EDGE, P_CD, P_CV, P_KV, helpers, types
 
+
 @functools.cache
 def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
     """Build the edge kernel.

@@ -6,6 +6,7 @@ import warp as wp
 
 from .common import FAIL_TRIANGLE, P_K_AREA, helpers, types
 
+
 @functools.cache
 def area_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|)."""

@@ -26,6 +26,7 @@ from .common import (
     types,
 )
 
+
 @functools.cache
 def floor_func(scalar, friction: bool):
     _, vec3 = types(scalar)

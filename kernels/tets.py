@@ -6,6 +6,7 @@ import warp as wp
 
 from .common import FAIL_TET, P_K_VOLUME, helpers, types
 
+
 @functools.cache
 def volume_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""

@@ -2,6 +2,6 @@
 
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 
 __all__ = ["wp"]

@@ -10,10 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from ._warp import wp
 
+from ._warp import wp
 from .builder import Lattice, build_lattice, point_masses, surface_adjacency, tet_signed_volumes
-from .kernels.common import NO_FAILURE, P, PARAM_COUNT, SPHERE_PARAM_COUNT, types
+from .kernels.common import NO_FAILURE, PARAM_COUNT, SPHERE_PARAM_COUNT, P, types
 from .scene import Scene, SceneError
 
 __all__ = ["Model", "State", "Features", "build_model", "STRUCTURAL_KEYS"]
@@ -91,6 +91,7 @@ class State:
     sphere_f: wp.array
     sphere_target_q: wp.array
     sphere_target_qd: wp.array
+    sphere_depth_max: wp.array  # [W, S] deepest contact penetration phi so far [m]
     world_step: wp.array  # [W] steps completed
     fail_step: wp.array  # [W] index of the step in which the world failed (NO_FAILURE if fine)
     fail_kind: wp.array  # [W] FAIL_* code of the element kind that failed first
@@ -104,7 +105,8 @@ def _structure_check(scenes: list[Scene]) -> None:
     for s in scenes[1:]:
         for key in STRUCTURAL_KEYS:
             if s.get(key) != first.get(key):
-                raise SceneError(f"{key}: every world of one batch must share it ({first.get(key)!r} vs {s.get(key)!r})")
+                raise SceneError(f"{key}: every world of one batch must share it "
+                                 f"({first.get(key)!r} vs {s.get(key)!r})")
 
 
 def _world_param_row(s: Scene) -> np.ndarray:
@@ -112,7 +114,8 @@ def _world_param_row(s: Scene) -> np.ndarray:
     m, fl, c, tex = s.material, s.floor, s.contact, s.texture
     row[P["kv"]], row[P["cv"]], row[P["cd"]] = m.kv, m.cv, m.cd
     row[P["k_area"]], row[P["k_volume"]] = m.k_area, m.k_volume
-    row[P["floor_y"]], row[P["k_floor"]], row[P["c_floor"]], row[P["mu_floor"]] = fl.y, fl.stiffness, fl.damping, fl.friction
+    row[P["floor_y"]], row[P["k_floor"]] = fl.y, fl.stiffness
+    row[P["c_floor"]], row[P["mu_floor"]] = fl.damping, fl.friction
     row[P["k_contact"]], row[P["c_contact"]] = c.stiffness, c.damping
     row[P["height_scale"]] = tex.height_scale if (tex.enabled and tex.use_height) else 0.0
     row[P["normal_on"]] = 1.0 if (tex.enabled and tex.use_normal) else 0.0
@@ -277,6 +280,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         sphere_f=wp.zeros((W, S), dtype=vec3, device=device),
         sphere_target_q=wp.array(sq.astype(np_scalar), dtype=vec3, device=device),
         sphere_target_qd=wp.zeros((W, S), dtype=vec3, device=device),
+        sphere_depth_max=wp.zeros((W, S), dtype=scalar, device=device),
         world_step=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),
         fail_kind=wp.zeros(W, dtype=wp.int32, device=device),

@@ -16,8 +16,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from ._warp import wp
 
+from ._warp import wp
 from .kernels.common import FAIL_NAMES, NO_FAILURE, types
 from .kernels.contact import face_contact_kernel, feature_contact_kernels
 from .kernels.edges import edge_kernel
@@ -118,10 +118,10 @@ class Simulator:
                                   [m.tri_indices, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr,
                                    m.height_map, m.normal_map, m.world_params, m.sphere_params, s.particle_q,
                                    s.particle_qd, s.sphere_q, s.sphere_qd, flim, s.world_step, s.particle_f,
-                                   s.sphere_f, *fail]))
+                                   s.sphere_f, s.sphere_depth_max, *fail]))
                 ek, vk = feature_contact_kernels(sc, bary_tol, wd)
                 common = [m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, flim,
-                          s.world_step, s.particle_f, s.sphere_f, *fail]
+                          s.world_step, s.particle_f, s.sphere_f, s.sphere_depth_max, *fail]
                 out.append(Launch("edge_contacts", ek, (W, S, len(m.sedge)),
                                   [m.tri_indices, m.sedge, m.sedge_tris, *common]))
                 out.append(Launch("vertex_contacts", vk, (W, S, len(m.svert)),
@@ -146,7 +146,8 @@ class Simulator:
                 last = sub == f.substeps - 1
                 out.append(Launch("integrate_spheres", sphere_kernel(sc, f.floor, wd, last), (W, S),
                                   [m.sphere_params, m.world_params, s.sphere_target_q, s.sphere_target_qd, dt, plim,
-                                   s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd, *fail]))
+                                   s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd,
+                                   *fail]))
         out.append(Launch("advance_world_step", advance_world_step, (W,), [s.fail_step, s.world_step]))
         return out
 

@@ -1,0 +1,742 @@
+"""Independent float64 NumPy reference of MODEL.md, the oracle for the Warp kernels.
+
+Everything here is written from /work/shared/MODEL.md alone and must stay independent of the
+project's code: it imports neither ``warp`` nor ``warp_rheo``. It favours clarity over speed, but
+vectorises the per-element terms so that the paper's 1000-step run takes about a second.
+
+Conventions: SI units, +Y up, arrays of points are ``(N, 3)`` float64. Section numbers refer to
+MODEL.md.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+FACE_AXES = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0), "+z": (2, 1.0), "-z": (2, -1.0)}
+# Texture coordinates per face: (axis giving u, axis giving v) -- the lower, then the higher remaining axis.
+FACE_UV_AXES = {"x": (1, 2), "y": (0, 2), "z": (0, 1)}
+BARY_TOL = 1e-9  # section 5 step 1: c inside the triangle when every b_k >= -1e-9
+CLAMP_FLOOR = 1e-6  # [N] section 2: the paper clamp fires only when |f2| exceeds this
+
+
+# --------------------------------------------------------------------------------------------
+# small vector helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _norm(a):
+    return np.sqrt(np.einsum("...i,...i->...", a, a))
+
+
+def _unit(a):
+    return a / _norm(a)[..., None]
+
+
+def _dot(a, b):
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _scatter(index, values, n):
+    """Sum rows of ``values`` (K, 3) into an (n, 3) array at rows ``index`` (K,)."""
+    out = np.empty((n, 3))
+    for k in range(3):
+        out[:, k] = np.bincount(index, weights=values[:, k], minlength=n)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# section 1: lattice
+# --------------------------------------------------------------------------------------------
+
+_ODD_TETS = ((0, 1, 4, 3), (2, 3, 6, 1), (5, 4, 1, 6), (7, 6, 3, 4), (4, 1, 6, 3))
+_EVEN_TETS = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7, 0))
+# Faces of a tet (a, b, c, d), each listed with the vertex opposite to it.
+_TET_FACES = (((1, 2, 3), 0), ((0, 2, 3), 1), ((0, 1, 3), 2), ((0, 1, 2), 3))
+
+
+def build_lattice(nx, ny, nz, spacing, center):
+    """Tetrahedral lattice of MODEL.md section 1, built by brute force from the tets.
+
+    Args:
+        nx, ny, nz: points per side.
+        spacing: point spacing h [m].
+        center: bounding-box centre [m], shape [3].
+
+    Returns:
+        dict with ``points`` [m] (N, 3); ``tets`` (T, 4) int64 in MODEL.md's order; ``edges`` (E, 2)
+        int64 unique tet edges, rows sorted and lexicographically ordered; ``tris`` (F, 3) int64
+        surface triangles wound outward (listed in tet order, then face order within the tet);
+        ``tri_face`` (F,) box face labels; ``tri_uv`` (F, 3, 2) texture coordinates; ``grid`` (N, 3)
+        integer grid indices; ``topology`` (see :func:`surface_topology`).
+    """
+    n = nx * ny * nz
+    idx = np.arange(n)
+    grid = np.stack([idx % nx, (idx // nx) % ny, idx // (nx * ny)], axis=1).astype(np.int64)
+    points = grid * float(spacing)
+    points = points - 0.5 * (points.min(axis=0) + points.max(axis=0)) + np.asarray(center, dtype=np.float64)
+
+    def p(x, y, z):
+        return (z * ny + y) * nx + x
+
+    tets = []
+    for z in range(nz - 1):
+        for y in range(ny - 1):
+            for x in range(nx - 1):
+                v = (p(x, y, z), p(x + 1, y, z), p(x + 1, y, z + 1), p(x, y, z + 1),
+                     p(x, y + 1, z), p(x + 1, y + 1, z), p(x + 1, y + 1, z + 1), p(x, y + 1, z + 1))
+                pattern = _ODD_TETS if (x ^ y ^ z) & 1 else _EVEN_TETS
+                tets.extend(tuple(v[k] for k in t) for t in pattern)
+    tets = np.array(tets, dtype=np.int64).reshape(-1, 4)
+
+    edge_set = set()
+    for t in tets:
+        for i in range(4):
+            for j in range(i + 1, 4):
+                edge_set.add((min(t[i], t[j]), max(t[i], t[j])))
+    edges = np.array(sorted(edge_set), dtype=np.int64).reshape(-1, 2)
+
+    face_count = {}
+    for t in tets:
+        for face, _ in _TET_FACES:
+            key = tuple(sorted(int(t[k]) for k in face))
+            face_count[key] = face_count.get(key, 0) + 1
+
+    tris, tri_face = [], []
+    lo, hi = grid.min(axis=0), grid.max(axis=0)
+    for t in tets:
+        for face, opposite in _TET_FACES:
+            tri = [int(t[k]) for k in face]
+            if face_count[tuple(sorted(tri))] != 1:
+                continue
+            a, b, c = points[tri]
+            if np.dot(np.cross(b - a, c - a), points[t[opposite]] - a) > 0.0:
+                tri = [tri[0], tri[2], tri[1]]  # the normal must point away from the tet's 4th vertex
+            g = grid[tri]
+            labels = [f"{s}{'xyz'[ax]}" for ax in range(3) for s, bound in (("-", lo), ("+", hi))
+                      if np.all(g[:, ax] == bound[ax])]
+            assert len(labels) == 1, (tri, labels)
+            tris.append(tri)
+            tri_face.append(labels[0])
+    tris = np.array(tris, dtype=np.int64).reshape(-1, 3)
+    tri_face = np.array(tri_face)
+
+    pmin, pmax = points.min(axis=0), points.max(axis=0)
+    tri_uv = np.empty((len(tris), 3, 2))
+    for f, (tri, label) in enumerate(zip(tris, tri_face)):
+        ua, va = FACE_UV_AXES[label[1]]
+        for k in range(3):
+            q = points[tri[k]]
+            tri_uv[f, k, 0] = (q[ua] - pmin[ua]) / (pmax[ua] - pmin[ua])
+            tri_uv[f, k, 1] = (q[va] - pmin[va]) / (pmax[va] - pmin[va])
+
+    return {"points": points, "tets": tets, "edges": edges, "tris": tris, "tri_face": tri_face,
+            "tri_uv": tri_uv, "grid": grid, "topology": surface_topology(tris)}
+
+
+def surface_topology(tris):
+    """Adjacency of a closed surface: ``edge_tris`` {(i, j): [tri, ...]}, ``vertex_tris`` {i: [tri, ...]}.
+
+    Keys of ``edge_tris`` are sorted point pairs; the triangle lists are in increasing index.
+    """
+    edge_tris, vertex_tris = {}, {}
+    for f, tri in enumerate(np.asarray(tris)):
+        for k in range(3):
+            i, j = int(tri[k]), int(tri[(k + 1) % 3])
+            edge_tris.setdefault((min(i, j), max(i, j)), []).append(f)
+            vertex_tris.setdefault(int(tri[k]), []).append(f)
+    return {"edge_tris": edge_tris, "vertex_tris": vertex_tris}
+
+
+def tet_volumes(x, tets):
+    """Signed volumes V = (A - D) . ((B - D) x (C - D)) / 6 [m^3], shape (T,)."""
+    a, b, c, d = (x[tets[:, k]] for k in range(4))
+    return _dot(a - d, np.cross(b - d, c - d)) / 6.0
+
+
+def tri_areas(x, tris):
+    """Triangle areas [m^2], shape (F,)."""
+    a, b, c = (x[tris[:, k]] for k in range(3))
+    return 0.5 * _norm(np.cross(b - a, c - a))
+
+
+def point_masses(points, tets, total_mass, distribution="equal"):
+    """Point masses [kg], shape (N,).
+
+    ``"equal"`` (default): M / N each. ``"volume"``: each tet gives a quarter of its |V| to each of its
+    four points, normalised so the masses sum to M.
+    """
+    n = len(points)
+    if distribution == "equal":
+        return np.full(n, float(total_mass) / n)
+    if distribution == "volume":
+        vol = np.abs(tet_volumes(points, tets))
+        m = np.bincount(tets.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=n)
+        return m * (float(total_mass) / m.sum())
+    raise ValueError(f"unknown mass distribution {distribution!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# section 2: three-element edges
+# --------------------------------------------------------------------------------------------
+
+
+def _edge_kinematics(x, v, edges):
+    d = x[edges[:, 1]] - x[edges[:, 0]]
+    length = _norm(d)
+    e1 = d / length[:, None]
+    w = v[edges[:, 1]] - v[edges[:, 0]]
+    return length, e1, w, _dot(w, e1)
+
+
+def voigt_fraction_rate(x, v, a, edges, rest_voigt_length, kv, cv, cd):
+    """da/dt of every edge [1/s], shape (E,), section 2."""
+    length, _, _, xdot = _edge_kinematics(x, v, edges)
+    return (-kv * (a * length - rest_voigt_length) - xdot * (cv * a - cd * (1.0 - a))) / (length * (cv + cd))
+
+
+def edge_forces(x, v, a, edges, rest_voigt_length, kv, cv, cd, voigt_damping="paper", paper_force_clamp=False):
+    """Three-element edge forces, MODEL.md section 2.
+
+    Args:
+        x, v: point positions [m] and velocities [m/s], (N, 3).
+        a: Voigt fractions, (E,). rest_voigt_length: L [m], (E,).
+        kv [N/m], cv [N s/m], cd [N s/m]: the paper's K_v, D_v, D_d.
+        voigt_damping: ``"paper"`` (f2 = cv (da X e1 + a w)) or ``"axial"`` (f2 = cv (da X + a Xdot) e1).
+        paper_force_clamp: F = 0 where |f1| < |f2| and |f2| > 1e-6 N.
+
+    Returns:
+        (f, da): per-point forces [N] (N, 3), F on i and -F on j; da/dt [1/s] (E,).
+    """
+    length, e1, w, xdot = _edge_kinematics(x, v, edges)
+    da = (-kv * (a * length - rest_voigt_length) - xdot * (cv * a - cd * (1.0 - a))) / (length * (cv + cd))
+    f1 = (kv * (a * length - rest_voigt_length))[:, None] * e1
+    if voigt_damping == "paper":
+        f2 = cv * ((da * length)[:, None] * e1 + a[:, None] * w)
+    elif voigt_damping == "axial":
+        f2 = (cv * (da * length + a * xdot))[:, None] * e1
+    else:
+        raise ValueError(f"unknown voigt_damping {voigt_damping!r}")
+    force = f1 + f2
+    if paper_force_clamp:
+        n1, n2 = _norm(f1), _norm(f2)
+        force[(n1 < n2) & (n2 > CLAMP_FLOOR)] = 0.0
+    n = len(x)
+    f = _scatter(edges[:, 0], force, n) - _scatter(edges[:, 1], force, n)
+    return f, da
+
+
+# --------------------------------------------------------------------------------------------
+# sections 3 and 4: area and volume preservation
+# --------------------------------------------------------------------------------------------
+
+
+def _area_gradients(x, tris):
+    """dArea/dx_k, shape (F, 3, 3): half the opposite edge times the in-plane unit normal to it."""
+    a, b, c = (x[tris[:, k]] for k in range(3))
+    n = _unit(np.cross(b - a, c - a))
+    return 0.5 * np.stack([np.cross(n, c - b), np.cross(n, a - c), np.cross(n, b - a)], axis=1)
+
+
+def _volume_gradients(x, tets):
+    """dV/dx_k for V = (A - D) . ((B - D) x (C - D)) / 6, shape (T, 4, 3)."""
+    a, b, c, d = (x[tets[:, k]] for k in range(4))
+    ga = np.cross(b - d, c - d) / 6.0
+    gb = np.cross(c - d, a - d) / 6.0
+    gc = np.cross(a - d, b - d) / 6.0
+    return np.stack([ga, gb, gc, -(ga + gb + gc)], axis=1)
+
+
+def rest_gradient_scale_area(x_rest, tris):
+    """g0 of the ``gradient`` area form: mean rest |dArea/dx_k| per triangle [m], shape (F,)."""
+    return _norm(_area_gradients(x_rest, tris)).mean(axis=1)
+
+
+def rest_gradient_scale_volume(x_rest, tets):
+    """g0 of the ``gradient`` volume form: mean rest |dV/dx_k| per tet [m^2], shape (T,)."""
+    return _norm(_volume_gradients(x_rest, tets)).mean(axis=1)
+
+
+def area_forces(x, tris, rest_area, k_area, shape_forces="unit", *, rest_g0=None):
+    """Area preservation of surface triangles, MODEL.md section 3.
+
+    Args:
+        x: positions [m] (N, 3). tris: (F, 3). rest_area: A0 [m^2] (F,). k_area: [N].
+        shape_forces: ``"unit"`` (the paper's unit vectors) or ``"gradient"``.
+        rest_g0: (F,) mean rest |dArea/dx_k| (:func:`rest_gradient_scale_area`); required for ``"gradient"``.
+
+    Returns:
+        per-point forces [N], (N, 3).
+    """
+    area = tri_areas(x, tris)
+    s = k_area * (area - rest_area) / np.abs(rest_area)
+    grad = _area_gradients(x, tris)
+    if shape_forces == "unit":
+        f = _unit(grad)  # fA, fB, fC: in-plane, perpendicular to the opposite edge, away from it
+        fsum = f.sum(axis=1, keepdims=True)
+        forces = -s[:, None, None] * (f - 0.5 * (fsum - f))
+    elif shape_forces == "gradient":
+        if rest_g0 is None:
+            raise ValueError("shape_forces='gradient' needs rest_g0 (rest_gradient_scale_area of the rest positions)")
+        forces = -(s / rest_g0)[:, None, None] * grad
+    else:
+        raise ValueError(f"unknown shape_forces {shape_forces!r}")
+    return _scatter(tris.ravel(), forces.reshape(-1, 3), len(x))
+
+
+def volume_forces(x, tets, rest_volume, k_volume, shape_forces="unit", *, rest_g0=None):
+    """Volume preservation of every tet, MODEL.md section 4 (signed rest volume, either sign).
+
+    Args:
+        x: positions [m] (N, 3). tets: (T, 4). rest_volume: signed V0 [m^3] (T,). k_volume: [N].
+        shape_forces: ``"unit"`` or ``"gradient"``.
+        rest_g0: (T,) mean rest |dV/dx_k| (:func:`rest_gradient_scale_volume`); required for ``"gradient"``.
+
+    Returns:
+        per-point forces [N], (N, 3).
+    """
+    vol = tet_volumes(x, tets)
+    s = k_volume * (vol - rest_volume) / np.abs(rest_volume)
+    grad = _volume_gradients(x, tets)
+    if shape_forces == "unit":
+        g = _unit(grad)
+        gsum = g.sum(axis=1, keepdims=True)
+        forces = -s[:, None, None] * (g - (gsum - g) / 3.0)
+    elif shape_forces == "gradient":
+        if rest_g0 is None:
+            raise ValueError("shape_forces='gradient' needs rest_g0 (rest_gradient_scale_volume of the rest positions)")
+        forces = -(s / rest_g0)[:, None, None] * grad
+    else:
+        raise ValueError(f"unknown shape_forces {shape_forces!r}")
+    return _scatter(tets.ravel(), forces.reshape(-1, 3), len(x))
+
+
+# --------------------------------------------------------------------------------------------
+# section 5: floor
+# --------------------------------------------------------------------------------------------
+
+
+def floor_force(y, vy, floor_y, k_floor, c_floor):
+    """+Y floor force [N] where depth = floor_y - y > 0: max(0, k depth - c vy); 0 elsewhere."""
+    y, vy = np.asarray(y, dtype=np.float64), np.asarray(vy, dtype=np.float64)
+    depth = floor_y - y
+    return np.where(depth > 0.0, np.maximum(0.0, k_floor * depth - c_floor * vy), 0.0)
+
+
+def floor_friction(v, normal_force, mu, mass, dt):
+    """Tangential (X, Z) floor friction [N], shape (..., 3); an option, not in the paper.
+
+    Regularised Coulomb: F_t = -min(mu Fn, m |v_t| / dt) v_t / |v_t|, with v_t the start-of-step
+    tangential velocity. Sliding fast it is Coulomb's mu Fn against the slip; slower than
+    mu Fn dt / m it becomes the damper m / dt, which removes the slip in one step without reversing
+    it (a plain mu Fn would chatter, and a smooth v / v_eps regularisation stiff enough to hold is
+    unstable with the explicit integrator).
+    """
+    v = np.atleast_2d(np.asarray(v, dtype=np.float64))
+    vt = v.copy()
+    vt[:, 1] = 0.0
+    speed = _norm(vt)
+    mag = np.minimum(mu * np.atleast_1d(normal_force), np.atleast_1d(mass) * speed / dt)
+    out = np.zeros_like(vt)
+    moving = speed > 0.0
+    out[moving] = -(mag[moving] / speed[moving])[:, None] * vt[moving]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# section 5: textures
+# --------------------------------------------------------------------------------------------
+
+
+def sample_bilinear(img, u, v):
+    """Bilinear lookup of raw 8-bit values, MODEL.md section 5 step 3.
+
+    uv = (0, 0) is the bottom-left of the stored image; texel (i, j) (row 0 = top) has its centre at
+    u = (j + 0.5) / W, v = 1 - (i + 0.5) / H. Coordinates are clamped to the edge texel centres.
+
+    Args:
+        img: uint8 (H, W) or (H, W, C). u, v: scalars or arrays of one shape S.
+
+    Returns:
+        float64 raw values in 0..255: shape S (grey) or S + (C,).
+    """
+    img = np.asarray(img)
+    h, w = img.shape[:2]
+    u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    col = np.clip(u * w - 0.5, 0.0, w - 1.0)
+    row = np.clip((1.0 - v) * h - 0.5, 0.0, h - 1.0)
+    j0 = np.floor(col).astype(np.int64)
+    i0 = np.floor(row).astype(np.int64)
+    j1 = np.minimum(j0 + 1, w - 1)
+    i1 = np.minimum(i0 + 1, h - 1)
+    fj, fi = col - j0, row - i0
+    data = img.astype(np.float64)
+    if data.ndim == 3:
+        fj, fi = fj[..., None], fi[..., None]
+    top = data[i0, j0] * (1.0 - fj) + data[i0, j1] * fj
+    bottom = data[i1, j0] * (1.0 - fj) + data[i1, j1] * fj
+    return top * (1.0 - fi) + bottom * fi
+
+
+def decode_normal(rgb):
+    """Tangent-space normal from (bilinearly filtered) raw RGB: normalize((rgb - 128) / 127)."""
+    return _unit((np.asarray(rgb, dtype=np.float64) - 128.0) / 127.0)
+
+
+def paper_slope_images(size=256, h_max=0.3, face_size=3.0):
+    """The ``paper_slope`` test texture of MODEL.md section 8.
+
+    Returns:
+        (height uint8 (size, size), normal uint8 (size, size, 3) RGB), row 0 at the top (v = 1).
+    """
+    centres = (np.arange(size) + 0.5) / size
+    u = centres[None, :]
+    v = (1.0 - centres)[:, None]
+    sigma2 = 0.15 ** 2
+    du, dv = u - 0.35, v - 0.45
+    bump = np.exp(-(du ** 2 + dv ** 2) / (2.0 * sigma2))  # g = 1 - bump
+    g = 1.0 - bump
+    height = np.floor(255.0 * g + 0.5).astype(np.uint8)
+    # z(u', v') = -h_max (1 - g) with u' = face_size u: dz/du' = h_max (dg/du) / face_size.
+    dz_du = h_max * bump * du / sigma2 / face_size
+    dz_dv = h_max * bump * dv / sigma2 / face_size
+    nt = _unit(np.stack(np.broadcast_arrays(-dz_du, -dz_dv, np.ones_like(g)), axis=-1))
+    normal = np.clip(np.floor(128.0 + 127.0 * nt + 0.5), 1, 255).astype(np.uint8)
+    return height, normal
+
+
+# --------------------------------------------------------------------------------------------
+# section 5: sphere vs. object
+# --------------------------------------------------------------------------------------------
+
+
+def closest_point_triangle(p, a, b, c):
+    """Ericson, Real-Time Collision Detection 5.1.5: closest point q of triangle abc to p.
+
+    Returns (q, w) with q = w0 a + w1 b + w2 c; weights are exactly 0 off the region's feature.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = ab @ ap, ac @ ap
+    if d1 <= 0.0 and d2 <= 0.0:
+        return a.copy(), np.array([1.0, 0.0, 0.0])
+    bp = p - b
+    d3, d4 = ab @ bp, ac @ bp
+    if d3 >= 0.0 and d4 <= d3:
+        return b.copy(), np.array([0.0, 1.0, 0.0])
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        return a + t * ab, np.array([1.0 - t, t, 0.0])
+    cp = p - c
+    d5, d6 = ab @ cp, ac @ cp
+    if d6 >= 0.0 and d5 <= d6:
+        return c.copy(), np.array([0.0, 0.0, 1.0])
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        return a + t * ac, np.array([1.0 - t, 0.0, t])
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return b + t * (c - b), np.array([0.0, 1.0 - t, t])
+    denom = 1.0 / (va + vb + vc)
+    s, t = vb * denom, vc * denom
+    return a + s * ab + t * ac, np.array([1.0 - s - t, s, t])
+
+
+def _plane_barycentric(p, p0, p1, p2):
+    """Barycentric weights (F, 3) of the projection of p onto each triangle's plane."""
+    e0, e1, ep = p1 - p0, p2 - p0, p - p0
+    d00, d01, d11 = _dot(e0, e0), _dot(e0, e1), _dot(e1, e1)
+    d20, d21 = _dot(ep, e0), _dot(ep, e1)
+    denom = d00 * d11 - d01 * d01
+    b1 = (d11 * d20 - d01 * d21) / denom
+    b2 = (d00 * d21 - d01 * d20) / denom
+    return np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+
+
+def tangent_frame(p0, p1, p2, uv, n):
+    """Paper section 4 tangent frame, orthonormalised as in MODEL.md section 5 step 4: (T, B) unit."""
+    pv, qv = p1 - p0, p2 - p0
+    s1, t1 = uv[1, 0] - uv[0, 0], uv[1, 1] - uv[0, 1]
+    s2, t2 = uv[2, 0] - uv[0, 0], uv[2, 1] - uv[0, 1]
+    det = s1 * t2 - s2 * t1
+    tangent = (t2 * pv - t1 * qv) / det
+    b_raw = (-s2 * pv + s1 * qv) / det
+    tangent = tangent - (tangent @ n) * n
+    tangent = tangent / np.linalg.norm(tangent)
+    nxt = np.cross(n, tangent)
+    return tangent, math.copysign(1.0, nxt @ b_raw) * nxt
+
+
+def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textured, height_img=None,
+                   normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9):
+    """Sphere vs. object contact, MODEL.md section 5 (face, edge and vertex contacts).
+
+    Args:
+        x, v: point positions [m] and velocities [m/s], (N, 3).
+        lattice: dict with ``tris`` (F, 3), ``tri_uv`` (F, 3, 2) and optionally ``topology``.
+        p, u: sphere centre [m] and velocity [m/s], (3,). radius: [m].
+        k_contact [N/m], c_contact [N s/m]: penalty constants.
+        tri_textured: (F,) bool, triangles whose face contacts use the texture.
+        height_img: uint8 (H, W) grey height map; normal_img: uint8 (H, W, 3) RGB normal map.
+        h_max: [m] height scale. use_height, use_normal: switch each map.
+        coincide_tol: [m] face contacts whose plane points c coincide within this are one contact.
+
+    Returns:
+        (f_points (N, 3) reactions [N], f_sphere (3,) [N], contacts): one dict per contact with
+        phi > 0: ``kind`` ('face' | 'edge' | 'vertex'), ``tri`` (lowest triangle index involved),
+        ``normal`` (3,), ``phi`` [m], ``points``, ``weights``, ``force`` (on the sphere, (3,)).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    tris = np.asarray(lattice["tris"])
+    tri_uv = np.asarray(lattice["tri_uv"])
+    topo = lattice.get("topology") or surface_topology(tris)
+    tri_textured = np.asarray(tri_textured, dtype=bool)
+    use_h = use_height and height_img is not None
+    use_n = use_normal and normal_img is not None
+
+    p0, p1, p2 = (x[tris[:, k]] for k in range(3))
+    n = _unit(np.cross(p1 - p0, p2 - p0))
+    dist = _dot(p - p0, n)
+    c = p - dist[:, None] * n
+    bary = _plane_barycentric(p, p0, p1, p2)
+    inside = np.all(bary >= -BARY_TOL, axis=1)
+
+    delta = np.zeros(len(tris))
+    uv_c = np.einsum("fk,fkd->fd", bary, tri_uv)
+    if use_h:
+        sel = inside & tri_textured
+        if sel.any():
+            delta[sel] = h_max * (255.0 - sample_bilinear(height_img, uv_c[sel, 0], uv_c[sel, 1])) / 255.0
+    c_low = c - delta[:, None] * n
+    candidates = np.flatnonzero(inside & (dist + delta > 0.0))  # (p - c') . n > 0
+
+    f_points = np.zeros_like(x)
+    f_sphere = np.zeros(3)
+    contacts = []
+
+    def apply(kind, tri, normal, phi, pts, weights, v_feature):
+        mag = max(0.0, k_contact * phi - c_contact * float((u - v_feature) @ normal))
+        fs = mag * normal
+        np.add.at(f_points, pts, -np.outer(weights, fs))
+        f_sphere[:] += fs
+        contacts.append({"kind": kind, "tri": int(tri), "normal": normal, "phi": float(phi),
+                         "points": np.asarray(pts), "weights": np.asarray(weights), "force": fs})
+
+    # Face contacts; among coinciding plane points c the lowest triangle index wins.
+    for rank, f in enumerate(candidates):
+        earlier = candidates[:rank]
+        if len(earlier) and np.any(_norm(c[earlier] - c[f]) <= coincide_tol):
+            continue
+        nc = n[f]
+        if use_n and tri_textured[f]:
+            nt = decode_normal(sample_bilinear(normal_img, uv_c[f, 0], uv_c[f, 1]))
+            tangent, bitangent = tangent_frame(p0[f], p1[f], p2[f], tri_uv[f], n[f])
+            nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n[f]
+            nc = nc / np.linalg.norm(nc)
+        phi = radius - float((p - c_low[f]) @ nc)
+        if phi > 0.0:
+            apply("face", f, nc, phi, tris[f], bary[f], bary[f] @ v[tris[f]])
+
+    # Edge and vertex contacts. Only triangles within the radius can take part in one with phi > 0.
+    centroid = (p0 + p1 + p2) / 3.0
+    reach = np.max(np.stack([_norm(q - centroid) for q in (p0, p1, p2)]), axis=0)
+    near = np.flatnonzero(_norm(p - centroid) - reach < radius)
+    closest = {}  # tri -> (feature key, q, weights by point)
+    for f in near:
+        if inside[f]:
+            closest[f] = ("face", None, None)
+            continue
+        q, w = closest_point_triangle(p, p0[f], p1[f], p2[f])
+        on = [k for k in range(3) if w[k] != 0.0]
+        if len(on) == 1:
+            key = ("vertex", int(tris[f, on[0]]))
+        else:
+            i, j = int(tris[f, on[0]]), int(tris[f, on[1]])
+            key = ("edge", (min(i, j), max(i, j)))
+        closest[f] = (key, q, {int(tris[f, k]): w[k] for k in on})
+
+    features = sorted({entry[0] for entry in closest.values() if entry[0] != "face"})
+    for kind, ident in features:
+        around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
+        if any(f not in closest or closest[f][0] != (kind, ident) for f in around):
+            continue
+        first = min(around)
+        q, wmap = closest[first][1], closest[first][2]
+        if any(float((p - q) @ n[f]) <= 0.0 for f in around):
+            continue  # a concave feature never pushes the sphere inwards
+        gap = p - q
+        dist_q = float(np.linalg.norm(gap))
+        phi = radius - dist_q
+        if phi <= 0.0 or dist_q == 0.0:
+            continue
+        pts = np.array(sorted(wmap), dtype=np.int64)
+        weights = np.array([wmap[i] for i in pts])
+        apply(kind, first, gap / dist_q, phi, pts, weights, weights @ v[pts])
+
+    return f_points, f_sphere, contacts
+
+
+# --------------------------------------------------------------------------------------------
+# section 6: scenes and integration
+# --------------------------------------------------------------------------------------------
+
+SCENE_DEFAULTS = {
+    "simulation": {"dt": 1e-3, "steps": 1000, "precision": "float32", "gravity": [0.0, -9.8, 0.0],
+                   "substeps": 1, "edge_state_update": "start_of_step"},
+    "object": {"points_per_side": [6, 6, 6], "spacing": 0.6, "center": [-1.0, 0.0, 0.0], "mass": 100.0,
+               "mass_distribution": "equal"},
+    "material": {"kv": 1000.0, "cv": 0.8, "cd": 100000.0, "a0": 0.5, "k_area": 100.0, "k_volume": 100.0,
+                 "voigt_damping": "paper", "paper_force_clamp": False, "shape_forces": "unit"},
+    "floor": {"enabled": True, "y": -2.0, "stiffness": 1.0e5, "damping": 1.0e2, "friction": 0.0},
+    "contact": {"stiffness": 1.0e4, "damping": 10.0},
+    "sphere": {"enabled": True, "radius": 0.5, "mass": 1.0, "position": [-1.7, 2.5, 0.0],
+               "velocity": [0.0, 0.0, 0.0]},
+    "texture": {"enabled": True, "faces": ["+y"], "height_map": "../textures/paper_slope_height.png",
+                "normal_map": "../textures/paper_slope_normal.png", "height_scale": 0.3, "use_height": True,
+                "use_normal": True},
+}
+
+
+def load_scene(scene_path, overrides=None):
+    """Scene TOML merged over MODEL.md's defaults, then ``overrides`` {"section.key": value}.
+
+    Unknown sections or keys, in the file or the overrides, raise KeyError.
+    """
+    with open(scene_path, "rb") as fh:
+        data = tomllib.load(fh)
+    scene = {sec: dict(vals) for sec, vals in SCENE_DEFAULTS.items()}
+    items = [(f"{sec}.{key}", val) for sec, vals in data.items() for key, val in vals.items()]
+    items += list((overrides or {}).items())
+    for dotted, val in items:
+        sec, key = dotted.split(".", 1)
+        if sec not in scene or key not in scene[sec]:
+            raise KeyError(f"unknown scene key {dotted!r}")
+        scene[sec][key] = val
+    return scene
+
+
+def _load_textures(scene, scene_path):
+    import cv2  # kept out of module scope: only scenes with textures from files need it
+
+    base = Path(scene_path).resolve().parent
+    tex = scene["texture"]
+    height = cv2.imread(str(base / tex["height_map"]), cv2.IMREAD_GRAYSCALE)
+    normal = cv2.imread(str(base / tex["normal_map"]), cv2.IMREAD_COLOR)
+    if height is None or normal is None:
+        raise FileNotFoundError(f"texture images of {scene_path} not found")
+    return height, cv2.cvtColor(normal, cv2.COLOR_BGR2RGB)
+
+
+def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_step=None):
+    """Run a scene in float64 with the semi-implicit Euler of MODEL.md section 6.
+
+    Every force is evaluated from the start-of-step state; then v += dt (f / m + g), x += dt v for
+    points and sphere, and a += dt da for edges. With ``edge_state_update = "end_of_step"`` the Xdot
+    in da comes from the updated velocities (with the start-of-step X, e1 and a). With substeps > 1
+    each step is that many steps of dt / substeps. ``simulation.precision`` is ignored (always float64).
+
+    Args:
+        scene_path: scene TOML; texture paths are relative to it.
+        overrides: {"section.key": value}.
+        steps, dt: override simulation.steps / simulation.dt.
+        textures: optional (height uint8 (H, W), normal uint8 (H, W, 3) RGB) used instead of the files.
+        on_step: optional observer called after every step as on_step(step, state) with state a dict of
+            ``points``, ``velocities``, ``voigt_fraction``, ``sphere`` (6,) and ``masses``; it must not modify them.
+
+    Returns:
+        dict: ``sphere`` (steps + 1, 6) [x y z vx vy vz] (NaN when the sphere is disabled),
+        ``points`` (N, 3) and ``velocities`` (N, 3) final, ``voigt_fraction`` (E,) final,
+        ``lattice`` (the :func:`build_lattice` dict), ``masses`` (N,), ``scene`` (merged settings).
+    """
+    scene = load_scene(scene_path, overrides)
+    sim, obj, mat = scene["simulation"], scene["object"], scene["material"]
+    flo, con, sph, tex = scene["floor"], scene["contact"], scene["sphere"], scene["texture"]
+    steps = int(sim["steps"] if steps is None else steps)
+    dt = float(sim["dt"] if dt is None else dt)
+    substeps = int(sim["substeps"])
+    h = dt / substeps
+    gravity = np.asarray(sim["gravity"], dtype=np.float64)
+    if sim["edge_state_update"] not in ("start_of_step", "end_of_step"):
+        raise ValueError(f"unknown edge_state_update {sim['edge_state_update']!r}")
+    end_of_step = sim["edge_state_update"] == "end_of_step"
+
+    lat = build_lattice(*obj["points_per_side"], obj["spacing"], obj["center"])
+    edges, tets, tris = lat["edges"], lat["tets"], lat["tris"]
+    x = lat["points"].copy()
+    vel = np.zeros_like(x)
+    m = point_masses(x, tets, obj["mass"], obj["mass_distribution"])
+    kv, cv, cd = float(mat["kv"]), float(mat["cv"]), float(mat["cd"])
+    a = np.full(len(edges), float(mat["a0"]))
+    rest_len = a * _norm(x[edges[:, 1]] - x[edges[:, 0]])
+    rest_area = tri_areas(x, tris)
+    rest_vol = tet_volumes(x, tets)
+    mode = mat["shape_forces"]
+    g0_area = rest_gradient_scale_area(x, tris) if mode == "gradient" else None
+    g0_vol = rest_gradient_scale_volume(x, tets) if mode == "gradient" else None
+
+    textured = np.zeros(len(tris), dtype=bool)
+    height_img = normal_img = None
+    if tex["enabled"]:
+        unknown = set(tex["faces"]) - set(FACE_AXES)
+        if unknown:
+            raise ValueError(f"unknown texture faces {sorted(unknown)}")
+        textured = np.isin(lat["tri_face"], list(tex["faces"]))
+        height_img, normal_img = textures if textures is not None else _load_textures(scene, scene_path)
+
+    sphere_on = bool(sph["enabled"])
+    ps = np.asarray(sph["position"], dtype=np.float64).copy()
+    us = np.asarray(sph["velocity"], dtype=np.float64).copy()
+    ms, radius = float(sph["mass"]), float(sph["radius"])
+    mu = float(flo["friction"])
+    history = np.full((steps + 1, 6), np.nan)
+    if sphere_on:
+        history[0] = np.concatenate([ps, us])
+
+    for step in range(steps):
+        for _ in range(substeps):
+            f, da = edge_forces(x, vel, a, edges, rest_len, kv, cv, cd, mat["voigt_damping"],
+                                mat["paper_force_clamp"])
+            f += area_forces(x, tris, rest_area, mat["k_area"], mode, rest_g0=g0_area)
+            f += volume_forces(x, tets, rest_vol, mat["k_volume"], mode, rest_g0=g0_vol)
+            fs = np.zeros(3)
+            if flo["enabled"]:
+                fn = floor_force(x[:, 1], vel[:, 1], flo["y"], flo["stiffness"], flo["damping"])
+                f[:, 1] += fn
+                if mu > 0.0:
+                    f += floor_friction(vel, fn, mu, m, h)
+            if sphere_on:
+                fp, fsph, _ = sphere_contact(x, vel, lat, ps, us, radius, con["stiffness"], con["damping"],
+                                             textured, height_img, normal_img, float(tex["height_scale"]),
+                                             bool(tex["use_height"]), bool(tex["use_normal"]))
+                f += fp
+                fs += fsph
+                if flo["enabled"]:
+                    fn_s = floor_force(ps[1] - radius, us[1], flo["y"], flo["stiffness"], flo["damping"])
+                    fs[1] += fn_s
+                    if mu > 0.0:
+                        fs += floor_friction(us, fn_s, mu, ms, h)[0]
+            vel_new = vel + h * (f / m[:, None] + gravity)
+            x_new = x + h * vel_new
+            if end_of_step:
+                da = voigt_fraction_rate(x, vel_new, a, edges, rest_len, kv, cv, cd)
+            a = a + h * da
+            x, vel = x_new, vel_new
+            if sphere_on:
+                us = us + h * (fs / ms + gravity)
+                ps = ps + h * us
+        if sphere_on:
+            history[step + 1] = np.concatenate([ps, us])
+        if on_step is not None:
+            on_step(step + 1, {"points": x, "velocities": vel, "voigt_fraction": a, "sphere": history[step + 1],
+                               "masses": m})
+
+    return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
+            "masses": m, "scene": scene}
