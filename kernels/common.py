@@ -14,10 +14,22 @@ import warp as wp
 
 # Columns of the per-world parameter table ``world_params`` [W or 1, PARAM_COUNT].
 PARAM_NAMES = (
-    "kv", "cv", "cd", "k_area", "k_volume",
-    "floor_y", "k_floor", "c_floor", "mu_floor",
-    "k_contact", "c_contact", "height_scale", "normal_on",
-    "gravity_x", "gravity_y", "gravity_z",
+    "kv",
+    "cv",
+    "cd",
+    "k_area",
+    "k_volume",
+    "floor_y",
+    "k_floor",
+    "c_floor",
+    "mu_floor",
+    "k_contact",
+    "c_contact",
+    "height_scale",
+    "normal_on",
+    "gravity_x",
+    "gravity_y",
+    "gravity_z",
 )
 P = {name: i for i, name in enumerate(PARAM_NAMES)}
 PARAM_COUNT = len(PARAM_NAMES)
@@ -53,14 +65,23 @@ FAIL_TET = 3
 FAIL_CONTACT = 4
 FAIL_POINT = 5
 FAIL_SPHERE = 6
-FAIL_NAMES = {FAIL_NONE: "none", FAIL_EDGE: "edge", FAIL_TRIANGLE: "surface triangle", FAIL_TET: "tet",
-              FAIL_CONTACT: "contact", FAIL_POINT: "mass point", FAIL_SPHERE: "sphere"}
+FAIL_NAMES = {
+    FAIL_NONE: "none",
+    FAIL_EDGE: "edge",
+    FAIL_TRIANGLE: "surface triangle",
+    FAIL_TET: "tet",
+    FAIL_CONTACT: "contact",
+    FAIL_POINT: "mass point",
+    FAIL_SPHERE: "sphere",
+}
 NO_FAILURE = 2**31 - 1  # fail_step value of a world that is fine
+
 
 @functools.cache
 def types(scalar):
     """(vec2, vec3) Warp vector types of ``scalar``."""
     return wp.types.vector(2, scalar), wp.types.vector(3, scalar)
+
 
 @functools.cache
 def helpers(scalar):
@@ -72,8 +93,13 @@ def helpers(scalar):
         return w % table.shape[0]
 
     @wp.func
-    def record_failure(fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
-                       world_step: wp.array(dtype=wp.int32), w: int, kind: int):
+    def record_failure(
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+        world_step: wp.array(dtype=wp.int32),
+        w: int,
+        kind: int,
+    ):
         old = wp.atomic_min(fail_step, w, world_step[w])
         if old > world_step[w]:
             fail_kind[w] = kind
@@ -170,6 +196,12 @@ def helpers(scalar):
         w = vc * denom
         return vec3(one - v - w, v, w), 0
 
-    return SimpleNamespace(param_row=param_row, record_failure=record_failure, bad_vec=bad_vec,
-                           sample_grey=sample_grey, sample_rgb=sample_rgb, plane_barycentric=plane_barycentric,
-                           closest_point_region=closest_point_region)
+    return SimpleNamespace(
+        param_row=param_row,
+        record_failure=record_failure,
+        bad_vec=bad_vec,
+        sample_grey=sample_grey,
+        sample_rgb=sample_rgb,
+        plane_barycentric=plane_barycentric,
+        closest_point_region=closest_point_region,
+    )

@@ -31,8 +31,16 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
 
     @wp.func
     def face_candidate(
-        p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, tex_on: bool,
-        height_scale: scalar, height_map: wp.array2d(dtype=scalar),
+        p: vec3,
+        x0: vec3,
+        x1: vec3,
+        x2: vec3,
+        uv0: vec2,
+        uv1: vec2,
+        uv2: vec2,
+        tex_on: bool,
+        height_scale: scalar,
+        height_map: wp.array2d(dtype=scalar),
     ):
         """Plane point c, weights b, outward unit normal n, uv, lowering delta; ok = a face contact."""
         n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
@@ -52,6 +60,7 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
 
     return face_candidate
 
+
 @functools.cache
 def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in."""
@@ -60,8 +69,11 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
     param_row, sample_rgb, bad_vec, record_failure = h.param_row, h.sample_rgb, h.bad_vec, h.record_failure
     face_candidate = contact_funcs(scalar, textured, bary_tol)
 
-    @wp.kernel(module="unique")
-    def face_contacts(
+    @wp.func
+    def face_contacts_element(
+        w: int,
+        s: int,
+        t: int,
         tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
         tri_uv: wp.array2d(dtype=vec2),  # [F, 3]
         tri_textured: wp.array(dtype=wp.int32),  # [F] 1 where the face carries the texture
@@ -83,7 +95,6 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, s, t = wp.tid()
         sphere_count = sphere_q.shape[1]
         srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
         radius = sphere_params[srow, S_RADIUS]
@@ -118,9 +129,17 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         for k in range(tri_nbr_offsets[t], tri_nbr_offsets[t + 1]):
             o = tri_nbr[k]
             ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(
-                p, particle_q[w, tri_indices[o, 0]], particle_q[w, tri_indices[o, 1]],
-                particle_q[w, tri_indices[o, 2]], tri_uv[o, 0], tri_uv[o, 1], tri_uv[o, 2],
-                tri_textured[o] != 0, height_scale, height_map)
+                p,
+                particle_q[w, tri_indices[o, 0]],
+                particle_q[w, tri_indices[o, 1]],
+                particle_q[w, tri_indices[o, 2]],
+                tri_uv[o, 0],
+                tri_uv[o, 1],
+                tri_uv[o, 2],
+                tri_textured[o] != 0,
+                height_scale,
+                height_map,
+            )
             if ok_o and wp.length(c_o - c) <= scalar(coincide_tol):
                 return
         c_low = c - delta * n
@@ -150,7 +169,8 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         wp.atomic_max(sphere_depth_max, w, s, phi)
         vc = particle_qd[w, i0] * b[0] + particle_qd[w, i1] * b[1] + particle_qd[w, i2] * b[2]
         magnitude = world_params[row, P_K_CONTACT] * phi - world_params[row, P_C_CONTACT] * wp.dot(
-            sphere_qd[w, s] - vc, nc)
+            sphere_qd[w, s] - vc, nc
+        )
         force = wp.max(magnitude, scalar(0.0)) * nc
         if wp.static(watchdog):
             if bad_vec(force, force_limit):
@@ -160,7 +180,59 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         wp.atomic_sub(particle_f, w, i1, force * b[1])
         wp.atomic_sub(particle_f, w, i2, force * b[2])
 
+    @wp.kernel(module="unique")
+    def face_contacts(
+        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
+        tri_uv: wp.array2d(dtype=vec2),  # [F, 3]
+        tri_textured: wp.array(dtype=wp.int32),  # [F] 1 where the face carries the texture
+        tri_nbr_offsets: wp.array(dtype=wp.int32),  # [F + 1] CSR of lower-index vertex neighbours
+        tri_nbr: wp.array(dtype=wp.int32),
+        height_map: wp.array2d(dtype=scalar),  # [H, W] raw 0..255
+        normal_map: wp.array2d(dtype=vec3),  # [H, W] raw RGB 0..255
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),  # [(W or 1) * S, K]
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),  # [W, S]
+        sphere_qd: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),  # [W, S] deepest penetration phi so far [m]
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, s, t = wp.tid()
+        face_contacts_element(
+            w,
+            s,
+            t,
+            tri_indices,
+            tri_uv,
+            tri_textured,
+            tri_nbr_offsets,
+            tri_nbr,
+            height_map,
+            normal_map,
+            world_params,
+            sphere_params,
+            particle_q,
+            particle_qd,
+            sphere_q,
+            sphere_qd,
+            force_limit,
+            world_step,
+            particle_f,
+            sphere_f,
+            sphere_depth_max,
+            fail_step,
+            fail_kind,
+        )
+
+    face_contacts.element = face_contacts_element
     return face_contacts
+
 
 @functools.cache
 def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
@@ -194,8 +266,16 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
 
     @wp.func
     def apply_contact(
-        w: int, s: int, p: vec3, q: vec3, vq: vec3, radius: scalar, k_contact: scalar, c_contact: scalar,
-        sphere_qd: wp.array2d(dtype=vec3), sphere_f: wp.array2d(dtype=vec3),
+        w: int,
+        s: int,
+        p: vec3,
+        q: vec3,
+        vq: vec3,
+        radius: scalar,
+        k_contact: scalar,
+        c_contact: scalar,
+        sphere_qd: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
         sphere_depth_max: wp.array2d(dtype=scalar),
     ):
         gap = p - q
@@ -210,8 +290,11 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
             wp.atomic_max(sphere_depth_max, w, s, phi)
         return force
 
-    @wp.kernel(module="unique")
-    def edge_contacts(
+    @wp.func
+    def edge_contacts_element(
+        w: int,
+        s: int,
+        e: int,
         tri_indices: wp.array2d(dtype=wp.int32),
         sedge: wp.array2d(dtype=wp.int32),  # [SE, 2] surface edges
         sedge_tris: wp.array2d(dtype=wp.int32),  # [SE, 2] the two triangles sharing each
@@ -229,7 +312,6 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, s, e = wp.tid()
         sphere_count = sphere_q.shape[1]
         srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
         radius = sphere_params[srow, S_RADIUS]
@@ -260,8 +342,19 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
                 return
         vq = particle_qd[w, i] * (scalar(1.0) - t_seg) + particle_qd[w, j] * t_seg
         row = param_row(world_params, w)
-        force = apply_contact(w, s, p, q, vq, radius, world_params[row, P_K_CONTACT],
-                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f, sphere_depth_max)
+        force = apply_contact(
+            w,
+            s,
+            p,
+            q,
+            vq,
+            radius,
+            world_params[row, P_K_CONTACT],
+            world_params[row, P_C_CONTACT],
+            sphere_qd,
+            sphere_f,
+            sphere_depth_max,
+        )
         if wp.static(watchdog):
             if bad_vec(force, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
@@ -269,7 +362,52 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         wp.atomic_sub(particle_f, w, j, force * t_seg)
 
     @wp.kernel(module="unique")
-    def vertex_contacts(
+    def edge_contacts(
+        tri_indices: wp.array2d(dtype=wp.int32),
+        sedge: wp.array2d(dtype=wp.int32),  # [SE, 2] surface edges
+        sedge_tris: wp.array2d(dtype=wp.int32),  # [SE, 2] the two triangles sharing each
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, s, e = wp.tid()
+        edge_contacts_element(
+            w,
+            s,
+            e,
+            tri_indices,
+            sedge,
+            sedge_tris,
+            world_params,
+            sphere_params,
+            particle_q,
+            particle_qd,
+            sphere_q,
+            sphere_qd,
+            force_limit,
+            world_step,
+            particle_f,
+            sphere_f,
+            sphere_depth_max,
+            fail_step,
+            fail_kind,
+        )
+
+    @wp.func
+    def vertex_contacts_element(
+        w: int,
+        s: int,
+        k: int,
         tri_indices: wp.array2d(dtype=wp.int32),
         svert: wp.array(dtype=wp.int32),  # [SV] surface points
         svert_offsets: wp.array(dtype=wp.int32),  # [SV + 1] CSR of the triangles around each
@@ -288,7 +426,6 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, s, k = wp.tid()
         sphere_count = sphere_q.shape[1]
         srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
         radius = sphere_params[srow, S_RADIUS]
@@ -319,11 +456,68 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
             if region != expected:
                 return
         row = param_row(world_params, w)
-        force = apply_contact(w, s, p, xv, particle_qd[w, v], radius, world_params[row, P_K_CONTACT],
-                              world_params[row, P_C_CONTACT], sphere_qd, sphere_f, sphere_depth_max)
+        force = apply_contact(
+            w,
+            s,
+            p,
+            xv,
+            particle_qd[w, v],
+            radius,
+            world_params[row, P_K_CONTACT],
+            world_params[row, P_C_CONTACT],
+            sphere_qd,
+            sphere_f,
+            sphere_depth_max,
+        )
         if wp.static(watchdog):
             if bad_vec(force, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
         wp.atomic_sub(particle_f, w, v, force)
 
+    @wp.kernel(module="unique")
+    def vertex_contacts(
+        tri_indices: wp.array2d(dtype=wp.int32),
+        svert: wp.array(dtype=wp.int32),  # [SV] surface points
+        svert_offsets: wp.array(dtype=wp.int32),  # [SV + 1] CSR of the triangles around each
+        svert_tris: wp.array(dtype=wp.int32),
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, s, k = wp.tid()
+        vertex_contacts_element(
+            w,
+            s,
+            k,
+            tri_indices,
+            svert,
+            svert_offsets,
+            svert_tris,
+            world_params,
+            sphere_params,
+            particle_q,
+            particle_qd,
+            sphere_q,
+            sphere_qd,
+            force_limit,
+            world_step,
+            particle_f,
+            sphere_f,
+            sphere_depth_max,
+            fail_step,
+            fail_kind,
+        )
+
+    edge_contacts.element = edge_contacts_element
+    vertex_contacts.element = vertex_contacts_element
     return edge_contacts, vertex_contacts

@@ -24,8 +24,10 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
 
-    @wp.kernel(module="unique")
-    def edge_forces(
+    @wp.func
+    def edge_forces_element(
+        w: int,
+        e: int,
         edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
         edge_rest_voigt_length: wp.array2d(dtype=scalar),  # [W or 1, E] L_e [m]
         world_params: wp.array2d(dtype=scalar),
@@ -39,7 +41,6 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, e = wp.tid()
         i = edge_indices[e, 0]
         j = edge_indices[e, 1]
         row = param_row(world_params, w)
@@ -74,4 +75,38 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
         if wp.static(update_state):
             edge_voigt_fraction[w, e] = a + dt * da
 
+    @wp.kernel(module="unique")
+    def edge_forces(
+        edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
+        edge_rest_voigt_length: wp.array2d(dtype=scalar),  # [W or 1, E] L_e [m]
+        world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),  # [W, N] [m]
+        particle_qd: wp.array2d(dtype=vec3),  # [W, N] [m/s]
+        dt: scalar,
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        edge_voigt_fraction: wp.array2d(dtype=scalar),  # [W, E] a, updated in place
+        particle_f: wp.array2d(dtype=vec3),  # [W, N] [N], accumulated
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, e = wp.tid()
+        edge_forces_element(
+            w,
+            e,
+            edge_indices,
+            edge_rest_voigt_length,
+            world_params,
+            particle_q,
+            particle_qd,
+            dt,
+            force_limit,
+            world_step,
+            edge_voigt_fraction,
+            particle_f,
+            fail_step,
+            fail_kind,
+        )
+
+    edge_forces.element = edge_forces_element
     return edge_forces

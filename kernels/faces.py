@@ -21,8 +21,10 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
         r = p - a
         return r - wp.dot(r, eu) * eu
 
-    @wp.kernel(module="unique")
-    def area_forces(
+    @wp.func
+    def area_forces_element(
+        w: int,
+        t: int,
         tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
         tri_rest_area: wp.array2d(dtype=scalar),  # [W or 1, F] A0 [m^2]
         tri_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, F] mean rest |dA/dx_k| [m] (gradient mode)
@@ -34,7 +36,6 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, t = wp.tid()
         ia = tri_indices[t, 0]
         ib = tri_indices[t, 1]
         ic = tri_indices[t, 2]
@@ -69,4 +70,34 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
         wp.atomic_add(particle_f, w, ib, fb)
         wp.atomic_add(particle_f, w, ic, fc)
 
+    @wp.kernel(module="unique")
+    def area_forces(
+        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
+        tri_rest_area: wp.array2d(dtype=scalar),  # [W or 1, F] A0 [m^2]
+        tri_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, F] mean rest |dA/dx_k| [m] (gradient mode)
+        world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, t = wp.tid()
+        area_forces_element(
+            w,
+            t,
+            tri_indices,
+            tri_rest_area,
+            tri_rest_grad,
+            world_params,
+            particle_q,
+            force_limit,
+            world_step,
+            particle_f,
+            fail_step,
+            fail_kind,
+        )
+
+    area_forces.element = area_forces_element
     return area_forces

@@ -32,8 +32,9 @@ def floor_func(scalar, friction: bool):
     _, vec3 = types(scalar)
 
     @wp.func
-    def floor_force(depth: scalar, vel: vec3, k_floor: scalar, c_floor: scalar, mu: scalar, dt: scalar,
-                    inv_mass: scalar):
+    def floor_force(
+        depth: scalar, vel: vec3, k_floor: scalar, c_floor: scalar, mu: scalar, dt: scalar, inv_mass: scalar
+    ):
         """Penalty floor along +Y, never pulling; optional Coulomb friction that at most stops the slide."""
         f = vec3(scalar(0.0))
         if depth > scalar(0.0):
@@ -48,6 +49,7 @@ def floor_func(scalar, friction: bool):
 
     return floor_force
 
+
 @functools.cache
 def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0):
     """Point update. mode 0: velocity and position; 1: velocity only; 2: position only (end-of-step edges)."""
@@ -55,6 +57,51 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     floor_force = floor_func(scalar, friction)
+
+    @wp.func
+    def integrate_points_element(
+        w: int,
+        i: int,
+        particle_inv_mass: wp.array2d(dtype=scalar),  # [W or 1, N] [1/kg]
+        world_params: wp.array2d(dtype=scalar),
+        dt: scalar,
+        position_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        if wp.static(watchdog):
+            if fail_step[w] != NO_FAILURE:
+                return  # a failed world is frozen where it failed; the others go on
+        x = particle_q[w, i]
+        v = particle_qd[w, i]
+        if wp.static(mode != 2):
+            row = param_row(world_params, w)
+            inv_m = particle_inv_mass[param_row(particle_inv_mass, w), i]
+            f = particle_f[w, i]
+            if wp.static(floor):
+                f = f + floor_force(
+                    world_params[row, P_FLOOR_Y] - x[1],
+                    v,
+                    world_params[row, P_K_FLOOR],
+                    world_params[row, P_C_FLOOR],
+                    world_params[row, P_MU_FLOOR],
+                    dt,
+                    inv_m,
+                )
+            g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
+            v = v + dt * (f * inv_m + g)
+            particle_qd[w, i] = v
+            particle_f[w, i] = vec3(scalar(0.0))
+        if wp.static(mode != 1):
+            x = x + dt * v
+            particle_q[w, i] = x
+        if wp.static(watchdog):
+            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
 
     @wp.kernel(module="unique")
     def integrate_points(
@@ -70,39 +117,93 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
         fail_kind: wp.array(dtype=wp.int32),
     ):
         w, i = wp.tid()
-        if wp.static(watchdog):
-            if fail_step[w] != NO_FAILURE:
-                return  # a failed world is frozen where it failed; the others go on
-        x = particle_q[w, i]
-        v = particle_qd[w, i]
-        if wp.static(mode != 2):
-            row = param_row(world_params, w)
-            inv_m = particle_inv_mass[param_row(particle_inv_mass, w), i]
-            f = particle_f[w, i]
-            if wp.static(floor):
-                f = f + floor_force(world_params[row, P_FLOOR_Y] - x[1], v, world_params[row, P_K_FLOOR],
-                                    world_params[row, P_C_FLOOR], world_params[row, P_MU_FLOOR], dt, inv_m)
-            g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
-            v = v + dt * (f * inv_m + g)
-            particle_qd[w, i] = v
-            particle_f[w, i] = vec3(scalar(0.0))
-        if wp.static(mode != 1):
-            x = x + dt * v
-            particle_q[w, i] = x
-        if wp.static(watchdog):
-            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
+        integrate_points_element(
+            w,
+            i,
+            particle_inv_mass,
+            world_params,
+            dt,
+            position_limit,
+            world_step,
+            particle_q,
+            particle_qd,
+            particle_f,
+            fail_step,
+            fail_kind,
+        )
 
+    integrate_points.element = integrate_points_element
     return integrate_points
 
+
 @functools.cache
-def sphere_kernel(scalar, floor: bool, watchdog: bool, record: bool):
+def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: bool):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
-    floor_force = floor_func(scalar, False)
+    floor_force = floor_func(scalar, friction)
+
+    @wp.func
+    def integrate_spheres_element(
+        w: int,
+        s: int,
+        sphere_params: wp.array2d(dtype=scalar),
+        world_params: wp.array2d(dtype=scalar),
+        sphere_target_q: wp.array2d(dtype=vec3),  # [W, S] coupling target (device pose) [m]
+        sphere_target_qd: wp.array2d(dtype=vec3),  # [W, S] [m/s]
+        dt: scalar,
+        position_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        record_origin: wp.array(dtype=wp.int32),  # [W] world_step when recording started
+        sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        history_q: wp.array3d(dtype=vec3),  # [steps + 1, W, S] recorded after every step
+        history_qd: wp.array3d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        if wp.static(watchdog):
+            if fail_step[w] != NO_FAILURE:
+                return
+        sphere_count = sphere_q.shape[1]
+        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        row = param_row(world_params, w)
+        x = sphere_q[w, s]
+        v = sphere_qd[w, s]
+        inv_m = sphere_params[srow, S_INV_MASS]
+        f = sphere_f[w, s]
+        if wp.static(floor):
+            f = f + floor_force(
+                world_params[row, P_FLOOR_Y] - (x[1] - sphere_params[srow, S_RADIUS]),
+                v,
+                world_params[row, P_K_FLOOR],
+                world_params[row, P_C_FLOOR],
+                world_params[row, P_MU_FLOOR],
+                dt,
+                inv_m,
+            )
+        f = (
+            f
+            + sphere_params[srow, S_K_COUPLING] * (sphere_target_q[w, s] - x)
+            - sphere_params[srow, S_C_COUPLING] * (v - sphere_target_qd[w, s])
+        )
+        g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
+        v = v + dt * (f * inv_m + g * sphere_params[srow, S_GRAVITY_ON])
+        x = x + dt * v
+        sphere_q[w, s] = x
+        sphere_qd[w, s] = v
+        sphere_f[w, s] = vec3(scalar(0.0))
+        if wp.static(record):
+            slot = world_step[w] + 1 - record_origin[w]
+            if slot >= 0 and slot < history_q.shape[0]:
+                history_q[slot, w, s] = x
+                history_qd[slot, w, s] = v
+        if wp.static(watchdog):
+            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_SPHERE)
 
     @wp.kernel(module="unique")
     def integrate_spheres(
@@ -123,37 +224,29 @@ def sphere_kernel(scalar, floor: bool, watchdog: bool, record: bool):
         fail_kind: wp.array(dtype=wp.int32),
     ):
         w, s = wp.tid()
-        if wp.static(watchdog):
-            if fail_step[w] != NO_FAILURE:
-                return
-        sphere_count = sphere_q.shape[1]
-        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
-        row = param_row(world_params, w)
-        x = sphere_q[w, s]
-        v = sphere_qd[w, s]
-        inv_m = sphere_params[srow, S_INV_MASS]
-        f = sphere_f[w, s]
-        if wp.static(floor):
-            f = f + floor_force(world_params[row, P_FLOOR_Y] - (x[1] - sphere_params[srow, S_RADIUS]), v,
-                                world_params[row, P_K_FLOOR], world_params[row, P_C_FLOOR], scalar(0.0), dt, inv_m)
-        f = f + sphere_params[srow, S_K_COUPLING] * (sphere_target_q[w, s] - x) - sphere_params[
-            srow, S_C_COUPLING] * (v - sphere_target_qd[w, s])
-        g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
-        v = v + dt * (f * inv_m + g * sphere_params[srow, S_GRAVITY_ON])
-        x = x + dt * v
-        sphere_q[w, s] = x
-        sphere_qd[w, s] = v
-        sphere_f[w, s] = vec3(scalar(0.0))
-        if wp.static(record):
-            slot = world_step[w] + 1 - record_origin[w]
-            if slot >= 0 and slot < history_q.shape[0]:
-                history_q[slot, w, s] = x
-                history_qd[slot, w, s] = v
-        if wp.static(watchdog):
-            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_SPHERE)
+        integrate_spheres_element(
+            w,
+            s,
+            sphere_params,
+            world_params,
+            sphere_target_q,
+            sphere_target_qd,
+            dt,
+            position_limit,
+            world_step,
+            record_origin,
+            sphere_q,
+            sphere_qd,
+            sphere_f,
+            history_q,
+            history_qd,
+            fail_step,
+            fail_kind,
+        )
 
+    integrate_spheres.element = integrate_spheres_element
     return integrate_spheres
+
 
 @wp.kernel
 def advance_world_step(fail_step: wp.array(dtype=wp.int32), world_step: wp.array(dtype=wp.int32)):

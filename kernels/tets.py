@@ -14,8 +14,10 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
 
-    @wp.kernel(module="unique")
-    def volume_forces(
+    @wp.func
+    def volume_forces_element(
+        w: int,
+        t: int,
         tet_indices: wp.array2d(dtype=wp.int32),  # [T, 4]
         tet_rest_volume: wp.array2d(dtype=scalar),  # [W or 1, T] signed V0 [m^3]
         tet_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, T] mean rest |dV/dx_k| [m^2] (gradient mode)
@@ -27,7 +29,6 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, t = wp.tid()
         ia = tet_indices[t, 0]
         ib = tet_indices[t, 1]
         ic = tet_indices[t, 2]
@@ -68,4 +69,34 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
         wp.atomic_add(particle_f, w, ic, fc)
         wp.atomic_add(particle_f, w, id, fd)
 
+    @wp.kernel(module="unique")
+    def volume_forces(
+        tet_indices: wp.array2d(dtype=wp.int32),  # [T, 4]
+        tet_rest_volume: wp.array2d(dtype=scalar),  # [W or 1, T] signed V0 [m^3]
+        tet_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, T] mean rest |dV/dx_k| [m^2] (gradient mode)
+        world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        w, t = wp.tid()
+        volume_forces_element(
+            w,
+            t,
+            tet_indices,
+            tet_rest_volume,
+            tet_rest_grad,
+            world_params,
+            particle_q,
+            force_limit,
+            world_step,
+            particle_f,
+            fail_step,
+            fail_kind,
+        )
+
+    volume_forces.element = volume_forces_element
     return volume_forces

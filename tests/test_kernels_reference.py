@@ -53,7 +53,7 @@ def assign(sim, x, v, a):
 def test_edge_forces_match_reference(device, voigt_damping, clamp, precision, tol):
     sc = tiny_scene(precision, material={"voigt_damping": voigt_damping, "paper_force_clamp": clamp,
                                          "k_area": 0.0, "k_volume": 0.0})
-    sim = wr.Simulator(sc, device=device)
+    sim = wr.Simulator(sc, device=device, path="scatter")
     x, v, a = deformed_state(sim)
     assign(sim, x, v, a)
     f, _ = kernel_forces(sim, {"edge_forces"})
@@ -71,7 +71,7 @@ def test_edge_forces_match_reference(device, voigt_damping, clamp, precision, to
 def test_area_and_volume_forces_match_reference(device, mode, precision, tol):
     sc = tiny_scene(precision, material={"kv": 0.0, "cv": 1.0, "k_area": 100.0, "k_volume": 50.0,
                                          "shape_forces": mode})
-    sim = wr.Simulator(sc, device=device)
+    sim = wr.Simulator(sc, device=device, path="scatter")
     x, v, a = deformed_state(sim, seed=1, scale=0.08)
     assign(sim, x, v, a)
     lat = sim.model.lattice
@@ -140,7 +140,7 @@ def test_sphere_contact_matches_reference(device, case, textured, tmp_path):
                     sphere={"enabled": True, "radius": 0.5, "position": CONTACT_CASES[case]},
                     texture={"enabled": textured, "faces": ["+y", "+x"], "height_map": str(tmp / "h.png"),
                              "normal_map": str(tmp / "n.png"), "height_scale": 0.05})
-    sim = wr.Simulator(sc, device=device)
+    sim = wr.Simulator(sc, device=device, path="scatter")
     rng = np.random.default_rng(3)
     flat = case == "shared_diagonal"  # on a flat face the two triangles' contact points coincide
     x = sim.points() + rng.normal(scale=0.0 if flat else 0.005, size=sim.points().shape)
@@ -176,3 +176,27 @@ def test_paper_trajectory_float64_matches_reference(textured):
     res = sim.run(400)
     np.testing.assert_allclose(res.sphere_q[:, 0, 0], r["sphere"][:, :3], atol=1e-10)
     np.testing.assert_allclose(sim.points(), r["points"], atol=1e-10)
+
+
+def test_floor_friction_matches_reference():
+    """Coulomb floor friction (option mu_floor) on the object and the sphere, against the reference."""
+    over = {"texture.enabled": False, "simulation.precision": "float64", "simulation.steps": 700,
+            "floor.friction": 0.5, "sphere.velocity": [1.0, 0.0, 0.5]}
+    r = ref.simulate(PAPER_SCENE, over)
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, over), device="cpu")
+    res = sim.run(700)
+    np.testing.assert_allclose(res.sphere_q[:, 0, 0], r["sphere"][:, :3], atol=1e-9)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9)
+
+
+@pytest.mark.parametrize("over", [{"material.voigt_damping": "axial"}, {"simulation.edge_state_update": "end_of_step"},
+                                  {"simulation.substeps": 2}, {"material.shape_forces": "gradient"},
+                                  {"object.mass_distribution": "volume", "simulation.dt": 2.5e-4,
+                                   "simulation.steps": 800}])
+def test_options_match_reference(over):
+    over = {"simulation.precision": "float64", "simulation.steps": 300, **over}
+    r = ref.simulate(PAPER_SCENE, over)
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, over), device="cpu")
+    res = sim.run(over["simulation.steps"])
+    np.testing.assert_allclose(res.sphere_q[:, 0, 0], r["sphere"][:, :3], atol=1e-9)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9)

@@ -139,7 +139,7 @@ def test_area_forces_shrink_stretched_and_grow_shrunken(device):
                           "material": {"kv": 0.0, "cv": 1.0, "k_volume": 0.0}, "floor": {"enabled": False},
                           "sphere": {"enabled": False}, "simulation": {"precision": "float64"}})
     for scale, sign in ((1.1, -1.0), (0.9, 1.0)):
-        sim = wr.Simulator(sc, device=device)
+        sim = wr.Simulator(sc, device=device, path="scatter")
         x = sim.points() * scale
         sim.state.particle_q.assign(x[None])
         sim.state.particle_f.zero_()
@@ -167,7 +167,8 @@ def contact_force_now(sim):
     sim.state.particle_f.zero_()
     sim.state.sphere_f.zero_()
     for ln in sim.launches():
-        if ln.name in ("face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"):
+        if ln.name.startswith("contacts") or ln.name in ("face_contacts", "face_contacts_textured", "edge_contacts",
+                                                         "vertex_contacts"):
             ln(sim.device)
     return sim.state.sphere_f.numpy()[0, 0].astype(np.float64)
 
@@ -201,7 +202,7 @@ def test_sphere_over_shared_diagonal_meets_exactly_one_triangle(device):
             and not np.isclose(*pts[e, 2])][0]
     on_diag = 0.3 * pts[diag[0]] + 0.7 * pts[diag[1]]
     sc = sc.with_overrides({"sphere.position": [on_diag[0], top + 0.3 - 0.01, on_diag[2]]})
-    sim = wr.Simulator(sc, device=device)
+    sim = wr.Simulator(sc, device=device, path="scatter")
     sim.state.particle_f.zero_()
     for ln in sim.launches():
         if ln.name in ("face_contacts", "edge_contacts", "vertex_contacts"):
@@ -222,7 +223,7 @@ def test_normal_map_tilts_contact_normal_by_tbn_frame(device, tmp_path):
     sc = resting_scene(position=[0.13, -0.8 + 0.3 - 0.02, 0.07])  # top face at y = -0.8
     sc = sc.with_overrides({"texture.enabled": True, "texture.use_height": False,
                             "texture.normal_map": str(tmp_path / "n.png")})
-    sim = wr.Simulator(sc, device=device)
+    sim = wr.Simulator(sc, device=device, path="scatter")
     sim.state.particle_f.zero_()
     for ln in sim.launches():
         if ln.name.startswith("face_contacts"):

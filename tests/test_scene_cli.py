@@ -110,12 +110,14 @@ def test_cli_run_writes_csv_and_summary(tmp_path):
 def test_cli_explain_lists_only_what_the_scene_needs(capsys):
     assert main(["run", PAPER, "--explain"]) == 0
     out = capsys.readouterr().out
-    assert "face_contacts_textured" in out and "edge_forces" in out
+    assert "contacts_textured[faces=300" in out and "edges=990,triangles=300,tets=625" in out
+    assert main(["run", PAPER, "--explain", "--set", "texture.enabled=false"]) == 0
+    out = capsys.readouterr().out
+    assert "contacts[faces=300" in out and "textured" not in out
     assert main(["run", PAPER, "--explain", "--set", "texture.enabled=false", "--set", "material.k_area=0",
                  "--set", "sphere.enabled=false"]) == 0
     out = capsys.readouterr().out
-    assert "face_contacts" not in out and "area_forces" not in out and "integrate_spheres" not in out
-    assert "volume_forces" in out
+    assert "contacts" not in out and "triangles=0," in out and "tets=625" in out
 
 
 def test_cli_paper_writes_both_trajectories_and_the_figure(tmp_path):

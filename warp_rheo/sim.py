@@ -64,18 +64,29 @@ class Simulator:
         device: Warp device ("cpu", "cuda:0"); default the Warp default device.
         use_graph: capture the step as a graph and replay it (CPU too).
         watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
+        path: "scatter" (one launch per element type, the reference path), "fused" (four launches a step:
+            element forces, contacts, points, spheres; one thread per element, or one per world on the CPU),
+            or "auto" (fused where it applies: every option except ``edge_state_update = "end_of_step"``).
     """
 
     position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
     force_limit = 1.0e12  # [N]
 
-    def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True):
+    def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
+                 path: str = "auto"):
         self.model: Model
         self.state: State
         self.model, self.state = build_model(scenes, device)
         self.device = self.model.device
         self.use_graph = use_graph
         self.watchdog = watchdog
+        if path not in ("auto", "fused", "scatter"):
+            raise ValueError(f"path must be 'auto', 'fused' or 'scatter', got {path!r}")
+        fused_ok = not self.model.features.end_of_step_edges
+        if path == "fused" and not fused_ok:
+            raise ValueError("the fused step does not implement edge_state_update = 'end_of_step'; use path='scatter'")
+        self.path = "fused" if (path == "auto" and fused_ok) or path == "fused" else "scatter"
+        self.serial = self.device.is_cpu
         self._graphs: dict = {}
         _, self._vec3 = types(self.model.scalar)
         W, S = self.model.worlds, self.model.features.spheres
@@ -86,6 +97,8 @@ class Simulator:
     # ---- the step -------------------------------------------------------------------------------------
     def launches(self, history=None) -> list[Launch]:
         """The kernel launches of one step (all substeps), chosen from the scene's features."""
+        if self.path == "fused":
+            return self._fused_launches(history)
         m, s, f = self.model, self.state, self.model.features
         sc = f.scalar
         W, N, S = m.worlds, m.lattice.point_count, f.spheres
@@ -144,16 +157,66 @@ class Simulator:
                                   point_args))
             if S:
                 last = sub == f.substeps - 1
-                out.append(Launch("integrate_spheres", sphere_kernel(sc, f.floor, wd, last), (W, S),
+                out.append(Launch("integrate_spheres", sphere_kernel(sc, f.floor, f.friction, wd, last), (W, S),
                                   [m.sphere_params, m.world_params, s.sphere_target_q, s.sphere_target_qd, dt, plim,
                                    s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd,
                                    *fail]))
         out.append(Launch("advance_world_step", advance_world_step, (W,), [s.fail_step, s.world_step]))
         return out
 
+    def _fused_launches(self, history=None) -> list[Launch]:
+        from .kernels.step import contacts_kernel, element_forces_kernel, finish_step_kernel, points_serial_kernel
+
+        m, s, f = self.model, self.state, self.model.features
+        sc = f.scalar
+        W, N, S = m.worlds, m.lattice.point_count, f.spheres
+        dt = sc(m.dt / f.substeps)
+        flim, plim = sc(self.force_limit), sc(self.position_limit)
+        hq, hqd = history if history is not None else self._no_history
+        fail = [s.fail_step, s.fail_kind]
+        wd, serial = self.watchdog, self.serial
+        bary_tol = 1e-9 if sc == wp.float64 else 1e-6
+        coincide_tol = 1e-9 if sc == wp.float64 else 1e-5
+        lat = m.lattice
+        ne = len(lat.edges) if f.edges else 0
+        nf = len(lat.tris) if f.area else 0
+        nt = len(lat.tets) if f.volume else 0
+        out: list[Launch] = []
+        for sub in range(f.substeps):
+            if ne + nf + nt:
+                k = element_forces_kernel(sc, f.axial, f.force_clamp, f.gradient, wd, serial)
+                name = f"element_forces[edges={ne},triangles={nf},tets={nt}]"
+                out.append(Launch(name, k, (W,) if serial else (W, ne + nf + nt),
+                                  [ne, nf, nt, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices,
+                                   m.tri_rest_area, m.tri_rest_grad, m.tet_indices, m.tet_rest_volume,
+                                   m.tet_rest_grad, m.world_params, s.particle_q, s.particle_qd, dt, flim,
+                                   s.world_step, s.edge_voigt_fraction, s.particle_f, *fail]))
+            if S:
+                k = contacts_kernel(sc, f.textured, bary_tol, coincide_tol, wd, serial)
+                nfc, nse, nsv = len(lat.tris), len(m.sedge), len(m.svert)
+                name = f"contacts{'_textured' if f.textured else ''}[faces={nfc},edges={nse},vertices={nsv}]"
+                out.append(Launch(name, k, (W,) if serial else (W, S, nfc + nse + nsv),
+                                  [nfc, nse, nfc + nse + nsv, m.tri_indices, m.tri_uv, m.tri_textured,
+                                   m.tri_nbr_offsets, m.tri_nbr, m.height_map, m.normal_map, m.sedge, m.sedge_tris,
+                                   m.svert, m.svert_offsets, m.svert_tris, m.world_params, m.sphere_params,
+                                   s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, flim, s.world_step,
+                                   s.particle_f, s.sphere_f, s.sphere_depth_max, *fail]))
+            pk = (points_serial_kernel(sc, f.floor, f.friction, wd) if serial
+                  else point_kernel(sc, f.floor, f.friction, wd, 0))
+            out.append(Launch("integrate_points", pk, (W,) if serial else (W, N),
+                              [m.particle_inv_mass, m.world_params, dt, plim, s.world_step, s.particle_q,
+                               s.particle_qd, s.particle_f, *fail]))
+            last = sub == f.substeps - 1
+            out.append(Launch("finish_step" if last else "integrate_spheres",
+                              finish_step_kernel(sc, f.floor, f.friction, wd, last), (W,),
+                              [m.sphere_params, m.world_params, s.sphere_target_q, s.sphere_target_qd, dt, plim,
+                               s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd,
+                               *fail]))
+        return out
+
     def explain(self) -> list[str]:
         """One line per kernel launch of a step: name and launch dimensions."""
-        return [f"{ln.name} {list(ln.dim)}" for ln in self.launches()]
+        return [f"{ln.name} dim={list(ln.dim)}" for ln in self.launches()]
 
     def _step_fn(self, history, steps_per_call: int):
         key = (id(history[0]) if history else None, steps_per_call)

@@ -1,0 +1,34 @@
+"""The fused step (four launches) computes exactly what the one-launch-per-element-type scatter path does."""
+
+import numpy as np
+import pytest
+
+import warp_rheo as wr
+from warp_rheo.paper import PAPER_SCENE
+
+CASES = [{}, {"texture.enabled": False}, {"material.voigt_damping": "axial", "material.paper_force_clamp": True},
+         {"material.shape_forces": "gradient", "floor.friction": 0.3}, {"simulation.substeps": 3},
+         {"material.k_area": 0.0, "sphere.enabled": False}, {"pointer.enabled": True}]
+
+
+@pytest.mark.parametrize("over", CASES)
+def test_fused_step_matches_scatter_path(device, over):
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 300, **over})
+    runs = {}
+    for path in ("scatter", "fused"):
+        sim = wr.Simulator(scene, device=device, path=path)
+        assert sim.path == path
+        res = sim.run(300)
+        runs[path] = (res.sphere_q, sim.points(), sim.voigt_fraction())
+    # the CPU runs both in the same order (bitwise equal); CUDA atomics sum in any order (float32 rounding)
+    tol = 0.0 if device == "cpu" else 1e-4
+    for a, b in zip(runs["scatter"], runs["fused"]):
+        np.testing.assert_allclose(a, b, atol=tol, rtol=0)
+
+
+def test_auto_path_picks_scatter_for_end_of_step_edges():
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.edge_state_update": "end_of_step"})
+    assert wr.Simulator(scene).path == "scatter"
+    assert wr.Simulator(wr.load_scene(PAPER_SCENE)).path == "fused"
+    with pytest.raises(ValueError, match="end_of_step"):
+        wr.Simulator(scene, path="fused")
