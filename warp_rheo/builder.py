@@ -43,64 +43,70 @@ def _grid_index(nx, ny, x, y, z):
     return (z * ny + y) * nx + x
 
 
+def _cell_bases(nx, ny, nz, counts):
+    """Flat point index of the min corner of every (x fastest) cell/square of ``counts`` per axis, and parity."""
+    cx, cy, cz = counts
+    x = np.arange(cx, dtype=np.int64)
+    y = np.arange(cy, dtype=np.int64)
+    z = np.arange(cz, dtype=np.int64)
+    base = (z[:, None, None] * ny + y[None, :, None]) * nx + x[None, None, :]
+    parity = (z[:, None, None] ^ y[None, :, None] ^ x[None, None, :]) & 1
+    return base.ravel(), parity.ravel().astype(bool)
+
+
+_ODD_SPLIT = ((0, 1, 4, 3), (2, 3, 6, 1), (5, 4, 1, 6), (7, 6, 3, 4), (4, 1, 6, 3))
+_EVEN_SPLIT = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7, 0))
+_CORNERS = ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1), (0, 1, 0), (1, 1, 0), (1, 1, 1), (0, 1, 1))  # v0..v7
+
+
 def _tets(nx, ny, nz) -> np.ndarray:
-    z, y, x = np.meshgrid(np.arange(nz - 1), np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
-    x, y, z = x.ravel(), y.ravel(), z.ravel()  # x fastest
-    p = lambda dx, dy, dz: _grid_index(nx, ny, x + dx, y + dy, z + dz)  # noqa: E731
-    v = [p(0, 0, 0), p(1, 0, 0), p(1, 0, 1), p(0, 0, 1), p(0, 1, 0), p(1, 1, 0), p(1, 1, 1), p(0, 1, 1)]
-    odd_split = ((0, 1, 4, 3), (2, 3, 6, 1), (5, 4, 1, 6), (7, 6, 3, 4), (4, 1, 6, 3))
-    even_split = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7, 0))
-    odd = ((x ^ y ^ z) & 1).astype(bool)
-    tets = np.empty((len(x), 5, 4), dtype=np.int64)
-    for t in range(5):
-        for c in range(4):
-            tets[:, t, c] = np.where(odd, v[odd_split[t][c]], v[even_split[t][c]])
+    base, odd = _cell_bases(nx, ny, nz, (nx - 1, ny - 1, nz - 1))
+    offset = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in _CORNERS], dtype=np.int64)
+    odd_off, even_off = offset[np.array(_ODD_SPLIT)], offset[np.array(_EVEN_SPLIT)]  # [5, 4] each
+    tets = base[:, None, None].astype(np.int32) + np.where(odd[:, None, None], odd_off, even_off).astype(np.int32)
     return tets.reshape(-1, 4)
 
 
 def _axis_edges(nx, ny, nz) -> list[np.ndarray]:
     out = []
     n = (nx, ny, nz)
+    stride = (1, nx, nx * ny)
     for axis in range(3):
-        rng = [np.arange(n[a] - (1 if a == axis else 0)) for a in range(3)]
-        z, y, x = np.meshgrid(rng[2], rng[1], rng[0], indexing="ij")
-        x, y, z = x.ravel(), y.ravel(), z.ravel()
-        d = [0, 0, 0]
-        d[axis] = 1
-        out.append(np.stack([_grid_index(nx, ny, x, y, z), _grid_index(nx, ny, x + d[0], y + d[1], z + d[2])], 1))
+        counts = tuple(n[a] - (1 if a == axis else 0) for a in range(3))
+        base, _ = _cell_bases(nx, ny, nz, counts)
+        base = base.astype(np.int32)
+        out.append(np.stack([base, base + stride[axis]], 1))
     return out
 
 
 def _face_squares(nx, ny, nz, axis, planes=None):
-    """Face squares normal to ``axis``: min corners (x, y, z) and the square's 4 corners.
+    """Face squares normal to ``axis``: the two ends of each square's diagonal and its two other corners.
 
     The diagonal of the square with min corner (i, j, k) runs from its low-low to its high-high corner when
     i ^ j ^ k is even (the "main" diagonal) and crosses the other way when odd: this is the face diagonal
-    the alternating 5-tet split puts there, consistent from both neighbouring cells.
+    the alternating 5-tet split puts there, consistent from both neighbouring cells. Each diagonal is returned
+    with its lower point index first.
     """
     n = (nx, ny, nz)
-    rng = [np.arange(n[a] - (0 if a == axis else 1)) for a in range(3)]
-    if planes is not None:
-        rng[axis] = np.asarray(planes)
-    z, y, x = np.meshgrid(rng[2], rng[1], rng[0], indexing="ij")
-    x, y, z = x.ravel(), y.ravel(), z.ravel()
+    stride = (1, nx, nx * ny)
+    counts = [n[a] - (0 if a == axis else 1) for a in range(3)]
+    if planes is None:
+        base, odd = _cell_bases(nx, ny, nz, counts)
+    else:
+        counts[axis] = 1
+        base, odd = _cell_bases(nx, ny, nz, counts)
+        shift = np.asarray(planes, dtype=np.int64)[0] * stride[axis]
+        base = base + shift
+        odd = odd ^ bool(planes[0] & 1)
     a, b = [ax for ax in range(3) if ax != axis]
-    da = [0, 0, 0]
-    da[a] = 1
-    db = [0, 0, 0]
-    db[b] = 1
-
-    def corner(sa, sb):
-        return _grid_index(nx, ny, x + sa * da[0] + sb * db[0], y + sa * da[1] + sb * db[1],
-                           z + sa * da[2] + sb * db[2])
-
-    c00, c10, c01, c11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)
-    main = ((x ^ y ^ z) & 1) == 0
+    base = base.astype(np.int32)
+    c00, c10, c01, c11 = base, base + stride[a], base + stride[b], base + stride[a] + stride[b]
+    main = ~odd
     d0 = np.where(main, c00, c10)
     d1 = np.where(main, c11, c01)
     o0 = np.where(main, c10, c00)
     o1 = np.where(main, c01, c11)
-    return (x, y, z), d0, d1, o0, o1
+    return None, d0, d1, o0, o1
 
 
 def _uv(points: np.ndarray, tri_face_axis: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -127,17 +133,18 @@ def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
     nx, ny, nz = (int(d) for d in dims)
     if min(nx, ny, nz) < 2:
         raise ValueError(f"a lattice needs at least 2 points per side, got {dims}")
-    z, y, x = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
-    grid = np.stack([x.ravel(), y.ravel(), z.ravel()], 1).astype(np.float64)
-    points = grid * spacing
-    points += np.asarray(center, dtype=np.float64) - 0.5 * (points.min(0) + points.max(0))
+    points = np.empty((nx * ny * nz, 3))
+    points.reshape(nz, ny, nx, 3)[..., 0] = np.arange(nx)[None, None, :] * spacing
+    points.reshape(nz, ny, nx, 3)[..., 1] = np.arange(ny)[None, :, None] * spacing
+    points.reshape(nz, ny, nx, 3)[..., 2] = np.arange(nz)[:, None, None] * spacing
+    points += np.asarray(center, dtype=np.float64) - 0.5 * spacing * (np.array([nx, ny, nz]) - 1.0)
 
     tets = _tets(nx, ny, nz)
     edge_parts = _axis_edges(nx, ny, nz)
     for axis in range(3):
         _, d0, d1, _, _ = _face_squares(nx, ny, nz, axis)
         edge_parts.append(np.stack([d0, d1], 1))
-    edges = np.sort(np.concatenate(edge_parts), axis=1)
+    edges = np.concatenate(edge_parts)  # every pair is already (lower, higher)
 
     tris, face_ids = [], []
     for axis in range(3):
@@ -153,8 +160,8 @@ def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
     tris = np.concatenate(tris)
     tri_face = np.concatenate(face_ids)
     tri_uv = _uv(points, tri_face // 2, tris)
-    return Lattice((nx, ny, nz), float(spacing), points, edges.astype(np.int32), tets.astype(np.int32),
-                   tris.astype(np.int32), tri_face, tri_uv)
+    return Lattice((nx, ny, nz), float(spacing), points, edges.astype(np.int32, copy=False),
+                   tets.astype(np.int32, copy=False), tris.astype(np.int32), tri_face, tri_uv)
 
 
 def tet_signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -205,7 +212,8 @@ def surface_adjacency(lattice: Lattice) -> dict[str, np.ndarray]:
     vowner = np.repeat(np.arange(f), 3)
     order = np.argsort(vt, kind="stable")
     vt, vowner = vt[order], vowner[order]
-    svert, starts = np.unique(vt, return_index=True)
+    starts = np.flatnonzero(np.r_[True, vt[1:] != vt[:-1]])  # vt is sorted: first entry of each vertex
+    svert = vt[starts]
     svert_offsets = np.append(starts, len(vt))
     # lower-index triangles sharing a vertex with each triangle
     pairs_a, pairs_b = [], []
@@ -219,7 +227,8 @@ def surface_adjacency(lattice: Lattice) -> dict[str, np.ndarray]:
         pairs_a.append(a[keep])
         pairs_b.append(b[keep])
     pa, pb = np.concatenate(pairs_a), np.concatenate(pairs_b)
-    pk = np.unique(pa * f + pb)
+    pk = np.sort(pa * f + pb)
+    pk = pk[np.r_[True, pk[1:] != pk[:-1]]]
     pa, pb = pk // f, pk % f
     tri_nbr_offsets = np.searchsorted(pa, np.arange(f + 1))
     lattice.surface = {

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._warp import wp
-from .builder import Lattice, build_lattice, point_masses, surface_adjacency, tet_signed_volumes
+from .builder import Lattice, build_lattice, surface_adjacency
 from .kernels.common import NO_FAILURE, PARAM_COUNT, SPHERE_PARAM_COUNT, P, types
 from .scene import Scene, SceneError
 
@@ -157,6 +157,46 @@ def _load_images(tex, scalar):
     return height.astype(np.float64), normal.astype(np.float64)
 
 
+def _rest_state(lat: Lattice, rows: list[tuple], unit: np.ndarray, mass_distribution: str, scalar, device) -> dict:
+    """Topology uploads and the rest state of each geometry row (spacing, centre, mass, a0), computed on device."""
+    from .kernels.rest import rest_kernels
+
+    _, vec3 = types(scalar)
+    np_scalar = np.float64 if scalar == wp.float64 else np.float32
+    G, N = len(rows), lat.point_count
+    E, F, T = len(lat.edges), len(lat.tris), len(lat.tets)
+    pts = np.empty((G, N, 3), dtype=np_scalar)
+    for g, (spacing, center, _, _) in enumerate(rows):
+        pts[g] = unit * spacing + np.asarray(center)
+    out = {
+        "edge_indices": wp.array(lat.edges, dtype=wp.int32, device=device),
+        "tri_indices": wp.array(lat.tris, dtype=wp.int32, device=device),
+        "tet_indices": wp.array(lat.tets, dtype=wp.int32, device=device),
+        "edge_rest_voigt_length": wp.empty((G, E), dtype=scalar, device=device),
+        "tri_rest_area": wp.empty((G, F), dtype=scalar, device=device),
+        "tri_rest_grad": wp.empty((G, F), dtype=scalar, device=device),
+        "tet_rest_volume": wp.empty((G, T), dtype=scalar, device=device),
+        "tet_rest_grad": wp.empty((G, T), dtype=scalar, device=device),
+    }
+    points = wp.array(pts, dtype=vec3, device=device)
+    a0 = wp.array(np.array([r[3] for r in rows]), dtype=scalar, device=device)
+    masses = wp.array(np.array([r[2] for r in rows]), dtype=scalar, device=device)
+    lumped = wp.zeros((G, N), dtype=scalar, device=device)
+    k_edge, k_tri, k_tet = rest_kernels(scalar)
+    wp.launch(k_edge, (G, E), [out["edge_indices"], points, a0, out["edge_rest_voigt_length"]], device=device)
+    wp.launch(k_tri, (G, F), [out["tri_indices"], points, out["tri_rest_area"], out["tri_rest_grad"]], device=device)
+    wp.launch(k_tet, (G, T), [out["tet_indices"], points, masses, out["tet_rest_volume"], out["tet_rest_grad"],
+                              lumped], device=device)
+    total = np.array([r[2] for r in rows])[:, None]
+    if mass_distribution == "equal":
+        inv_mass = np.broadcast_to(N / total, (G, N))
+    else:
+        vol = lumped.numpy().astype(np.float64)
+        inv_mass = vol.sum(1, keepdims=True) / (vol * total)
+    out["particle_inv_mass"] = wp.array(np.ascontiguousarray(inv_mass, dtype=np_scalar), dtype=scalar, device=device)
+    return out
+
+
 def features_of(scenes: list[Scene]) -> Features:
     s = scenes[0]
     precision = {"float32": wp.float32, "float64": wp.float64}[s.simulation.precision]
@@ -195,47 +235,22 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     lat = build_lattice(s0.object.points_per_side, s0.object.spacing, s0.object.center)
     surf = surface_adjacency(lat)
 
-    # per-world geometry: the lattice only scales and translates with spacing and centre
+    # per-world geometry: the lattice only scales and translates with spacing and centre; the rest state of
+    # each distinct geometry is computed on the device (one row, broadcast, when every world shares it)
     unit = (lat.points - lat.points.mean(0)) / lat.spacing
     geom_keys = [(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes]
-    distinct = list(dict.fromkeys(geom_keys))
-    rest_rows = {}
-    for key in distinct:
-        spacing, center, mass, a0 = key
-        pts = unit * spacing + np.asarray(center)
-        edge_len = np.linalg.norm(pts[lat.edges[:, 1]] - pts[lat.edges[:, 0]], axis=1)
-        tri = pts[lat.tris]
-        tri_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        tri_grad = 0.5 * np.mean(np.linalg.norm(tri[:, [2, 0, 1]] - tri[:, [1, 2, 0]], axis=2), axis=1)
-        vol = tet_signed_volumes(pts, lat.tets)
-        t = pts[lat.tets]
-        ra, rb, rc = t[:, 0] - t[:, 3], t[:, 1] - t[:, 3], t[:, 2] - t[:, 3]
-        grads = np.stack([np.cross(rb, rc), np.cross(rc, ra), np.cross(ra, rb)], 1) / 6.0
-        grads = np.concatenate([grads, -grads.sum(1, keepdims=True)], 1)
-        tet_grad = np.linalg.norm(grads, axis=2).mean(1)
-        masses = point_masses(lat, mass, s0.object.mass_distribution)
-        rest_rows[key] = dict(points=pts, edge=a0 * edge_len, a0=a0, tri_area=tri_area, tri_grad=tri_grad,
-                              vol=vol, tet_grad=tet_grad, inv_mass=1.0 / masses)
-    per_world = [rest_rows[k] for k in geom_keys]
-    one_geom = len(distinct) == 1
-    pick = (lambda name: rest_rows[distinct[0]][name][None]) if one_geom else (
-        lambda name: np.stack([r[name] for r in per_world]))
+    rows = [geom_keys[0]] if len(set(geom_keys)) == 1 else geom_keys
+    rest = _rest_state(lat, rows, unit, s0.object.mass_distribution, scalar, device)
 
     arr = {}
 
     def put(name, value, dtype):
         arr[name] = wp.array(value, dtype=dtype, device=device)
 
-    put("edge_indices", lat.edges, wp.int32)
-    put("edge_rest_voigt_length", pick("edge"), scalar)
-    put("tri_indices", lat.tris, wp.int32)
+    arr.update({k: rest[k] for k in ("edge_indices", "edge_rest_voigt_length", "tri_indices", "tri_rest_area",
+                                     "tri_rest_grad", "tet_indices", "tet_rest_volume", "tet_rest_grad",
+                                     "particle_inv_mass")})
     put("tri_uv", lat.tri_uv.astype(np_scalar), vec2)
-    put("tri_rest_area", pick("tri_area"), scalar)
-    put("tri_rest_grad", pick("tri_grad"), scalar)
-    put("tet_indices", lat.tets, wp.int32)
-    put("tet_rest_volume", pick("vol"), scalar)
-    put("tet_rest_grad", pick("tet_grad"), scalar)
-    put("particle_inv_mass", pick("inv_mass"), scalar)
     wparams = _stack([_world_param_row(x) for x in scenes])
     put("world_params", wparams, scalar)
     for k in ("sedge", "sedge_tris", "svert", "svert_offsets", "svert_tris", "tri_nbr_offsets", "tri_nbr"):
@@ -266,8 +281,8 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
                   sphere_names=names, arrays=arr, world_params_np=wparams, sphere_params_np=sparams)
 
     N, E = lat.point_count, len(lat.edges)
-    q0 = np.stack([r["points"] for r in per_world])
-    a0 = np.stack([np.full(E, r["a0"]) for r in per_world])
+    q0 = np.stack([unit * x.object.spacing + np.asarray(x.object.center) for x in scenes])
+    a0 = np.repeat(np.array([x.material.a0 for x in scenes])[:, None], E, axis=1)
     sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
     sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
     state = State(
