@@ -4,7 +4,7 @@ Every kernel is built by a small factory for one scalar type (``wp.float32`` or 
 of scene features (``wp.static`` flags), so a scene without a texture never pays for texture lookups.
 
 World batching: state arrays have a leading world dimension ``W``; parameter and rest-state arrays have a
-leading dimension of either ``W`` or 1 and are read at ``w % shape[0]`` (broadcast when 1).
+leading dimension of either ``W`` or 1 (broadcast to every world).
 """
 
 import functools
@@ -90,7 +90,14 @@ def helpers(scalar):
 
     @wp.func
     def param_row(table: wp.array2d(dtype=scalar), w: int):
-        return w % table.shape[0]
+        # tables have 1 row (broadcast) or one per world: a min, not a modulo (an integer division per element)
+        return wp.min(w, table.shape[0] - 1)
+
+    @wp.func
+    def sphere_row(sphere_params: wp.array2d(dtype=scalar), sphere_count: int, w: int, s: int):
+        if sphere_params.shape[0] == sphere_count:
+            return s  # broadcast: one row per sphere for every world
+        return w * sphere_count + s
 
     @wp.func
     def record_failure(
@@ -198,6 +205,7 @@ def helpers(scalar):
 
     return SimpleNamespace(
         param_row=param_row,
+        sphere_row=sphere_row,
         record_failure=record_failure,
         bad_vec=bad_vec,
         sample_grey=sample_grey,

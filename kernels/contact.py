@@ -66,6 +66,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in."""
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
+    sphere_row = h.sphere_row
     param_row, sample_rgb, bad_vec, record_failure = h.param_row, h.sample_rgb, h.bad_vec, h.record_failure
     face_candidate = contact_funcs(scalar, textured, bary_tol)
 
@@ -96,7 +97,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         fail_kind: wp.array(dtype=wp.int32),
     ):
         sphere_count = sphere_q.shape[1]
-        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        srow = sphere_row(sphere_params, sphere_count, w, s)
         radius = sphere_params[srow, S_RADIUS]
         p = sphere_q[w, s]
         i0 = tri_indices[t, 0]
@@ -239,6 +240,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
     """Edge and vertex contacts (untextured), each computed once per feature."""
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
+    sphere_row = h.sphere_row
     param_row, plane_barycentric, closest_point_region = h.param_row, h.plane_barycentric, h.closest_point_region
     bad_vec, record_failure = h.bad_vec, h.record_failure
 
@@ -313,7 +315,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         fail_kind: wp.array(dtype=wp.int32),
     ):
         sphere_count = sphere_q.shape[1]
-        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        srow = sphere_row(sphere_params, sphere_count, w, s)
         radius = sphere_params[srow, S_RADIUS]
         p = sphere_q[w, s]
         i = sedge[e, 0]
@@ -427,7 +429,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         fail_kind: wp.array(dtype=wp.int32),
     ):
         sphere_count = sphere_q.shape[1]
-        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        srow = sphere_row(sphere_params, sphere_count, w, s)
         radius = sphere_params[srow, S_RADIUS]
         p = sphere_q[w, s]
         v = svert[k]

@@ -142,6 +142,7 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: b
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
+    sphere_row = h.sphere_row
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     floor_force = floor_func(scalar, friction)
 
@@ -169,7 +170,7 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: b
             if fail_step[w] != NO_FAILURE:
                 return
         sphere_count = sphere_q.shape[1]
-        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        srow = sphere_row(sphere_params, sphere_count, w, s)
         row = param_row(world_params, w)
         x = sphere_q[w, s]
         v = sphere_qd[w, s]

@@ -1,0 +1,239 @@
+"""Large-lattice scaling benchmark: steps per second, bytes a step must move, achieved bandwidth.
+
+    python tools/bench_lattice.py --device cuda:0 --sizes 6,17,33,65,129 --out tools/results/bench_lattice_gpu.json
+
+Each size n is a cube of n^3 points at the paper's spacing (0.6 m) and the paper's per-point mass
+(100 kg / 216 points), so the paper's material, floor and contact constants are stable at the paper's
+dt = 1e-3 s for every n (the local dynamics of a point do not change with n). The textured sphere falls on
+the top face, so every kernel of the paper scene runs. The step is graph-captured; timings synchronise.
+
+Bytes a step must move at the least (float32): the state read and written once (positions and velocities of
+every point, the Voigt fraction of every edge) plus the per-element constants the general path reads (edge
+indices and rest lengths, triangle indices and rest areas, tet indices and rest volumes, inverse masses).
+The achieved bandwidth divides that by the time per step and is compared with a device-to-device copy
+measured in the same run. Optional: ``--newton`` times Newton's SolverSemiImplicit on the same lattice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+PAPER_POINT_MASS = 100.0 / 216.0
+
+
+def lattice_scene(n: int, precision: str = "float32", sphere: bool = True):
+    from warp_rheo.scene import scene_from_dict
+
+    h = 0.6
+    top = h * (n - 1) - 1.5
+    tables = {
+        "simulation": {"precision": precision},
+        "object": {"points_per_side": [n, n, n], "spacing": h, "center": [0.0, top - 0.5 * h * (n - 1), 0.0],
+                   "mass": PAPER_POINT_MASS * n**3},
+        "sphere": {"enabled": sphere, "position": [-0.2 * h * (n - 1), top + 1.0, 0.05]},
+        "texture": {"enabled": True, "height_map": str(ROOT / "textures/paper_slope_height.png"),
+                    "normal_map": str(ROOT / "textures/paper_slope_normal.png")},
+    }
+    return scene_from_dict(tables, ROOT / "scenes" / f"bench_{n}.toml")
+
+
+def least_bytes(counts: dict, scalar_bytes: int = 4) -> dict:
+    n, e, f, t = counts["points"], counts["edges"], counts["triangles"], counts["tets"]
+    vec = 3 * scalar_bytes
+    state = 2 * (2 * vec * n) + 2 * scalar_bytes * e  # x, v, a: read and written once
+    constants = (8 + scalar_bytes) * e + (12 + scalar_bytes) * f + (16 + scalar_bytes) * t + scalar_bytes * n
+    return {"state": state, "constants": constants, "total": state + constants}
+
+
+def copy_bandwidth(wp, device, nbytes: int) -> float:
+    """Device-to-device copy bandwidth [B/s], counting bytes read and written."""
+    a = wp.zeros(nbytes // 4, dtype=wp.float32, device=device)
+    b = wp.zeros_like(a)
+    for _ in range(3):
+        wp.copy(b, a)
+    wp.synchronize_device(device)
+    reps = 20
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        wp.copy(b, a)
+    wp.synchronize_device(device)
+    return 2 * nbytes * reps / (time.perf_counter() - t0)
+
+
+def time_steps(step, sync, min_seconds: float) -> tuple[float, int]:
+    step()
+    sync()
+    k = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(k):
+            step()
+        sync()
+        dt = time.perf_counter() - t0
+        if dt >= min_seconds or k >= 1 << 20:
+            return dt / k, k
+        k = max(2 * k, int(k * min_seconds / max(dt, 1e-6) * 1.2))
+
+
+def bench_warp_rheo(wp, n, device, min_seconds, path="auto"):
+    from warp_rheo.sim import Simulator
+
+    t0 = time.perf_counter()
+    scene = lattice_scene(n)
+    sim = Simulator(scene, device=device, path=path)
+    wp.synchronize_device(device)
+    build_s = time.perf_counter() - t0
+    sim.step(1)  # compile and capture
+    t1 = time.perf_counter()
+    fn = sim._step_fn(None, 1)
+    per_step, reps = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
+    finite = bool(np.isfinite(sim.points()).all()) and not sim.failures()
+    arrays = list(sim.model.arrays.values()) + [getattr(sim.state, k) for k in sim.state.__dataclass_fields__]
+    mem = sum(a.capacity for a in arrays)
+    return {"n": n, "build_seconds": build_s, "seconds_per_step": per_step, "steps_timed": reps,
+            "timing_wall_seconds": time.perf_counter() - t1, "finite": finite, "device_bytes": mem,
+            "device_bytes_per_point": mem / sim.model.counts["points"], "kernels": sim.explain(),
+            "path": sim.path, **sim.model.counts}
+
+
+def bench_newton(wp, n, device, min_seconds):
+    """Newton's SolverSemiImplicit on the same lattice: add_soft_grid tets plus one spring per lattice edge."""
+    import newton
+
+    from warp_rheo.builder import build_lattice
+
+    t0 = time.perf_counter()
+    b = newton.ModelBuilder()
+    h = 0.6
+    density = PAPER_POINT_MASS / h**3
+    b.add_soft_grid(pos=wp.vec3(0.0, 0.5, 0.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=n - 1,
+                    dim_y=n - 1, dim_z=n - 1, cell_x=h, cell_y=h, cell_z=h, density=density, k_mu=1000.0,
+                    k_lambda=1000.0, k_damp=0.0)
+    lat = build_lattice((n, n, n), h)
+    b.spring_indices.extend(lat.edges.ravel().tolist())
+    rest = np.linalg.norm(lat.points[lat.edges[:, 1]] - lat.points[lat.edges[:, 0]], axis=1)
+    b.spring_rest_length.extend(rest.tolist())
+    b.spring_stiffness.extend([1000.0] * len(rest))
+    b.spring_damping.extend([0.8] * len(rest))
+    b.spring_control.extend([0.0] * len(rest))
+    model = b.finalize(device=device)
+    model.particle_grid = None
+    solver = newton.solvers.SolverSemiImplicit(model, enable_tri_contact=False)
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    build_s = time.perf_counter() - t0
+    dt = 1e-3
+
+    def two_steps():
+        s0.clear_forces()
+        solver.step(s0, s1, control, None, dt)
+        s1.clear_forces()
+        solver.step(s1, s0, control, None, dt)
+
+    two_steps()
+    graph = None
+    try:
+        with wp.ScopedCapture(device=device) as cap:
+            two_steps()
+        graph = cap.graph
+    except Exception:  # pragma: no cover
+        graph = None
+    fn = (lambda: wp.capture_launch(graph)) if graph is not None else two_steps
+    per_two, reps = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
+    return {"n": n, "build_seconds": build_s, "seconds_per_step": per_two / 2, "steps_timed": 2 * reps,
+            "particles": model.particle_count, "springs": model.spring_count, "tets": model.tet_count,
+            "graph": graph is not None}
+
+
+def plot(results, path, device_label):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2), dpi=120)
+    pts = [r["points"] for r in results]
+    ms = [1e3 * r["seconds_per_step"] for r in results]
+    ax.loglog(pts, ms, "o-", label="warp_rheo step")
+    newton_rows = [r for r in results if r.get("newton")]
+    if newton_rows:
+        ax.loglog([r["points"] for r in newton_rows], [1e3 * r["newton"]["seconds_per_step"] for r in newton_rows],
+                  "s--", label="Newton SolverSemiImplicit")
+    ref = np.array(pts, dtype=float)
+    ax.loglog(ref, ms[-1] * ref / ref[-1], ":", color="grey", label="linear in points")
+    ax.set_xlabel("points")
+    ax.set_ylabel("ms per step")
+    ax.set_title(f"Lattice scaling on {device_label}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--sizes", default="6,17,33,41")
+    p.add_argument("--out", default="tools/results/bench_lattice_cpu.json")
+    p.add_argument("--min-seconds", type=float, default=0.5, help="time each size at least this long")
+    p.add_argument("--newton", action="store_true", help="also time Newton's SolverSemiImplicit (if installed)")
+    p.add_argument("--newton-max", type=int, default=65, help="largest n for Newton (its builder loops in Python)")
+    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter"))
+    args = p.parse_args(argv)
+
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    from warp_rheo.io import machine_info
+
+    device = wp.get_device(args.device)
+    copy_bytes = (1 << 30) if device.is_cuda else (1 << 28)
+    bw = copy_bandwidth(wp, device, copy_bytes)
+    results = []
+    print(f"device {device} ({device.name}); copy bandwidth {bw / 1e9:.1f} GB/s")
+    print(f"{'n':>5} {'points':>9} {'edges':>10} {'tets':>10} {'ms/step':>9} {'steps/s':>10} {'MB/step':>8} "
+          f"{'GB/s':>7} {'%copy':>6} {'build s':>7} {'newton x':>8}")
+    for n in [int(s) for s in args.sizes.split(",")]:
+        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path)
+        b = least_bytes(r)
+        r["least_bytes_per_step"] = b
+        r["achieved_bandwidth"] = b["total"] / r["seconds_per_step"]
+        r["fraction_of_copy_bandwidth"] = r["achieved_bandwidth"] / bw
+        r["steps_per_second"] = 1.0 / r["seconds_per_step"]
+        ratio = ""
+        if args.newton and n <= args.newton_max:
+            try:
+                r["newton"] = bench_newton(wp, n, device, args.min_seconds)
+                r["newton_over_warp_rheo"] = r["newton"]["seconds_per_step"] / r["seconds_per_step"]
+                ratio = f"{r['newton_over_warp_rheo']:.2f}"
+            except ImportError:
+                ratio = "n/a"
+        results.append(r)
+        print(f"{n:>5} {r['points']:>9} {r['edges']:>10} {r['tets']:>10} {1e3 * r['seconds_per_step']:>9.3f} "
+              f"{r['steps_per_second']:>10.0f} {b['total'] / 1e6:>8.1f} {r['achieved_bandwidth'] / 1e9:>7.1f} "
+              f"{100 * r['fraction_of_copy_bandwidth']:>5.0f}% {r['build_seconds']:>7.2f} {ratio:>8}", flush=True)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "benchmark": "bench_lattice", "machine": machine_info(device), "copy_bandwidth": bw,
+        "setup": "cube of n^3 points, spacing 0.6 m, per-point mass 100/216 kg (paper constants stable at "
+                 "dt = 1e-3 s for every n), textured sphere dropped on the top face, float32, graph-captured step",
+        "results": results,
+    }
+    out.write_text(json.dumps(doc, indent=2) + "\n")
+    plot(results, out.with_suffix(".png"), f"{device.name} ({device})")
+    print(f"wrote {out} and {out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
