@@ -35,8 +35,7 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
         from .usd_io import UsdRecorder
 
         recorder = UsdRecorder(sim, usd_path, every=usd_every)
-    # compile and capture before the clock starts: the wall time below is the simulation alone
-    sim.run(0)
+    # sim.run compiles and captures before its clock starts: the wall time is the simulation alone
     result = sim.run(steps, progress=progress, on_chunk=recorder.on_chunk if recorder else None,
                      chunk=usd_every if recorder else 50)
     if recorder is not None:

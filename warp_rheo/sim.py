@@ -218,10 +218,11 @@ class Simulator:
         """One line per kernel launch of a step: name and launch dimensions."""
         return [f"{ln.name} dim={list(ln.dim)}" for ln in self.launches()]
 
-    def _step_fn(self, history, steps_per_call: int):
-        key = (id(history[0]) if history else None, steps_per_call)
-        if key in self._graphs:
-            return self._graphs[key]
+    def _step_fn(self, history, steps_per_call: int, cache: dict | None = None):
+        """A callable advancing ``steps_per_call`` steps: a captured graph replay (or direct launches)."""
+        cache = self._graphs if cache is None else cache
+        if steps_per_call in cache:
+            return cache[steps_per_call]
         launches = self.launches(history)
         device = self.device
 
@@ -242,7 +243,7 @@ class Simulator:
             except Exception:  # pragma: no cover - graph capture unsupported here: launch directly
                 fn = run_direct
                 self.use_graph = False
-        self._graphs[key] = fn
+        cache[steps_per_call] = fn
         return fn
 
     def _record_origin_update(self, history):
@@ -258,9 +259,16 @@ class Simulator:
         if not getattr(self, "_plain_ready", False):
             self._record_origin_update(None)
             self._plain_ready = True
-        fn = self._step_fn(None, 1)
-        for _ in range(int(n)):
-            fn()
+        n = int(n)
+        block = 16  # replay a graph of 16 steps, then single steps for the rest
+        if n >= block:
+            fn = self._step_fn(None, block)
+            for _ in range(n // block):
+                fn()
+        if n % block:
+            fn = self._step_fn(None, 1)
+            for _ in range(n % block):
+                fn()
 
     def run(self, steps: int, progress: bool = False, chunk: int = 50, stop_on_failure: bool | None = None,
             on_chunk=None) -> RunResult:
@@ -282,7 +290,9 @@ class Simulator:
         self._record_origin_update((hq, hqd))
         self._plain_ready = False
         start_steps = self.state.world_step.numpy().copy()
-        fn = self._step_fn((hq, hqd), 1)
+        graphs: dict = {}  # graphs of this run's history arrays: chunk steps, and the remainder
+        for n in {min(chunk, steps), steps % chunk} - {0}:
+            self._step_fn((hq, hqd), n, graphs)  # compile and capture before the clock starts
         bar = None
         if progress:
             from tqdm import tqdm
@@ -293,8 +303,7 @@ class Simulator:
         done = 0
         while done < steps:
             n = min(chunk, steps - done)
-            for _ in range(n):
-                fn()
+            self._step_fn((hq, hqd), n, graphs)()
             done += n
             if bar is not None:
                 bar.update(n)
@@ -306,7 +315,6 @@ class Simulator:
         wall = time.perf_counter() - t0
         if bar is not None:
             bar.close()
-        self._graphs.pop((id(hq), 1), None)
         steps_done = self.state.world_step.numpy() - start_steps
         n_rows = int(steps_done.max()) + 1 if W else 1
         q = hq.numpy()[:n_rows].reshape(n_rows, W, S, 3).astype(np.float64)
