@@ -15,13 +15,6 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
 
     @wp.func
-    def away_from_edge(p: vec3, a: vec3, b: vec3):
-        # in-plane direction from the line (a, b) towards p: moving p along it grows the area
-        eu = wp.normalize(b - a)
-        r = p - a
-        return r - wp.dot(r, eu) * eu
-
-    @wp.func
     def area_forces_element(
         w: int,
         t: int,
@@ -42,23 +35,26 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
         xa = particle_q[w, ia]
         xb = particle_q[w, ib]
         xc = particle_q[w, ic]
-        rrow = param_row(tri_rest_area, w)
-        rest = tri_rest_area[rrow, t]
-        area = scalar(0.5) * wp.length(wp.cross(xb - xa, xc - xa))
-        s = world_params[param_row(world_params, w), P_K_AREA] * (area - rest) / wp.abs(rest)
-        ga = away_from_edge(xa, xb, xc)
-        gb = away_from_edge(xb, xc, xa)
-        gc = away_from_edge(xc, xa, xb)
+        rest = tri_rest_area[param_row(tri_rest_area, w), t]
+        normal = wp.cross(xb - xa, xc - xa)
+        twice_area = wp.length(normal)
+        n_hat = normal / twice_area
+        s = world_params[param_row(world_params, w), P_K_AREA] * (scalar(0.5) * twice_area - rest) / wp.abs(rest)
+        # n x (opposite edge) lies in the plane, perpendicular to that edge, pointing at the vertex:
+        # the direction in which moving the vertex grows the area; its length is the edge length
+        pa = wp.cross(n_hat, xc - xb)
+        pb = wp.cross(n_hat, xa - xc)
+        pc = wp.cross(n_hat, xb - xa)
         if wp.static(gradient):
-            # dArea/dx_A = |BC| / 2 * unit(ga) = |ga| |BC| / (2 |ga|) ...; |ga| is the height, so use the base
-            scale = -s / tri_rest_grad[param_row(tri_rest_grad, w), t]
-            fa = scale * scalar(0.5) * wp.length(xc - xb) * wp.normalize(ga)
-            fb = scale * scalar(0.5) * wp.length(xa - xc) * wp.normalize(gb)
-            fc = scale * scalar(0.5) * wp.length(xb - xa) * wp.normalize(gc)
+            # dArea/dx_k = (n x opposite edge) / 2
+            scale = -s * scalar(0.5) / tri_rest_grad[param_row(tri_rest_grad, w), t]
+            fa = scale * pa
+            fb = scale * pb
+            fc = scale * pc
         else:
-            ua = wp.normalize(ga)
-            ub = wp.normalize(gb)
-            uc = wp.normalize(gc)
+            ua = pa / wp.length(pa)
+            ub = pb / wp.length(pb)
+            uc = pc / wp.length(pc)
             half = scalar(0.5)
             fa = -s * (ua - (ub + uc) * half)
             fb = -s * (ub - (uc + ua) * half)
