@@ -1,0 +1,260 @@
+"""``warp-rheo haptic SCENE``: touch a rheological object through a haptic device.
+
+Writes ``DIR/haptic_trace.csv`` (one row per device tick: time, device pose, proxy position, force
+sent, force age, ...; columns in :data:`warp_rheo.haptics.bridge.TRACE_COLUMNS`), for scripted
+devices also ``DIR/haptic_trace_untextured.csv`` (the same motion on the same object without its
+texture), ``DIR/haptic_force.png`` and ``DIR/haptic_summary.json`` (loop rate, jitter, force age,
+safety activity, solver rate).
+
+Exit codes: 0 done; 2 bad input (one line on stderr); 3 the run finished but failed a safety
+invariant (a force older than the watchdog allows reached the device) or the bridge died.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["register", "main"]
+
+EXIT_BAD_INPUT = 2
+EXIT_FAILED = 3
+
+
+class _Bad(Exception):
+    pass
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``haptic`` subcommand to an argparse subparsers object."""
+    h = subparsers.add_parser(
+        "haptic", help="serve a haptic device at 1 kHz on a scene's pointer (sim, replay, udp, falcon)",
+        description="Run the solver and the 1 kHz device-loop process together; write the device trace and "
+                    "a force plot (textured against untextured for scripted devices).")
+    h.add_argument("scene", help="scene TOML with [pointer] enabled = true (e.g. scenes/haptic_poke.toml)")
+    h.add_argument("--device-backend", default="sim", choices=("sim", "replay", "udp", "falcon"),
+                   help="sim: scripted virtual hand; replay: poses from a CSV; udp: external driver on "
+                        "127.0.0.1; falcon: Novint Falcon (Force Dimension SDK or libnifalcon)")
+    h.add_argument("--script", default="press_slide",
+                   help="sim: a built-in script (press_slide, press_slide_z, press_slide_6dof, press_hold, idle) "
+                        "or a script .toml file")
+    h.add_argument("--replay", metavar="CSV", help="replay: pose file (t,x,y,z[,qw,qx,qy,qz] or a haptic_trace.csv)")
+    h.add_argument("--udp-port", type=int, default=None, help="udp: port on 127.0.0.1 (default 47011; 0: any)")
+    h.add_argument("--falcon-sdk", default="auto", choices=("auto", "dhd", "nifalcon"), help="falcon: which SDK")
+    h.add_argument("--duration", type=float, help="[s] session length; a sim script is stretched to it "
+                                                   "(default: the script's or replay's length; 10 s otherwise)")
+    h.add_argument("--out", default="out/haptic", help="output folder")
+    h.add_argument("--scale", type=float, help="device-to-world workspace scale, world m per device m "
+                                               "(default: the script's, 2 for press_slide; else 2)")
+    h.add_argument("--clock", default="realtime", choices=("realtime", "lockstep"),
+                   help="realtime: bridge process at 1 kHz beside the solver; lockstep: deterministic, one process")
+    h.add_argument("--pacing", default="realtime", choices=("realtime", "free"),
+                   help="solver pacing in realtime: follow the wall clock, or step as fast as possible")
+    h.add_argument("--timeout-ms", type=float, default=20.0, help="watchdog: a force older than this is zero")
+    h.add_argument("--max-force", type=float, help="[N] force clamp (default: the scene's pointer.max_force)")
+    h.add_argument("--max-force-rate", type=float, default=2000.0, help="[N/s] slew-rate limit of the force")
+    h.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO or CPU pinning")
+    h.add_argument("--compare", dest="compare", action="store_true", default=None,
+                   help="also run the untextured twin (default for sim and replay)")
+    h.add_argument("--no-compare", dest="compare", action="store_false")
+    h.add_argument("--solver", default="warp", choices=("warp", "mock"),
+                   help="warp: the simulator; mock: a rigid textured face (a test double, no Warp)")
+    h.add_argument("--device", default="cpu", help="Warp device of the solver (default cpu)")
+    h.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key")
+    h.add_argument("--quiet", action="store_true")
+    h.set_defaults(func=main)
+    return h
+
+
+def _overrides(pairs) -> dict:
+    from warp_rheo.scene import parse_value
+
+    out = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise _Bad(f"--set expects key=value, got '{pair}'")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def _prepare(args):
+    """Validate everything before any process starts; returns what the runs need."""
+    import math
+
+    from warp_rheo.scene import SceneError, load_scene
+
+    from .devices import DeviceError, falcon_available, load_replay_csv
+    from .safety import SafetyConfig
+    from .scripts import BUILTIN_SCRIPTS, PRESS_SLIDE_SCALE, ScriptError, builtin_script, load_script
+    from .session import surface_gap
+
+    try:
+        scene = load_scene(args.scene, _overrides(args.set))
+    except SceneError as e:
+        raise _Bad(str(e)) from None
+    if not scene.pointer.enabled:
+        raise _Bad(f"{args.scene}: the scene has no haptic pointer (set [pointer] enabled = true)")
+    for name in ("duration", "scale", "timeout_ms", "max_force", "max_force_rate"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise _Bad(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
+    if args.udp_port is not None and not 0 <= args.udp_port <= 65535:
+        raise _Bad(f"--udp-port must be in 0..65535, got {args.udp_port}")
+    try:
+        safety = SafetyConfig(max_force=args.max_force or scene.pointer.max_force, max_force_rate=args.max_force_rate,
+                              timeout=args.timeout_ms * 1e-3)
+    except ValueError as e:
+        raise _Bad(str(e)) from None
+    script = None
+    scale = args.scale
+    duration = args.duration
+    backend = args.device_backend
+    if backend == "sim":
+        try:
+            if args.script in BUILTIN_SCRIPTS or Path(args.script).suffix.lower() != ".toml":
+                scale = scale or PRESS_SLIDE_SCALE
+                script = builtin_script(args.script, approach=max(surface_gap(scene), 0.0) / scale)
+            else:
+                script = load_script(args.script)
+                scale = scale or script.workspace_scale or PRESS_SLIDE_SCALE
+        except ScriptError as e:
+            raise _Bad(str(e)) from None
+        if duration:
+            script = script.stretched(duration)
+        duration = duration or script.duration
+    elif backend == "replay":
+        if not args.replay:
+            raise _Bad("--device-backend replay needs --replay CSV")
+        try:
+            times, _, _ = load_replay_csv(args.replay)
+        except DeviceError as e:
+            raise _Bad(str(e)) from None
+        duration = duration or max(times[-1] - times[0], 1e-3)
+    elif backend == "falcon":
+        ok, msg = falcon_available()
+        if not ok:
+            raise _Bad(msg)
+    duration = duration or 10.0
+    scale = scale or PRESS_SLIDE_SCALE
+    compare = args.compare if args.compare is not None else backend in ("sim", "replay")
+    compare = compare and scene.texture.enabled
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".haptic_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise _Bad(f"--out: cannot write to {out}: {e.strerror or e}") from None
+    if args.solver == "warp":
+        try:
+            import warp_rheo.sim  # noqa: F401
+        except ImportError as e:
+            raise _Bad(f"the Warp solver is not available ({e}); try --solver mock") from None
+    return scene, script, scale, duration, safety, compare, out
+
+
+def _spec(args, scene, script, scale):
+    from .scripts import BUILTIN_SCRIPTS, builtin_script
+    from .session import device_spec, surface_gap
+
+    backend = args.device_backend
+    if backend == "sim":
+        if args.script in BUILTIN_SCRIPTS:  # the approach depends on the scene (textured or not)
+            s = builtin_script(args.script, approach=max(surface_gap(scene), 0.0) / scale)
+            script = s.stretched(script.duration) if abs(s.duration - script.duration) > 1e-12 else s
+        return device_spec("sim", script=script), script
+    if backend == "replay":
+        return device_spec("replay", replay=args.replay), None
+    if backend == "udp":
+        return device_spec("udp", port=47011 if args.udp_port is None else args.udp_port), None
+    return device_spec("falcon", sdk=args.falcon_sdk), None
+
+
+def main(args) -> int:
+    """Run ``warp-rheo haptic``; returns the exit code."""
+    try:
+        scene, script, scale, duration, safety, compare, out = _prepare(args)
+    except _Bad as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    import json
+
+    from .bridge import TRACE_COLUMNS, BridgeError
+    from .devices import DeviceError
+    from .session import make_workspace, run_session, solver_factory, untextured_twin, write_trace_csv
+
+    if args.solver == "mock":
+        from .mock import MockSolver
+
+        make_solver = MockSolver
+    else:
+        make_solver = solver_factory(args.device)
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+
+    def on_ready(report):
+        dev = report.get("device", {})
+        rt = report.get("realtime", {})
+        if dev.get("backend") == "udp":
+            say(f"udp device listening on 127.0.0.1:{dev.get('port')} (packet format: warp_rheo/haptics/udp.py)")
+        say(f"bridge pid {rt.get('pid')}: {rt.get('policy', '?')}, cpu {rt.get('cpu', 'any')}")
+
+    runs = [("textured" if scene.texture.enabled else "run", scene)]
+    if compare:
+        runs.append(("untextured", untextured_twin(scene)))
+    results = {}
+    for label, sc in runs:
+        spec, used_script = _spec(args, sc, script, scale)
+        say(f"{label}: {args.device_backend} device, {duration:g} s, {args.clock} clock, scale {scale:g} ...")
+        try:
+            res = run_session(sc, spec, duration, clock=args.clock, make_solver=make_solver,
+                              workspace=make_workspace(sc, scale), safety=safety, pacing=args.pacing,
+                              rt=not args.no_rt, on_event=lambda m: print(f"warning: {m}", file=sys.stderr),
+                              on_ready=on_ready)
+        except (BridgeError, DeviceError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        results[label] = (res, used_script)
+    names = {"textured": "haptic_trace.csv", "run": "haptic_trace.csv", "untextured": "haptic_trace_untextured.csv"}
+    summary = {"scene": str(args.scene), "device_backend": args.device_backend, "script": args.script
+               if args.device_backend == "sim" else None, "workspace_scale": scale, "duration_s": duration,
+               "clock": args.clock, "runs": {}}
+    for label, (res, _) in results.items():
+        write_trace_csv(out / names[label], res.trace)
+        summary["runs"][label] = res.summary
+    phases = next((s.phases for _, s in results.values() if s is not None), ())
+    from .plot import plot_force
+
+    plot_force(out / "haptic_force.png", {k: (r.trace, TRACE_COLUMNS) for k, (r, _) in results.items()}, phases,
+               title=f"{scene.name}: {args.device_backend} device"
+                     + (f" '{args.script}'" if args.device_backend == "sim" else "")
+                     + f", workspace scale {scale:g}, {args.clock} clock", max_force=safety.max_force)
+    (out / "haptic_summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    failed = False
+    for label, (res, _) in results.items():
+        s = res.summary
+        p, a = s.get("period_ms", {}), s.get("force_age_ms", {})
+        say(f"{label}: {s['ticks']} ticks, {s.get('rate_hz') or 0:.1f} Hz, period p50 {p.get('p50', 0):.3f} "
+            f"p99 {p.get('p99', 0):.3f} max {p.get('max', 0):.3f} ms, force age p50 {a.get('p50') or 0:.3f} "
+            f"p99 {a.get('p99') or 0:.3f} ms, |F| max {s.get('force_max_n', 0):.2f} N")
+        if s.get("stale_force_violations"):
+            print(f"error: {label}: {s['stale_force_violations']} ticks sent a force older than the watchdog allows",
+                  file=sys.stderr)
+            failed = True
+        if s.get("bridge_dead"):
+            failed = True
+    say(f"-> {out / 'haptic_trace.csv'}, {out / 'haptic_force.png'}")
+    return EXIT_FAILED if failed else 0
+
+
+def _standalone(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="warp-rheo")
+    register(p.add_subparsers(dest="command", required=True))
+    args = p.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(_standalone())

@@ -1,0 +1,441 @@
+"""A haptic session: the solver (this process) and the bridge (its own process) running together.
+
+Two clocks:
+
+``realtime`` (default)
+    The bridge serves the device at 1 kHz in its own process; the solver runs here, paced to the wall
+    clock (it steps ``scene.dt`` at a time, in batches when it falls behind, and sleeps when ahead), and
+    exchanges with the bridge only through the lock-free shared block. What a user touches.
+``lockstep``
+    Deterministic: one process, a virtual clock; every device tick runs the very same
+    :class:`~warp_rheo.haptics.bridge.BridgeCore`, then the solver advances to the tick's end. The proxy
+    state the next tick uses is stamped one tick old (1 ms), like a solver that keeps up. The same
+    inputs give the same trace bit for bit: for tests, papers and regression plots.
+
+Solver pacing in ``realtime``: ``"realtime"`` (sim time follows the wall clock) or ``"free"`` (step as
+fast as possible: the heaviest load, for the benchmark).
+
+Failure handling: if the bridge dies (or stops beating for ``bridge_timeout``), the solver carries on
+with the last device pose at zero velocity, and the session reports it (``summary["bridge_dead"]``
+and an event); if the solver dies, the bridge's watchdog takes the device force to zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .bridge import LAYOUT, TRACE_COLUMNS, Bridge, BridgeConfig, BridgeCore, Workspace
+from .safety import FLAG_CLAMPED, FLAG_RATE_LIMITED, FLAG_STALE, FLAG_WATCHDOG, SafetyConfig
+from .shm import SharedBlock, TraceRing
+
+__all__ = ["SessionResult", "run_session", "make_workspace", "surface_gap", "untextured_twin", "trace_stats",
+           "write_trace_csv", "solver_factory", "SOLVER_COLUMNS", "device_spec"]
+
+SOLVER_COLUMNS = ("wall_t", "sim_time", "steps", "batch", "step_ms", "target_x", "target_y", "target_z",
+                  "proxy_x", "proxy_y", "proxy_z", "fvc_x", "fvc_y", "fvc_z", "pose_age_ms")
+
+
+@dataclass
+class SessionResult:
+    """What a session produced.
+
+    Attributes:
+        trace: bridge trace, one row per device tick, columns ``TRACE_COLUMNS``, NumPy ``[ticks, ncols]``.
+        solver: solver log, one row per solver update, columns ``SOLVER_COLUMNS``.
+        summary: statistics and reports (JSON-serialisable).
+        events: ``(wall time [s], message)`` of notable events (bridge death, ...).
+    """
+
+    trace: object
+    solver: object
+    summary: dict
+    events: list = field(default_factory=list)
+    columns: tuple = TRACE_COLUMNS
+
+    def col(self, name: str):
+        return self.trace[:, self.columns.index(name)]
+
+
+def solver_factory(device: str = "cpu"):
+    """The real solver: ``warp_rheo.Simulator(scene, device=device)``."""
+
+    def make(scene):
+        from warp_rheo import Simulator
+
+        return Simulator(scene, device=device)
+
+    return make
+
+
+def surface_gap(scene, textured: bool = True) -> float:
+    """[m] world distance from the proxy's bottom down to the object's top face (+Y) at rest, right under
+    the proxy; with ``textured`` the face is the rendered one, lowered by the height map there (MODEL.md
+    5.3: ``h_max (255 - x) / 255``, bilinear, ``uv = (0, 0)`` at the image's bottom-left)."""
+    o, p = scene.object, scene.pointer
+    nx, ny, nz = o.points_per_side
+    top = o.center[1] + (ny - 1) * o.spacing / 2
+    tex = scene.texture
+    if textured and tex.enabled and tex.use_height and tex.height_map is not None and "+y" in tex.faces:
+        from warp_rheo.textures import load_height_map
+
+        from .mock import _Bilinear
+
+        xmin, zmin = o.center[0] - (nx - 1) * o.spacing / 2, o.center[2] - (nz - 1) * o.spacing / 2
+        u = min(max((p.position[0] - xmin) / ((nx - 1) * o.spacing), 0.0), 1.0)
+        v = min(max((p.position[2] - zmin) / ((nz - 1) * o.spacing), 0.0), 1.0)
+        top -= tex.height_scale * (255.0 - float(_Bilinear(load_height_map(tex.height_map))(u, v))) / 255.0
+    return p.position[1] - p.radius - top
+
+
+def untextured_twin(scene):
+    """The scene with its texture off and the pointer starting at the same gap above the (now flat) top face,
+    so that a scripted press goes equally deep into the face it touches: the comparison run."""
+    o, p = scene.object, scene.pointer
+    top = o.center[1] + (o.points_per_side[1] - 1) * o.spacing / 2
+    y = top + p.radius + surface_gap(scene, textured=True)
+    return scene.with_overrides({"texture.enabled": False, "pointer.position": [p.position[0], y, p.position[2]]})
+
+
+def make_workspace(scene, scale: float, force_scale: float = 1.0) -> Workspace:
+    """Device workspace centre at the proxy's initial position, ``scale`` world m per device m."""
+    return Workspace(origin=tuple(scene.pointer.position), scale=scale, force_scale=force_scale)
+
+
+def device_spec(backend: str, *, script=None, replay=None, port=None, period: float = 1e-3, **extra) -> dict:
+    """A picklable device spec for the bridge (see :func:`~warp_rheo.haptics.devices.make_device`)."""
+    spec = {"backend": backend, "period": period, **extra}
+    if backend == "sim":
+        spec["script"] = script.to_dict()
+    elif backend == "replay":
+        spec["path"] = str(replay)
+    elif backend == "udp" and port is not None:
+        spec["port"] = int(port)
+    return spec
+
+
+def _bridge_config(scene, spec, workspace, safety, period_ns, rt, ticks, trace_capacity=None) -> BridgeConfig:
+    import os
+
+    p = scene.pointer
+    safety = safety or SafetyConfig(max_force=p.max_force)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    cpu = cpus[-1] if rt and len(cpus) >= 2 else None
+    return BridgeConfig(device=spec, workspace=workspace, coupling_stiffness=p.coupling_stiffness,
+                        coupling_damping=p.coupling_damping, safety=safety, period_ns=period_ns, cpu=cpu,
+                        rt_priority=80 if rt else None, nice=-20 if rt else 0, lock_memory=rt,
+                        trace_capacity=trace_capacity or ticks + 2000, max_ticks=None)
+
+
+def run_session(scene, spec: dict, duration: float, *, clock: str = "realtime", make_solver=None,
+                workspace: Workspace | None = None, safety: SafetyConfig | None = None, pacing: str = "realtime",
+                rt: bool = True, period: float = 1e-3, bridge_timeout: float = 0.1, max_batch: int = 20,
+                warmup: bool = True, on_event=None, kill_bridge_at: float | None = None,
+                bridge_options: dict | None = None, on_ready=None) -> SessionResult:
+    """Run the solver and the device loop together for ``duration`` seconds.
+
+    Args:
+        scene: a Scene with ``[pointer] enabled = true``.
+        spec: device spec (:func:`device_spec`).
+        duration: [s] wall time (realtime) or virtual time (lockstep).
+        clock: "realtime" or "lockstep" (module docstring).
+        make_solver: ``scene -> solver`` (default: the Warp :class:`~warp_rheo.Simulator` on CPU).
+        workspace: device-to-world map (default: centre at ``pointer.position``, scale 1).
+        safety: limits (default: the scene's ``pointer.max_force``, 2000 N/s, 20 ms watchdog).
+        pacing: solver pacing in realtime: "realtime" or "free".
+        rt: ask for SCHED_FIFO, a CPU of its own for the bridge and the other CPUs for the solver.
+        period: [s] device-loop period.
+        bridge_timeout: [s] heartbeat age after which the bridge is declared dead.
+        max_batch: most solver steps per update when catching up.
+        warmup: step a throwaway solver once first, so kernel compilation does not land in the session.
+        on_event: callable(message) for notable events (the CLI prints them).
+        kill_bridge_at: [s] test hook: SIGKILL the bridge at this session time.
+        bridge_options: fields of :class:`~warp_rheo.haptics.bridge.BridgeConfig` to override
+            (e.g. ``{"spin_ns": 500_000}``).
+        on_ready: callable(report) once the device is open (report: device, realtime setup).
+    """
+    if clock not in ("realtime", "lockstep"):
+        raise ValueError(f"clock must be 'realtime' or 'lockstep', got {clock!r}")
+    if pacing not in ("realtime", "free"):
+        raise ValueError(f"pacing must be 'realtime' or 'free', got {pacing!r}")
+    if not duration > 0:
+        raise ValueError(f"duration must be positive, got {duration!r}")
+    make_solver = make_solver or solver_factory("cpu")
+    workspace = workspace or make_workspace(scene, 1.0)
+    period_ns = int(round(period * 1e9))
+    ticks = int(math.ceil(duration / period))
+    cfg = _bridge_config(scene, spec, workspace, safety, period_ns, rt and clock == "realtime", ticks)
+    if bridge_options:
+        cfg = dataclasses.replace(cfg, **bridge_options)
+    if warmup:
+        w = make_solver(scene)
+        w.set_pointer_target(scene.pointer.position, (0.0, 0.0, 0.0))
+        w.step(1)
+        del w
+    sim = make_solver(scene)
+    if clock == "lockstep":
+        return _run_lockstep(scene, sim, cfg, ticks, on_ready)
+    return _run_realtime(scene, sim, cfg, duration, pacing, rt, bridge_timeout, max_batch, on_event, kill_bridge_at,
+                         on_ready)
+
+
+def _publish(rec, sim, steps, t_ns, target, tvel, k, c):
+    pos, vel = sim.pointer_state()
+    x = [float(a) for a in pos]
+    v = [float(a) for a in vel]
+    f = [k * (target[i] - x[i]) - c * (v[i] - tvel[i]) for i in range(3)]
+    rec.write(steps, t_ns, float(sim.time), *x, *v, *f)
+    return x, f
+
+
+def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> SessionResult:
+    import numpy as np
+
+    from .devices import make_device
+
+    block = SharedBlock(LAYOUT, create=True)
+    trace = TraceRing(TRACE_COLUMNS, ticks + 16, create=True)
+    device = make_device(cfg.device)
+    device.open()
+    if on_ready is not None:
+        on_ready({"device": device.describe(), "realtime": {"policy": "lockstep (in-process)"}})
+    log = []
+    try:
+        core = BridgeCore(cfg, block, trace, device, t0_ns=0)
+        k, c = cfg.coupling_stiffness, cfg.coupling_damping
+        dt_ns = int(round(scene.dt * 1e9))
+        period_ns = cfg.period_ns
+        target, tvel = list(scene.pointer.position), [0.0, 0.0, 0.0]
+        sim.set_pointer_target(target, tvel)
+        _publish(block["proxy"], sim, 0, 0, target, tvel, k, c)
+        steps = 0
+        for tick in range(ticks):
+            now = tick * period_ns
+            core.step(tick, now, period_ns * 1e-9, 0)
+            _, pose = block["pose"].read()
+            target, tvel = list(pose[12:15]), list(pose[15:18])
+            sim.set_pointer_target(target, tvel)
+            due = ((tick + 1) * period_ns) // dt_ns
+            if due > steps:
+                sim.step(due - steps)
+                n, steps = due - steps, due
+                x, f = _publish(block["proxy"], sim, steps, now, target, tvel, k, c)
+                log.append((now * 1e-9, float(sim.time), steps, n, 0.0, *target, *x, *f, 0.0))
+        rows = trace.snapshot()
+    finally:
+        device.close()
+        trace.close()
+        block.close()
+    solver = np.array(log, dtype=float).reshape(-1, len(SOLVER_COLUMNS))
+    summary = {"clock": "lockstep", "device": device.describe(), **trace_stats(rows, cfg), **_solver_stats(solver)}
+    return SessionResult(rows, solver, summary)
+
+
+def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_timeout, max_batch, on_event,
+                  kill_bridge_at, on_ready=None) -> SessionResult:
+    import os
+
+    import numpy as np
+
+    events = []
+
+    def event(t, msg):
+        events.append((round(t, 4), msg))
+        if on_event is not None:
+            on_event(msg)
+
+    prev_affinity = None
+    if rt and cfg.cpu is not None and hasattr(os, "sched_setaffinity"):
+        prev_affinity = os.sched_getaffinity(0)
+        others = prev_affinity - {cfg.cpu}
+        if others:
+            try:
+                os.sched_setaffinity(0, others)  # the solver keeps off the bridge's CPU
+            except OSError:
+                prev_affinity = None
+    prev_nice = None
+    if rt:
+        try:  # the solver outweighs ordinary processes on its CPU (SCHED_OTHER, weight of nice -10)
+            prev_nice = os.getpriority(os.PRIO_PROCESS, 0)
+            os.setpriority(os.PRIO_PROCESS, 0, min(prev_nice, -10))
+        except OSError:
+            prev_nice = None
+    solver_policy = f"nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+    prev_sched = None
+    bridge = Bridge(cfg)
+    log = []
+    dead_at = None
+    gc.collect()
+    gc.freeze()  # the solver's long-lived objects leave the collector's generations: shorter pauses
+    try:
+        ready = bridge.start()
+        if on_ready is not None:
+            on_ready(ready)
+        if rt and pacing == "realtime":
+            # a paced solver sleeps most of each millisecond: SCHED_FIFO below the bridge (80) lets it wake on
+            # time despite other processes on its CPU; children do not inherit it (SCHED_RESET_ON_FORK)
+            try:
+                prev_sched = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(10))
+                solver_policy = "SCHED_FIFO:10"
+            except (OSError, AttributeError):
+                prev_sched = None
+        k, c = cfg.coupling_stiffness, cfg.coupling_damping
+        dt = scene.dt
+        clock = time.perf_counter_ns
+        target, tvel = list(scene.pointer.position), [0.0, 0.0, 0.0]
+        sim.set_pointer_target(target, tvel)
+        start = bridge.begin(clock() + 30_000_000)
+        proxy = bridge.block["proxy"]
+        pose_rec = bridge.block["pose"]
+        _publish(proxy, sim, 0, clock(), target, tvel, k, c)
+        steps = 0
+        end = start + int(duration * 1e9)
+        while True:
+            now = clock()
+            if now >= end:
+                break
+            t_rel = (now - start) * 1e-9
+            if t_rel < 0:  # keep the initial state fresh until tick 0
+                _publish(proxy, sim, 0, now, target, tvel, k, c)
+                time.sleep(min(-t_rel, 0.001))
+                continue
+            if dead_at is None:
+                _, pose = pose_rec.read()
+                if pose is not None:
+                    target, tvel = list(pose[12:15]), list(pose[15:18])
+                    pose_age = (now - pose[1]) * 1e-6
+                else:
+                    pose_age = math.nan
+                if kill_bridge_at is not None and t_rel >= kill_bridge_at:
+                    kill_bridge_at = None
+                    bridge.kill()
+                hb = bridge.heartbeat_age(now)  # inf until the first tick's status
+                silent = hb > bridge_timeout if math.isfinite(hb) else t_rel > 1.0
+                if silent or not bridge.alive():
+                    dead_at = t_rel
+                    why = "exited" if not bridge.alive() else f"silent for over {bridge_timeout * 1e3:.0f} ms"
+                    event(t_rel, f"bridge process {why} at t = {t_rel:.3f} s; the solver carries on "
+                                 "with the last device pose")
+                    tvel = [0.0, 0.0, 0.0]
+            else:
+                pose_age = math.nan
+            if pacing == "free":
+                n = 1
+            else:
+                due = int(t_rel / dt) + 1
+                n = due - steps
+                if n <= 0:
+                    time.sleep(max(0.0, (steps * dt - t_rel)))
+                    continue
+                if n > max_batch:  # behind real time: catch up in batches, and let other processes breathe
+                    n = max_batch
+                    time.sleep(2e-5)
+            sim.set_pointer_target(target, tvel)
+            s0 = clock()
+            sim.step(n)
+            s1 = clock()
+            steps += n
+            x, f = _publish(proxy, sim, steps, clock(), target, tvel, k, c)
+            log.append((t_rel, float(sim.time), steps, n, (s1 - s0) * 1e-6, *target, *x, *f, pose_age))
+        final = bridge.stop()
+        rows = bridge.trace.snapshot()
+    finally:
+        bridge.close()
+        gc.unfreeze()
+        if prev_sched is not None:
+            try:
+                os.sched_setscheduler(0, prev_sched[0], prev_sched[1])
+            except OSError:
+                pass
+        if prev_nice is not None:
+            try:
+                os.setpriority(os.PRIO_PROCESS, 0, prev_nice)
+            except OSError:
+                pass
+        if prev_affinity is not None:
+            try:
+                os.sched_setaffinity(0, prev_affinity)
+            except OSError:
+                pass
+    solver = np.array(log, dtype=float).reshape(-1, len(SOLVER_COLUMNS))
+    summary = {"clock": "realtime", "pacing": pacing, "duration_s": duration, "solver_policy": solver_policy,
+               "bridge": {"ready": ready, "final": final}, "bridge_dead": dead_at is not None,
+               "bridge_dead_at_s": dead_at, **trace_stats(rows, cfg), **_solver_stats(solver)}
+    return SessionResult(rows, solver, summary, events)
+
+
+def _pct(a, qs):
+    import numpy as np
+
+    if len(a) == 0:
+        return {f"p{q:g}": None for q in qs}
+    return {f"p{q:g}": float(np.percentile(a, q)) for q in qs}
+
+
+def trace_stats(rows, cfg: BridgeConfig | None = None, skip_s: float = 0.0) -> dict:
+    """Loop rate, period and jitter, wake-up lateness, force age, safety activity of a bridge trace."""
+    import numpy as np
+
+    C = TRACE_COLUMNS.index
+    if len(rows) < 2:
+        return {"ticks": int(len(rows))}
+    rows = rows[rows[:, C("t")] >= skip_s] if skip_s else rows
+    t, tick = rows[:, C("t")], rows[:, C("tick")]
+    period_ms = np.diff(t) * 1e3
+    nominal = (cfg.period_ns * 1e-6) if cfg else 1.0
+    jitter = np.abs(period_ms - nominal)
+    age = rows[:, C("force_age_ms")]
+    f = np.linalg.norm(rows[:, [C("fx"), C("fy"), C("fz")]], axis=1)
+    flags = rows[:, C("flags")].astype(np.int64)
+    finite = np.isfinite(age)
+    nonzero = f > 0
+    timeout_ms = (cfg.safety.timeout * 1e3) if cfg else 20.0
+    out = {
+        "ticks": int(len(rows)),
+        "span_s": float(t[-1] - t[0]),
+        "rate_hz": float((len(rows) - 1) / (t[-1] - t[0])) if t[-1] > t[0] else None,
+        "missed_slots": int(np.sum(np.diff(tick) - 1)),
+        "period_ms": {**_pct(period_ms, (0.1, 1, 50, 99, 99.9)), "min": float(period_ms.min()),
+                      "max": float(period_ms.max()), "mean": float(period_ms.mean())},
+        "jitter_ms": {**_pct(jitter, (50, 99, 99.9)), "max": float(jitter.max())},
+        "late_us": {**_pct(rows[:, C("late_us")], (50, 99)), "max": float(rows[:, C("late_us")].max())},
+        "work_us": {**_pct(rows[:, C("work_us")], (50, 99)), "max": float(rows[:, C("work_us")].max())},
+        "force_age_ms": {**_pct(age[finite], (50, 99, 99.9)),
+                         "max": float(age[finite].max()) if finite.any() else None},
+        "force_age_nonzero_max_ms": float(age[nonzero].max()) if nonzero.any() else None,
+        "watchdog_timeout_ms": timeout_ms,
+        "stale_force_violations": int(np.sum(nonzero & ~(age <= timeout_ms))),
+        "force_max_n": float(f.max()),
+        "ticks_clamped": int(np.sum(flags & FLAG_CLAMPED > 0)),
+        "ticks_rate_limited": int(np.sum(flags & FLAG_RATE_LIMITED > 0)),
+        "ticks_watchdog": int(np.sum(flags & FLAG_WATCHDOG > 0)),
+        "ticks_stale": int(np.sum(flags & FLAG_STALE > 0)),
+    }
+    return out
+
+
+def _solver_stats(solver) -> dict:
+    import numpy as np
+
+    if len(solver) == 0:
+        return {"solver_updates": 0}
+    wall = solver[-1, 0] - solver[0, 0]
+    return {"solver_updates": int(len(solver)), "solver_steps": int(solver[-1, 2]),
+            "solver_sim_time_s": float(solver[-1, 1]),
+            "solver_realtime_factor": float(solver[-1, 1] / solver[-1, 0]) if solver[-1, 0] > 0 else None,
+            "solver_update_hz": float((len(solver) - 1) / wall) if wall > 0 else None,
+            "solver_step_ms": _pct(solver[:, 4] / np.maximum(solver[:, 3], 1), (50, 99))}
+
+
+def write_trace_csv(path, rows, columns=TRACE_COLUMNS) -> None:
+    """Write a trace as CSV with a header line (``inf`` for a force age with no solver state yet)."""
+    import numpy as np
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, rows, delimiter=",", header=",".join(columns), comments="", fmt="%.9g")
