@@ -1,0 +1,236 @@
+"""Sweeps: batched worlds equal single runs, the grid syntax, failures, shards and Dask (CPU).
+
+Tolerance: on CPU a world of a batch follows the same scene run alone **bitwise** (the kernels are the same and
+each world's sums run in the same order); the tests allow 1e-6 m, the float32 size of a few round-offs on the
+paper scene's metres, so they also hold where atomics reorder sums (CUDA).
+"""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warp_rheo import load_scene
+from warp_rheo.analysis import plastic_deformation
+from warp_rheo.cli import main
+from warp_rheo.errors import UserError
+from warp_rheo.sim import Simulator
+from warp_rheo.sweep import (
+    OUTCOME_DOCS,
+    BatchRunner,
+    SweepError,
+    make_grid,
+    parse_param,
+    read_sweep_csv,
+    resolve_key,
+    run_sweep,
+)
+
+SCENE = Path(__file__).resolve().parent.parent / "scenes" / "paper_sphere_drop.toml"
+STEPS = 700  # the sphere touches the object at about step 500 and has rebounded by 700
+TOL = 1e-6  # [m]
+# kv = 1e9 is far beyond the explicit step's stability limit: those worlds blow up when the object lands
+PARAMS = ["kv=600,1400,1e9", "texture=on,off"]
+
+
+@pytest.fixture(scope="module")
+def base():
+    return load_scene(SCENE, {"simulation.steps": STEPS})
+
+
+@pytest.fixture(scope="module")
+def swept(base):
+    return run_sweep(base, PARAMS, device="cpu")
+
+
+def reference_outcomes(scene, steps):
+    """One world alone, stepped one step at a time, outcomes by their definitions (OUTCOME_DOCS) on the host."""
+    sim = Simulator(scene, device="cpu")
+    x0 = np.array(scene.sphere.position)
+    side, contact, rebound, apex = 0.0, -1, -1, math.nan
+    for k in range(1, steps + 1):
+        sim.step(1)
+        if sim.failures():
+            return {"finite": False, "fail_step": sim.failures()[0]["step"]}
+        q, v = sim.sphere_state()
+        side = max(side, math.hypot(q[0] - x0[0], q[2] - x0[2]))
+        if contact < 0 and sim.state.sphere_depth_max.numpy()[0, 0] > 0:
+            contact = k
+        if contact >= 0:
+            if rebound < 0 and v[1] > 0:
+                rebound, apex = k, q[1]
+            elif rebound >= 0:
+                apex = max(apex, q[1])
+    q, _ = sim.sphere_state()
+    return {"finite": True, "sideways_max_m": side, "contact_step": contact, "rebound_step": rebound,
+            "rebound_apex_y_m": apex, "penetration_max_m": float(sim.state.sphere_depth_max.numpy()[0, 0]),
+            "residual_deformation_m": plastic_deformation(sim, 0)["max"], "final": q}
+
+
+# ---- batched worlds ----------------------------------------------------------------------------------
+
+
+def test_batched_trajectories_equal_single_runs(base):
+    scenes = [base.with_overrides({"material.kv": 700.0, "material.cd": 3e4}),
+              base.with_overrides({"material.kv": 1300.0, "contact.stiffness": 2e4, "contact.damping": 5.0}),
+              base.with_overrides({"material.cv": 2.0, "sphere.position": [-1.5, 2.4, 0.1], "texture.height_scale": 0.2,
+                                   "object.mass": 80.0, "material.a0": 0.4})]
+    batch = Simulator(scenes, device="cpu").run(STEPS)
+    assert not batch.failures
+    for w, s in enumerate(scenes):
+        alone = Simulator(s, device="cpu").run(STEPS)
+        assert np.abs(batch.sphere_q[:, w] - alone.sphere_q[:, 0]).max() <= TOL
+        assert np.abs(batch.sphere_qd[:, w] - alone.sphere_qd[:, 0]).max() <= 10 * TOL  # [m/s]
+
+
+def test_sweep_rows_equal_single_runs(base, swept):
+    t = swept.table
+    assert t.shape == (6,)
+    assert list(t["material.kv"]) == [600.0, 600.0, 1400.0, 1400.0, 1e9, 1e9]
+    assert list(t["texture.enabled"]) == [True, False] * 3
+    assert len(swept.info["batches"]) == 2  # texture on and off use different kernels
+    for row in t[t["finite"]]:
+        ref = reference_outcomes(base.with_overrides({"material.kv": float(row["material.kv"]),
+                                                      "texture.enabled": bool(row["texture.enabled"])}), STEPS)
+        assert ref["finite"]
+        for name in ("sideways_max_m", "rebound_apex_y_m", "penetration_max_m"):
+            assert abs(row[name] - ref[name]) <= TOL, name
+        assert row["contact_step"] == ref["contact_step"] > 0
+        assert row["rebound_step"] == ref["rebound_step"] > ref["contact_step"]
+        assert abs(row["residual_deformation_m"] - ref["residual_deformation_m"]) <= 1e-9
+        assert np.abs(np.array([row["final_x_m"], row["final_y_m"], row["final_z_m"]]) - ref["final"]).max() <= TOL
+        assert row["steps"] == STEPS and row["fail_step"] == -1 and row["fail_kind"] == ""
+    # the paper's result, in the table: the texture pushes the sphere sideways
+    assert (t["sideways_max_m"][0::2][:2] > 10 * t["sideways_max_m"][1::2][:2]).all()
+
+
+def test_blown_up_worlds_are_reported_and_the_others_go_on(base, swept):
+    t = swept.table
+    bad = t[t["material.kv"] == 1e9]
+    assert not bad["finite"].any()
+    assert (bad["fail_step"] > 0).all() and (bad["steps"] < STEPS).all() and all(bad["fail_kind"])
+    assert np.isnan(bad["sideways_max_m"]).all() and np.isnan(bad["residual_deformation_m"]).all()
+    alone = reference_outcomes(base.with_overrides({"material.kv": 1e9}), STEPS)
+    assert not alone["finite"] and alone["fail_step"] == bad["fail_step"][0]
+    assert t["finite"][:4].all()  # and test_sweep_rows_equal_single_runs checks them against single runs
+    assert [f["world"] for f in swept.info["failures"]] == [4, 5]
+
+
+def test_residual_deformation_matches_analysis(base):
+    scenes = [base.with_overrides({"material.cd": cd, "object.spacing": h, "material.a0": a0})
+              for cd, h, a0 in ((1e4, 0.6, 0.5), (1e5, 0.5, 0.3))]
+    runner = BatchRunner(scenes, device="cpu")
+    runner.advance(400)
+    got = runner.residual_deformation()
+    want = [plastic_deformation(runner.sim, w)["max"] for w in range(2)]
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert got[0] > 0
+
+
+def test_row_does_not_depend_on_its_launch(base, swept):
+    small = run_sweep(base, PARAMS, device="cpu", max_batch=2)
+    assert len(small.info["run"]["launch_sets"]) == 4  # 2 batches of 3 worlds, 2 + 1 each
+    assert_same_table(small.table, swept.table)
+
+
+# ---- grid syntax -------------------------------------------------------------------------------------
+
+
+def test_param_ranges_lists_and_aliases():
+    assert parse_param("kv=500:2000:4") == ("material.kv", [500.0, 1000.0, 1500.0, 2000.0])
+    assert parse_param("cd=1e4,1e5,1e6") == ("material.cd", [1e4, 1e5, 1e6])
+    key, vals = parse_param("cd=1e4:1e6:3:log")
+    assert key == "material.cd" and np.allclose(vals, [1e4, 1e5, 1e6])
+    assert parse_param("texture=on,off") == ("texture.enabled", [True, False])
+    assert parse_param("floor=true,false")[0] == "floor.enabled"
+    assert parse_param("k_contact=1e4")[0] == "contact.stiffness"
+    assert parse_param("material.voigt_damping=paper,axial") == ("material.voigt_damping", ["paper", "axial"])
+    assert parse_param("substeps=1:3:3") == ("simulation.substeps", [1, 2, 3])
+    assert parse_param("sphere.position=[-1.7,2.5,0],[-1.5, 2.5, 0.2]")[1] == [[-1.7, 2.5, 0], [-1.5, 2.5, 0.2]]
+    assert resolve_key("dt") == "simulation.dt" and resolve_key("h_max") == "texture.height_scale"
+    g = make_grid(["kv=1,2", "cd=3,4,5"])
+    assert g.worlds == 6 and g.shape() == (2, 3)
+    assert g.overrides[:4] == [{"material.kv": 1.0, "material.cd": 3.0}, {"material.kv": 1.0, "material.cd": 4.0},
+                               {"material.kv": 1.0, "material.cd": 5.0}, {"material.kv": 2.0, "material.cd": 3.0}]
+    assert make_grid({"kv": np.array([1.0, 2.0]), "texture": "on,off"}).worlds == 4
+
+
+@pytest.mark.parametrize("text,message", [
+    ("kv=500:2000", "start:stop:count"),
+    ("kv=500:2000:2.5", "whole number"),
+    ("kv=500:2000:0", "whole number"),
+    ("kv=a:b:3", "numbers"),
+    ("kv=", "KEY="),
+    ("kv=1,,2", "empty value"),
+    ("kv=1,1", "twice"),
+    ("texture=maybe", "on/off"),
+    ("kv=soft", "expects a number"),
+    ("stiffness=1,2", "ambiguous"),
+    ("bogus=1,2", "unknown parameter"),
+    ("material.bogus=1", "unknown scene key"),
+    ("substeps=1:2:3", "integer"),
+])
+def test_bad_params_are_one_line_user_errors(text, message):
+    with pytest.raises(SweepError, match=message) as e:
+        make_grid([text])
+    assert isinstance(e.value, UserError) and "\n" not in str(e.value)
+
+
+def test_bad_grid_point_and_cli_errors(base, capsys, tmp_path):
+    with pytest.raises(SweepError, match=r"world 0 \(material.kv=0.0\): material.kv, material.cv"):
+        run_sweep(base.with_overrides({"material.cv": 0.0}), ["kv=0,1"], device="cpu")
+    with pytest.raises(SweepError, match="more than once"):
+        make_grid(["kv=1,2", "material.kv=3"])
+    assert main(["sweep", str(SCENE), "--param", "kv=1:2", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --param kv=1:2")
+    assert main(["sweep", str(SCENE), "--param", "kv=1,2", "--shards", "0", "--device", "cpu",
+                 "--out", str(tmp_path)]) == 2
+    assert "--shards" in capsys.readouterr().err
+    assert main(["sweep", str(SCENE), "--param", "kv=1,2", "--devices", "cpu,tpu:0", "--out", str(tmp_path)]) == 2
+    assert "expected cpu or cuda:N" in capsys.readouterr().err
+
+
+def test_cli_writes_table_json_and_plot(tmp_path, capsys):
+    out = tmp_path / "sw"
+    rc = main(["sweep", str(SCENE), "--param", "kv=800,1600", "--steps", "250", "--device", "cpu", "--quiet",
+               "--out", str(out)])
+    assert rc == 0
+    import json
+
+    info = json.loads((out / "sweep.json").read_text())
+    assert info["worlds"] == 2 and info["grid"][0]["key"] == "material.kv"
+    assert info["scene"]["values"]["simulation"]["steps"] == 250
+    assert set(OUTCOME_DOCS) <= set(info["outcomes"]) and info["run"]["world_steps"] == 500
+    assert info["plot"] == "sweep.png" and (out / "sweep.png").stat().st_size > 1000
+    text = (out / "sweep.csv").read_text()
+    assert "# " in text and "rebound_apex_y_m:" in text
+    table = read_sweep_csv(out / "sweep.csv")
+    assert list(table["material.kv"]) == [800.0, 1600.0] and table["finite"].all()
+    assert (table["steps"] == 250).all() and (table["contact_step"] == -1).all()  # not yet landed
+    assert "world-steps/s" in capsys.readouterr().out
+
+
+# ---- beyond one process --------------------------------------------------------------------------------
+
+
+def assert_same_table(a, b):
+    assert a.dtype.names == b.dtype.names
+    for name in a.dtype.names:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)  # nan == nan here
+
+
+def test_two_shard_processes_give_the_single_run_table(base, swept):
+    res = run_sweep(base, PARAMS, device="cpu", shards=2)
+    assert res.info["run"]["mode"] == "processes"
+    shards = res.info["run"]["shards"]
+    assert len(shards) == 2 and len({s["pid"] for s in shards}) == 2 and sum(s["worlds"] for s in shards) == 6
+    assert_same_table(res.table, swept.table)
+
+
+def test_dask_local_cluster_gives_the_single_run_table(base, swept):
+    pytest.importorskip("distributed")
+    res = run_sweep(base, PARAMS, device="cpu", dask="local:2")
+    assert res.info["run"]["mode"] == "dask" and len(res.info["run"]["shards"]) == 2
+    assert_same_table(res.table, swept.table)
