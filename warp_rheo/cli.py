@@ -57,7 +57,12 @@ def cmd_run(args) -> int:
     if scene_path.suffix.lower() in (".usd", ".usda", ".usdc"):
         from .usd_io import scene_from_stage
 
-        scene = scene_from_stage(scene_path, _overrides(args.set))
+        overrides = _overrides(args.set)
+        if args.dt is not None:
+            overrides["simulation.dt"] = args.dt
+        if args.steps is not None:
+            overrides["simulation.steps"] = args.steps
+        scene = scene_from_stage(scene_path, overrides)
     else:
         scene = _load(args)
     if args.explain:
