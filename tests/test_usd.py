@@ -184,17 +184,18 @@ def test_background_writer_writes_the_same_stage(tmp_path):
 
     scene = load_scene(PAPER, {"simulation.steps": 95})
     sim = Simulator(scene, device="cpu")
-    (tmp_path / "a").mkdir()
-    (tmp_path / "b").mkdir()
-    recorders = [UsdRecorder(sim, tmp_path / "a" / "s.usda", every=10, background=True),
-                 UsdRecorder(sim, tmp_path / "b" / "s.usda", every=10, background=False)]
-    assert recorders[0].background and not recorders[1].background
+    for d in "abc":
+        (tmp_path / d).mkdir()
+    recorders = [UsdRecorder(sim, tmp_path / "a" / "s.usda", every=10, background="process"),
+                 UsdRecorder(sim, tmp_path / "b" / "s.usda", every=10, background=False),
+                 UsdRecorder(sim, tmp_path / "c" / "s.usda", every=10, background="thread")]
+    assert recorders[0].background and not recorders[1].background and recorders[2].background
     result = sim.run(95, on_chunk=lambda done: [r.on_chunk(done) for r in recorders], chunk=5)
     for r in recorders:
         r.finish(result)
     for name in ("s.usda", "s_samples.usdc"):
-        a, b = (Sdf.Layer.OpenAsAnonymous(str(tmp_path / d / name)).ExportToString() for d in "ab")
-        assert a == b, name
+        a, b, c = (Sdf.Layer.OpenAsAnonymous(str(tmp_path / d / name)).ExportToString() for d in "abc")
+        assert a == b == c, name
     stage = Usd.Stage.Open(str(tmp_path / "a" / "s.usda"))
     # chunks of 5 steps, a sample every 10, and the final state at the fractional time code 9.5
     assert UsdGeom.Mesh(stage.GetPrimAtPath("/World/Object/Surface")).GetPointsAttr().GetTimeSamples() == \

@@ -61,7 +61,7 @@ def plain_run(scene, steps: int, device) -> dict:
     return {"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0}
 
 
-def recorded_run(scene, steps: int, every: int, path: Path, device, background: bool) -> dict:
+def recorded_run(scene, steps: int, every: int, path: Path, device, background) -> dict:
     """One recorded run as ``run_scene`` does it: wall and CPU seconds of set-up + loop and of the write."""
     from warp_rheo.sim import Simulator
     from warp_rheo.usd_io import UsdRecorder
@@ -78,6 +78,9 @@ def recorded_run(scene, steps: int, every: int, path: Path, device, background: 
             "write_cpu_s": c2 - c1, "writer_process_cpu_s": _children_cpu() - k0}
 
 
+MODES = {"thread": "thread", "process": "process", "background": "process", "in-process": False}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, nargs="+", default=[1000, 10000])
@@ -85,8 +88,9 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--device", default="cpu")
     p.add_argument("--formats", nargs="+", default=["usda", "usdc"])
-    p.add_argument("--modes", nargs="+", default=["background", "in-process"],
-                   help="background: the writer process (the default of warp-rheo run); in-process: all at finish")
+    p.add_argument("--modes", nargs="+", default=["thread", "process", "in-process"],
+                   help="thread: a writer thread (the default of warp-rheo run on 2-3 cores); process: a writer "
+                        "process (the default on 4+ cores); in-process: all at finish")
     p.add_argument("--out", default=str(ROOT / "tools" / "results" / "bench_usd.json"))
     args = p.parse_args(argv)
 
@@ -95,7 +99,7 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for fmt, mode in cases:  # warm-up: compile the kernels, import pxr, fill caches
-            recorded_run(scene, 50, args.every, Path(tmp) / f"warm.{fmt}", args.device, mode == "background")
+            recorded_run(scene, 50, args.every, Path(tmp) / f"warm.{fmt}", args.device, MODES[mode])
         for steps in args.steps:
             plain: list[float] = []
             rec: dict[tuple, list[dict]] = {c: [] for c in cases}
@@ -103,7 +107,7 @@ def main(argv=None) -> int:
                 plain.append(plain_run(scene, steps, args.device))
                 for fmt, mode in cases:
                     rec[fmt, mode].append(recorded_run(scene, steps, args.every, Path(tmp) / f"{fmt}.{fmt}",
-                                                       args.device, mode == "background"))
+                                                       args.device, MODES[mode]))
             base = min(r["wall_s"] for r in plain)
             base_cpu = min(r["cpu_s"] for r in plain)
             for fmt, mode in cases:

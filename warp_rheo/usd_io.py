@@ -242,9 +242,10 @@ class UsdRecorder:
         samples_layer: where the time samples go: "auto" (a ``.usda`` keeps them in a binary sublayer
             ``<stem>_samples.usdc`` next to it; ``.usdc`` and ``.usd`` hold everything), True (always a sublayer)
             or False (always one file, also a slow-to-write text one).
-        background: author the stage in a writer process while the simulation runs: "auto" (where this process
-            may use at least 4 cores, so that the writer has one to itself), True, or False (all at ``finish``,
-            in this process; the stage is the same).
+        background: author the stage while the simulation runs: "auto" (a writer process where this process may
+            use at least 4 cores, so that the writer has one to itself; else a writer thread where it may use 2,
+            which overlaps with the simulation because Warp's launches release the GIL), "process", "thread",
+            True (= "process"), or False (all at ``finish``, in this process). The stage is the same.
 
     The initial state is sampled here. Pass :meth:`on_chunk` to ``Simulator.run(..., on_chunk=...,
     chunk=every)`` (any chunk that divides ``every`` works), then call :meth:`finish`.
@@ -263,8 +264,12 @@ class UsdRecorder:
         split = self.path.suffix.lower() == ".usda" if samples_layer == "auto" else bool(samples_layer)
         self._spec = _stage_spec(sim, self.path, self.every, self.world, split)
         if background == "auto":
-            background = _usable_cores() >= _BACKGROUND_CORES
-        self._writer = _WriterProcess.start(self._spec) if background else None
+            cores = _usable_cores()
+            background = "process" if cores >= _BACKGROUND_CORES else ("thread" if cores >= 2 else False)
+        if background is True:
+            background = "process"
+        self._writer = _WriterProcess.start(self._spec) if background == "process" else None
+        self._thread = _WriterThread(self._spec) if background == "thread" else None
         self._samples = _Samples(sim.state, self.world, on_block=self._on_block)
         self._warned = False
         self.first_step = self._samples.current_step()
@@ -276,12 +281,14 @@ class UsdRecorder:
 
     @property
     def background(self) -> bool:
-        """Whether a writer process is authoring the stage."""
-        return self._writer is not None and self._writer.alive
+        """Whether a writer process or thread is authoring the stage."""
+        return (self._writer is not None and self._writer.alive) or self._thread is not None
 
     def _on_block(self, steps, fields) -> None:
         if self._writer is not None:
             self._writer.send(("samples", steps, fields))
+        elif self._thread is not None:
+            self._thread.queue.put((steps, fields))
 
     def on_chunk(self, done: int | None = None) -> None:
         """Sample the state if it lies on the K-step grid (``done``, the run's step count, is not needed)."""
@@ -306,6 +313,9 @@ class UsdRecorder:
             self._samples.record(step)
         data = self._samples.arrays()  # the last block also goes to the writer process
         run = _run_record(result, self.world)
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            return thread.finish(run, self.path)
         writer, self._writer = self._writer, None
         if writer is not None:
             reply = writer.finish(run)
@@ -325,10 +335,46 @@ class UsdRecorder:
         return self.path
 
     def close(self) -> None:
-        """Abandon the recording: stop the writer process, write nothing."""
+        """Abandon the recording: stop the writer process or thread, write nothing."""
         writer, self._writer = self._writer, None
         if writer is not None:
             writer.abort()
+        thread, self._thread = getattr(self, "_thread", None), None
+        if thread is not None:
+            thread.queue.put(None)
+
+
+class _WriterThread:
+    """The stage writer on a thread of this process: blocks of samples arrive on a queue as they reach the host."""
+
+    def __init__(self, spec: dict):
+        import queue
+        import threading
+
+        self.queue: queue.Queue = queue.Queue()
+        self.error: BaseException | None = None
+        self.stage = _StageWriter(spec)
+        self.thread = threading.Thread(target=self._loop, name="warp_rheo-usd-writer", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            if self.error is None:
+                try:
+                    self.stage.add(*item)
+                except BaseException as e:  # reported by finish()
+                    self.error = e
+
+    def finish(self, run: dict, path: Path) -> Path:
+        self.queue.put(None)
+        self.thread.join()
+        if self.error is not None:
+            raise UsdError(f"{path}: writing the stage failed: {self.error}") from self.error
+        self.stage.finish(run)
+        return path
 
     def __del__(self):
         try:
