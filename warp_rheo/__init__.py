@@ -7,6 +7,32 @@ preservation, and sub-mesh roughness from height and normal maps felt through co
 
 __version__ = "0.1.0"
 
+
+def _source_checkout_kernels() -> None:
+    """Make ``warp_rheo.kernels`` importable straight from a source checkout (top-level ``kernels/``).
+
+    An install maps ``kernels/`` into the package (pyproject's ``package-dir``); a script run from a checkout
+    without installing (the tools on a bare GPU machine) finds it here instead.
+    """
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    if (here / "kernels").is_dir() or "warp_rheo.kernels" in sys.modules:
+        return
+    src = here.parent / "kernels"
+    if importlib.util.find_spec("warp_rheo.kernels") is None and (src / "__init__.py").is_file():
+        spec = importlib.util.spec_from_file_location("warp_rheo.kernels", src / "__init__.py",
+                                                      submodule_search_locations=[str(src)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["warp_rheo.kernels"] = module
+        spec.loader.exec_module(module)
+        globals()["kernels"] = module
+
+
+_source_checkout_kernels()
+
 from .scene import Scene, SceneError, load_scene, scene_from_dict  # noqa: E402
 
 
