@@ -11,6 +11,36 @@ from .common import FAIL_EDGE, P_CD, P_CV, P_KV, helpers, types
 
 
 @functools.cache
+def edge_math_func(scalar, axial: bool, force_clamp: bool):
+    """The three-element edge of MODEL.md section 2 as a pure function: (force on i, da/dt)."""
+    _, vec3 = types(scalar)
+
+    @wp.func
+    def edge_math(xi: vec3, xj: vec3, vi: vec3, vj: vec3, a: scalar, rest: scalar, kv: scalar, cv: scalar,
+                  cd: scalar):
+        d = xj - xi
+        length = wp.length(d)
+        e1 = d / length
+        rel_v = vj - vi
+        length_rate = wp.dot(rel_v, e1)  # signed Xdot
+        stretch = a * length - rest
+        da = (-kv * stretch - length_rate * (cv * a - cd * (scalar(1.0) - a))) / (length * (cv + cd))
+        f1 = kv * stretch * e1
+        if wp.static(axial):
+            f2 = cv * (da * length + a * length_rate) * e1
+        else:
+            f2 = cv * (da * length * e1 + a * rel_v)
+        force = f1 + f2
+        if wp.static(force_clamp):
+            f2_norm = wp.length(f2)
+            if wp.length(f1) < f2_norm and f2_norm > scalar(1.0e-6):
+                force = vec3(scalar(0.0))
+        return force, da
+
+    return edge_math
+
+
+@functools.cache
 def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
     """Build the edge kernel.
 
@@ -23,6 +53,7 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
     _, vec3 = types(scalar)
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    edge_math = edge_math_func(scalar, axial, force_clamp)
 
     @wp.func
     def edge_forces_element(
@@ -44,29 +75,11 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
         i = edge_indices[e, 0]
         j = edge_indices[e, 1]
         row = param_row(world_params, w)
-        kv = world_params[row, P_KV]
-        cv = world_params[row, P_CV]
-        cd = world_params[row, P_CD]
         rest = edge_rest_voigt_length[param_row(edge_rest_voigt_length, w), e]
-        d = particle_q[w, j] - particle_q[w, i]
-        length = wp.length(d)
-        e1 = d / length
-        rel_v = particle_qd[w, j] - particle_qd[w, i]
-        length_rate = wp.dot(rel_v, e1)  # signed Xdot
         a = edge_voigt_fraction[w, e]
-        stretch = a * length - rest
-        da = (-kv * stretch - length_rate * (cv * a - cd * (scalar(1.0) - a))) / (length * (cv + cd))
+        force, da = edge_math(particle_q[w, i], particle_q[w, j], particle_qd[w, i], particle_qd[w, j], a, rest,
+                              world_params[row, P_KV], world_params[row, P_CV], world_params[row, P_CD])
         if wp.static(apply_force):
-            f1 = kv * stretch * e1
-            if wp.static(axial):
-                f2 = cv * (da * length + a * length_rate) * e1
-            else:
-                f2 = cv * (da * length * e1 + a * rel_v)
-            force = f1 + f2
-            if wp.static(force_clamp):
-                f2_norm = wp.length(f2)
-                if wp.length(f1) < f2_norm and f2_norm > scalar(1.0e-6):
-                    force = vec3(scalar(0.0))
             if wp.static(watchdog):
                 if bad_vec(force, force_limit):
                     record_failure(fail_step, fail_kind, world_step, w, FAIL_EDGE)

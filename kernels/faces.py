@@ -8,11 +8,41 @@ from .common import FAIL_TRIANGLE, P_K_AREA, helpers, types
 
 
 @functools.cache
+def tri_math_func(scalar, gradient: bool):
+    """Area preservation of one surface triangle (MODEL.md section 3) as a pure function: forces on (A, B, C)."""
+    _, vec3 = types(scalar)
+
+    @wp.func
+    def tri_math(xa: vec3, xb: vec3, xc: vec3, rest: scalar, k_area: scalar, rest_grad: scalar):
+        normal = wp.cross(xb - xa, xc - xa)
+        twice_area = wp.length(normal)
+        n_hat = normal / twice_area
+        s = k_area * (scalar(0.5) * twice_area - rest) / wp.abs(rest)
+        # n x (opposite edge) lies in the plane, perpendicular to that edge, pointing at the vertex:
+        # the direction in which moving the vertex grows the area; its length is the edge length
+        pa = wp.cross(n_hat, xc - xb)
+        pb = wp.cross(n_hat, xa - xc)
+        pc = wp.cross(n_hat, xb - xa)
+        if wp.static(gradient):
+            # dArea/dx_k = (n x opposite edge) / 2
+            scale = -s * scalar(0.5) / rest_grad
+            return scale * pa, scale * pb, scale * pc
+        ua = pa / wp.length(pa)
+        ub = pb / wp.length(pb)
+        uc = pc / wp.length(pc)
+        half = scalar(0.5)
+        return -s * (ua - (ub + uc) * half), -s * (ub - (uc + ua) * half), -s * (uc - (ua + ub) * half)
+
+    return tri_math
+
+
+@functools.cache
 def area_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|)."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    tri_math = tri_math_func(scalar, gradient)
 
     @wp.func
     def area_forces_element(
@@ -32,33 +62,10 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
         ia = tri_indices[t, 0]
         ib = tri_indices[t, 1]
         ic = tri_indices[t, 2]
-        xa = particle_q[w, ia]
-        xb = particle_q[w, ib]
-        xc = particle_q[w, ic]
-        rest = tri_rest_area[param_row(tri_rest_area, w), t]
-        normal = wp.cross(xb - xa, xc - xa)
-        twice_area = wp.length(normal)
-        n_hat = normal / twice_area
-        s = world_params[param_row(world_params, w), P_K_AREA] * (scalar(0.5) * twice_area - rest) / wp.abs(rest)
-        # n x (opposite edge) lies in the plane, perpendicular to that edge, pointing at the vertex:
-        # the direction in which moving the vertex grows the area; its length is the edge length
-        pa = wp.cross(n_hat, xc - xb)
-        pb = wp.cross(n_hat, xa - xc)
-        pc = wp.cross(n_hat, xb - xa)
-        if wp.static(gradient):
-            # dArea/dx_k = (n x opposite edge) / 2
-            scale = -s * scalar(0.5) / tri_rest_grad[param_row(tri_rest_grad, w), t]
-            fa = scale * pa
-            fb = scale * pb
-            fc = scale * pc
-        else:
-            ua = pa / wp.length(pa)
-            ub = pb / wp.length(pb)
-            uc = pc / wp.length(pc)
-            half = scalar(0.5)
-            fa = -s * (ua - (ub + uc) * half)
-            fb = -s * (ub - (uc + ua) * half)
-            fc = -s * (uc - (ua + ub) * half)
+        fa, fb, fc = tri_math(particle_q[w, ia], particle_q[w, ib], particle_q[w, ic],
+                              tri_rest_area[param_row(tri_rest_area, w), t],
+                              world_params[param_row(world_params, w), P_K_AREA],
+                              tri_rest_grad[param_row(tri_rest_grad, w), t])
         if wp.static(watchdog):
             if bad_vec(fa, force_limit) or bad_vec(fb, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_TRIANGLE)

@@ -8,11 +8,43 @@ from .common import FAIL_TET, P_K_VOLUME, helpers, types
 
 
 @functools.cache
+def tet_math_func(scalar, gradient: bool):
+    """Volume preservation of one tet (MODEL.md section 4) as a pure function: the forces on (A, B, C, D)."""
+    _, vec3 = types(scalar)
+
+    @wp.func
+    def tet_math(xa: vec3, xb: vec3, xc: vec3, xd: vec3, rest: scalar, k_volume: scalar, rest_grad: scalar):
+        ra = xa - xd
+        rb = xb - xd
+        rc = xc - xd
+        sixth = scalar(1.0) / scalar(6.0)
+        da = wp.cross(rb, rc) * sixth  # dV/dA
+        db = wp.cross(rc, ra) * sixth
+        dc = wp.cross(ra, rb) * sixth
+        dd = -(da + db + dc)
+        volume = wp.dot(ra, da)
+        s = k_volume * (volume - rest) / wp.abs(rest)
+        if wp.static(gradient):
+            scale = -s / rest_grad
+            return scale * da, scale * db, scale * dc, scale * dd
+        ga = wp.normalize(da)
+        gb = wp.normalize(db)
+        gc = wp.normalize(dc)
+        gd = wp.normalize(dd)
+        third = scalar(1.0) / scalar(3.0)
+        return (-s * (ga - (gb + gc + gd) * third), -s * (gb - (gc + gd + ga) * third),
+                -s * (gc - (gd + ga + gb) * third), -s * (gd - (ga + gb + gc) * third))
+
+    return tet_math
+
+
+@functools.cache
 def volume_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    tet_math = tet_math_func(scalar, gradient)
 
     @wp.func
     def volume_forces_element(
@@ -33,34 +65,10 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
         ib = tet_indices[t, 1]
         ic = tet_indices[t, 2]
         id = tet_indices[t, 3]
-        xd = particle_q[w, id]
-        ra = particle_q[w, ia] - xd
-        rb = particle_q[w, ib] - xd
-        rc = particle_q[w, ic] - xd
-        sixth = scalar(1.0) / scalar(6.0)
-        da = wp.cross(rb, rc) * sixth  # dV/dA
-        db = wp.cross(rc, ra) * sixth
-        dc = wp.cross(ra, rb) * sixth
-        dd = -(da + db + dc)
-        volume = wp.dot(ra, da)
         rest = tet_rest_volume[param_row(tet_rest_volume, w), t]
-        s = world_params[param_row(world_params, w), P_K_VOLUME] * (volume - rest) / wp.abs(rest)
-        if wp.static(gradient):
-            scale = -s / tet_rest_grad[param_row(tet_rest_grad, w), t]
-            fa = scale * da
-            fb = scale * db
-            fc = scale * dc
-            fd = scale * dd
-        else:
-            ga = wp.normalize(da)
-            gb = wp.normalize(db)
-            gc = wp.normalize(dc)
-            gd = wp.normalize(dd)
-            third = scalar(1.0) / scalar(3.0)
-            fa = -s * (ga - (gb + gc + gd) * third)
-            fb = -s * (gb - (gc + gd + ga) * third)
-            fc = -s * (gc - (gd + ga + gb) * third)
-            fd = -s * (gd - (ga + gb + gc) * third)
+        fa, fb, fc, fd = tet_math(particle_q[w, ia], particle_q[w, ib], particle_q[w, ic], particle_q[w, id], rest,
+                                  world_params[param_row(world_params, w), P_K_VOLUME],
+                                  tet_rest_grad[param_row(tet_rest_grad, w), t])
         if wp.static(watchdog):
             if bad_vec(fa, force_limit) or bad_vec(fd, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_TET)
