@@ -189,7 +189,13 @@ def main(argv=None):
     p.add_argument("--newton", action="store_true", help="also time Newton's SolverSemiImplicit (if installed)")
     p.add_argument("--newton-max", type=int, default=65, help="largest n for Newton (its builder loops in Python)")
     p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter"))
+    p.add_argument("--plot-only", metavar="JSON", help="redraw the plot of a results file, then exit")
     args = p.parse_args(argv)
+    if args.plot_only:
+        doc = json.loads(Path(args.plot_only).read_text())
+        m = doc["machine"]
+        plot(doc["results"], Path(args.plot_only).with_suffix(".png"), f"{m['device_name']} ({m['device']})")
+        return
 
     import warp as wp
 
@@ -231,8 +237,11 @@ def main(argv=None):
         "results": results,
     }
     out.write_text(json.dumps(doc, indent=2) + "\n")
-    plot(results, out.with_suffix(".png"), f"{device.name} ({device})")
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    try:
+        plot(results, out.with_suffix(".png"), f"{device.name} ({device})")
+        print(f"wrote {out} and {out.with_suffix('.png')}")
+    except ImportError:  # no matplotlib here: plot later with tools/bench_lattice.py --plot-only FILE.json
+        print(f"wrote {out} (no matplotlib: no plot)")
 
 
 if __name__ == "__main__":
