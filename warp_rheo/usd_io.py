@@ -291,8 +291,12 @@ class UsdRecorder:
             self._thread.queue.put((steps, fields))
 
     def on_chunk(self, done: int | None = None) -> None:
-        """Sample the state if it lies on the K-step grid (``done``, the run's step count, is not needed)."""
-        step = self._samples.current_step()
+        """Sample the state if it lies on the K-step grid.
+
+        ``done`` (the steps this run has completed, as ``Simulator.run`` passes it) saves reading the step
+        counter back from the device, which on a GPU would wait for the queued steps every chunk.
+        """
+        step = self.first_step + int(done) if done is not None else self._samples.current_step()
         last = self._samples.steps[-1]
         if step != last and (step - self.first_step) % self.every == 0:
             self._samples.record(step)
