@@ -29,6 +29,36 @@ def test_fused_step_matches_scatter_path(device, over):
 def test_auto_path_picks_scatter_for_end_of_step_edges():
     scene = wr.load_scene(PAPER_SCENE, {"simulation.edge_state_update": "end_of_step"})
     assert wr.Simulator(scene).path == "scatter"
-    assert wr.Simulator(wr.load_scene(PAPER_SCENE)).path == "fused"
+    assert wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu").path == "fused"
     with pytest.raises(ValueError, match="end_of_step"):
         wr.Simulator(scene, path="fused")
+
+
+LATTICE_CASES = [{}, {"material.shape_forces": "gradient", "material.voigt_damping": "axial",
+                      "material.paper_force_clamp": True},
+                 {"object.points_per_side": [3, 4, 5], "sphere.position": [-1.2, 1.9, 0.1]},
+                 {"object.points_per_side": [2, 2, 2], "object.mass": 10.0}, {"material.k_area": 0.0},
+                 {"simulation.substeps": 2, "floor.friction": 0.3, "pointer.enabled": True}]
+
+
+@pytest.mark.parametrize("over", LATTICE_CASES)
+def test_lattice_gather_step_matches_scatter_path(device, over):
+    """One thread per point gathering its edges, tets and triangles by index arithmetic: the same forces."""
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 400, "simulation.precision": "float64", **over})
+    runs = {}
+    for path in ("scatter", "lattice"):
+        sim = wr.Simulator(scene, device=device, path=path)
+        res = sim.run(400)
+        runs[path] = (res.sphere_q, sim.points(), sim.voigt_fraction())
+    for a, b in zip(runs["scatter"], runs["lattice"]):
+        np.testing.assert_allclose(a, b, atol=1e-9, rtol=0)  # summation order only
+
+
+def test_lattice_gather_step_batched_worlds(device):
+    base = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"})
+    worlds = [base.with_overrides({"material.kv": kv, "object.spacing": h})
+              for kv, h in ((800.0, 0.6), (1200.0, 0.55), (1000.0, 0.65))]
+    batch = wr.Simulator(worlds, device=device, path="lattice").run(300).sphere_q
+    for w, scene in enumerate(worlds):
+        alone = wr.Simulator(scene, device=device, path="scatter").run(300).sphere_q[:, 0]
+        np.testing.assert_allclose(batch[:, w], alone, atol=1e-9, rtol=0)

@@ -80,12 +80,15 @@ class Simulator:
         self.device = self.model.device
         self.use_graph = use_graph
         self.watchdog = watchdog
-        if path not in ("auto", "fused", "scatter"):
-            raise ValueError(f"path must be 'auto', 'fused' or 'scatter', got {path!r}")
+        if path not in ("auto", "fused", "scatter", "lattice"):
+            raise ValueError(f"path must be 'auto', 'fused', 'scatter' or 'lattice', got {path!r}")
         fused_ok = not self.model.features.end_of_step_edges
-        if path == "fused" and not fused_ok:
-            raise ValueError("the fused step does not implement edge_state_update = 'end_of_step'; use path='scatter'")
-        self.path = "fused" if (path == "auto" and fused_ok) or path == "fused" else "scatter"
+        if path in ("fused", "lattice") and not fused_ok:
+            raise ValueError(f"the {path} step does not implement edge_state_update = 'end_of_step'; "
+                             "use path='scatter'")
+        if path == "auto":
+            path = ("lattice" if self.device.is_cuda else "fused") if fused_ok else "scatter"
+        self.path = path
         self.serial = self.device.is_cpu
         self._graphs: dict = {}
         _, self._vec3 = types(self.model.scalar)
@@ -97,7 +100,7 @@ class Simulator:
     # ---- the step -------------------------------------------------------------------------------------
     def launches(self, history=None) -> list[Launch]:
         """The kernel launches of one step (all substeps), chosen from the scene's features."""
-        if self.path == "fused":
+        if self.path in ("fused", "lattice"):
             return self._fused_launches(history)
         m, s, f = self.model, self.state, self.model.features
         sc = f.scalar
@@ -182,8 +185,9 @@ class Simulator:
         nf = len(lat.tris) if f.area else 0
         nt = len(lat.tets) if f.volume else 0
         out: list[Launch] = []
+        gather = self.path == "lattice"
         for sub in range(f.substeps):
-            if ne + nf + nt:
+            if ne + nf + nt and not gather:
                 k = element_forces_kernel(sc, f.axial, f.force_clamp, f.gradient, wd, serial)
                 name = f"element_forces[edges={ne},triangles={nf},tets={nt}]"
                 out.append(Launch(name, k, (W,) if serial else (W, ne + nf + nt),
@@ -201,6 +205,8 @@ class Simulator:
                                    m.svert, m.svert_offsets, m.svert_tris, m.world_params, m.sphere_params,
                                    s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, flim, s.world_step,
                                    s.particle_f, s.sphere_f, s.sphere_depth_max, *fail]))
+            if gather:
+                out += self._gather_launches(dt, flim)
             pk = (points_serial_kernel(sc, f.floor, f.friction, wd) if serial
                   else point_kernel(sc, f.floor, f.friction, wd, 0))
             out.append(Launch("integrate_points", pk, (W,) if serial else (W, N),
@@ -213,6 +219,60 @@ class Simulator:
                                s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd,
                                *fail]))
         return out
+
+    def _gather_launches(self, dt, flim) -> list[Launch]:
+        """The lattice path's element forces: one thread per point (by parity), then the edges' state."""
+        from .kernels.lattice import edge_state_kernel, gather_kernel
+
+        m, s, f = self.model, self.state, self.model.features
+        sc = f.scalar
+        W = m.worlds
+        nx, ny, nz = m.lattice.dims
+        if "lattice_split" not in m.arrays:
+            self._build_lattice_tables()
+        row_width = (nx + 1) // 2
+        k = gather_kernel(sc, f.axial, f.force_clamp, f.gradient, f.edges, f.area, f.volume, self.watchdog)
+        out = [Launch(f"gather_forces[points={m.lattice.point_count}]", k, (W, 2, row_width * ny * nz),
+                      [nx, ny, nz, row_width, m.lattice_split, m.lattice_member, m.lattice_corner_at_code,
+                       m.lattice_rest, m.point_surface, m.svert_offsets, m.svert_tris, m.tri_indices,
+                       m.tri_rest_area, m.tri_rest_grad, m.world_params, s.particle_q, s.particle_qd,
+                       s.edge_voigt_fraction, flim, s.world_step, self._edge_rate, s.particle_f, s.fail_step,
+                       s.fail_kind])]
+        if f.edges:
+            out.append(Launch("advance_voigt_fraction", edge_state_kernel(sc), (W, len(m.lattice.edges)),
+                              [dt, s.fail_step, self._edge_rate, s.edge_voigt_fraction]))
+        return out
+
+    def _build_lattice_tables(self) -> None:
+        from .kernels.lattice import REST_AXIS, REST_COUNT, REST_DIAG, REST_TET_G0, REST_TET_V0, lattice_tables
+
+        m = self.model
+        dev = self.device
+        split, member, corner_at_code = lattice_tables()
+        lat = m.lattice
+        nx, ny, nz = lat.dims
+        first_diag = (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
+        edge_rest = m.edge_rest_voigt_length.numpy().astype(np.float64)
+        vol = m.tet_rest_volume.numpy().astype(np.float64)
+        g0 = m.tet_rest_grad.numpy().astype(np.float64)
+        odd = 5 if len(lat.tets) >= 10 else 0  # cell 1 is odd (a 2x2x2 lattice has only the even cell 0)
+        rest = np.zeros((len(edge_rest), REST_COUNT))
+        rest[:, REST_AXIS] = edge_rest[:, 0]
+        rest[:, REST_DIAG] = edge_rest[:, first_diag]
+        rest[:, REST_TET_V0:REST_TET_V0 + 5] = vol[:, 0:5]
+        rest[:, REST_TET_V0 + 5:REST_TET_V0 + 10] = vol[:, odd:odd + 5]
+        rest[:, REST_TET_G0:REST_TET_G0 + 5] = g0[:, 0:5]
+        rest[:, REST_TET_G0 + 5:REST_TET_G0 + 10] = g0[:, odd:odd + 5]
+        surface = np.full(lat.point_count, -1, dtype=np.int32)
+        surface[m.svert.numpy()] = np.arange(len(m.svert), dtype=np.int32)
+        m.arrays.update(
+            lattice_split=wp.array(np.array(split, dtype=np.int32), dtype=wp.int32, device=dev),
+            lattice_member=wp.array(np.array(member, dtype=np.int32), dtype=wp.int32, device=dev),
+            lattice_corner_at_code=wp.array(np.array(corner_at_code, dtype=np.int32), dtype=wp.int32, device=dev),
+            lattice_rest=wp.array(rest, dtype=m.scalar, device=dev),
+            point_surface=wp.array(surface, dtype=wp.int32, device=dev),
+        )
+        self._edge_rate = wp.zeros_like(self.state.edge_voigt_fraction)
 
     def explain(self) -> list[str]:
         """One line per kernel launch of a step: name and launch dimensions."""
