@@ -29,7 +29,7 @@ def test_fused_step_matches_scatter_path(device, over):
 def test_auto_path_picks_scatter_for_end_of_step_edges():
     scene = wr.load_scene(PAPER_SCENE, {"simulation.edge_state_update": "end_of_step"})
     assert wr.Simulator(scene).path == "scatter"
-    assert wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu").path == "fused"
+    assert wr.Simulator(wr.load_scene(PAPER_SCENE)).path == "fused"
     with pytest.raises(ValueError, match="end_of_step"):
         wr.Simulator(scene, path="fused")
 

@@ -66,7 +66,9 @@ class Simulator:
         watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
         path: "scatter" (one launch per element type, the reference path), "fused" (four launches a step:
             element forces, contacts, points, spheres; one thread per element, or one per world on the CPU),
-            or "auto" (fused where it applies: every option except ``edge_state_update = "end_of_step"``).
+            "lattice" (one thread per point gathering its edges, tets and triangles by index arithmetic, no
+            atomics in the element forces; for large lattices on a GPU), or "auto" (fused where it applies:
+            every option except ``edge_state_update = "end_of_step"``, which takes the scatter path).
     """
 
     position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
@@ -87,7 +89,8 @@ class Simulator:
             raise ValueError(f"the {path} step does not implement edge_state_update = 'end_of_step'; "
                              "use path='scatter'")
         if path == "auto":
-            path = ("lattice" if self.device.is_cuda else "fused") if fused_ok else "scatter"
+            # "lattice" (the gather step) matches the others on the CPU but has not been timed on a GPU yet
+            path = "fused" if fused_ok else "scatter"
         self.path = path
         self.serial = self.device.is_cpu
         self._graphs: dict = {}
