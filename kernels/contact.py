@@ -108,14 +108,22 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         x2 = particle_q[w, i2]
         row = param_row(world_params, w)
         height_scale = world_params[row, P_HEIGHT_SCALE]
-        # cheap rejection before anything else: farther than r above the plane, or deeper than h_max below
-        n_quick = wp.normalize(wp.cross(x1 - x0, x2 - x0))
-        dist_quick = wp.dot(p - x0, n_quick)
         tex_on = tri_textured[t] != 0
         reach = scalar(0.0)
         if wp.static(textured):
             if tex_on:
                 reach = height_scale
+        # cheapest rejection, no square root: an untextured contact needs |p - c| < r with c in the triangle,
+        # so |p - x0| <= r + max |x_k - x0| and |p - x0|^2 <= 2 r^2 + 2 max |x_k - x0|^2
+        if not (wp.static(textured) and tex_on):
+            d0 = p - x0
+            e1 = x1 - x0
+            e2 = x2 - x0
+            if wp.dot(d0, d0) > scalar(2.0) * (radius * radius + wp.max(wp.dot(e1, e1), wp.dot(e2, e2))):
+                return
+        # then: farther than r above the plane, or deeper than h_max below
+        n_quick = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+        dist_quick = wp.dot(p - x0, n_quick)
         if dist_quick <= -reach:
             return
         if dist_quick >= radius and not (wp.static(textured) and tex_on):
@@ -323,7 +331,11 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         xi = particle_q[w, i]
         xj = particle_q[w, j]
         seg = xj - xi
-        t_seg = wp.dot(p - xi, seg) / wp.dot(seg, seg)
+        seg_sq = wp.dot(seg, seg)
+        di = p - xi
+        if wp.dot(di, di) > scalar(2.0) * (radius * radius + seg_sq):
+            return  # |p - q| < r with q on the segment needs |p - xi| < r + |seg|
+        t_seg = wp.dot(di, seg) / seg_sq
         if t_seg <= scalar(0.0) or t_seg >= scalar(1.0):
             return
         q = xi + t_seg * seg
@@ -434,7 +446,8 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         p = sphere_q[w, s]
         v = svert[k]
         xv = particle_q[w, v]
-        if wp.length(p - xv) >= radius:
+        dv = p - xv
+        if wp.dot(dv, dv) >= radius * radius:
             return
         for m in range(svert_offsets[k], svert_offsets[k + 1]):
             tri = svert_tris[m]
