@@ -129,3 +129,13 @@ def test_cli_paper_writes_both_trajectories_and_the_figure(tmp_path):
     assert np.abs(flat[:, 2] + 1.7).max() < 0.15 and np.abs(tex[:, 2] + 1.7).max() > 0.5
     png = (out / "paper_xy.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10000
+
+
+def test_cli_paper_with_usd_writes_a_stage_per_run(tmp_path):
+    from pxr import Usd
+
+    out = tmp_path / "paper"
+    assert main(["paper", "--out", str(out), "--quiet", "--usd", "usdc", "--usd-every", "50"]) == 0
+    for label in ("texture", "notexture"):
+        stage = Usd.Stage.Open(str(out / f"paper_{label}.usdc"))
+        assert stage.GetEndTimeCode() == 20 and stage.GetPrimAtPath("/World/Sphere")

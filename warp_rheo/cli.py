@@ -99,7 +99,8 @@ def cmd_paper(args) -> int:
     from .paper import paper_scene_path, run_paper
 
     scene = load_scene(args.scene or paper_scene_path(), _overrides(args.set))
-    rep = run_paper(args.out, device=_device(args.device), scene=scene, progress=not args.quiet)
+    rep = run_paper(args.out, device=_device(args.device), scene=scene, progress=not args.quiet, usd=args.usd,
+                    usd_every=args.usd_every)
     print(f"paper experiment on {rep['device']}: sideways displacement with texture {rep['sideways_texture_m']:.3f} m, "
           f"without {rep['sideways_notexture_m']:.3f} m -> {Path(args.out) / 'paper_xy.png'}")
     return 0 if rep["finite"] else EXIT_FAILED_RUN
@@ -129,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--out", default="out/paper")
     pp.add_argument("--scene", help="scene file (default scenes/paper_sphere_drop.toml)")
     pp.add_argument("--set", action="append", metavar="KEY=VALUE")
+    pp.add_argument("--usd", choices=("usda", "usdc", "usd"), help="also write paper_texture.EXT and "
+                    "paper_notexture.EXT, USD stages of the two runs, into --out")
+    pp.add_argument("--usd-every", type=int, default=10, help="time-sample every K steps")
     pp.add_argument("--quiet", action="store_true")
     pp.set_defaults(func=cmd_paper)
 

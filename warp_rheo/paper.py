@@ -22,15 +22,21 @@ def paper_scene_path() -> Path:
     return PAPER_SCENE
 
 
-def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, progress: bool = True) -> dict:
-    """Run the experiment twice and write sphere_texture.csv, sphere_notexture.csv and paper_xy.png."""
+def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, progress: bool = True,
+              usd: str | None = None, usd_every: int = 10) -> dict:
+    """Run the experiment twice and write sphere_texture.csv, sphere_notexture.csv and paper_xy.png.
+
+    ``usd``: also a USD stage of each run, ``paper_texture.<usd>`` and ``paper_notexture.<usd>`` ("usda",
+    "usdc" or "usd") in the output folder.
+    """
     out = ensure_dir(out_dir)
     scene = scene or load_scene(paper_scene_path())
     runs = {}
     for label, textured in (("texture", True), ("notexture", False)):
         s = scene.with_overrides({"texture.enabled": textured})
+        stage = out / f"paper_{label}.{usd}" if usd else None
         r = run_scene(s, out, device=device, progress=progress, csv_name=f"sphere_{label}.csv",
-                      summary_name=f"summary_{label}.json")
+                      summary_name=f"summary_{label}.json", usd_path=stage, usd_every=usd_every)
         runs[label] = r
     q_tex = runs["texture"].result.sphere_q[:, 0, 0]
     q_flat = runs["notexture"].result.sphere_q[:, 0, 0]
