@@ -80,3 +80,77 @@ def residual_kernel(scalar):
         residual[w] = worst
 
     return residual_max
+
+
+@functools.cache
+def deformation_kernels(scalar, serial: bool):
+    """Per point, for one world: mean |series-damper| (residual) and mean |Voigt| (recoverable) change of length
+    of its edges [m], as ``analysis.point_plastic_deformation`` computes them: what a USD sample records.
+
+    ``serial``: one thread loops the world's edges and points (CPU); else a thread per edge with atomics, then
+    a thread per point.
+    """
+    _, vec3 = types(scalar)
+    vec2 = wp.types.vector(2, scalar)
+
+    @wp.func
+    def edge_parts(e: int, w: int, edge_indices: wp.array2d(dtype=wp.int32), rest_length: wp.array(dtype=scalar),
+                   a0: scalar, particle_q: wp.array2d(dtype=vec3), edge_voigt_fraction: wp.array2d(dtype=scalar)):
+        i = edge_indices[e, 0]
+        j = edge_indices[e, 1]
+        length = wp.length(particle_q[w, j] - particle_q[w, i])
+        voigt = edge_voigt_fraction[w, e] * length - a0 * rest_length[e]
+        damper = (length - rest_length[e]) - voigt
+        return i, j, vec2(wp.abs(damper), wp.abs(voigt))
+
+    @wp.kernel(module="unique")
+    def deformation_serial(
+        w: int,
+        edge_indices: wp.array2d(dtype=wp.int32),
+        rest_length: wp.array(dtype=scalar),  # [E] rest edge lengths X0 of this world [m]
+        inv_count: wp.array(dtype=scalar),  # [N] 1 / edges at each point
+        a0: scalar,
+        particle_q: wp.array2d(dtype=vec3),
+        edge_voigt_fraction: wp.array2d(dtype=scalar),
+        accumulator: wp.array2d(dtype=vec2),  # [1, N] scratch, zero on entry and on exit
+        deformation: wp.array2d(dtype=vec2),  # [W, N] out: (residual, recoverable) in row w
+    ):
+        for e in range(edge_indices.shape[0]):
+            i, j, v = edge_parts(e, w, edge_indices, rest_length, a0, particle_q, edge_voigt_fraction)
+            accumulator[0, i] = accumulator[0, i] + v
+            accumulator[0, j] = accumulator[0, j] + v
+        for p in range(inv_count.shape[0]):
+            deformation[w, p] = accumulator[0, p] * inv_count[p]
+            accumulator[0, p] = vec2(scalar(0.0))
+
+    @wp.kernel(module="unique")
+    def deformation_edges(
+        w: int,
+        edge_indices: wp.array2d(dtype=wp.int32),
+        rest_length: wp.array(dtype=scalar),
+        inv_count: wp.array(dtype=scalar),
+        a0: scalar,
+        particle_q: wp.array2d(dtype=vec3),
+        edge_voigt_fraction: wp.array2d(dtype=scalar),
+        accumulator: wp.array2d(dtype=vec2),
+        deformation: wp.array2d(dtype=vec2),
+    ):
+        e = wp.tid()
+        i, j, v = edge_parts(e, w, edge_indices, rest_length, a0, particle_q, edge_voigt_fraction)
+        wp.atomic_add(accumulator, 0, i, v)
+        wp.atomic_add(accumulator, 0, j, v)
+
+    @wp.kernel(module="unique")
+    def deformation_points(
+        w: int,
+        inv_count: wp.array(dtype=scalar),
+        accumulator: wp.array2d(dtype=vec2),
+        deformation: wp.array2d(dtype=vec2),
+    ):
+        p = wp.tid()
+        deformation[w, p] = accumulator[0, p] * inv_count[p]
+        accumulator[0, p] = vec2(scalar(0.0))
+
+    if serial:
+        return (deformation_serial,)
+    return deformation_edges, deformation_points

@@ -218,16 +218,18 @@ def test_broken_writer_process_falls_back_to_writing_here(tmp_path):
 def test_device_blocks_equal_host_copies():
     # the GPU path (device blocks, wp.copy) runs on the CPU too: it must record what the host path records
     from warp_rheo.sim import Simulator
-    from warp_rheo.usd_io import _Samples
+    from warp_rheo.usd_io import _RecordSource, _Samples
 
     sim = Simulator(load_scene(PAPER), device="cpu")
-    host, dev = _Samples(sim.state, 0), _Samples(sim.state, 0, on_host=False)
+    source = _RecordSource(sim, 0)
+    host, dev = _Samples(source, 0), _Samples(source, 0, on_host=False)
     dev.slots = 3  # several flushes
     assert host.on_host and not dev.on_host
     for _ in range(8):
         sim.step(7)
         step = host.current_step()
         assert dev.current_step() == step
+        source.update()
         host.record(step)
         dev.record(step)
     a, b = host.arrays(), dev.arrays()

@@ -88,9 +88,9 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--device", default="cpu")
     p.add_argument("--formats", nargs="+", default=["usda", "usdc"])
-    p.add_argument("--modes", nargs="+", default=["thread", "process", "in-process"],
-                   help="thread: a writer thread (the default of warp-rheo run on 2-3 cores); process: a writer "
-                        "process (the default on 4+ cores); in-process: all at finish")
+    p.add_argument("--modes", nargs="+", default=["in-process", "thread", "process"],
+                   help="in-process: all at finish (the default of warp-rheo run on 2-3 cores); thread: a writer "
+                        "thread; process: a writer process (the default on 4+ cores)")
     p.add_argument("--out", default=str(ROOT / "tools" / "results" / "bench_usd.json"))
     args = p.parse_args(argv)
 

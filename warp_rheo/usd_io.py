@@ -116,7 +116,7 @@ class _Samples:
     transfer. ``on_block(steps, fields)`` sees each block once it is on the host.
     """
 
-    FIELDS = ("particle_q", "edge_voigt_fraction", "sphere_q")
+    FIELDS = ("particle_q", "point_deformation", "sphere_q")
 
     def __init__(self, state, world: int, on_block=None, on_host: bool | None = None):
         from ._warp import wp
@@ -231,6 +231,54 @@ def _run_record(result, world: int) -> dict:
             "failure": f"step {fails[0]['step']}: {fails[0]['kind']}" if fails else None}
 
 
+class _RecordSource:
+    """What a sample copies: the state's points and spheres, and per-point deformation computed on the device
+    (two floats a point instead of the edge state, and no NumPy work per sample on the host)."""
+
+    def __init__(self, sim, world: int):
+        from ._warp import wp
+        from .kernels.observe import deformation_kernels
+
+        self._wp, self.sim, self.world = wp, sim, world
+        m = sim.model
+        lat = m.lattice
+        sc = m.scalar
+        np_scalar = np.float64 if sc == wp.float64 else np.float32
+        vec2 = wp.types.vector(2, sc)
+        rest = _rest_points(sim, world)
+        dev = sim.device
+        self._edges = m.edge_indices
+        self._rest = wp.array(np.linalg.norm(rest[lat.edges[:, 1]] - rest[lat.edges[:, 0]], axis=1).astype(np_scalar),
+                              dtype=sc, device=dev)
+        count = np.maximum(np.bincount(lat.edges.ravel(), minlength=lat.point_count), 1)
+        self._inv_count = wp.array((1.0 / count).astype(np_scalar), dtype=sc, device=dev)
+        self._a0 = sc(m.scenes[world].material.a0)
+        self._acc = wp.zeros((1, lat.point_count), dtype=vec2, device=dev)
+        self.point_deformation = wp.zeros((m.worlds, lat.point_count), dtype=vec2, device=dev)
+        self._kernels = deformation_kernels(sc, dev.is_cpu)
+
+    def __getattr__(self, name):  # particle_q, sphere_q, world_step: the live state arrays
+        return getattr(self.sim.state, name)
+
+    def update(self) -> None:
+        """Compute the per-point deformation of the current state (launches recorded once, replayed cheaply)."""
+        wp, st = self._wp, self.sim.state
+        key = (st.particle_q.ptr, st.edge_voigt_fraction.ptr)
+        if getattr(self, "_cmds_key", None) != key:
+            args = [self.world, self._edges, self._rest, self._inv_count, self._a0, st.particle_q,
+                    st.edge_voigt_fraction, self._acc, self.point_deformation]
+            dev = self.sim.device
+            if len(self._kernels) == 1:
+                self._cmds = [wp.launch(self._kernels[0], 1, args, device=dev, record_cmd=True)]
+            else:
+                self._cmds = [wp.launch(self._kernels[0], len(self._rest), args, device=dev, record_cmd=True),
+                              wp.launch(self._kernels[1], len(self._inv_count), [self.world, self._inv_count,
+                                        self._acc, self.point_deformation], device=dev, record_cmd=True)]
+            self._cmds_key = key
+        for cmd in self._cmds:
+            cmd.launch()
+
+
 class UsdRecorder:
     """Record a Simulator's run as a USD stage: a sample every ``every`` steps, authored off the hot loop.
 
@@ -243,8 +291,8 @@ class UsdRecorder:
             ``<stem>_samples.usdc`` next to it; ``.usdc`` and ``.usd`` hold everything), True (always a sublayer)
             or False (always one file, also a slow-to-write text one).
         background: author the stage while the simulation runs: "auto" (a writer process where this process may
-            use at least 4 cores, so that the writer has one to itself; else a writer thread where it may use 2,
-            which overlaps with the simulation because Warp's launches release the GIL), "process", "thread",
+            use at least 4 cores, so that the writer has one to itself; else everything at ``finish``), "process",
+            "thread" (a writer thread: measured slower than writing at the end on 2 cores, the GIL is shared),
             True (= "process"), or False (all at ``finish``, in this process). The stage is the same.
 
     The initial state is sampled here. Pass :meth:`on_chunk` to ``Simulator.run(..., on_chunk=...,
@@ -265,14 +313,16 @@ class UsdRecorder:
         self._spec = _stage_spec(sim, self.path, self.every, self.world, split)
         if background == "auto":
             cores = _usable_cores()
-            background = "process" if cores >= _BACKGROUND_CORES else ("thread" if cores >= 2 else False)
+            background = "process" if cores >= _BACKGROUND_CORES else False
         if background is True:
             background = "process"
         self._writer = _WriterProcess.start(self._spec) if background == "process" else None
         self._thread = _WriterThread(self._spec) if background == "thread" else None
-        self._samples = _Samples(sim.state, self.world, on_block=self._on_block)
+        self._source = _RecordSource(sim, self.world)
+        self._samples = _Samples(self._source, self.world, on_block=self._on_block)
         self._warned = False
         self.first_step = self._samples.current_step()
+        self._source.update()
         self._samples.record(self.first_step)
 
     @property
@@ -299,6 +349,7 @@ class UsdRecorder:
         step = self.first_step + int(done) if done is not None else self._samples.current_step()
         last = self._samples.steps[-1]
         if step != last and (step - self.first_step) % self.every == 0:
+            self._source.update()
             self._samples.record(step)
         elif (step - self.first_step) // self.every > (last - self.first_step) // self.every and not self._warned:
             self._warned = True
@@ -314,6 +365,7 @@ class UsdRecorder:
         """
         step = self._samples.current_step()
         if step != self._samples.steps[-1]:
+            self._source.update()
             self._samples.record(step)
         data = self._samples.arrays()  # the last block also goes to the writer process
         run = _run_record(result, self.world)
@@ -507,50 +559,6 @@ def _writer_main() -> int:
 
 # ---- derived per-point fields ------------------------------------------------------------------------------
 
-class _EdgeMean:
-    """Mean over each point's edges, for many samples at once: values [T, E] -> [T, N].
-
-    One bincount over (sample, point) slots. (Not a BLAS product with an averaging matrix: a threaded BLAS keeps
-    its threads spinning after the call, and they take cores from the simulation.)
-    """
-
-    def __init__(self, edges: np.ndarray, n: int):
-        self.edges, self.n = edges, n
-        self.count = np.maximum(np.bincount(edges.ravel(), minlength=n), 1)
-        self._slots: tuple[int, list[np.ndarray]] = (0, [])
-
-    def __call__(self, values: np.ndarray) -> np.ndarray:
-        T, n = len(values), self.n
-        if self._slots[0] != T:  # the (sample, point) slot of each edge end, for blocks of T samples
-            self._slots = (T, [((np.arange(T) * n)[:, None] + self.edges[None, :, k]).ravel() for k in range(2)])
-        w = values.ravel()
-        acc = sum(np.bincount(slot, w, T * n) for slot in self._slots[1])
-        return acc.reshape(T, n) / self.count
-
-
-def _deformation_per_point(q: np.ndarray, a: np.ndarray, edges: np.ndarray, rest: np.ndarray, a0: float,
-                           edge_mean: _EdgeMean | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Residual and recoverable deformation per point for samples q [T, N, 3], a [T, E]: two [T, N] arrays [m].
-
-    Residual: ``analysis.edge_plastic_elongation``'s series-damper change of length ``(1 - a) X - (1 - a0) X0``,
-    recoverable: the Voigt element's ``a X - a0 X0``; each as the mean magnitude over a point's edges, as
-    ``analysis.point_plastic_deformation`` does, vectorised over the samples in the state's precision (float32
-    rounding, ~1e-7 m; a test holds them equal to the analysis).
-    """
-    T, N = q.shape[:2]
-    if len(edges) == 0:
-        return np.zeros((T, N)), np.zeros((T, N))
-    edge_mean = edge_mean or _EdgeMean(edges, N)
-    i, j = edges[:, 0], edges[:, 1]
-    d = np.take(q, j, axis=1) - np.take(q, i, axis=1)
-    length = np.sqrt(np.einsum("tek,tek->te", d, d))
-    rest_length = np.linalg.norm(rest[j] - rest[i], axis=1).astype(q.dtype)
-    voigt = a * length - q.dtype.type(a0) * rest_length
-    damper = (length - rest_length) - voigt
-    both = edge_mean(np.abs(np.concatenate([damper, voigt])))
-    return both[:T], both[T:]
-
-
 _GREY = np.array([0.8, 0.8, 0.8], np.float32)
 _RED = np.array([0.85, 0.05, 0.05], np.float32)
 
@@ -576,7 +584,6 @@ class _StageWriter:
         self.scene = scene = scene_from_dict(spec["tables"])
         self.rest = spec["rest"]
         self.edges = spec["lattice"]["edges"]
-        self.edge_mean = _EdgeMean(self.edges, len(self.rest))
         # samples per batch of NumPy work: about 64 B per edge and sample of temporaries, within _BLOCK_BYTES
         self.rows = int(np.clip(_BLOCK_BYTES // max(64 * len(self.edges), 1), 1, _AUTHOR_ROWS))
         self.rate = 1.0 / (self.every * scene.dt)
@@ -620,8 +627,8 @@ class _StageWriter:
         from pxr import Gf, Sdf, Vt
 
         q = fields["particle_q"]
-        plastic, recoverable = (x.astype(np.float32) for x in _deformation_per_point(
-            q, fields["edge_voigt_fraction"], self.edges, self.rest, self.scene.material.a0, self.edge_mean))
+        deformation = fields["point_deformation"].astype(np.float32)  # [B, N, 2], computed on the device
+        plastic, recoverable = deformation[..., 0], deformation[..., 1]
         self.steps.append(steps)
         self.plastic.append(plastic)
         q = q.astype(np.float32)
