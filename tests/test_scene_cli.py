@@ -139,3 +139,14 @@ def test_cli_paper_with_usd_writes_a_stage_per_run(tmp_path):
     for label in ("texture", "notexture"):
         stage = Usd.Stage.Open(str(out / f"paper_{label}.usdc"))
         assert stage.GetEndTimeCode() == 20 and stage.GetPrimAtPath("/World/Sphere")
+
+
+def test_integrator_key_picks_the_runge_kutta_simulator(tmp_path):
+    from warp_rheo.integrators import RungeKuttaSimulator
+    from warp_rheo.runner import run_scene
+
+    scene = load_scene(PAPER, {"simulation.integrator": "rk4", "simulation.steps": 20})
+    out = run_scene(scene, tmp_path)
+    assert isinstance(out.simulator, RungeKuttaSimulator) and out.summary["finite"]
+    with pytest.raises(SceneError, match="simulation.integrator"):
+        load_scene(PAPER, {"simulation.integrator": "verlet"})

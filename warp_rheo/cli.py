@@ -66,9 +66,9 @@ def cmd_run(args) -> int:
     else:
         scene = _load(args)
     if args.explain:
-        from .sim import Simulator
+        from .sim import create_simulator
 
-        sim = Simulator(scene, device=_device(args.device))
+        sim = create_simulator(scene, device=_device(args.device))
         print(f"{scene.name}: {sim.model.counts}")
         for line in sim.explain():
             print("  " + line)

@@ -21,7 +21,7 @@ __all__ = ["Model", "State", "Features", "build_model", "STRUCTURAL_KEYS"]
 # keys that fix the kernels, the topology or the images: every world of one batch shares them
 STRUCTURAL_KEYS = (
     "simulation.dt", "simulation.steps", "simulation.precision", "simulation.substeps",
-    "simulation.edge_state_update", "object.points_per_side", "object.mass_distribution",
+    "simulation.edge_state_update", "simulation.integrator", "object.points_per_side", "object.mass_distribution",
     "material.voigt_damping", "material.paper_force_clamp", "material.shape_forces", "floor.enabled",
     "sphere.enabled", "pointer.enabled", "texture.faces", "texture.height_map", "texture.normal_map",
 )

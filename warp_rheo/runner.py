@@ -25,11 +25,11 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
 
     Returns the RunResult, the summary dict and the Simulator (for its final state).
     """
-    from .sim import Simulator
+    from .sim import create_simulator
 
     steps = scene.simulation.steps if steps is None else int(steps)
     out = ensure_dir(out_dir) if out_dir is not None else None
-    sim = Simulator(scene, device=device)
+    sim = create_simulator(scene, device=device)
     recorder = None
     if usd_path is not None:
         from .usd_io import UsdRecorder

@@ -41,6 +41,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "gravity": Field("vec3", (0.0, -9.8, 0.0), doc="[m/s^2]"),
         "substeps": Field("int", 1, "positive", doc="solver substeps per step"),
         "edge_state_update": Field("str", "start_of_step", choices=("start_of_step", "end_of_step")),
+        "integrator": Field("str", "euler", choices=("euler", "rk2", "rk4"),
+                            doc="euler: MODEL.md section 6 (default); rk2, rk4: explicit Runge-Kutta options"),
     },
     "object": {
         "points_per_side": Field("int3", (6, 6, 6), doc="nx, ny, nz (each >= 2)"),

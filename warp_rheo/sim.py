@@ -434,3 +434,16 @@ class Simulator:
 
     def pointer_state(self, world: int = 0) -> tuple[np.ndarray, np.ndarray]:
         return self.sphere_state("pointer", world)
+
+
+def create_simulator(scenes: Scene | list[Scene], device=None, **options) -> Simulator:
+    """The Simulator of the scene's ``simulation.integrator``: semi-implicit Euler (MODEL.md section 6), or the
+    explicit Runge-Kutta options of ``warp_rheo.integrators``."""
+    first = scenes if isinstance(scenes, Scene) else scenes[0]
+    method = first.simulation.integrator
+    if method == "euler":
+        return Simulator(scenes, device=device, **options)
+    from .integrators import RungeKuttaSimulator
+
+    options.pop("path", None)
+    return RungeKuttaSimulator(scenes, device=device, method=method, **options)

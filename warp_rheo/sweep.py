@@ -319,9 +319,9 @@ class BatchRunner:
     def __init__(self, scenes: list[Scene], device=None, chunk: int = 50, **sim_options):
         from ._warp import wp
         from .kernels.common import NO_FAILURE, types
-        from .sim import Launch, Simulator
+        from .sim import Launch, create_simulator
 
-        self.sim = Simulator(scenes, device=device, **sim_options)
+        self.sim = create_simulator(scenes, device=device, **sim_options)
         self.device = self.sim.device
         self.chunk = max(1, int(chunk))
         m, s = self.sim.model, self.sim.state
