@@ -29,44 +29,27 @@ def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial
     area_el = area_kernel(scalar, gradient, watchdog).element
     vol_el = volume_kernel(scalar, gradient, watchdog).element
 
-    if serial:
-
-        @wp.kernel(module="unique")
-        def element_forces_serial(
-            edge_count: int,
-            tri_count: int,
-            tet_count: int,
-            edge_indices: wp.array2d(dtype=wp.int32),
-            edge_rest_voigt_length: wp.array2d(dtype=scalar),
-            tri_indices: wp.array2d(dtype=wp.int32),
-            tri_rest_area: wp.array2d(dtype=scalar),
-            tri_rest_grad: wp.array2d(dtype=scalar),
-            tet_indices: wp.array2d(dtype=wp.int32),
-            tet_rest_volume: wp.array2d(dtype=scalar),
-            tet_rest_grad: wp.array2d(dtype=scalar),
-            world_params: wp.array2d(dtype=scalar),
-            particle_q: wp.array2d(dtype=vec3),
-            particle_qd: wp.array2d(dtype=vec3),
-            dt: scalar,
-            force_limit: scalar,
-            world_step: wp.array(dtype=wp.int32),
-            edge_voigt_fraction: wp.array2d(dtype=scalar),
-            particle_f: wp.array2d(dtype=vec3),
-            fail_step: wp.array(dtype=wp.int32),
-            fail_kind: wp.array(dtype=wp.int32),
-        ):
-            w = wp.tid()
-            for e in range(edge_count):
-                edge_el(w, e, edge_indices, edge_rest_voigt_length, world_params, particle_q, particle_qd, dt,
-                        force_limit, world_step, edge_voigt_fraction, particle_f, fail_step, fail_kind)
-            for t in range(tri_count):
-                area_el(w, t, tri_indices, tri_rest_area, tri_rest_grad, world_params, particle_q, force_limit,
-                        world_step, particle_f, fail_step, fail_kind)
-            for t in range(tet_count):
-                vol_el(w, t, tet_indices, tet_rest_volume, tet_rest_grad, world_params, particle_q, force_limit,
-                       world_step, particle_f, fail_step, fail_kind)
-
-        return element_forces_serial
+    @wp.func
+    def one_element(
+        w: int, k: int, edge_count: int, tri_count: int, edge_indices: wp.array2d(dtype=wp.int32),
+        edge_rest_voigt_length: wp.array2d(dtype=scalar), tri_indices: wp.array2d(dtype=wp.int32),
+        tri_rest_area: wp.array2d(dtype=scalar), tri_rest_grad: wp.array2d(dtype=scalar),
+        tet_indices: wp.array2d(dtype=wp.int32), tet_rest_volume: wp.array2d(dtype=scalar),
+        tet_rest_grad: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3), dt: scalar, force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32), edge_voigt_fraction: wp.array2d(dtype=scalar),
+        particle_f: wp.array2d(dtype=vec3), fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+    ):
+        # element k of the world: edges first, then surface triangles, then tets
+        if k < edge_count:
+            edge_el(w, k, edge_indices, edge_rest_voigt_length, world_params, particle_q, particle_qd, dt,
+                    force_limit, world_step, edge_voigt_fraction, particle_f, fail_step, fail_kind)
+        elif k < edge_count + tri_count:
+            area_el(w, k - edge_count, tri_indices, tri_rest_area, tri_rest_grad, world_params, particle_q,
+                    force_limit, world_step, particle_f, fail_step, fail_kind)
+        else:
+            vol_el(w, k - edge_count - tri_count, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
+                   particle_q, force_limit, world_step, particle_f, fail_step, fail_kind)
 
     @wp.kernel(module="unique")
     def element_forces(
@@ -92,16 +75,19 @@ def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w, k = wp.tid()
-        if k < edge_count:
-            edge_el(w, k, edge_indices, edge_rest_voigt_length, world_params, particle_q, particle_qd, dt,
-                    force_limit, world_step, edge_voigt_fraction, particle_f, fail_step, fail_kind)
-        elif k < edge_count + tri_count:
-            area_el(w, k - edge_count, tri_indices, tri_rest_area, tri_rest_grad, world_params, particle_q,
-                    force_limit, world_step, particle_f, fail_step, fail_kind)
+        if wp.static(serial):
+            w = wp.tid()
+            for k in range(edge_count + tri_count + tet_count):
+                one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
+                            tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
+                            particle_q, particle_qd, dt, force_limit, world_step, edge_voigt_fraction, particle_f,
+                            fail_step, fail_kind)
         else:
-            vol_el(w, k - edge_count - tri_count, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
-                   particle_q, force_limit, world_step, particle_f, fail_step, fail_kind)
+            w, k = wp.tid()
+            one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
+                        tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
+                        particle_q, particle_qd, dt, force_limit, world_step, edge_voigt_fraction, particle_f,
+                        fail_step, fail_kind)
 
     return element_forces
 
