@@ -9,6 +9,7 @@ leading dimension of either ``W`` or 1 (broadcast to every world).
 
 import functools
 from types import SimpleNamespace
+from typing import Any
 
 import warp as wp
 
@@ -124,18 +125,8 @@ def helpers(scalar):
         return i0, wp.min(i0 + 1, n - 1), x - scalar(i0)
 
     @wp.func
-    def sample_grey(img: wp.array2d(dtype=scalar), uv: vec2):
-        """Bilinear lookup of raw 8-bit values; uv (0, 0) is the image's bottom-left corner."""
-        h = img.shape[0]
-        w = img.shape[1]
-        x0, x1, fx = texel_coords(w, uv[0] * scalar(w) - scalar(0.5))
-        y0, y1, fy = texel_coords(h, (scalar(1.0) - uv[1]) * scalar(h) - scalar(0.5))
-        top = img[y0, x0] * (scalar(1.0) - fx) + img[y0, x1] * fx
-        bottom = img[y1, x0] * (scalar(1.0) - fx) + img[y1, x1] * fx
-        return top * (scalar(1.0) - fy) + bottom * fy
-
-    @wp.func
-    def sample_rgb(img: wp.array2d(dtype=vec3), uv: vec2):
+    def sample_bilinear(img: wp.array2d(dtype=Any), uv: vec2):
+        """Bilinear lookup of raw 8-bit values (grey or RGB texels); uv (0, 0) is the image's bottom-left corner."""
         h = img.shape[0]
         w = img.shape[1]
         x0, x1, fx = texel_coords(w, uv[0] * scalar(w) - scalar(0.5))
@@ -208,8 +199,7 @@ def helpers(scalar):
         sphere_row=sphere_row,
         record_failure=record_failure,
         bad_vec=bad_vec,
-        sample_grey=sample_grey,
-        sample_rgb=sample_rgb,
+        sample_bilinear=sample_bilinear,
         plane_barycentric=plane_barycentric,
         closest_point_region=closest_point_region,
     )

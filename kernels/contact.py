@@ -27,7 +27,7 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
     """Shared pieces of the face contact: the candidate test and the texture-lowered contact point."""
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
-    plane_barycentric, sample_grey = h.plane_barycentric, h.sample_grey
+    plane_barycentric, sample_bilinear = h.plane_barycentric, h.sample_bilinear
 
     @wp.func
     def face_candidate(
@@ -53,7 +53,7 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
         inside = b[0] >= tol and b[1] >= tol and b[2] >= tol
         if wp.static(textured):
             if inside and tex_on and height_scale > scalar(0.0):
-                delta = height_scale * (scalar(255.0) - sample_grey(height_map, uv)) / scalar(255.0)
+                delta = height_scale * (scalar(255.0) - sample_bilinear(height_map, uv)) / scalar(255.0)
         # outer side of the lowered surface: (p - c') . n = dist + delta > 0
         ok = inside and dist + delta > scalar(0.0)
         return ok, c, b, n, uv, delta
@@ -67,7 +67,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
     sphere_row = h.sphere_row
-    param_row, sample_rgb, bad_vec, record_failure = h.param_row, h.sample_rgb, h.bad_vec, h.record_failure
+    param_row, sample_bilinear, bad_vec, record_failure = h.param_row, h.sample_bilinear, h.bad_vec, h.record_failure
     face_candidate = contact_funcs(scalar, textured, bary_tol)
 
     @wp.func
@@ -155,7 +155,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         nc = n
         if wp.static(textured):
             if tex_on and world_params[row, P_NORMAL_ON] > scalar(0.0):
-                rgb = sample_rgb(normal_map, uv)
+                rgb = sample_bilinear(normal_map, uv)
                 nt = (rgb - vec3(scalar(128.0))) / scalar(127.0)
                 if wp.length(nt) > scalar(0.0):
                     nt = wp.normalize(nt)
