@@ -113,6 +113,14 @@ def helpers(scalar):
             fail_kind[w] = kind
 
     @wp.func
+    def unit(v: vec3):
+        # v / |v| with one division (a vector divide is three); the zero vector stays zero like wp.normalize
+        length = wp.length(v)
+        if length > scalar(0.0):
+            return v * (scalar(1.0) / length)
+        return vec3(scalar(0.0))
+
+    @wp.func
     def bad_vec(v: vec3, limit: scalar):
         # NaN fails every comparison, so "not (|v| <= limit)" catches NaN, inf and runaway values at once
         return not (wp.abs(v[0]) <= limit and wp.abs(v[1]) <= limit and wp.abs(v[2]) <= limit)
@@ -199,6 +207,7 @@ def helpers(scalar):
         sphere_row=sphere_row,
         record_failure=record_failure,
         bad_vec=bad_vec,
+        unit=unit,
         sample_bilinear=sample_bilinear,
         plane_barycentric=plane_barycentric,
         closest_point_region=closest_point_region,

@@ -20,7 +20,7 @@ def edge_math_func(scalar, axial: bool, force_clamp: bool):
                   cd: scalar):
         d = xj - xi
         length = wp.length(d)
-        e1 = d / length
+        e1 = d * (scalar(1.0) / length)
         rel_v = vj - vi
         length_rate = wp.dot(rel_v, e1)  # signed Xdot
         stretch = a * length - rest

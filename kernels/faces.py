@@ -11,12 +11,13 @@ from .common import FAIL_TRIANGLE, P_K_AREA, helpers, types
 def tri_math_func(scalar, gradient: bool):
     """Area preservation of one surface triangle (MODEL.md section 3) as a pure function: forces on (A, B, C)."""
     _, vec3 = types(scalar)
+    unit = helpers(scalar).unit
 
     @wp.func
     def tri_math(xa: vec3, xb: vec3, xc: vec3, rest: scalar, k_area: scalar, rest_grad: scalar):
         normal = wp.cross(xb - xa, xc - xa)
         twice_area = wp.length(normal)
-        n_hat = normal / twice_area
+        n_hat = normal * (scalar(1.0) / twice_area)
         s = k_area * (scalar(0.5) * twice_area - rest) / wp.abs(rest)
         # n x (opposite edge) lies in the plane, perpendicular to that edge, pointing at the vertex:
         # the direction in which moving the vertex grows the area; its length is the edge length
@@ -27,9 +28,9 @@ def tri_math_func(scalar, gradient: bool):
             # dArea/dx_k = (n x opposite edge) / 2
             scale = -s * scalar(0.5) / rest_grad
             return scale * pa, scale * pb, scale * pc
-        ua = pa / wp.length(pa)
-        ub = pb / wp.length(pb)
-        uc = pc / wp.length(pc)
+        ua = unit(pa)
+        ub = unit(pb)
+        uc = unit(pc)
         half = scalar(0.5)
         return -s * (ua - (ub + uc) * half), -s * (ub - (uc + ua) * half), -s * (uc - (ua + ub) * half)
 

@@ -11,6 +11,7 @@ from .common import FAIL_TET, P_K_VOLUME, helpers, types
 def tet_math_func(scalar, gradient: bool):
     """Volume preservation of one tet (MODEL.md section 4) as a pure function: the forces on (A, B, C, D)."""
     _, vec3 = types(scalar)
+    unit = helpers(scalar).unit
 
     @wp.func
     def tet_math(xa: vec3, xb: vec3, xc: vec3, xd: vec3, rest: scalar, k_volume: scalar, rest_grad: scalar):
@@ -27,10 +28,10 @@ def tet_math_func(scalar, gradient: bool):
         if wp.static(gradient):
             scale = -s / rest_grad
             return scale * da, scale * db, scale * dc, scale * dd
-        ga = wp.normalize(da)
-        gb = wp.normalize(db)
-        gc = wp.normalize(dc)
-        gd = wp.normalize(dd)
+        ga = unit(da)
+        gb = unit(db)
+        gc = unit(dc)
+        gd = unit(dd)
         third = scalar(1.0) / scalar(3.0)
         return (-s * (ga - (gb + gc + gd) * third), -s * (gb - (gc + gd + ga) * third),
                 -s * (gc - (gd + ga + gb) * third), -s * (gd - (ga + gb + gc) * third))

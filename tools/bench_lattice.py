@@ -8,8 +8,10 @@ dt = 1e-3 s for every n (the local dynamics of a point do not change with n). Th
 the top face, so every kernel of the paper scene runs. The step is graph-captured; timings synchronise.
 
 Bytes a step must move at the least (float32): the state read and written once (positions and velocities of
-every point, the Voigt fraction of every edge) plus the per-element constants the general path reads (edge
-indices and rest lengths, triangle indices and rest areas, tet indices and rest volumes, inverse masses).
+every point, the Voigt fraction of every edge) plus the constants the path must read: the general path's
+per-element indices and rest constants (edge indices and rest lengths, triangle indices and rest areas, tet
+indices and rest volumes) and inverse masses; the lattice path (index arithmetic, one row of class constants)
+only the inverse masses.
 The achieved bandwidth divides that by the time per step and is compared with a device-to-device copy
 measured in the same run. Optional: ``--newton`` times Newton's SolverSemiImplicit on the same lattice.
 """
@@ -46,11 +48,19 @@ def lattice_scene(n: int, precision: str = "float32", sphere: bool = True):
     return scene_from_dict(tables, ROOT / "scenes" / f"bench_{n}.toml")
 
 
-def least_bytes(counts: dict, scalar_bytes: int = 4) -> dict:
+def least_bytes(counts: dict, path: str, scalar_bytes: int = 4) -> dict:
+    """The least bytes a step moves: state read and written once, plus the constants the path must read.
+
+    The general (scatter / fused) paths read per-element indices and rest constants; the lattice path finds
+    its elements by index arithmetic and reads one row of class constants, so only the inverse masses remain.
+    """
     n, e, f, t = counts["points"], counts["edges"], counts["triangles"], counts["tets"]
     vec = 3 * scalar_bytes
     state = 2 * (2 * vec * n) + 2 * scalar_bytes * e  # x, v, a: read and written once
-    constants = (8 + scalar_bytes) * e + (12 + scalar_bytes) * f + (16 + scalar_bytes) * t + scalar_bytes * n
+    if path == "lattice":
+        constants = scalar_bytes * n
+    else:
+        constants = (8 + scalar_bytes) * e + (12 + scalar_bytes) * f + (16 + scalar_bytes) * t + scalar_bytes * n
     return {"state": state, "constants": constants, "total": state + constants}
 
 
@@ -154,6 +164,26 @@ def bench_newton(wp, n, device, min_seconds):
             "graph": graph is not None}
 
 
+def newton_in_subprocess(n, device, min_seconds, timeout):
+    """Newton in a child process with a time limit (its first use compiles every Newton module)."""
+    import subprocess
+
+    cmd = [sys.executable, __file__, "--newton-only", str(n), "--device", device, "--min-seconds", str(min_seconds)]
+    t0 = time.perf_counter()
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"status": f"timeout>{timeout}s"}
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
+    if out.returncode != 0 or not lines:
+        tail = (out.stderr or out.stdout).strip().splitlines()[-1:] or [""]
+        return {"status": "no newton" if "No module named 'newton'" in tail[0] else "failed", "error": tail[0]}
+    r = json.loads(lines[-1])
+    r["status"] = "ok"
+    r["wall_seconds_with_compile"] = time.perf_counter() - t0
+    return r
+
+
 def plot(results, path, device_label):
     import matplotlib
 
@@ -188,7 +218,9 @@ def main(argv=None):
     p.add_argument("--min-seconds", type=float, default=0.5, help="time each size at least this long")
     p.add_argument("--newton", action="store_true", help="also time Newton's SolverSemiImplicit (if installed)")
     p.add_argument("--newton-max", type=int, default=65, help="largest n for Newton (its builder loops in Python)")
-    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter"))
+    p.add_argument("--newton-timeout", type=float, default=300.0, help="seconds per Newton size, compile included")
+    p.add_argument("--newton-only", type=int, metavar="N", help=argparse.SUPPRESS)
+    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"))
     p.add_argument("--plot-only", metavar="JSON", help="redraw the plot of a results file, then exit")
     args = p.parse_args(argv)
     if args.plot_only:
@@ -200,6 +232,9 @@ def main(argv=None):
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
+    if args.newton_only:
+        print(json.dumps(bench_newton(wp, args.newton_only, wp.get_device(args.device), args.min_seconds)))
+        return
     from warp_rheo.io import machine_info
 
     device = wp.get_device(args.device)
@@ -211,19 +246,19 @@ def main(argv=None):
           f"{'GB/s':>7} {'%copy':>6} {'build s':>7} {'newton x':>8}")
     for n in [int(s) for s in args.sizes.split(",")]:
         r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path)
-        b = least_bytes(r)
+        b = least_bytes(r, r["path"])
         r["least_bytes_per_step"] = b
         r["achieved_bandwidth"] = b["total"] / r["seconds_per_step"]
         r["fraction_of_copy_bandwidth"] = r["achieved_bandwidth"] / bw
         r["steps_per_second"] = 1.0 / r["seconds_per_step"]
         ratio = ""
         if args.newton and n <= args.newton_max:
-            try:
-                r["newton"] = bench_newton(wp, n, device, args.min_seconds)
+            r["newton"] = newton_in_subprocess(n, args.device, args.min_seconds, args.newton_timeout)
+            if "seconds_per_step" in r["newton"]:
                 r["newton_over_warp_rheo"] = r["newton"]["seconds_per_step"] / r["seconds_per_step"]
                 ratio = f"{r['newton_over_warp_rheo']:.2f}"
-            except ImportError:
-                ratio = "n/a"
+            else:
+                ratio = r["newton"]["status"]
         results.append(r)
         print(f"{n:>5} {r['points']:>9} {r['edges']:>10} {r['tets']:>10} {1e3 * r['seconds_per_step']:>9.3f} "
               f"{r['steps_per_second']:>10.0f} {b['total'] / 1e6:>8.1f} {r['achieved_bandwidth'] / 1e9:>7.1f} "

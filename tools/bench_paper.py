@@ -52,6 +52,7 @@ def main(argv=None):
     p.add_argument("--out", default=None)
     p.add_argument("--seconds", type=float, default=2.0)
     p.add_argument("--chunk", type=int, default=50)
+    p.add_argument("--paths", default="fused,lattice,scatter", help="step paths to time (comma-separated)")
     args = p.parse_args(argv)
 
     import warp as wp
@@ -69,7 +70,7 @@ def main(argv=None):
         scene = load_scene(PAPER_SCENE, {"texture.enabled": textured})
         ref64 = trajectory(scene.with_overrides({"simulation.precision": "float64"}), "cpu")
         cpu32 = trajectory(scene, "cpu")
-        for path in ("fused", "scatter"):
+        for path in args.paths.split(","):
             q = trajectory(scene, device, path)
             sps, kernels = rate(scene, device, args.seconds, args.chunk, path)
             row = {"texture": textured, "path": path, "steps_per_second": sps,

@@ -56,6 +56,9 @@ class RunResult:
         return not self.failures and bool(np.isfinite(self.sphere_q).all() and np.isfinite(self.sphere_qd).all())
 
 
+LATTICE_AUTO = "fused"  # set to "lattice" once it is faster
+
+
 class Simulator:
     """Advance one scene, or W worlds of scenes that share their structure, on one Warp device.
 
@@ -88,13 +91,18 @@ class Simulator:
         if path in ("fused", "lattice") and not fused_ok:
             raise ValueError(f"the {path} step does not implement edge_state_update = 'end_of_step'; "
                              "use path='scatter'")
-        if path == "auto":
-            # "lattice" (the gather step) matches the others on the CPU but has not been timed on a GPU yet
-            path = "fused" if fused_ok else "scatter"
-        self.path = path
         self.serial = self.device.is_cpu
         self._graphs: dict = {}
         _, self._vec3 = types(self.model.scalar)
+        if path in ("auto", "lattice") and fused_ok:
+            why_not = self._lattice_tables()
+            if path == "lattice" and why_not:
+                raise ValueError(f"the lattice step does not apply: {why_not}; use path='fused'")
+            if path == "auto":
+                path = "fused" if why_not else LATTICE_AUTO
+        if path == "auto":
+            path = "scatter"
+        self.path = path
         W, S = self.model.worlds, self.model.features.spheres
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
         self._no_history = (wp.zeros((1, W, S), dtype=self._vec3, device=self.device),
@@ -188,9 +196,11 @@ class Simulator:
         nf = len(lat.tris) if f.area else 0
         nt = len(lat.tets) if f.volume else 0
         out: list[Launch] = []
-        gather = self.path == "lattice"
+        lattice = self._lattice_launches(dt, flim, plim) if self.path == "lattice" else None
         for sub in range(f.substeps):
-            if ne + nf + nt and not gather:
+            if lattice is not None:
+                out.append(lattice[0])
+            elif ne + nf + nt:
                 k = element_forces_kernel(sc, f.axial, f.force_clamp, f.gradient, wd, serial)
                 name = f"element_forces[edges={ne},triangles={nf},tets={nt}]"
                 out.append(Launch(name, k, (W,) if serial else (W, ne + nf + nt),
@@ -208,13 +218,14 @@ class Simulator:
                                    m.svert, m.svert_offsets, m.svert_tris, m.world_params, m.sphere_params,
                                    s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, flim, s.world_step,
                                    s.particle_f, s.sphere_f, s.sphere_depth_max, *fail]))
-            if gather:
-                out += self._gather_launches(dt, flim)
-            pk = (points_serial_kernel(sc, f.floor, f.friction, wd) if serial
-                  else point_kernel(sc, f.floor, f.friction, wd, 0))
-            out.append(Launch("integrate_points", pk, (W,) if serial else (W, N),
-                              [m.particle_inv_mass, m.world_params, dt, plim, s.world_step, s.particle_q,
-                               s.particle_qd, s.particle_f, *fail]))
+            if lattice is not None:
+                out.append(lattice[1])
+            else:
+                pk = (points_serial_kernel(sc, f.floor, f.friction, wd) if serial
+                      else point_kernel(sc, f.floor, f.friction, wd, 0))
+                out.append(Launch("integrate_points", pk, (W,) if serial else (W, N),
+                                  [m.particle_inv_mass, m.world_params, dt, plim, s.world_step, s.particle_q,
+                                   s.particle_qd, s.particle_f, *fail]))
             last = sub == f.substeps - 1
             out.append(Launch("finish_step" if last else "integrate_spheres",
                               finish_step_kernel(sc, f.floor, f.friction, wd, last), (W,),
@@ -223,59 +234,72 @@ class Simulator:
                                *fail]))
         return out
 
-    def _gather_launches(self, dt, flim) -> list[Launch]:
-        """The lattice path's element forces: one thread per point (by parity), then the edges' state."""
-        from .kernels.lattice import edge_state_kernel, gather_kernel
+    def _lattice_launches(self, dt, flim, plim) -> tuple[Launch, Launch]:
+        """The lattice path: one thread per cell (by parity) for every element, then the points gather."""
+        from .kernels.lattice import lattice_forces_kernel, lattice_points_kernel
 
         m, s, f = self.model, self.state, self.model.features
-        sc = f.scalar
-        W = m.worlds
+        sc, W, wd, serial = f.scalar, m.worlds, self.watchdog, self.serial
         nx, ny, nz = m.lattice.dims
-        if "lattice_split" not in m.arrays:
-            self._build_lattice_tables()
         row_width = (nx + 1) // 2
-        k = gather_kernel(sc, f.axial, f.force_clamp, f.gradient, f.edges, f.area, f.volume, self.watchdog)
-        out = [Launch(f"gather_forces[points={m.lattice.point_count}]", k, (W, 2, row_width * ny * nz),
-                      [nx, ny, nz, row_width, m.lattice_split, m.lattice_member, m.lattice_corner_at_code,
-                       m.lattice_rest, m.point_surface, m.svert_offsets, m.svert_tris, m.tri_indices,
-                       m.tri_rest_area, m.tri_rest_grad, m.world_params, s.particle_q, s.particle_qd,
-                       s.edge_voigt_fraction, flim, s.world_step, self._edge_rate, s.particle_f, s.fail_step,
-                       s.fail_kind])]
-        if f.edges:
-            out.append(Launch("advance_voigt_fraction", edge_state_kernel(sc), (W, len(m.lattice.edges)),
-                              [dt, s.fail_step, self._edge_rate, s.edge_voigt_fraction]))
-        return out
+        fail = [s.fail_step, s.fail_kind]
+        k = lattice_forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.edges, f.area, f.volume, wd, serial)
+        forces = Launch(f"lattice_forces[cells={m.lattice.point_count}]", k,
+                        (W,) if serial else (W, 2, row_width * ny * nz),
+                        [nx, ny, nz, row_width, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt,
+                         flim, s.world_step, s.edge_voigt_fraction, self._cell_forces, *fail])
+        points = Launch("lattice_integrate_points", lattice_points_kernel(sc, f.floor, f.friction, wd, serial),
+                        (W,) if serial else (W, m.lattice.point_count),
+                        [nx, ny, nz, row_width, self._cell_forces, m.particle_inv_mass, m.world_params, dt, plim,
+                         s.world_step, s.particle_q, s.particle_qd, s.particle_f, *fail])
+        return forces, points
 
-    def _build_lattice_tables(self) -> None:
-        from .kernels.lattice import REST_AXIS, REST_COUNT, REST_DIAG, REST_TET_G0, REST_TET_V0, lattice_tables
+    def _lattice_tables(self) -> str | None:
+        """Upload the per-class rest constants of the lattice path; the reason it does not apply, or None.
+
+        Applies where every element's rest constant equals its class's (axis / diagonal edges, surface
+        triangles, the 5 tets of an even or odd cell) to rounding: the uniform box lattice of MODEL.md.
+        """
+        from .kernels.lattice import REST_COUNT, rest_row
 
         m = self.model
-        dev = self.device
-        split, member, corner_at_code = lattice_tables()
         lat = m.lattice
         nx, ny, nz = lat.dims
-        first_diag = (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
+        if min(nx, ny, nz) < 2:
+            return "the lattice has fewer than 2 points along an axis"
+        tol = 1e-12 if m.scalar == wp.float64 else 1e-5
+        n_axis = (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
+        cells = np.arange((nx - 1) * (ny - 1) * (nz - 1))
+        cx, cy, cz = cells % (nx - 1), (cells // (nx - 1)) % (ny - 1), cells // ((nx - 1) * (ny - 1))
+        odd_cell = ((cx + cy + cz) & 1).astype(bool)
         edge_rest = m.edge_rest_voigt_length.numpy().astype(np.float64)
-        vol = m.tet_rest_volume.numpy().astype(np.float64)
-        g0 = m.tet_rest_grad.numpy().astype(np.float64)
-        odd = 5 if len(lat.tets) >= 10 else 0  # cell 1 is odd (a 2x2x2 lattice has only the even cell 0)
-        rest = np.zeros((len(edge_rest), REST_COUNT))
-        rest[:, REST_AXIS] = edge_rest[:, 0]
-        rest[:, REST_DIAG] = edge_rest[:, first_diag]
-        rest[:, REST_TET_V0:REST_TET_V0 + 5] = vol[:, 0:5]
-        rest[:, REST_TET_V0 + 5:REST_TET_V0 + 10] = vol[:, odd:odd + 5]
-        rest[:, REST_TET_G0:REST_TET_G0 + 5] = g0[:, 0:5]
-        rest[:, REST_TET_G0 + 5:REST_TET_G0 + 10] = g0[:, odd:odd + 5]
-        surface = np.full(lat.point_count, -1, dtype=np.int32)
-        surface[m.svert.numpy()] = np.arange(len(m.svert), dtype=np.int32)
-        m.arrays.update(
-            lattice_split=wp.array(np.array(split, dtype=np.int32), dtype=wp.int32, device=dev),
-            lattice_member=wp.array(np.array(member, dtype=np.int32), dtype=wp.int32, device=dev),
-            lattice_corner_at_code=wp.array(np.array(corner_at_code, dtype=np.int32), dtype=wp.int32, device=dev),
-            lattice_rest=wp.array(rest, dtype=m.scalar, device=dev),
-            point_surface=wp.array(surface, dtype=wp.int32, device=dev),
-        )
-        self._edge_rate = wp.zeros_like(self.state.edge_voigt_fraction)
+        tri_a0, tri_g0 = (m.tri_rest_area.numpy().astype(np.float64), m.tri_rest_grad.numpy().astype(np.float64))
+        tet_v0 = m.tet_rest_volume.numpy().astype(np.float64).reshape(-1, len(cells), 5)
+        tet_g0 = m.tet_rest_grad.numpy().astype(np.float64).reshape(-1, len(cells), 5)
+        rows = max(len(edge_rest), len(tri_a0), len(tet_v0))
+        rest = np.zeros((rows, REST_COUNT))
+
+        def fill(values):
+            """The class mean of each row, or None where an element differs from it."""
+            values = np.broadcast_to(values, (rows, values.shape[1]) + values.shape[2:])
+            mean = values.mean(axis=1)
+            if not np.allclose(values, mean[:, None], rtol=tol, atol=0):
+                return None
+            return mean
+
+        parts = [fill(edge_rest[:, :n_axis]), fill(edge_rest[:, n_axis:]), fill(tri_a0), fill(tri_g0),
+                 fill(tet_v0[:, ~odd_cell]), fill(tet_v0[:, odd_cell]) if odd_cell.any() else None,
+                 fill(tet_g0[:, ~odd_cell]), fill(tet_g0[:, odd_cell]) if odd_cell.any() else None]
+        if not odd_cell.any():  # a single cell: no odd cell, its constants are never read
+            parts[5], parts[7] = np.zeros((rows, 5)), np.zeros((rows, 5))
+        if any(p is None for p in parts):
+            return "its rest state is not a uniform lattice"
+        for r in range(rows):
+            rest[r] = rest_row(*(p[r] for p in parts))
+        self.model.arrays["lattice_rest"] = wp.array(rest, dtype=m.scalar, device=self.device)
+        slots = 2 * ((nx + 1) // 2) * ny * nz  # cells grouped by parity, a row of each padded to ceil(nx / 2)
+        self._cell_forces = wp.zeros((m.worlds, 8, slots), dtype=self._vec3, device=self.device)
+        return None
 
     def explain(self) -> list[str]:
         """One line per kernel launch of a step: name and launch dimensions."""
