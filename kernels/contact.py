@@ -189,7 +189,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         wp.atomic_sub(particle_f, w, i1, force * b[1])
         wp.atomic_sub(particle_f, w, i2, force * b[2])
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def face_contacts(
         tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
         tri_uv: wp.array2d(dtype=vec2),  # [F, 3]
@@ -375,7 +375,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         wp.atomic_sub(particle_f, w, i, force * (scalar(1.0) - t_seg))
         wp.atomic_sub(particle_f, w, j, force * t_seg)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def edge_contacts(
         tri_indices: wp.array2d(dtype=wp.int32),
         sedge: wp.array2d(dtype=wp.int32),  # [SE, 2] surface edges
@@ -489,7 +489,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
         wp.atomic_sub(particle_f, w, v, force)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def vertex_contacts(
         tri_indices: wp.array2d(dtype=wp.int32),
         svert: wp.array(dtype=wp.int32),  # [SV] surface points

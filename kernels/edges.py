@@ -88,7 +88,7 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
         if wp.static(update_state):
             edge_voigt_fraction[w, e] = a + dt * da
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def edge_forces(
         edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
         edge_rest_voigt_length: wp.array2d(dtype=scalar),  # [W or 1, E] L_e [m]

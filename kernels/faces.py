@@ -74,7 +74,7 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
         wp.atomic_add(particle_f, w, ib, fb)
         wp.atomic_add(particle_f, w, ic, fc)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def area_forces(
         tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
         tri_rest_area: wp.array2d(dtype=scalar),  # [W or 1, F] A0 [m^2]

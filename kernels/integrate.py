@@ -103,7 +103,7 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
             if bad_vec(x, position_limit) or bad_vec(v, position_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def integrate_points(
         particle_inv_mass: wp.array2d(dtype=scalar),  # [W or 1, N] [1/kg]
         world_params: wp.array2d(dtype=scalar),
@@ -206,7 +206,7 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: b
             if bad_vec(x, position_limit) or bad_vec(v, position_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_SPHERE)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def integrate_spheres(
         sphere_params: wp.array2d(dtype=scalar),
         world_params: wp.array2d(dtype=scalar),
@@ -249,7 +249,7 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: b
     return integrate_spheres
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def advance_world_step(fail_step: wp.array(dtype=wp.int32), world_step: wp.array(dtype=wp.int32)):
     """Count the steps each world has completed (a failed world stops counting)."""
     w = wp.tid()

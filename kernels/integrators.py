@@ -173,7 +173,7 @@ def rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: 
     _, vec3 = types(scalar)
     point_stage, edge_stage, sphere_stage = stage_funcs(scalar, floor, friction, watchdog, first, last, record)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def rk_stage(
         particle_inv_mass: wp.array2d(dtype=scalar),
         world_params: wp.array2d(dtype=scalar),

@@ -283,7 +283,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         for c in range(8):
             cell_forces[w, c, slot_index] = F[c]
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def lattice_forces(
         nx: int,
         ny: int,
@@ -352,7 +352,7 @@ def lattice_points_kernel(scalar, floor, friction, watchdog, serial):
                 f = f + cell_forces[w, c, ((ox + oy + oz) & 1) * half + (oz * ny + oy) * row_width + ox / 2]
         particle_f[w, p] = f
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def lattice_points(
         nx: int,
         ny: int,

@@ -13,7 +13,7 @@ def observer_kernel(scalar):
 
     _, vec3 = types(scalar)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def observe_sphere(
         sphere: int,  # index of the observed sphere in the world's spheres
         no_failure: int,
@@ -54,7 +54,7 @@ def residual_kernel(scalar):
 
     _, vec3 = types(scalar)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def residual_max(
         edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
         unit_length: wp.array(dtype=wp.float64),  # [E] rest length of the lattice with spacing 1
@@ -103,7 +103,7 @@ def deformation_kernels(scalar, serial: bool):
         damper = (length - rest_length[e]) - voigt
         return i, j, vec2(wp.abs(damper), wp.abs(voigt))
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def deformation_serial(
         w: int,
         edge_indices: wp.array2d(dtype=wp.int32),
@@ -123,7 +123,7 @@ def deformation_kernels(scalar, serial: bool):
             deformation[w, p] = accumulator[0, p] * inv_count[p]
             accumulator[0, p] = vec2(scalar(0.0))
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def deformation_edges(
         w: int,
         edge_indices: wp.array2d(dtype=wp.int32),
@@ -140,7 +140,7 @@ def deformation_kernels(scalar, serial: bool):
         wp.atomic_add(accumulator, 0, i, v)
         wp.atomic_add(accumulator, 0, j, v)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def deformation_points(
         w: int,
         inv_count: wp.array(dtype=scalar),

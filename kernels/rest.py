@@ -12,7 +12,7 @@ from .common import types
 def rest_kernels(scalar):
     _, vec3 = types(scalar)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def edge_rest(
         edge_indices: wp.array2d(dtype=wp.int32),
         points: wp.array2d(dtype=vec3),  # [G, N] rest positions
@@ -23,7 +23,7 @@ def rest_kernels(scalar):
         d = points[g, edge_indices[e, 1]] - points[g, edge_indices[e, 0]]
         rest_voigt_length[g, e] = a0[g] * wp.length(d)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def tri_rest(
         tri_indices: wp.array2d(dtype=wp.int32),
         points: wp.array2d(dtype=vec3),
@@ -37,7 +37,7 @@ def rest_kernels(scalar):
         rest_area[g, t] = scalar(0.5) * wp.length(wp.cross(b - a, c - a))
         rest_grad[g, t] = (wp.length(c - b) + wp.length(a - c) + wp.length(b - a)) / scalar(6.0)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def tet_rest(
         tet_indices: wp.array2d(dtype=wp.int32),
         points: wp.array2d(dtype=vec3),

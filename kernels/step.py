@@ -51,7 +51,7 @@ def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial
             vol_el(w, k - edge_count - tri_count, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
                    particle_q, force_limit, world_step, particle_f, fail_step, fail_kind)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def element_forces(
         edge_count: int,
         tri_count: int,
@@ -129,7 +129,7 @@ def contacts_kernel(scalar, textured, bary_tol, coincide_tol, watchdog, serial):
                     sphere_f, sphere_depth_max, fail_step, fail_kind)
 
     def make(serial_variant):
-        @wp.kernel(module="unique")
+        @wp.kernel(module="unique", enable_backward=False)
         def contacts(
             tri_count: int,
             sedge_count: int,
@@ -186,7 +186,7 @@ def points_serial_kernel(scalar, floor, friction, watchdog):
     _, vec3 = types(scalar)
     point_el = point_kernel(scalar, floor, friction, watchdog, 0).element
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def integrate_points_serial(
         particle_inv_mass: wp.array2d(dtype=scalar),
         world_params: wp.array2d(dtype=scalar),
@@ -213,7 +213,7 @@ def finish_step_kernel(scalar, floor, friction, watchdog, last_substep):
     _, vec3 = types(scalar)
     sphere_el = sphere_kernel(scalar, floor, friction, watchdog, last_substep).element
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def finish_step(
         sphere_params: wp.array2d(dtype=scalar),
         world_params: wp.array2d(dtype=scalar),

@@ -78,7 +78,7 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
         wp.atomic_add(particle_f, w, ic, fc)
         wp.atomic_add(particle_f, w, id, fd)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def volume_forces(
         tet_indices: wp.array2d(dtype=wp.int32),  # [T, 4]
         tet_rest_volume: wp.array2d(dtype=scalar),  # [W or 1, T] signed V0 [m^3]

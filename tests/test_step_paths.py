@@ -28,10 +28,17 @@ def test_fused_step_matches_scatter_path(device, over):
 
 def test_auto_path_picks_scatter_for_end_of_step_edges():
     scene = wr.load_scene(PAPER_SCENE, {"simulation.edge_state_update": "end_of_step"})
-    assert wr.Simulator(scene).path == "scatter"
-    assert wr.Simulator(wr.load_scene(PAPER_SCENE)).path == "fused"
-    with pytest.raises(ValueError, match="end_of_step"):
-        wr.Simulator(scene, path="fused")
+    assert wr.Simulator(scene, device="cpu").path == "scatter"
+    assert wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu").path == "fused"
+    for path in ("fused", "lattice"):
+        with pytest.raises(ValueError, match="end_of_step"):
+            wr.Simulator(scene, path=path)
+
+
+def test_lattice_step_explains_its_kernels():
+    lines = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice").explain()
+    assert [ln.split("[")[0].split(" ")[0] for ln in lines] == [
+        "lattice_forces", "contacts_textured", "lattice_integrate_points", "finish_step"]
 
 
 LATTICE_CASES = [{}, {"material.shape_forces": "gradient", "material.voigt_damping": "axial",
@@ -42,8 +49,8 @@ LATTICE_CASES = [{}, {"material.shape_forces": "gradient", "material.voigt_dampi
 
 
 @pytest.mark.parametrize("over", LATTICE_CASES)
-def test_lattice_gather_step_matches_scatter_path(device, over):
-    """One thread per point gathering its edges, tets and triangles by index arithmetic: the same forces."""
+def test_lattice_step_matches_scatter_path(device, over):
+    """One thread per cell, its elements found by index arithmetic, forces gathered per point: the same step."""
     scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 400, "simulation.precision": "float64", **over})
     runs = {}
     for path in ("scatter", "lattice"):
@@ -54,7 +61,7 @@ def test_lattice_gather_step_matches_scatter_path(device, over):
         np.testing.assert_allclose(a, b, atol=1e-9, rtol=0)  # summation order only
 
 
-def test_lattice_gather_step_batched_worlds(device):
+def test_lattice_step_batched_worlds(device):
     base = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"})
     worlds = [base.with_overrides({"material.kv": kv, "object.spacing": h})
               for kv, h in ((800.0, 0.6), (1200.0, 0.55), (1000.0, 0.65))]
@@ -62,3 +69,25 @@ def test_lattice_gather_step_batched_worlds(device):
     for w, scene in enumerate(worlds):
         alone = wr.Simulator(scene, device=device, path="scatter").run(300).sphere_q[:, 0]
         np.testing.assert_allclose(batch[:, w], alone, atol=1e-9, rtol=0)
+
+
+def test_lattice_step_needs_a_uniform_rest_state():
+    """The lattice step reads one rest constant per element class: a rest state that differs is refused."""
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice")
+    area = sim.model.tri_rest_area.numpy()
+    area[0, 7] *= 1.01
+    sim.model.tri_rest_area.assign(area)
+    assert "not a uniform lattice" in sim._lattice_tables()
+
+
+def test_lattice_step_watchdog_freezes_the_failed_world_like_the_fused_step(device):
+    base = wr.load_scene(PAPER_SCENE)
+    worlds = [base, base.with_overrides({"material.kv": 1e8})]
+    runs = {}
+    for path in ("fused", "lattice"):
+        res = wr.Simulator(worlds, device=device, path=path).run(300)
+        runs[path] = res
+        assert [f["world"] for f in res.failures] == [1]
+        assert res.steps_done[0] == 300 and np.isfinite(res.sphere_q[:, 0]).all()
+    assert runs["lattice"].failures[0]["kind"] == runs["fused"].failures[0]["kind"]
+    assert abs(runs["lattice"].failures[0]["step"] - runs["fused"].failures[0]["step"]) <= 1

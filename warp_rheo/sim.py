@@ -56,9 +56,6 @@ class RunResult:
         return not self.failures and bool(np.isfinite(self.sphere_q).all() and np.isfinite(self.sphere_qd).all())
 
 
-LATTICE_AUTO = "fused"  # set to "lattice" once it is faster
-
-
 class Simulator:
     """Advance one scene, or W worlds of scenes that share their structure, on one Warp device.
 
@@ -69,9 +66,9 @@ class Simulator:
         watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
         path: "scatter" (one launch per element type, the reference path), "fused" (four launches a step:
             element forces, contacts, points, spheres; one thread per element, or one per world on the CPU),
-            "lattice" (one thread per point gathering its edges, tets and triangles by index arithmetic, no
-            atomics in the element forces; for large lattices on a GPU), or "auto" (fused where it applies:
-            every option except ``edge_state_update = "end_of_step"``, which takes the scatter path).
+            "lattice" (the box lattice by index arithmetic: one thread per cell, no atomics, deterministic), or
+            "auto": "fused", or "scatter" for ``edge_state_update = "end_of_step"``, which the other two do not
+            implement. "lattice" is opt-in: faster paths are chosen automatically only where they are measured.
     """
 
     position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
@@ -94,14 +91,13 @@ class Simulator:
         self.serial = self.device.is_cpu
         self._graphs: dict = {}
         _, self._vec3 = types(self.model.scalar)
-        if path in ("auto", "lattice") and fused_ok:
+        if path == "lattice":
+            # opt-in until it is timed on a GPU: on the CPU the fused serial loop is faster (tools/bench_lattice.py)
             why_not = self._lattice_tables()
-            if path == "lattice" and why_not:
+            if why_not:
                 raise ValueError(f"the lattice step does not apply: {why_not}; use path='fused'")
-            if path == "auto":
-                path = "fused" if why_not else LATTICE_AUTO
         if path == "auto":
-            path = "scatter"
+            path = "fused" if fused_ok else "scatter"
         self.path = path
         W, S = self.model.worlds, self.model.features.spheres
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
@@ -267,7 +263,9 @@ class Simulator:
         nx, ny, nz = lat.dims
         if min(nx, ny, nz) < 2:
             return "the lattice has fewer than 2 points along an axis"
-        tol = 1e-12 if m.scalar == wp.float64 else 1e-5
+        # float32 rest values scatter with the rounding of the positions, which grows with the lattice extent
+        # (1e-5 at 129^3): the class mean is the better constant
+        tol = 1e-12 if m.scalar == wp.float64 else 1e-4
         n_axis = (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
         cells = np.arange((nx - 1) * (ny - 1) * (nz - 1))
         cx, cy, cz = cells % (nx - 1), (cells // (nx - 1)) % (ny - 1), cells // ((nx - 1) * (ny - 1))
@@ -279,13 +277,15 @@ class Simulator:
         rows = max(len(edge_rest), len(tri_a0), len(tet_v0))
         rest = np.zeros((rows, REST_COUNT))
 
+        worst = []
+
         def fill(values):
             """The class mean of each row, or None where an element differs from it."""
             values = np.broadcast_to(values, (rows, values.shape[1]) + values.shape[2:])
             mean = values.mean(axis=1)
-            if not np.allclose(values, mean[:, None], rtol=tol, atol=0):
-                return None
-            return mean
+            dev = float(np.max(np.abs(values - mean[:, None]) / np.maximum(np.abs(mean[:, None]), 1e-300)))
+            worst.append(dev)
+            return None if dev > tol else mean
 
         parts = [fill(edge_rest[:, :n_axis]), fill(edge_rest[:, n_axis:]), fill(tri_a0), fill(tri_g0),
                  fill(tet_v0[:, ~odd_cell]), fill(tet_v0[:, odd_cell]) if odd_cell.any() else None,
@@ -293,7 +293,7 @@ class Simulator:
         if not odd_cell.any():  # a single cell: no odd cell, its constants are never read
             parts[5], parts[7] = np.zeros((rows, 5)), np.zeros((rows, 5))
         if any(p is None for p in parts):
-            return "its rest state is not a uniform lattice"
+            return f"its rest state is not a uniform lattice (relative deviation {max(worst):.1e} > {tol:.0e})"
         for r in range(rows):
             rest[r] = rest_row(*(p[r] for p in parts))
         self.model.arrays["lattice_rest"] = wp.array(rest, dtype=m.scalar, device=self.device)
