@@ -153,6 +153,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         dy_a, dy_b = (0, 5) if even else (1, 4)
         dz_a, dz_b = (0, 3) if even else (1, 2)
         tri_slots = wp.types.matrix(shape=(6, 6), dtype=wp.int32)(*[s for face in tri for tr in face for s in tr])
+        tet_slots = wp.types.matrix(shape=(5, 4), dtype=wp.int32)(*[s for tet in t for s in tet])
 
         @wp.func(module="unique")
         def elements(
@@ -166,21 +167,12 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
             if wp.static(volume_on):
                 if real:
                     kvol = world_params[row, P_K_VOLUME]
-                    F = add_tet(X, F, wp.static(t[0][0]), wp.static(t[0][1]), wp.static(t[0][2]), wp.static(t[0][3]),
-                                w, lattice_rest[rrow, col], kvol, lattice_rest[rrow, gcol], force_limit, world_step,
-                                fail_step, fail_kind)
-                    F = add_tet(X, F, wp.static(t[1][0]), wp.static(t[1][1]), wp.static(t[1][2]), wp.static(t[1][3]),
-                                w, lattice_rest[rrow, col + 1], kvol, lattice_rest[rrow, gcol + 1], force_limit,
-                                world_step, fail_step, fail_kind)
-                    F = add_tet(X, F, wp.static(t[2][0]), wp.static(t[2][1]), wp.static(t[2][2]), wp.static(t[2][3]),
-                                w, lattice_rest[rrow, col + 2], kvol, lattice_rest[rrow, gcol + 2], force_limit,
-                                world_step, fail_step, fail_kind)
-                    F = add_tet(X, F, wp.static(t[3][0]), wp.static(t[3][1]), wp.static(t[3][2]), wp.static(t[3][3]),
-                                w, lattice_rest[rrow, col + 3], kvol, lattice_rest[rrow, gcol + 3], force_limit,
-                                world_step, fail_step, fail_kind)
-                    F = add_tet(X, F, wp.static(t[4][0]), wp.static(t[4][1]), wp.static(t[4][2]), wp.static(t[4][3]),
-                                w, lattice_rest[rrow, col + 4], kvol, lattice_rest[rrow, gcol + 4], force_limit,
-                                world_step, fail_step, fail_kind)
+                    for k in range(5):
+                        # k is unrolled; the slots of tet k are constants
+                        F = add_tet(X, F, wp.static(tet_slots)[k, 0], wp.static(tet_slots)[k, 1],
+                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w,
+                                    lattice_rest[rrow, col + k], kvol, lattice_rest[rrow, gcol + k], force_limit,
+                                    world_step, fail_step, fail_kind)
             if wp.static(edges_on):
                 rd = lattice_rest[rrow, REST_DIAG]
                 kv = world_params[row, P_KV]
