@@ -89,18 +89,18 @@ def helpers(scalar):
     """``@wp.func`` helpers specialised to one scalar type, returned as a namespace."""
     vec2, vec3 = types(scalar)
 
-    @wp.func
+    @wp.func(inline=True)
     def param_row(table: wp.array2d(dtype=scalar), w: int):
         # tables have 1 row (broadcast) or one per world: a min, not a modulo (an integer division per element)
         return wp.min(w, table.shape[0] - 1)
 
-    @wp.func
+    @wp.func(inline=True)
     def sphere_row(sphere_params: wp.array2d(dtype=scalar), sphere_count: int, w: int, s: int):
         if sphere_params.shape[0] == sphere_count:
             return s  # broadcast: one row per sphere for every world
         return w * sphere_count + s
 
-    @wp.func
+    @wp.func(inline=True)
     def record_failure(
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
@@ -112,7 +112,7 @@ def helpers(scalar):
         if old > world_step[w]:
             fail_kind[w] = kind
 
-    @wp.func
+    @wp.func(inline=True)
     def unit(v: vec3):
         # v / |v| with one division (a vector divide is three); the zero vector stays zero like wp.normalize
         length = wp.length(v)
@@ -120,19 +120,19 @@ def helpers(scalar):
             return v * (scalar(1.0) / length)
         return vec3(scalar(0.0))
 
-    @wp.func
+    @wp.func(inline=True)
     def bad_vec(v: vec3, limit: scalar):
         # NaN fails every comparison, so "not (|v| <= limit)" catches NaN, inf and runaway values at once
         return not (wp.abs(v[0]) <= limit and wp.abs(v[1]) <= limit and wp.abs(v[2]) <= limit)
 
-    @wp.func
+    @wp.func(inline=True)
     def texel_coords(n: int, t: scalar):
         # clamp to the edge texels, then split into a lower index and a weight
         x = wp.clamp(t, scalar(0.0), scalar(n - 1))
         i0 = wp.min(int(wp.floor(x)), n - 1)
         return i0, wp.min(i0 + 1, n - 1), x - scalar(i0)
 
-    @wp.func
+    @wp.func(inline=True)
     def sample_bilinear(img: wp.array2d(dtype=Any), uv: vec2):
         """Bilinear lookup of raw 8-bit values (grey or RGB texels); uv (0, 0) is the image's bottom-left corner."""
         h = img.shape[0]
@@ -143,7 +143,7 @@ def helpers(scalar):
         bottom = img[y1, x0] * (scalar(1.0) - fx) + img[y1, x1] * fx
         return top * (scalar(1.0) - fy) + bottom * fy
 
-    @wp.func
+    @wp.func(inline=True)
     def plane_barycentric(p: vec3, a: vec3, b: vec3, c: vec3):
         """Barycentric weights of the projection of p on the plane of (a, b, c)."""
         v0 = b - a
@@ -159,7 +159,7 @@ def helpers(scalar):
         b2 = (d00 * d21 - d01 * d20) / denom
         return vec3(scalar(1.0) - b1 - b2, b1, b2)
 
-    @wp.func
+    @wp.func(inline=True)
     def closest_point_region(p: vec3, a: vec3, b: vec3, c: vec3):
         """Ericson, Real-Time Collision Detection 5.1.5: the closest point of triangle (a, b, c) to p.
 

@@ -29,7 +29,7 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
     h = helpers(scalar)
     plane_barycentric, sample_bilinear = h.plane_barycentric, h.sample_bilinear
 
-    @wp.func
+    @wp.func(inline=True)
     def face_candidate(
         p: vec3,
         x0: vec3,
@@ -70,7 +70,7 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
     param_row, sample_bilinear, bad_vec, record_failure = h.param_row, h.sample_bilinear, h.bad_vec, h.record_failure
     face_candidate = contact_funcs(scalar, textured, bary_tol)
 
-    @wp.func
+    @wp.func(inline=True)
     def face_contacts_element(
         w: int,
         s: int,
@@ -252,13 +252,13 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
     param_row, plane_barycentric, closest_point_region = h.param_row, h.plane_barycentric, h.closest_point_region
     bad_vec, record_failure = h.bad_vec, h.record_failure
 
-    @wp.func
+    @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
         b = plane_barycentric(p, x0, x1, x2)
         tol = scalar(-bary_tol)
         return b[0] >= tol and b[1] >= tol and b[2] >= tol
 
-    @wp.func
+    @wp.func(inline=True)
     def edge_region_of(tri: int, tri_indices: wp.array2d(dtype=wp.int32), i: int, j: int, region: int):
         # region 4 = edge (v0, v1), 5 = (v1, v2), 6 = (v2, v0) -> is it the surface edge {i, j}?
         a = tri_indices[tri, 0]
@@ -274,7 +274,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
             eb = a
         return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
 
-    @wp.func
+    @wp.func(inline=True)
     def apply_contact(
         w: int,
         s: int,
@@ -300,7 +300,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
             wp.atomic_max(sphere_depth_max, w, s, phi)
         return force
 
-    @wp.func
+    @wp.func(inline=True)
     def edge_contacts_element(
         w: int,
         s: int,
@@ -417,7 +417,7 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
             fail_kind,
         )
 
-    @wp.func
+    @wp.func(inline=True)
     def vertex_contacts_element(
         w: int,
         s: int,

@@ -15,7 +15,7 @@ def edge_math_func(scalar, axial: bool, force_clamp: bool):
     """The three-element edge of MODEL.md section 2 as a pure function: (force on i, da/dt)."""
     _, vec3 = types(scalar)
 
-    @wp.func
+    @wp.func(inline=True)
     def edge_math(xi: vec3, xj: vec3, vi: vec3, vj: vec3, a: scalar, rest: scalar, kv: scalar, cv: scalar,
                   cd: scalar):
         d = xj - xi
@@ -55,7 +55,7 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     edge_math = edge_math_func(scalar, axial, force_clamp)
 
-    @wp.func
+    @wp.func(inline=True)
     def edge_forces_element(
         w: int,
         e: int,

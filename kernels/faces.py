@@ -13,7 +13,7 @@ def tri_math_func(scalar, gradient: bool):
     _, vec3 = types(scalar)
     unit = helpers(scalar).unit
 
-    @wp.func
+    @wp.func(inline=True)
     def tri_math(xa: vec3, xb: vec3, xc: vec3, rest: scalar, k_area: scalar, rest_grad: scalar):
         normal = wp.cross(xb - xa, xc - xa)
         twice_area = wp.length(normal)
@@ -45,7 +45,7 @@ def area_kernel(scalar, gradient: bool, watchdog: bool):
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     tri_math = tri_math_func(scalar, gradient)
 
-    @wp.func
+    @wp.func(inline=True)
     def area_forces_element(
         w: int,
         t: int,

@@ -31,7 +31,7 @@ from .common import (
 def floor_func(scalar, friction: bool):
     _, vec3 = types(scalar)
 
-    @wp.func
+    @wp.func(inline=True)
     def floor_force(
         depth: scalar, vel: vec3, k_floor: scalar, c_floor: scalar, mu: scalar, dt: scalar, inv_mass: scalar
     ):
@@ -58,7 +58,7 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     floor_force = floor_func(scalar, friction)
 
-    @wp.func
+    @wp.func(inline=True)
     def integrate_points_element(
         w: int,
         i: int,
@@ -146,7 +146,7 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: b
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     floor_force = floor_func(scalar, friction)
 
-    @wp.func
+    @wp.func(inline=True)
     def integrate_spheres_element(
         w: int,
         s: int,

@@ -100,7 +100,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
     tri_math = tri_math_func(scalar, gradient)
     tet_math = tet_math_func(scalar, gradient)
 
-    @wp.func
+    @wp.func(inline=True)
     def add_edge(X: mat83, V: mat83, F: mat83, i: int, j: int, w: int, e: int, rest: scalar, kv: scalar,
                  cv: scalar, cd: scalar, dt: scalar, edge_voigt_fraction: wp.array2d(dtype=scalar),
                  force_limit: scalar, world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
@@ -115,7 +115,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         F[j] = F[j] - force
         return F
 
-    @wp.func
+    @wp.func(inline=True)
     def add_tet(X: mat83, F: mat83, a: int, b: int, c: int, d: int, w: int, rest: scalar, k_volume: scalar,
                 rest_grad: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
@@ -129,7 +129,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         F[d] = F[d] + fd
         return F
 
-    @wp.func
+    @wp.func(inline=True)
     def add_tri(X: mat83, F: mat83, a: int, b: int, c: int, w: int, rest: scalar, k_area: scalar,
                 rest_grad: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
@@ -155,7 +155,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         tri_slots = wp.types.matrix(shape=(6, 6), dtype=wp.int32)(*[s for face in tri for tr in face for s in tr])
         tet_slots = wp.types.matrix(shape=(5, 4), dtype=wp.int32)(*[s for tet in t for s in tet])
 
-        @wp.func(module="unique")
+        @wp.func(module="unique", inline=True)
         def elements(
             X: mat83, V: mat83, F: mat83, w: int, real: bool, diag_x: bool, diag_y: bool, diag_z: bool,
             faces: vec6i, e_x: int, e_y: int, e_z: int,
@@ -208,7 +208,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
     even_elements = parity_elements(True)
     odd_elements = parity_elements(False)
 
-    @wp.func
+    @wp.func(inline=True)
     def one_cell(
         w: int, x: int, y: int, z: int, nx: int, ny: int, nz: int, row_width: int,
         lattice_rest: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
@@ -327,12 +327,10 @@ def lattice_points_kernel(scalar, floor, friction, watchdog, serial):
     _, vec3 = types(scalar)
     point_el = point_kernel(scalar, floor, friction, watchdog, 0).element
 
-    @wp.func
-    def gather_point(w: int, p: int, nx: int, ny: int, nz: int, row_width: int,
+    @wp.func(inline=True)
+    def gather_point(w: int, x: int, y: int, z: int, nx: int, ny: int, nz: int, row_width: int,
                      cell_forces: wp.array3d(dtype=vec3), particle_f: wp.array2d(dtype=vec3)):
-        x = p % nx
-        y = (p / nx) % ny
-        z = p / (nx * ny)
+        p = (z * ny + y) * nx + x
         half = row_width * ny * nz
         f = particle_f[w, p]
         for c in range(8):
@@ -343,6 +341,7 @@ def lattice_points_kernel(scalar, floor, friction, watchdog, serial):
                 # the cell with origin o holds this point in slot c; cells are stored grouped by parity
                 f = f + cell_forces[w, c, ((ox + oy + oz) & 1) * half + (oz * ny + oy) * row_width + ox / 2]
         particle_f[w, p] = f
+        return p
 
     @wp.kernel(module="unique", enable_backward=False)
     def lattice_points(
@@ -367,16 +366,18 @@ def lattice_points_kernel(scalar, floor, friction, watchdog, serial):
             if wp.static(watchdog):
                 if fail_step[w] != NO_FAILURE:
                     return
-            for p in range(particle_q.shape[1]):
-                gather_point(w, p, nx, ny, nz, row_width, cell_forces, particle_f)
-                point_el(w, p, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q,
-                         particle_qd, particle_f, fail_step, fail_kind)
+            for z in range(nz):
+                for y in range(ny):
+                    for x in range(nx):
+                        p = gather_point(w, x, y, z, nx, ny, nz, row_width, cell_forces, particle_f)
+                        point_el(w, p, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q,
+                                 particle_qd, particle_f, fail_step, fail_kind)
         else:
-            w, p = wp.tid()
+            w, z, y, x = wp.tid()
             if wp.static(watchdog):
                 if fail_step[w] != NO_FAILURE:
                     return
-            gather_point(w, p, nx, ny, nz, row_width, cell_forces, particle_f)
+            p = gather_point(w, x, y, z, nx, ny, nz, row_width, cell_forces, particle_f)
             point_el(w, p, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q, particle_qd,
                      particle_f, fail_step, fail_kind)
 

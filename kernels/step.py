@@ -29,7 +29,7 @@ def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial
     area_el = area_kernel(scalar, gradient, watchdog).element
     vol_el = volume_kernel(scalar, gradient, watchdog).element
 
-    @wp.func
+    @wp.func(inline=True)
     def one_element(
         w: int, k: int, edge_count: int, tri_count: int, edge_indices: wp.array2d(dtype=wp.int32),
         edge_rest_voigt_length: wp.array2d(dtype=scalar), tri_indices: wp.array2d(dtype=wp.int32),

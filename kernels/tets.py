@@ -13,7 +13,7 @@ def tet_math_func(scalar, gradient: bool):
     _, vec3 = types(scalar)
     unit = helpers(scalar).unit
 
-    @wp.func
+    @wp.func(inline=True)
     def tet_math(xa: vec3, xb: vec3, xc: vec3, xd: vec3, rest: scalar, k_volume: scalar, rest_grad: scalar):
         ra = xa - xd
         rb = xb - xd
@@ -47,7 +47,7 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
     param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
     tet_math = tet_math_func(scalar, gradient)
 
-    @wp.func
+    @wp.func(inline=True)
     def volume_forces_element(
         w: int,
         t: int,

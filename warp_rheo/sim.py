@@ -245,7 +245,7 @@ class Simulator:
                         [nx, ny, nz, row_width, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt,
                          flim, s.world_step, s.edge_voigt_fraction, self._cell_forces, *fail])
         points = Launch("lattice_integrate_points", lattice_points_kernel(sc, f.floor, f.friction, wd, serial),
-                        (W,) if serial else (W, m.lattice.point_count),
+                        (W,) if serial else (W, nz, ny, nx),
                         [nx, ny, nz, row_width, self._cell_forces, m.particle_inv_mass, m.world_params, dt, plim,
                          s.world_step, s.particle_q, s.particle_qd, s.particle_f, *fail])
         return forces, points
