@@ -1,8 +1,8 @@
-"""Fused step kernels: the same per-element functions as the one-kernel-per-element-type path, in four launches.
+"""Fused step kernels: the same per-element functions as the one-kernel-per-element-type path, in three launches.
 
-``element_forces`` runs edges, surface triangles and tets in one launch (a thread per element, the element
-kind picked by the thread's index range, forces scattered atomically); ``contacts`` runs face, edge and vertex
-contacts in one launch; ``integrate_points`` updates the points; ``finish_step`` integrates the spheres of a
+``step_forces`` runs edges, surface triangles, tets and the face, edge and vertex contacts of every sphere in
+one launch (a thread per element or contact feature, its kind picked by the thread's index range, forces
+scattered atomically); ``integrate_points`` updates the points; ``finish_step`` integrates the spheres of a
 world and advances its step counter (one thread per world, so no other thread of the step reads the counter
 while it changes).
 
@@ -23,7 +23,8 @@ from .tets import volume_kernel
 
 
 @functools.cache
-def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial):
+def element_dispatch(scalar, axial, force_clamp, gradient, watchdog):
+    """Element k of a world: edges first, then surface triangles, then tets."""
     _, vec3 = types(scalar)
     edge_el = edge_kernel(scalar, axial, force_clamp, True, True, watchdog).element
     area_el = area_kernel(scalar, gradient, watchdog).element
@@ -40,7 +41,6 @@ def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial
         world_step: wp.array(dtype=wp.int32), edge_voigt_fraction: wp.array2d(dtype=scalar),
         particle_f: wp.array2d(dtype=vec3), fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
     ):
-        # element k of the world: edges first, then surface triangles, then tets
         if k < edge_count:
             edge_el(w, k, edge_indices, edge_rest_voigt_length, world_params, particle_q, particle_qd, dt,
                     force_limit, world_step, edge_voigt_fraction, particle_f, fail_step, fail_kind)
@@ -51,55 +51,18 @@ def element_forces_kernel(scalar, axial, force_clamp, gradient, watchdog, serial
             vol_el(w, k - edge_count - tri_count, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
                    particle_q, force_limit, world_step, particle_f, fail_step, fail_kind)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def element_forces(
-        edge_count: int,
-        tri_count: int,
-        tet_count: int,
-        edge_indices: wp.array2d(dtype=wp.int32),
-        edge_rest_voigt_length: wp.array2d(dtype=scalar),
-        tri_indices: wp.array2d(dtype=wp.int32),
-        tri_rest_area: wp.array2d(dtype=scalar),
-        tri_rest_grad: wp.array2d(dtype=scalar),
-        tet_indices: wp.array2d(dtype=wp.int32),
-        tet_rest_volume: wp.array2d(dtype=scalar),
-        tet_rest_grad: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        dt: scalar,
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        if wp.static(serial):
-            w = wp.tid()
-            for k in range(edge_count + tri_count + tet_count):
-                one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
-                            tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
-                            particle_q, particle_qd, dt, force_limit, world_step, edge_voigt_fraction, particle_f,
-                            fail_step, fail_kind)
-        else:
-            w, k = wp.tid()
-            one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
-                        tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
-                        particle_q, particle_qd, dt, force_limit, world_step, edge_voigt_fraction, particle_f,
-                        fail_step, fail_kind)
-
-    return element_forces
+    return one_element
 
 
 @functools.cache
-def contacts_kernel(scalar, textured, bary_tol, coincide_tol, watchdog, serial):
+def contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog):
+    """Contact feature k of sphere s: faces first, then surface edges, then surface vertices."""
     vec2, vec3 = types(scalar)
     face_el = face_contact_kernel(scalar, textured, bary_tol, coincide_tol, watchdog).element
     ek, vk = feature_contact_kernels(scalar, bary_tol, watchdog)
     edge_el, vert_el = ek.element, vk.element
 
-    @wp.func
+    @wp.func(inline=True)
     def one_contact(
         w: int, s: int, k: int, tri_count: int, sedge_count: int,
         tri_indices: wp.array2d(dtype=wp.int32), tri_uv: wp.array2d(dtype=vec2),
@@ -128,57 +91,96 @@ def contacts_kernel(scalar, textured, bary_tol, coincide_tol, watchdog, serial):
                     sphere_params, particle_q, particle_qd, sphere_q, sphere_qd, force_limit, world_step, particle_f,
                     sphere_f, sphere_depth_max, fail_step, fail_kind)
 
-    def make(serial_variant):
-        @wp.kernel(module="unique", enable_backward=False)
-        def contacts(
-            tri_count: int,
-            sedge_count: int,
-            feature_count: int,
-            tri_indices: wp.array2d(dtype=wp.int32),
-            tri_uv: wp.array2d(dtype=vec2),
-            tri_textured: wp.array(dtype=wp.int32),
-            tri_nbr_offsets: wp.array(dtype=wp.int32),
-            tri_nbr: wp.array(dtype=wp.int32),
-            height_map: wp.array2d(dtype=scalar),
-            normal_map: wp.array2d(dtype=vec3),
-            sedge: wp.array2d(dtype=wp.int32),
-            sedge_tris: wp.array2d(dtype=wp.int32),
-            svert: wp.array(dtype=wp.int32),
-            svert_offsets: wp.array(dtype=wp.int32),
-            svert_tris: wp.array(dtype=wp.int32),
-            world_params: wp.array2d(dtype=scalar),
-            sphere_params: wp.array2d(dtype=scalar),
-            particle_q: wp.array2d(dtype=vec3),
-            particle_qd: wp.array2d(dtype=vec3),
-            sphere_q: wp.array2d(dtype=vec3),
-            sphere_qd: wp.array2d(dtype=vec3),
-            force_limit: scalar,
-            world_step: wp.array(dtype=wp.int32),
-            particle_f: wp.array2d(dtype=vec3),
-            sphere_f: wp.array2d(dtype=vec3),
-            sphere_depth_max: wp.array2d(dtype=scalar),
-            fail_step: wp.array(dtype=wp.int32),
-            fail_kind: wp.array(dtype=wp.int32),
-        ):
-            if wp.static(serial_variant):
-                w = wp.tid()
+    return one_contact
+
+
+@functools.cache
+def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coincide_tol, watchdog, serial,
+                  elements: bool, contacts: bool):
+    """Every force of a step in one launch: thread k of a world takes element k (edges, triangles, tets),
+    then the contact features of each sphere. Both read only the start-of-step state and scatter into the
+    force accumulators, so one launch holds them; on the CPU one thread per world runs elements then contacts."""
+    vec2, vec3 = types(scalar)
+    one_element = element_dispatch(scalar, axial, force_clamp, gradient, watchdog)
+    one_contact = contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def step_forces(
+        edge_count: int,
+        tri_count: int,
+        tet_count: int,
+        edge_indices: wp.array2d(dtype=wp.int32),
+        edge_rest_voigt_length: wp.array2d(dtype=scalar),
+        tri_indices: wp.array2d(dtype=wp.int32),
+        tri_rest_area: wp.array2d(dtype=scalar),
+        tri_rest_grad: wp.array2d(dtype=scalar),
+        tet_indices: wp.array2d(dtype=wp.int32),
+        tet_rest_volume: wp.array2d(dtype=scalar),
+        tet_rest_grad: wp.array2d(dtype=scalar),
+        face_count: int,  # contact features: faces, then surface edges, then surface vertices
+        sedge_count: int,
+        feature_count: int,
+        tri_uv: wp.array2d(dtype=vec2),
+        tri_textured: wp.array(dtype=wp.int32),
+        tri_nbr_offsets: wp.array(dtype=wp.int32),
+        tri_nbr: wp.array(dtype=wp.int32),
+        height_map: wp.array2d(dtype=scalar),
+        normal_map: wp.array2d(dtype=vec3),
+        sedge: wp.array2d(dtype=wp.int32),
+        sedge_tris: wp.array2d(dtype=wp.int32),
+        svert: wp.array(dtype=wp.int32),
+        svert_offsets: wp.array(dtype=wp.int32),
+        svert_tris: wp.array(dtype=wp.int32),
+        world_params: wp.array2d(dtype=scalar),
+        sphere_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3),
+        dt: scalar,
+        force_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        edge_voigt_fraction: wp.array2d(dtype=scalar),
+        particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3),
+        sphere_depth_max: wp.array2d(dtype=scalar),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        n_el = edge_count + tri_count + tet_count
+        if wp.static(serial):
+            w = wp.tid()
+            if wp.static(elements):
+                for k in range(n_el):
+                    one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
+                                tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
+                                world_params, particle_q, particle_qd, dt, force_limit, world_step,
+                                edge_voigt_fraction, particle_f, fail_step, fail_kind)
+            if wp.static(contacts):
                 for s in range(sphere_q.shape[1]):
                     for k in range(feature_count):
-                        one_contact(w, s, k, tri_count, sedge_count, tri_indices, tri_uv, tri_textured,
+                        one_contact(w, s, k, face_count, sedge_count, tri_indices, tri_uv, tri_textured,
                                     tri_nbr_offsets, tri_nbr, height_map, normal_map, sedge, sedge_tris, svert,
                                     svert_offsets, svert_tris, world_params, sphere_params, particle_q, particle_qd,
                                     sphere_q, sphere_qd, force_limit, world_step, particle_f, sphere_f,
                                     sphere_depth_max, fail_step, fail_kind)
-            else:
-                w, s, k = wp.tid()
-                one_contact(w, s, k, tri_count, sedge_count, tri_indices, tri_uv, tri_textured, tri_nbr_offsets,
-                            tri_nbr, height_map, normal_map, sedge, sedge_tris, svert, svert_offsets, svert_tris,
-                            world_params, sphere_params, particle_q, particle_qd, sphere_q, sphere_qd, force_limit,
-                            world_step, particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
+        else:
+            w, k = wp.tid()
+            if k < n_el:
+                if wp.static(elements):
+                    one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
+                                tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
+                                world_params, particle_q, particle_qd, dt, force_limit, world_step,
+                                edge_voigt_fraction, particle_f, fail_step, fail_kind)
+            elif wp.static(contacts):
+                c = k - n_el
+                s = c / feature_count
+                one_contact(w, s, c - s * feature_count, face_count, sedge_count, tri_indices, tri_uv, tri_textured,
+                            tri_nbr_offsets, tri_nbr, height_map, normal_map, sedge, sedge_tris, svert, svert_offsets,
+                            svert_tris, world_params, sphere_params, particle_q, particle_qd, sphere_q, sphere_qd,
+                            force_limit, world_step, particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
 
-        return contacts
-
-    return make(serial)
+    return step_forces
 
 
 @functools.cache

@@ -166,9 +166,13 @@ def contact_force_now(sim):
     """Force on the sphere from the contact kernels alone, for the current state."""
     sim.state.particle_f.zero_()
     sim.state.sphere_f.zero_()
-    for ln in sim.launches():
-        if ln.name.startswith("contacts") or ln.name in ("face_contacts", "face_contacts_textured", "edge_contacts",
-                                                         "vertex_contacts"):
+    path, sim.path = sim.path, "scatter"  # the scatter path launches the contact kernels on their own
+    try:
+        launches = sim.launches()
+    finally:
+        sim.path = path
+    for ln in launches:
+        if ln.name in ("face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"):
             ln(sim.device)
     return sim.state.sphere_f.numpy()[0, 0].astype(np.float64)
 

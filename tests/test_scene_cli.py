@@ -110,10 +110,10 @@ def test_cli_run_writes_csv_and_summary(tmp_path):
 def test_cli_explain_lists_only_what_the_scene_needs(capsys):
     assert main(["run", PAPER, "--explain"]) == 0
     out = capsys.readouterr().out
-    assert "contacts_textured[faces=300" in out and "edges=990,triangles=300,tets=625" in out
+    assert "contacts_textured=1x(faces=300" in out and "edges=990,triangles=300,tets=625" in out
     assert main(["run", PAPER, "--explain", "--set", "texture.enabled=false"]) == 0
     out = capsys.readouterr().out
-    assert "contacts[faces=300" in out and "textured" not in out
+    assert "contacts=1x(faces=300" in out and "textured" not in out
     assert main(["run", PAPER, "--explain", "--set", "texture.enabled=false", "--set", "material.k_area=0",
                  "--set", "sphere.enabled=false"]) == 0
     out = capsys.readouterr().out

@@ -38,7 +38,7 @@ def test_auto_path_picks_scatter_for_end_of_step_edges():
 def test_lattice_step_explains_its_kernels():
     lines = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice").explain()
     assert [ln.split("[")[0].split(" ")[0] for ln in lines] == [
-        "lattice_forces", "contacts_textured", "lattice_integrate_points", "finish_step"]
+        "lattice_forces", "step_forces", "lattice_integrate_points", "finish_step"]
 
 
 LATTICE_CASES = [{}, {"material.shape_forces": "gradient", "material.voigt_damping": "axial",

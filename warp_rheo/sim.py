@@ -64,8 +64,8 @@ class Simulator:
         device: Warp device ("cpu", "cuda:0"); default the Warp default device.
         use_graph: capture the step as a graph and replay it (CPU too).
         watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
-        path: "scatter" (one launch per element type, the reference path), "fused" (four launches a step:
-            element forces, contacts, points, spheres; one thread per element, or one per world on the CPU),
+        path: "scatter" (one launch per element type, the reference path), "fused" (three launches a step:
+            element forces and contacts, points, spheres; one thread per element, or one per world on the CPU),
             "lattice" (the box lattice by index arithmetic: one thread per cell, no atomics, deterministic), or
             "auto": "fused", or "scatter" for ``edge_state_update = "end_of_step"``, which the other two do not
             implement. "lattice" is opt-in: faster paths are chosen automatically only where they are measured.
@@ -175,7 +175,7 @@ class Simulator:
         return out
 
     def _fused_launches(self, history=None) -> list[Launch]:
-        from .kernels.step import contacts_kernel, element_forces_kernel, finish_step_kernel, points_serial_kernel
+        from .kernels.step import finish_step_kernel, forces_kernel, points_serial_kernel
 
         m, s, f = self.model, self.state, self.model.features
         sc = f.scalar
@@ -193,27 +193,28 @@ class Simulator:
         nt = len(lat.tets) if f.volume else 0
         out: list[Launch] = []
         lattice = self._lattice_launches(dt, flim, plim) if self.path == "lattice" else None
+        n_el = 0 if lattice is not None else ne + nf + nt
+        nfc, nse, nsv = len(lat.tris), len(m.sedge), len(m.svert)
+        n_feat = nfc + nse + nsv
         for sub in range(f.substeps):
             if lattice is not None:
                 out.append(lattice[0])
-            elif ne + nf + nt:
-                k = element_forces_kernel(sc, f.axial, f.force_clamp, f.gradient, wd, serial)
-                name = f"element_forces[edges={ne},triangles={nf},tets={nt}]"
-                out.append(Launch(name, k, (W,) if serial else (W, ne + nf + nt),
-                                  [ne, nf, nt, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices,
-                                   m.tri_rest_area, m.tri_rest_grad, m.tet_indices, m.tet_rest_volume,
-                                   m.tet_rest_grad, m.world_params, s.particle_q, s.particle_qd, dt, flim,
-                                   s.world_step, s.edge_voigt_fraction, s.particle_f, *fail]))
-            if S:
-                k = contacts_kernel(sc, f.textured, bary_tol, coincide_tol, wd, serial)
-                nfc, nse, nsv = len(lat.tris), len(m.sedge), len(m.svert)
-                name = f"contacts{'_textured' if f.textured else ''}[faces={nfc},edges={nse},vertices={nsv}]"
-                out.append(Launch(name, k, (W,) if serial else (W, S, nfc + nse + nsv),
-                                  [nfc, nse, nfc + nse + nsv, m.tri_indices, m.tri_uv, m.tri_textured,
-                                   m.tri_nbr_offsets, m.tri_nbr, m.height_map, m.normal_map, m.sedge, m.sedge_tris,
-                                   m.svert, m.svert_offsets, m.svert_tris, m.world_params, m.sphere_params,
-                                   s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, flim, s.world_step,
-                                   s.particle_f, s.sphere_f, s.sphere_depth_max, *fail]))
+            if n_el or S:
+                k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
+                                  serial, n_el > 0, S > 0)
+                parts = [f"edges={ne},triangles={nf},tets={nt}"] if n_el else []
+                if S:
+                    parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
+                                 f"vertices={nsv})")
+                counts = (ne, nf, nt) if n_el else (0, 0, 0)
+                out.append(Launch(f"step_forces[{';'.join(parts)}]", k, (W,) if serial else (W, n_el + S * n_feat),
+                                  [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
+                                   m.tri_rest_grad, m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, nfc, nse,
+                                   n_feat, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr, m.height_map,
+                                   m.normal_map, m.sedge, m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris,
+                                   m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q,
+                                   s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
+                                   s.sphere_f, s.sphere_depth_max, *fail]))
             if lattice is not None:
                 out.append(lattice[1])
             else:
