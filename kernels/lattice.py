@@ -160,8 +160,8 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
             X: mat83, V: mat83, F: mat83, w: int, real: bool, diag_x: bool, diag_y: bool, diag_z: bool,
             faces: vec6i, e_x: int, e_y: int, e_z: int,
             lattice_rest: wp.array2d(dtype=scalar), rrow: int, world_params: wp.array2d(dtype=scalar), row: int,
-            dt: scalar, edge_voigt_fraction: wp.array2d(dtype=scalar), force_limit: scalar,
-            world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
+            kv: scalar, cv: scalar, cd: scalar, dt: scalar, edge_voigt_fraction: wp.array2d(dtype=scalar),
+            force_limit: scalar, world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
             fail_kind: wp.array(dtype=wp.int32),
         ):
             if wp.static(volume_on):
@@ -175,9 +175,6 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
                                     world_step, fail_step, fail_kind)
             if wp.static(edges_on):
                 rd = lattice_rest[rrow, REST_DIAG]
-                kv = world_params[row, P_KV]
-                cv = world_params[row, P_CV]
-                cd = world_params[row, P_CD]
                 if diag_x:
                     F = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, e_x, rd, kv, cv, cd, dt,
                                  edge_voigt_fraction, force_limit, world_step, fail_step, fail_kind)
@@ -238,11 +235,11 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         rrow = param_row(lattice_rest, w)
         n_x = (nx - 1) * ny * nz
         n_y = nx * (ny - 1) * nz
+        kv = world_params[row, P_KV]
+        cv = world_params[row, P_CV]
+        cd = world_params[row, P_CD]
         if wp.static(edges_on):
             ra = lattice_rest[rrow, REST_AXIS]
-            kv = world_params[row, P_KV]
-            cv = world_params[row, P_CV]
-            cd = world_params[row, P_CD]
             if hx:
                 F = add_edge(X, V, F, 0, 1, w, (z * ny + y) * (nx - 1) + x, ra, kv, cv, cd, dt, edge_voigt_fraction,
                              force_limit, world_step, fail_step, fail_kind)
@@ -265,12 +262,12 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         real = hx and hy and hz
         if ((x + y + z) & 1) == 0:
             F = even_elements(X, V, F, w, real, hy and hz, hx and hz, hx and hy, faces, e_x, e_y, e_z, lattice_rest,
-                              rrow, world_params, row, dt, edge_voigt_fraction, force_limit, world_step, fail_step,
-                              fail_kind)
+                              rrow, world_params, row, kv, cv, cd, dt, edge_voigt_fraction, force_limit, world_step,
+                              fail_step, fail_kind)
         else:
             F = odd_elements(X, V, F, w, real, hy and hz, hx and hz, hx and hy, faces, e_x, e_y, e_z, lattice_rest,
-                             rrow, world_params, row, dt, edge_voigt_fraction, force_limit, world_step, fail_step,
-                             fail_kind)
+                             rrow, world_params, row, kv, cv, cd, dt, edge_voigt_fraction, force_limit, world_step,
+                             fail_step, fail_kind)
         slot_index = ((x + y + z) & 1) * (row_width * ny * nz) + (z * ny + y) * row_width + x / 2
         for c in range(8):
             cell_forces[w, c, slot_index] = F[c]

@@ -104,6 +104,43 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
     one_element = element_dispatch(scalar, axial, force_clamp, gradient, watchdog)
     one_contact = contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog)
 
+    @wp.func(inline=True)
+    def one_item(
+        w: int, k: int, n_el: int, edge_count: int, tri_count: int, tet_count: int,
+        edge_indices: wp.array2d(dtype=wp.int32), edge_rest_voigt_length: wp.array2d(dtype=scalar),
+        tri_indices: wp.array2d(dtype=wp.int32), tri_rest_area: wp.array2d(dtype=scalar),
+        tri_rest_grad: wp.array2d(dtype=scalar), tet_indices: wp.array2d(dtype=wp.int32),
+        tet_rest_volume: wp.array2d(dtype=scalar), tet_rest_grad: wp.array2d(dtype=scalar), face_count: int,
+        sedge_count: int, feature_count: int, tri_uv: wp.array2d(dtype=vec2), tri_textured: wp.array(dtype=wp.int32),
+        tri_nbr_offsets: wp.array(dtype=wp.int32), tri_nbr: wp.array(dtype=wp.int32),
+        height_map: wp.array2d(dtype=scalar), normal_map: wp.array2d(dtype=vec3), sedge: wp.array2d(dtype=wp.int32),
+        sedge_tris: wp.array2d(dtype=wp.int32), svert: wp.array(dtype=wp.int32),
+        svert_offsets: wp.array(dtype=wp.int32), svert_tris: wp.array(dtype=wp.int32),
+        world_params: wp.array2d(dtype=scalar), sphere_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3), sphere_q: wp.array2d(dtype=vec3),
+        sphere_qd: wp.array2d(dtype=vec3), dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
+        edge_voigt_fraction: wp.array2d(dtype=scalar), particle_f: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3), sphere_depth_max: wp.array2d(dtype=scalar),
+        fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+    ):
+        # item k of a world: its elements (edges, triangles, tets), then each sphere's contact features
+        if k < n_el:
+            if wp.static(elements):
+                one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
+                            tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, world_params,
+                            particle_q, particle_qd, dt, force_limit, world_step, edge_voigt_fraction, particle_f,
+                            fail_step, fail_kind)
+        elif wp.static(contacts):
+            c = k - n_el
+            s = int(0)  # noqa: UP018 (a Warp loop variable needs its type)
+            while c >= feature_count:  # at most a few spheres: no integer division
+                c -= feature_count
+                s += 1
+            one_contact(w, s, c, face_count, sedge_count, tri_indices, tri_uv, tri_textured, tri_nbr_offsets, tri_nbr,
+                        height_map, normal_map, sedge, sedge_tris, svert, svert_offsets, svert_tris, world_params,
+                        sphere_params, particle_q, particle_qd, sphere_q, sphere_qd, force_limit, world_step,
+                        particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
+
     @wp.kernel(module="unique", enable_backward=False)
     def step_forces(
         edge_count: int,
@@ -150,35 +187,21 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
         n_el = edge_count + tri_count + tet_count
         if wp.static(serial):
             w = wp.tid()
-            if wp.static(elements):
-                for k in range(n_el):
-                    one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
-                                tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
-                                world_params, particle_q, particle_qd, dt, force_limit, world_step,
-                                edge_voigt_fraction, particle_f, fail_step, fail_kind)
-            if wp.static(contacts):
-                for s in range(sphere_q.shape[1]):
-                    for k in range(feature_count):
-                        one_contact(w, s, k, face_count, sedge_count, tri_indices, tri_uv, tri_textured,
-                                    tri_nbr_offsets, tri_nbr, height_map, normal_map, sedge, sedge_tris, svert,
-                                    svert_offsets, svert_tris, world_params, sphere_params, particle_q, particle_qd,
-                                    sphere_q, sphere_qd, force_limit, world_step, particle_f, sphere_f,
-                                    sphere_depth_max, fail_step, fail_kind)
+            for k in range(n_el + sphere_q.shape[1] * feature_count):
+                one_item(w, k, n_el, edge_count, tri_count, tet_count, edge_indices, edge_rest_voigt_length,
+                         tri_indices, tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
+                         face_count, sedge_count, feature_count, tri_uv, tri_textured, tri_nbr_offsets, tri_nbr,
+                         height_map, normal_map, sedge, sedge_tris, svert, svert_offsets, svert_tris, world_params,
+                         sphere_params, particle_q, particle_qd, sphere_q, sphere_qd, dt, force_limit, world_step,
+                         edge_voigt_fraction, particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
         else:
             w, k = wp.tid()
-            if k < n_el:
-                if wp.static(elements):
-                    one_element(w, k, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
-                                tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
-                                world_params, particle_q, particle_qd, dt, force_limit, world_step,
-                                edge_voigt_fraction, particle_f, fail_step, fail_kind)
-            elif wp.static(contacts):
-                c = k - n_el
-                s = c / feature_count
-                one_contact(w, s, c - s * feature_count, face_count, sedge_count, tri_indices, tri_uv, tri_textured,
-                            tri_nbr_offsets, tri_nbr, height_map, normal_map, sedge, sedge_tris, svert, svert_offsets,
-                            svert_tris, world_params, sphere_params, particle_q, particle_qd, sphere_q, sphere_qd,
-                            force_limit, world_step, particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
+            one_item(w, k, n_el, edge_count, tri_count, tet_count, edge_indices, edge_rest_voigt_length, tri_indices,
+                     tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, face_count,
+                     sedge_count, feature_count, tri_uv, tri_textured, tri_nbr_offsets, tri_nbr, height_map,
+                     normal_map, sedge, sedge_tris, svert, svert_offsets, svert_tris, world_params, sphere_params,
+                     particle_q, particle_qd, sphere_q, sphere_qd, dt, force_limit, world_step, edge_voigt_fraction,
+                     particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
 
     return step_forces
 

@@ -52,6 +52,15 @@ def _device(name):
         raise CliError(f"--device: no Warp device '{name}' here (available: {available})") from None
 
 
+def _simulator(scene, args):
+    from .sim import create_simulator
+
+    try:
+        return create_simulator(scene, device=_device(args.device), path=args.path)
+    except ValueError as e:
+        raise CliError(f"--path {args.path}: {e}") from None
+
+
 def cmd_run(args) -> int:
     scene_path = Path(args.scene)
     if scene_path.suffix.lower() in (".usd", ".usda", ".usdc"):
@@ -66,10 +75,8 @@ def cmd_run(args) -> int:
     else:
         scene = _load(args)
     if args.explain:
-        from .sim import create_simulator
-
-        sim = create_simulator(scene, device=_device(args.device))
-        print(f"{scene.name}: {sim.model.counts}")
+        sim = _simulator(scene, args)
+        print(f"{scene.name}: {sim.model.counts} (path {getattr(sim, 'path', args.path)})")
         for line in sim.explain():
             print("  " + line)
         return 0
@@ -82,8 +89,11 @@ def cmd_run(args) -> int:
             check_dt = None
         if check_dt is not None:
             check_dt(scene)
-    out = run_scene(scene, args.out, device=_device(args.device), progress=not args.quiet,
-                    usd_path=args.usd, usd_every=args.usd_every)
+    try:
+        out = run_scene(scene, args.out, device=_device(args.device), progress=not args.quiet,
+                        usd_path=args.usd, usd_every=args.usd_every, path=args.path)
+    except ValueError as e:  # a step path that does not apply to this scene
+        raise CliError(f"--path {args.path}: {e}") from None
     s = out.summary
     print(f"{s['steps']} steps of {s['dt']:g} s on {s['device']}: {s['wall_seconds']:.3f} s "
           f"({s['steps_per_second']:.0f} steps/s) -> {args.out}")
@@ -121,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--usd", help="also write a USD stage (.usda or .usdc)")
     r.add_argument("--usd-every", type=int, default=10, help="time-sample every K steps")
     r.add_argument("--explain", action="store_true", help="list the kernels one step launches, then exit")
+    r.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"),
+                   help="step path (default auto: fused; lattice: one thread per cell, no atomics)")
     r.add_argument("--force", action="store_true", help="run even if dt exceeds the stable estimate")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)

@@ -20,7 +20,7 @@ class RunOutput:
 
 def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, steps: int | None = None,
               progress: bool = False, csv_name: str = "sphere.csv", summary_name: str = "summary.json",
-              usd_path: str | Path | None = None, usd_every: int = 10) -> RunOutput:
+              usd_path: str | Path | None = None, usd_every: int = 10, path: str = "auto") -> RunOutput:
     """Run ``steps`` (default ``simulation.steps``) of one scene; write the sphere CSV and summary JSON.
 
     Returns the RunResult, the summary dict and the Simulator (for its final state).
@@ -29,7 +29,7 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
 
     steps = scene.simulation.steps if steps is None else int(steps)
     out = ensure_dir(out_dir) if out_dir is not None else None
-    sim = create_simulator(scene, device=device)
+    sim = create_simulator(scene, device=device, path=path)
     recorder = None
     if usd_path is not None:
         from .usd_io import UsdRecorder
