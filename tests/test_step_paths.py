@@ -91,3 +91,24 @@ def test_lattice_step_watchdog_freezes_the_failed_world_like_the_fused_step(devi
         assert res.steps_done[0] == 300 and np.isfinite(res.sphere_q[:, 0]).all()
     assert runs["lattice"].failures[0]["kind"] == runs["fused"].failures[0]["kind"]
     assert abs(runs["lattice"].failures[0]["step"] - runs["fused"].failures[0]["step"]) <= 1
+
+
+@pytest.mark.parametrize("path", ["fused", "lattice"])
+@pytest.mark.parametrize("over", [{}, {"object.points_per_side": [3, 4, 5], "sphere.position": [-1.2, 1.9, 0.1],
+                                       "pointer.enabled": True}])
+def test_gpu_thread_layout_runs_on_the_cpu_too(path, over):
+    """The one-thread-per-element / per-cell launches (the GPU layout) computed on the CPU: the same step.
+
+    The CPU normally takes the serial variants; forcing the parallel ones checks their index arithmetic
+    (parity grouping, slot layout, 4-D point launch, element/contact ranges) without a GPU.
+    """
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 200, "simulation.precision": "float64", **over})
+    ref = wr.Simulator(scene, device="cpu", path="scatter")
+    ref_q = ref.run(200).sphere_q
+    sim = wr.Simulator(scene, device="cpu", path=path)
+    sim.serial = False
+    assert all(ln.dim[0] == 1 and len(ln.dim) > 1 for ln in sim.launches() if not ln.name.startswith("finish"))
+    q = sim.run(200).sphere_q
+    np.testing.assert_allclose(q, ref_q, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(sim.points(), ref.points(), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(sim.voigt_fraction(), ref.voigt_fraction(), atol=1e-9, rtol=0)
