@@ -271,10 +271,10 @@ class Simulator:
         cells = np.arange((nx - 1) * (ny - 1) * (nz - 1))
         cx, cy, cz = cells % (nx - 1), (cells // (nx - 1)) % (ny - 1), cells // ((nx - 1) * (ny - 1))
         odd_cell = ((cx + cy + cz) & 1).astype(bool)
-        edge_rest = m.edge_rest_voigt_length.numpy().astype(np.float64)
-        tri_a0, tri_g0 = (m.tri_rest_area.numpy().astype(np.float64), m.tri_rest_grad.numpy().astype(np.float64))
-        tet_v0 = m.tet_rest_volume.numpy().astype(np.float64).reshape(-1, len(cells), 5)
-        tet_g0 = m.tet_rest_grad.numpy().astype(np.float64).reshape(-1, len(cells), 5)
+        edge_rest = m.edge_rest_voigt_length.numpy()
+        tri_a0, tri_g0 = m.tri_rest_area.numpy(), m.tri_rest_grad.numpy()
+        tet_v0 = m.tet_rest_volume.numpy().reshape(-1, len(cells), 5)
+        tet_g0 = m.tet_rest_grad.numpy().reshape(-1, len(cells), 5)
         rows = max(len(edge_rest), len(tri_a0), len(tet_v0))
         rest = np.zeros((rows, REST_COUNT))
 
@@ -283,8 +283,9 @@ class Simulator:
         def fill(values):
             """The class mean of each row, or None where an element differs from it."""
             values = np.broadcast_to(values, (rows, values.shape[1]) + values.shape[2:])
-            mean = values.mean(axis=1)
-            dev = float(np.max(np.abs(values - mean[:, None]) / np.maximum(np.abs(mean[:, None]), 1e-300)))
+            mean = values.mean(axis=1, dtype=np.float64)
+            spread = np.maximum(values.max(axis=1) - mean, mean - values.min(axis=1))
+            dev = float(np.max(spread / np.maximum(np.abs(mean), 1e-300)))
             worst.append(dev)
             return None if dev > tol else mean
 
@@ -299,7 +300,8 @@ class Simulator:
             rest[r] = rest_row(*(p[r] for p in parts))
         self.model.arrays["lattice_rest"] = wp.array(rest, dtype=m.scalar, device=self.device)
         slots = 2 * ((nx + 1) // 2) * ny * nz  # cells grouped by parity, a row of each padded to ceil(nx / 2)
-        self._cell_forces = wp.zeros((m.worlds, 8, slots), dtype=self._vec3, device=self.device)
+        # every slot a point reads is written by its cell earlier in the same step: no clearing needed
+        self._cell_forces = wp.empty((m.worlds, 8, slots), dtype=self._vec3, device=self.device)
         return None
 
     def explain(self) -> list[str]:
