@@ -36,7 +36,6 @@ from .common import (
 )
 from .edges import edge_math_func
 from .faces import tri_math_func
-from .integrate import point_kernel
 from .tets import tet_math_func
 
 # columns of the per-geometry rest table ``lattice_rest`` [W or 1, REST_COUNT]
@@ -319,15 +318,16 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
 
 
 @functools.cache
-def lattice_points_kernel(scalar, floor, friction, watchdog, serial):
-    """Gather each point's 8 cell slots into its force (contacts are already there), then integrate it."""
+def lattice_gather_func(scalar):
+    """Add to point p's force the 8 cell slots that hold it (contacts are already there), in a fixed order."""
     _, vec3 = types(scalar)
-    point_el = point_kernel(scalar, floor, friction, watchdog, 0).element
 
     @wp.func(inline=True)
-    def gather_point(w: int, x: int, y: int, z: int, nx: int, ny: int, nz: int, row_width: int,
+    def gather_point(w: int, p: int, nx: int, ny: int, nz: int, row_width: int,
                      cell_forces: wp.array3d(dtype=vec3), particle_f: wp.array2d(dtype=vec3)):
-        p = (z * ny + y) * nx + x
+        x = p % nx
+        y = (p / nx) % ny
+        z = p / (nx * ny)
         half = row_width * ny * nz
         f = particle_f[w, p]
         for c in range(8):
@@ -338,44 +338,5 @@ def lattice_points_kernel(scalar, floor, friction, watchdog, serial):
                 # the cell with origin o holds this point in slot c; cells are stored grouped by parity
                 f = f + cell_forces[w, c, ((ox + oy + oz) & 1) * half + (oz * ny + oy) * row_width + ox / 2]
         particle_f[w, p] = f
-        return p
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def lattice_points(
-        nx: int,
-        ny: int,
-        nz: int,
-        row_width: int,
-        cell_forces: wp.array3d(dtype=vec3),
-        particle_inv_mass: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        if wp.static(serial):
-            w = wp.tid()
-            if wp.static(watchdog):
-                if fail_step[w] != NO_FAILURE:
-                    return
-            for z in range(nz):
-                for y in range(ny):
-                    for x in range(nx):
-                        p = gather_point(w, x, y, z, nx, ny, nz, row_width, cell_forces, particle_f)
-                        point_el(w, p, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q,
-                                 particle_qd, particle_f, fail_step, fail_kind)
-        else:
-            w, z, y, x = wp.tid()
-            if wp.static(watchdog):
-                if fail_step[w] != NO_FAILURE:
-                    return
-            p = gather_point(w, x, y, z, nx, ny, nz, row_width, cell_forces, particle_f)
-            point_el(w, p, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q, particle_qd,
-                     particle_f, fail_step, fail_kind)
-
-    return lattice_points
+    return gather_point

@@ -1,10 +1,11 @@
-"""Fused step kernels: the same per-element functions as the one-kernel-per-element-type path, in three launches.
+"""Fused step kernels: the same per-element functions as the one-kernel-per-element-type path, in two launches.
 
 ``step_forces`` runs edges, surface triangles, tets and the face, edge and vertex contacts of every sphere in
 one launch (a thread per element or contact feature, its kind picked by the thread's index range, forces
-scattered atomically); ``integrate_points`` updates the points; ``finish_step`` integrates the spheres of a
-world and advances its step counter (one thread per world, so no other thread of the step reads the counter
-while it changes).
+scattered atomically; both read only the start-of-step state) and snapshots each world's step count;
+``update_step`` integrates every point (thread k < N) and the world's spheres (thread N), which also records
+them and advances the step counter. Only that thread reads or writes ``world_step`` in the update: the others
+record failures with the snapshot.
 
 ``serial`` variants (for the CPU, where Warp runs a launch's threads one after another) give each world one
 thread that loops over its elements: the same arithmetic in the same order, without the per-thread cost.
@@ -19,6 +20,7 @@ from .contact import face_contact_kernel, feature_contact_kernels
 from .edges import edge_kernel
 from .faces import area_kernel
 from .integrate import point_kernel, sphere_kernel
+from .lattice import lattice_gather_func
 from .tets import volume_kernel
 
 
@@ -105,6 +107,16 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
     one_contact = contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog)
 
     @wp.func(inline=True)
+    def snapshot_step(w: int, world_step: wp.array(dtype=wp.int32), step_now: wp.array(dtype=wp.int32),
+                      fail_step: wp.array(dtype=wp.int32)):
+        # a world that failed in the last update may have counted that step: it ends where it failed
+        ws = world_step[w]
+        if fail_step[w] < ws:
+            ws = fail_step[w]
+            world_step[w] = ws
+        step_now[w] = ws
+
+    @wp.func(inline=True)
     def one_item(
         w: int, k: int, n_el: int, edge_count: int, tri_count: int, tet_count: int,
         edge_indices: wp.array2d(dtype=wp.int32), edge_rest_voigt_length: wp.array2d(dtype=scalar),
@@ -181,12 +193,14 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
         particle_f: wp.array2d(dtype=vec3),
         sphere_f: wp.array2d(dtype=vec3),
         sphere_depth_max: wp.array2d(dtype=scalar),
+        step_now: wp.array(dtype=wp.int32),  # out: the step count as this step begins (read by update_step)
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
         n_el = edge_count + tri_count + tet_count
         if wp.static(serial):
             w = wp.tid()
+            snapshot_step(w, world_step, step_now, fail_step)
             for k in range(n_el + sphere_q.shape[1] * feature_count):
                 one_item(w, k, n_el, edge_count, tri_count, tet_count, edge_indices, edge_rest_voigt_length,
                          tri_indices, tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
@@ -196,6 +210,8 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
                          edge_voigt_fraction, particle_f, sphere_f, sphere_depth_max, fail_step, fail_kind)
         else:
             w, k = wp.tid()
+            if k == 0:
+                snapshot_step(w, world_step, step_now, fail_step)
             one_item(w, k, n_el, edge_count, tri_count, tet_count, edge_indices, edge_rest_voigt_length, tri_indices,
                      tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, face_count,
                      sedge_count, feature_count, tri_uv, tri_textured, tri_nbr_offsets, tri_nbr, height_map,
@@ -207,47 +223,58 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
 
 
 @functools.cache
-def points_serial_kernel(scalar, floor, friction, watchdog):
+def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, lattice):
+    """Points and spheres of a step in one launch: thread k < N of a world integrates point k (on the lattice
+    path after gathering its 8 cell slots), thread N integrates the world's spheres and, on a step's last
+    substep, records them and advances the world's step counter.
+
+    No thread of this launch reads ``world_step`` but the one that advances it: failures are recorded with
+    ``step_now``, the counter as the step began (written by ``step_forces``). A point failing while the counter
+    advances may leave it one ahead of ``fail_step``; ``step_forces`` clamps it at the next step and the host
+    reads ``min(world_step, fail_step)``.
+    """
     _, vec3 = types(scalar)
     point_el = point_kernel(scalar, floor, friction, watchdog, 0).element
+    sphere_el = sphere_kernel(scalar, floor, friction, watchdog, last_substep).element
+    gather_point = lattice_gather_func(scalar)
+
+    @wp.func(inline=True)
+    def finish(
+        w: int, sphere_params: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
+        sphere_target_q: wp.array2d(dtype=vec3), sphere_target_qd: wp.array2d(dtype=vec3), dt: scalar,
+        position_limit: scalar, step_now: wp.array(dtype=wp.int32), world_step: wp.array(dtype=wp.int32),
+        record_origin: wp.array(dtype=wp.int32), sphere_q: wp.array2d(dtype=vec3), sphere_qd: wp.array2d(dtype=vec3),
+        sphere_f: wp.array2d(dtype=vec3), history_q: wp.array3d(dtype=vec3), history_qd: wp.array3d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+    ):
+        for s in range(sphere_q.shape[1]):
+            sphere_el(w, s, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
+                      step_now, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd, fail_step,
+                      fail_kind)
+        if wp.static(last_substep):
+            if fail_step[w] == NO_FAILURE:
+                world_step[w] = step_now[w] + 1
 
     @wp.kernel(module="unique", enable_backward=False)
-    def integrate_points_serial(
+    def update_step(
+        nx: int,
+        ny: int,
+        nz: int,
+        row_width: int,
+        cell_forces: wp.array3d(dtype=vec3),  # lattice path: [W, 8, slots] forces of each cell on its corners
         particle_inv_mass: wp.array2d(dtype=scalar),
         world_params: wp.array2d(dtype=scalar),
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        w = wp.tid()
-        for i in range(particle_q.shape[1]):
-            point_el(w, i, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q, particle_qd,
-                     particle_f, fail_step, fail_kind)
-
-    return integrate_points_serial
-
-
-@functools.cache
-def finish_step_kernel(scalar, floor, friction, watchdog, last_substep):
-    """Spheres of a world, then (on a step's last substep) record them and advance the world's step counter."""
-    _, vec3 = types(scalar)
-    sphere_el = sphere_kernel(scalar, floor, friction, watchdog, last_substep).element
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def finish_step(
         sphere_params: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
         sphere_target_q: wp.array2d(dtype=vec3),
         sphere_target_qd: wp.array2d(dtype=vec3),
         dt: scalar,
         position_limit: scalar,
+        step_now: wp.array(dtype=wp.int32),
         world_step: wp.array(dtype=wp.int32),
         record_origin: wp.array(dtype=wp.int32),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        particle_f: wp.array2d(dtype=vec3),
         sphere_q: wp.array2d(dtype=vec3),
         sphere_qd: wp.array2d(dtype=vec3),
         sphere_f: wp.array2d(dtype=vec3),
@@ -256,13 +283,30 @@ def finish_step_kernel(scalar, floor, friction, watchdog, last_substep):
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        w = wp.tid()
-        for s in range(sphere_q.shape[1]):
-            sphere_el(w, s, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
-                      world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd, fail_step,
-                      fail_kind)
-        if wp.static(last_substep):
-            if fail_step[w] == NO_FAILURE:
-                world_step[w] = world_step[w] + 1
+        n = particle_q.shape[1]
+        if wp.static(serial):
+            w = wp.tid()
+            for k in range(n):
+                if wp.static(lattice):
+                    gather_point(w, k, nx, ny, nz, row_width, cell_forces, particle_f)
+                point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                         particle_qd, particle_f, fail_step, fail_kind)
+            finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit, step_now,
+                   world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd, fail_step,
+                   fail_kind)
+        else:
+            w, k = wp.tid()
+            if k < n:
+                if wp.static(lattice):
+                    if wp.static(watchdog):
+                        if fail_step[w] != NO_FAILURE:
+                            return
+                    gather_point(w, k, nx, ny, nz, row_width, cell_forces, particle_f)
+                point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                         particle_qd, particle_f, fail_step, fail_kind)
+            else:
+                finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
+                       step_now, world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd,
+                       fail_step, fail_kind)
 
-    return finish_step
+    return update_step

@@ -35,10 +35,14 @@ def test_auto_path_picks_scatter_for_end_of_step_edges():
             wr.Simulator(scene, path=path)
 
 
-def test_lattice_step_explains_its_kernels():
-    lines = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice").explain()
-    assert [ln.split("[")[0].split(" ")[0] for ln in lines] == [
-        "lattice_forces", "step_forces", "lattice_integrate_points", "finish_step"]
+def test_fused_and_lattice_steps_explain_their_launches():
+    def names(path, over=None):
+        lines = wr.Simulator(wr.load_scene(PAPER_SCENE, over or {}), device="cpu", path=path).explain()
+        return [ln.split("[")[0].split(" ")[0] for ln in lines]
+
+    assert names("fused") == ["step_forces", "update_step"]
+    assert names("lattice") == ["lattice_forces", "step_forces", "update_step"]
+    assert names("fused", {"simulation.substeps": 2}) == ["step_forces", "update_step"] * 2
 
 
 LATTICE_CASES = [{}, {"material.shape_forces": "gradient", "material.voigt_damping": "axial",
@@ -112,3 +116,15 @@ def test_gpu_thread_layout_runs_on_the_cpu_too(path, over):
     np.testing.assert_allclose(q, ref_q, atol=1e-9, rtol=0)
     np.testing.assert_allclose(sim.points(), ref.points(), atol=1e-9, rtol=0)
     np.testing.assert_allclose(sim.voigt_fraction(), ref.voigt_fraction(), atol=1e-9, rtol=0)
+
+
+def test_a_failed_world_that_counted_its_failing_step_ends_where_it_failed():
+    """On a GPU the point that fails and the thread that advances the counter run at once: the counter may
+    count the failing step. The host reads min(world_step, fail_step), the next step clamps the counter."""
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu")
+    sim.step(5)
+    sim.state.fail_step.assign(np.array([3], dtype=np.int32))  # as if step 4 (0-based 3) had failed ...
+    sim.state.world_step.assign(np.array([4], dtype=np.int32))  # ... and been counted anyway
+    assert sim.completed_steps().tolist() == [3]
+    sim.step(1)
+    assert sim.state.world_step.numpy().tolist() == [3] and sim.completed_steps().tolist() == [3]

@@ -91,7 +91,7 @@ class RungeKuttaSimulator(Simulator):
         # everything before the first integration launch, with the edge state's dt set to 1 (a_i + da_i)
         force_launches = []
         for ln in base:
-            if ln.name.startswith("integrate"):
+            if ln.name.startswith(("integrate", "update_step")):
                 break
             force_launches.append(_with_dt(ln, sc(1.0)))
         out: list[Launch] = []

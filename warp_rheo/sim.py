@@ -64,8 +64,8 @@ class Simulator:
         device: Warp device ("cpu", "cuda:0"); default the Warp default device.
         use_graph: capture the step as a graph and replay it (CPU too).
         watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
-        path: "scatter" (one launch per element type, the reference path), "fused" (three launches a step:
-            element forces and contacts, points, spheres; one thread per element, or one per world on the CPU),
+        path: "scatter" (one launch per element type, the reference path), "fused" (two launches a step:
+            element forces and contacts, then points and spheres; one thread per element, or one per world on the CPU),
             "lattice" (the box lattice by index arithmetic: one thread per cell, no atomics, deterministic), or
             "auto": "fused", or "scatter" for ``edge_state_update = "end_of_step"``, which the other two do not
             implement. "lattice" is opt-in: faster paths are chosen automatically only where they are measured.
@@ -101,6 +101,8 @@ class Simulator:
         self.path = path
         W, S = self.model.worlds, self.model.features.spheres
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
+        self._step_now = wp.zeros(W, dtype=wp.int32, device=self.device)  # the step count as a step begins
+        self._no_cells = wp.empty((1, 8, 1), dtype=self._vec3, device=self.device)
         self._no_history = (wp.zeros((1, W, S), dtype=self._vec3, device=self.device),
                             wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
 
@@ -175,7 +177,7 @@ class Simulator:
         return out
 
     def _fused_launches(self, history=None) -> list[Launch]:
-        from .kernels.step import finish_step_kernel, forces_kernel, points_serial_kernel
+        from .kernels.step import forces_kernel, update_kernel
 
         m, s, f = self.model, self.state, self.model.features
         sc = f.scalar
@@ -192,64 +194,55 @@ class Simulator:
         nf = len(lat.tris) if f.area else 0
         nt = len(lat.tets) if f.volume else 0
         out: list[Launch] = []
-        lattice = self._lattice_launches(dt, flim, plim) if self.path == "lattice" else None
-        n_el = 0 if lattice is not None else ne + nf + nt
+        lattice = self.path == "lattice"
+        cells = self._cell_forces if lattice else self._no_cells
+        nx, ny, nz = lat.dims
+        row_width = (nx + 1) // 2
+        n_el = 0 if lattice else ne + nf + nt
         nfc, nse, nsv = len(lat.tris), len(m.sedge), len(m.svert)
         n_feat = nfc + nse + nsv
         for sub in range(f.substeps):
-            if lattice is not None:
-                out.append(lattice[0])
-            if n_el or S:
-                k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
-                                  serial, n_el > 0, S > 0)
-                parts = [f"edges={ne},triangles={nf},tets={nt}"] if n_el else []
-                if S:
-                    parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
-                                 f"vertices={nsv})")
-                counts = (ne, nf, nt) if n_el else (0, 0, 0)
-                out.append(Launch(f"step_forces[{';'.join(parts)}]", k, (W,) if serial else (W, n_el + S * n_feat),
-                                  [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
-                                   m.tri_rest_grad, m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, nfc, nse,
-                                   n_feat, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr, m.height_map,
-                                   m.normal_map, m.sedge, m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris,
-                                   m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q,
-                                   s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
-                                   s.sphere_f, s.sphere_depth_max, *fail]))
-            if lattice is not None:
-                out.append(lattice[1])
-            else:
-                pk = (points_serial_kernel(sc, f.floor, f.friction, wd) if serial
-                      else point_kernel(sc, f.floor, f.friction, wd, 0))
-                out.append(Launch("integrate_points", pk, (W,) if serial else (W, N),
-                                  [m.particle_inv_mass, m.world_params, dt, plim, s.world_step, s.particle_q,
-                                   s.particle_qd, s.particle_f, *fail]))
+            if lattice:
+                out.append(self._lattice_launch(dt, flim))
+            # always launched: it also snapshots the step count the update reads
+            k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
+                              serial, n_el > 0, S > 0)
+            parts = [f"edges={ne},triangles={nf},tets={nt}"] if n_el else []
+            if S:
+                parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
+                             f"vertices={nsv})")
+            counts = (ne, nf, nt) if n_el else (0, 0, 0)
+            out.append(Launch(f"step_forces[{';'.join(parts)}]", k,
+                              (W,) if serial else (W, max(1, n_el + S * n_feat)),
+                              [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
+                               m.tri_rest_grad, m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, nfc, nse,
+                               n_feat, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr, m.height_map,
+                               m.normal_map, m.sedge, m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris,
+                               m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q,
+                               s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
+                               s.sphere_f, s.sphere_depth_max, self._step_now, *fail]))
             last = sub == f.substeps - 1
-            out.append(Launch("finish_step" if last else "integrate_spheres",
-                              finish_step_kernel(sc, f.floor, f.friction, wd, last), (W,),
-                              [m.sphere_params, m.world_params, s.sphere_target_q, s.sphere_target_qd, dt, plim,
-                               s.world_step, self._record_origin, s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd,
-                               *fail]))
+            uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice)
+            out.append(Launch("update_step" + ("[lattice]" if lattice else ""), uk, (W,) if serial else (W, N + 1),
+                              [nx, ny, nz, row_width, cells, m.particle_inv_mass, m.world_params, m.sphere_params,
+                               s.sphere_target_q, s.sphere_target_qd, dt, plim, self._step_now, s.world_step,
+                               self._record_origin, s.particle_q, s.particle_qd, s.particle_f, s.sphere_q,
+                               s.sphere_qd, s.sphere_f, hq, hqd, *fail]))
         return out
 
-    def _lattice_launches(self, dt, flim, plim) -> tuple[Launch, Launch]:
-        """The lattice path: one thread per cell (by parity) for every element, then the points gather."""
-        from .kernels.lattice import lattice_forces_kernel, lattice_points_kernel
+    def _lattice_launch(self, dt, flim) -> Launch:
+        """The lattice path's element forces: one thread per cell (grouped by parity) into the cell slots."""
+        from .kernels.lattice import lattice_forces_kernel
 
         m, s, f = self.model, self.state, self.model.features
-        sc, W, wd, serial = f.scalar, m.worlds, self.watchdog, self.serial
         nx, ny, nz = m.lattice.dims
         row_width = (nx + 1) // 2
-        fail = [s.fail_step, s.fail_kind]
-        k = lattice_forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.edges, f.area, f.volume, wd, serial)
-        forces = Launch(f"lattice_forces[cells={m.lattice.point_count}]", k,
-                        (W,) if serial else (W, 2, row_width * ny * nz),
-                        [nx, ny, nz, row_width, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt,
-                         flim, s.world_step, s.edge_voigt_fraction, self._cell_forces, *fail])
-        points = Launch("lattice_integrate_points", lattice_points_kernel(sc, f.floor, f.friction, wd, serial),
-                        (W,) if serial else (W, nz, ny, nx),
-                        [nx, ny, nz, row_width, self._cell_forces, m.particle_inv_mass, m.world_params, dt, plim,
-                         s.world_step, s.particle_q, s.particle_qd, s.particle_f, *fail])
-        return forces, points
+        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.area, f.volume,
+                                  self.watchdog, self.serial)
+        return Launch(f"lattice_forces[cells={m.lattice.point_count}]", k,
+                      (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * nz),
+                      [nx, ny, nz, row_width, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt, flim,
+                       s.world_step, s.edge_voigt_fraction, self._cell_forces, s.fail_step, s.fail_kind])
 
     def _lattice_tables(self) -> str | None:
         """Upload the per-class rest constants of the lattice path; the reason it does not apply, or None.
@@ -379,7 +372,7 @@ class Simulator:
             wp.copy(hqd, self.state.sphere_qd, count=W * S)
         self._record_origin_update((hq, hqd))
         self._plain_ready = False
-        start_steps = self.state.world_step.numpy().copy()
+        start_steps = self.completed_steps()
         graphs: dict = {}  # graphs of this run's history arrays: chunk steps, and the remainder
         for n in {min(chunk, steps), steps % chunk} - {0}:
             self._step_fn((hq, hqd), n, graphs)  # compile and capture before the clock starts
@@ -405,7 +398,7 @@ class Simulator:
         wall = time.perf_counter() - t0
         if bar is not None:
             bar.close()
-        steps_done = self.state.world_step.numpy() - start_steps
+        steps_done = self.completed_steps() - start_steps
         n_rows = int(steps_done.max()) + 1 if W else 1
         q = hq.numpy()[:n_rows].reshape(n_rows, W, S, 3).astype(np.float64)
         qd = hqd.numpy()[:n_rows].reshape(n_rows, W, S, 3).astype(np.float64)
@@ -418,6 +411,11 @@ class Simulator:
         return RunResult(t, q, qd, steps_done, self.failures(), wall)
 
     # ---- state access -------------------------------------------------------------------------------
+    def completed_steps(self) -> np.ndarray:
+        """Steps each world has completed, [W]: a failed world ends at the step that failed (on a GPU its counter
+        may have counted that step while the failure was being recorded)."""
+        return np.minimum(self.state.world_step.numpy(), self.state.fail_step.numpy()).astype(np.int64)
+
     def failures(self) -> list[dict]:
         """Worlds the watchdog stopped: world index, step (1-based), and the element kind that failed."""
         fs, fk = self.state.fail_step.numpy(), self.state.fail_kind.numpy()
@@ -426,7 +424,7 @@ class Simulator:
 
     @property
     def time(self) -> float:
-        return float(self.state.world_step.numpy()[0]) * self.model.dt
+        return float(self.completed_steps()[0]) * self.model.dt
 
     def points(self, world: int = 0) -> np.ndarray:
         """Object points of one world [m], shape [N, 3]."""
