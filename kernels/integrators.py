@@ -41,7 +41,7 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
     """The per-element stage updates of points, edges and spheres, as ``@wp.func``."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
-    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    param_row, bad_vec, record_failure, sphere_row = h.param_row, h.bad_vec, h.record_failure, h.sphere_row
     floor_force = floor_func(scalar, friction)
     sphere_floor = floor_func(scalar, False)
 
@@ -132,7 +132,7 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
         fail_kind: wp.array(dtype=wp.int32),
     ):
         sphere_count = sphere_q.shape[1]
-        srow = (w % (sphere_params.shape[0] // sphere_count)) * sphere_count + s
+        srow = sphere_row(sphere_params, sphere_count, w, s)
         row = param_row(world_params, w)
         x = sphere_q[w, s]
         v = sphere_qd[w, s]
