@@ -286,6 +286,9 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
         n = particle_q.shape[1]
         if wp.static(serial):
             w = wp.tid()
+            if wp.static(watchdog and lattice):
+                if fail_step[w] != NO_FAILURE:
+                    return  # frozen: do not gather stale cell slots into its force
             for k in range(n):
                 if wp.static(lattice):
                     gather_point(w, k, nx, ny, nz, row_width, cell_forces, particle_f)
