@@ -1,6 +1,11 @@
-"""Per-kernel GPU time of one step of a cubic lattice (CUDA activity timing).
+"""Per-kernel time of one step of a cubic lattice (or the paper scene), on the CPU or a GPU.
 
     python tools/profile_step.py --device cuda:0 --n 129 --path lattice
+    python tools/profile_step.py --device cpu --paper
+
+Two figures per launch: the time of that launch alone replayed from a graph of 200 copies (what it costs
+inside the step's graph, launch gaps included), and on a GPU the kernel's own execution time from CUDA
+activity timing over --steps direct steps.
 """
 
 from __future__ import annotations
@@ -8,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -16,10 +22,27 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 
+def graph_node_seconds(wp, ln, device, copies=200, reps=7) -> float:
+    """Seconds per launch of ``ln`` replayed from a graph holding ``copies`` of it (best of ``reps``)."""
+    with wp.ScopedCapture(device=device) as cap:
+        for _ in range(copies):
+            ln(device)
+    wp.capture_launch(cap.graph)
+    wp.synchronize_device(device)
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        wp.capture_launch(cap.graph)
+        wp.synchronize_device(device)
+        best = min(best, (time.perf_counter() - t0) / copies)
+    return best
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda:0")
-    p.add_argument("--n", type=int, default=129)
+    p.add_argument("--n", type=int, default=129, help="points per side of the benchmark cube")
+    p.add_argument("--paper", action="store_true", help="the paper scene instead of the cube")
     p.add_argument("--path", default="auto")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--out", default=None)
@@ -31,27 +54,50 @@ def main(argv=None):
     from warp_rheo.sim import Simulator
 
     wp.config.log_level = wp.LOG_WARNING
-    sim = Simulator(lattice_scene(args.n), device=args.device, path=args.path)
+    if args.paper:
+        from warp_rheo import load_scene
+        from warp_rheo.paper import PAPER_SCENE
+
+        scene, label = load_scene(PAPER_SCENE), "paper scene"
+    else:
+        scene, label = lattice_scene(args.n), f"n={args.n}"
+    sim = Simulator(scene, device=args.device, path=args.path)
+    device = sim.device
     launches = sim.launches()
     for _ in range(3):
         for ln in launches:
-            ln(sim.device)
-    wp.synchronize_device(sim.device)
-    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-    for _ in range(args.steps):
-        for ln in launches:
-            ln(sim.device)
-    wp.synchronize_device(sim.device)
-    results = wp.timing_end()
-    per = defaultdict(float)
-    for r in results:
-        per[r.name] += r.elapsed / args.steps
-    total = sum(per.values())
-    print(f"{sim.device} n={args.n} path={sim.path}: {total:.3f} ms per step in kernels")
-    for name, ms in sorted(per.items(), key=lambda kv: -kv[1]):
-        print(f"  {ms:8.3f} ms  {name}")
+            ln(device)
+    wp.synchronize_device(device)
+    kernel_ms = defaultdict(float)
+    if device.is_cuda:
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        for _ in range(args.steps):
+            for ln in launches:
+                ln(device)
+        wp.synchronize_device(device)
+        for r in wp.timing_end():
+            kernel_ms[r.name] += r.elapsed / args.steps
+    node_ms = {ln.name: 1e3 * graph_node_seconds(wp, ln, device) for ln in launches}
+    step = sim._step_fn(None, 50)  # the step as runs replay it: a graph of 50 steps
+    step()
+    wp.synchronize_device(device)
+    best = float("inf")
+    for _ in range(7):
+        t0 = time.perf_counter()
+        step()
+        wp.synchronize_device(device)
+        best = min(best, time.perf_counter() - t0)
+    step_ms = 1e3 * best / 50
+    print(f"{device} ({device.name}) {label} path={sim.path}: {step_ms:.4f} ms per step (50-step graph)")
+    print(f"  {'graph node ms':>13} {'kernel ms':>10}  launch")
+    for ln in launches:
+        k = sum(v for name, v in kernel_ms.items() if ln.kernel.key.split(".")[-1] in name) if kernel_ms else None
+        ks = f"{k:10.4f}" if k is not None else f"{'-':>10}"
+        print(f"  {node_ms[ln.name]:13.4f} {ks}  {ln.name}")
     if args.out:
-        Path(args.out).write_text(json.dumps({"n": args.n, "path": sim.path, "ms": per}, indent=2))
+        Path(args.out).write_text(json.dumps({"device": str(device), "device_name": device.name, "scene": label,
+                                              "path": sim.path, "step_ms": step_ms, "graph_node_ms": node_ms,
+                                              "cuda_kernel_ms": kernel_ms}, indent=2))
 
 
 if __name__ == "__main__":
