@@ -25,7 +25,7 @@ step() {
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 B="python3 tools/bench_lattice.py --device $dev --min-seconds 0.3"
-step lattice 240 $B --path lattice --sizes 6,17,33,65,129,193 --out "$out/bench_lattice_gpu_lattice.json"
+step lattice 240 $B --path lattice --sizes 6,17,33,65,129,193,257 --out "$out/bench_lattice_gpu_lattice.json"
 P="python3 tools/profile_step.py --device $dev"
 step profile 90 bash -c "$P --n 129 --path lattice --out $out/profile_129_lattice.json; \
     $P --n 129 --path fused --out $out/profile_129_fused.json; $P --paper --out $out/profile_paper_fused.json; \
