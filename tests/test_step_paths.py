@@ -128,3 +128,16 @@ def test_a_failed_world_that_counted_its_failing_step_ends_where_it_failed():
     assert sim.completed_steps().tolist() == [3]
     sim.step(1)
     assert sim.state.world_step.numpy().tolist() == [3] and sim.completed_steps().tolist() == [3]
+
+
+@pytest.mark.parametrize("path", ["fused", "lattice"])
+def test_gpu_thread_layout_batched_worlds_on_the_cpu(path):
+    base = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64", "pointer.enabled": True})
+    worlds = [base.with_overrides({"material.kv": kv, "object.spacing": h})
+              for kv, h in ((800.0, 0.6), (1200.0, 0.55), (1000.0, 0.65))]
+    sim = wr.Simulator(worlds, device="cpu", path=path)
+    sim.serial = False
+    batch = sim.run(150).sphere_q
+    for w, scene in enumerate(worlds):
+        alone = wr.Simulator(scene, device="cpu", path="scatter").run(150).sphere_q[:, 0]
+        np.testing.assert_allclose(batch[:, w], alone, atol=1e-9, rtol=0)
