@@ -122,8 +122,9 @@ def helpers(scalar):
 
     @wp.func(inline=True)
     def bad_vec(v: vec3, limit: scalar):
-        # NaN fails every comparison, so "not (|v| <= limit)" catches NaN, inf and runaway values at once
-        return not (wp.abs(v[0]) <= limit and wp.abs(v[1]) <= limit and wp.abs(v[2]) <= limit)
+        # NaN fails every comparison, so "not (|v|^2 <= limit^2)" catches NaN, inf and runaway values at once,
+        # with one comparison and no branch (|v|^2 overflows to inf, which fails it too)
+        return not (wp.dot(v, v) <= limit * limit)
 
     @wp.func(inline=True)
     def texel_coords(n: int, t: scalar):
