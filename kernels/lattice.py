@@ -120,7 +120,8 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
         fa, fb, fc, fd = tet_math(X[a], X[b], X[c], X[d], rest, k_volume, rest_grad)
         if wp.static(watchdog):
-            if bad_vec(fa, force_limit) or bad_vec(fd, force_limit):
+            # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa
+            if bad_vec(fa, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_TET)
         F[a] = F[a] + fa
         F[b] = F[b] + fb

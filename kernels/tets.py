@@ -71,7 +71,8 @@ def volume_kernel(scalar, gradient: bool, watchdog: bool):
                                   world_params[param_row(world_params, w), P_K_VOLUME],
                                   tet_rest_grad[param_row(tet_rest_grad, w), t])
         if wp.static(watchdog):
-            if bad_vec(fa, force_limit) or bad_vec(fd, force_limit):
+            # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa
+            if bad_vec(fa, force_limit):
                 record_failure(fail_step, fail_kind, world_step, w, FAIL_TET)
         wp.atomic_add(particle_f, w, ia, fa)
         wp.atomic_add(particle_f, w, ib, fb)

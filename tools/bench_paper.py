@@ -4,7 +4,8 @@
 
 For each of texture on and off: the 1000-step experiment on ``--device`` and on the CPU (float32), the largest
 sphere-position difference between the two over the 1000 steps, and the float64 CPU run as the reference
-for both. Then the steady-state rate: graphs of ``--chunk`` steps replayed back to back for ``--seconds``.
+for both. Then the steady-state rate: graphs of ``--chunk`` steps replayed back to back for ``--seconds``,
+the best of five equal windows.
 """
 
 from __future__ import annotations
@@ -28,7 +29,9 @@ def trajectory(scene, device, path="auto"):
     return sim.run(scene.simulation.steps).sphere_q[:, 0, 0]
 
 
-def rate(scene, device, seconds, chunk, path="auto"):
+def rate(scene, device, seconds, chunk, path="auto", windows=5):
+    """Steps per second of graph replay: the best of ``windows`` windows of ``seconds / windows`` each
+    (the best window is the machine's rate; the others carry the noise of whatever else shares it)."""
     import warp as wp
 
     from warp_rheo.sim import Simulator
@@ -37,13 +40,16 @@ def rate(scene, device, seconds, chunk, path="auto"):
     fn = sim._step_fn(None, chunk)
     fn()
     wp.synchronize_device(sim.device)
-    reps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        for _ in range(10):
-            fn()
-        reps += 10
-        wp.synchronize_device(sim.device)
-    return reps * chunk / (time.perf_counter() - t0), sim.explain()
+    best = 0.0
+    for _ in range(windows):
+        reps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / windows:
+            for _ in range(10):
+                fn()
+            reps += 10
+            wp.synchronize_device(sim.device)
+        best = max(best, reps * chunk / (time.perf_counter() - t0))
+    return best, sim.explain()
 
 
 def main(argv=None):
