@@ -100,6 +100,13 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
     tet_math = tet_math_func(scalar, gradient)
 
     @wp.func(inline=True)
+    def watch(f: vec3, kind: int, w: int, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
+              fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
+        if wp.static(watchdog):
+            if bad_vec(f, force_limit):
+                record_failure(fail_step, fail_kind, world_step, w, kind)
+
+    @wp.func(inline=True)
     def add_edge(X: mat83, V: mat83, F: mat83, i: int, j: int, w: int, e: int, rest: scalar, kv: scalar,
                  cv: scalar, cd: scalar, dt: scalar, edge_voigt_fraction: wp.array2d(dtype=scalar),
                  force_limit: scalar, world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
@@ -107,9 +114,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         a = edge_voigt_fraction[w, e]
         force, da = edge_math(X[i], X[j], V[i], V[j], a, rest, kv, cv, cd)
         edge_voigt_fraction[w, e] = a + dt * da  # start-of-step reading: this cell is the edge's only reader
-        if wp.static(watchdog):
-            if bad_vec(force, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_EDGE)
+        watch(force, FAIL_EDGE, w, force_limit, world_step, fail_step, fail_kind)
         F[i] = F[i] + force
         F[j] = F[j] - force
         return F
@@ -119,10 +124,8 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
                 rest_grad: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
         fa, fb, fc, fd = tet_math(X[a], X[b], X[c], X[d], rest, k_volume, rest_grad)
-        if wp.static(watchdog):
-            # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa
-            if bad_vec(fa, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_TET)
+        # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa
+        watch(fa, FAIL_TET, w, force_limit, world_step, fail_step, fail_kind)
         F[a] = F[a] + fa
         F[b] = F[b] + fb
         F[c] = F[c] + fc
@@ -134,9 +137,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
                 rest_grad: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
         fa, fb, fc = tri_math(X[a], X[b], X[c], rest, k_area, rest_grad)
-        if wp.static(watchdog):
-            if bad_vec(fa, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_TRIANGLE)
+        watch(fa, FAIL_TRIANGLE, w, force_limit, world_step, fail_step, fail_kind)
         F[a] = F[a] + fa
         F[b] = F[b] + fb
         F[c] = F[c] + fc
