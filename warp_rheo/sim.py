@@ -250,7 +250,7 @@ class Simulator:
         Applies where every element's rest constant equals its class's (axis / diagonal edges, surface
         triangles, the 5 tets of an even or odd cell) to rounding: the uniform box lattice of MODEL.md.
         """
-        from .kernels.lattice import REST_COUNT, rest_row
+        from .kernels.lattice import rest_row
 
         m = self.model
         lat = m.lattice
@@ -269,8 +269,6 @@ class Simulator:
         tet_v0 = m.tet_rest_volume.numpy().reshape(-1, len(cells), 5)
         tet_g0 = m.tet_rest_grad.numpy().reshape(-1, len(cells), 5)
         rows = max(len(edge_rest), len(tri_a0), len(tet_v0))
-        rest = np.zeros((rows, REST_COUNT))
-
         worst = []
 
         def fill(values):
@@ -282,15 +280,14 @@ class Simulator:
             worst.append(dev)
             return None if dev > tol else mean
 
+        def fill_odd(values):  # a single cell has no odd cell: its constants are never read
+            return fill(values[:, odd_cell]) if odd_cell.any() else np.zeros((rows, 5))
+
         parts = [fill(edge_rest[:, :n_axis]), fill(edge_rest[:, n_axis:]), fill(tri_a0), fill(tri_g0),
-                 fill(tet_v0[:, ~odd_cell]), fill(tet_v0[:, odd_cell]) if odd_cell.any() else None,
-                 fill(tet_g0[:, ~odd_cell]), fill(tet_g0[:, odd_cell]) if odd_cell.any() else None]
-        if not odd_cell.any():  # a single cell: no odd cell, its constants are never read
-            parts[5], parts[7] = np.zeros((rows, 5)), np.zeros((rows, 5))
+                 fill(tet_v0[:, ~odd_cell]), fill_odd(tet_v0), fill(tet_g0[:, ~odd_cell]), fill_odd(tet_g0)]
         if any(p is None for p in parts):
             return f"its rest state is not a uniform lattice (relative deviation {max(worst):.1e} > {tol:.0e})"
-        for r in range(rows):
-            rest[r] = rest_row(*(p[r] for p in parts))
+        rest = np.array([rest_row(*(p[r] for p in parts)) for r in range(rows)])
         self.model.arrays["lattice_rest"] = wp.array(rest, dtype=m.scalar, device=self.device)
         slots = 2 * ((nx + 1) // 2) * ny * nz  # cells grouped by parity, a row of each padded to ceil(nx / 2)
         # every slot a point reads is written by its cell earlier in the same step: no clearing needed

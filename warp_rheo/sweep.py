@@ -440,7 +440,7 @@ class BatchRunner:
             "finite": finite,
             "fail_step": np.where(failed, fail_step.astype(np.int64) + 1, -1),
             "fail_kind": np.array([FAIL_NAMES.get(int(k), "unknown") if f else "" for k, f in zip(fail_kind, failed)]),
-            "steps": np.minimum(s.world_step.numpy(), fail_step).astype(np.int64),
+            "steps": self.sim.completed_steps(),
             "residual_deformation_m": self.residual_deformation(),
         }
         nan = np.full(W, np.nan)
