@@ -118,7 +118,7 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
 
     @wp.func(inline=True)
     def one_item(
-        w: int, k: int, n_el: int, edge_count: int, tri_count: int, tet_count: int,
+        w: int, k: int, n_el: int, edge_count: int, tri_count: int,
         edge_indices: wp.array2d(dtype=wp.int32), edge_rest_voigt_length: wp.array2d(dtype=scalar),
         tri_indices: wp.array2d(dtype=wp.int32), tri_rest_area: wp.array2d(dtype=scalar),
         tri_rest_grad: wp.array2d(dtype=scalar), tet_indices: wp.array2d(dtype=wp.int32),
@@ -202,7 +202,7 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
             w = wp.tid()
             snapshot_step(w, world_step, step_now, fail_step)
             for k in range(n_el + sphere_q.shape[1] * feature_count):
-                one_item(w, k, n_el, edge_count, tri_count, tet_count, edge_indices, edge_rest_voigt_length,
+                one_item(w, k, n_el, edge_count, tri_count, edge_indices, edge_rest_voigt_length,
                          tri_indices, tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad,
                          face_count, sedge_count, feature_count, tri_uv, tri_textured, tri_nbr_offsets, tri_nbr,
                          height_map, normal_map, sedge, sedge_tris, svert, svert_offsets, svert_tris, world_params,
@@ -212,7 +212,7 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
             w, k = wp.tid()
             if k == 0:
                 snapshot_step(w, world_step, step_now, fail_step)
-            one_item(w, k, n_el, edge_count, tri_count, tet_count, edge_indices, edge_rest_voigt_length, tri_indices,
+            one_item(w, k, n_el, edge_count, tri_count, edge_indices, edge_rest_voigt_length, tri_indices,
                      tri_rest_area, tri_rest_grad, tet_indices, tet_rest_volume, tet_rest_grad, face_count,
                      sedge_count, feature_count, tri_uv, tri_textured, tri_nbr_offsets, tri_nbr, height_map,
                      normal_map, sedge, sedge_tris, svert, svert_offsets, svert_tris, world_params, sphere_params,
