@@ -78,6 +78,18 @@ FAIL_NAMES = {
 NO_FAILURE = 2**31 - 1  # fail_step value of a world that is fine
 
 
+@wp.func(inline=True)
+def snapshot_step(w: int, world_step: wp.array(dtype=wp.int32), step_now: wp.array(dtype=wp.int32),
+                  fail_step: wp.array(dtype=wp.int32)):
+    """Take world w's step count as its step begins. A world that failed in the last update may have counted
+    that step (the update's counter thread does not wait for its points): it ends where it failed."""
+    ws = world_step[w]
+    if fail_step[w] < ws:
+        ws = fail_step[w]
+        world_step[w] = ws
+    step_now[w] = ws
+
+
 @functools.cache
 def types(scalar):
     """(vec2, vec3) Warp vector types of ``scalar``."""

@@ -59,6 +59,59 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
     floor_force = floor_func(scalar, friction)
 
     @wp.func(inline=True)
+    def advance_point(
+        w: int,
+        i: int,
+        f: vec3,  # the point's force this step, the floor's excepted (unused in mode 2)
+        particle_inv_mass: wp.array2d(dtype=scalar),  # [W or 1, N] [1/kg]
+        world_params: wp.array2d(dtype=scalar),
+        dt: scalar,
+        position_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        """Integrate point i; False (and nothing written) where its world has failed.
+
+        Every load comes before the failure test and the stores: the compiler may not move a load past a
+        store that could alias it, nor issue it ahead of a branch, so this order is what lets a thread's loads
+        travel to memory together (one round trip instead of three)."""
+        x = particle_q[w, i]
+        v = particle_qd[w, i]
+        inv_m = scalar(0.0)
+        floor_y = scalar(0.0)
+        k_floor = scalar(0.0)
+        c_floor = scalar(0.0)
+        mu = scalar(0.0)
+        g = vec3(scalar(0.0))
+        if wp.static(mode != 2):
+            row = param_row(world_params, w)
+            inv_m = particle_inv_mass[param_row(particle_inv_mass, w), i]
+            g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
+            if wp.static(floor):
+                floor_y = world_params[row, P_FLOOR_Y]
+                k_floor = world_params[row, P_K_FLOOR]
+                c_floor = world_params[row, P_C_FLOOR]
+                mu = world_params[row, P_MU_FLOOR]
+        if wp.static(watchdog):
+            if fail_step[w] != NO_FAILURE:
+                return False  # a failed world is frozen where it failed; the others go on
+        if wp.static(mode != 2):
+            if wp.static(floor):
+                f = f + floor_force(floor_y - x[1], v, k_floor, c_floor, mu, dt, inv_m)
+            v = v + dt * (f * inv_m + g)
+            particle_qd[w, i] = v
+        if wp.static(mode != 1):
+            x = x + dt * v
+            particle_q[w, i] = x
+        if wp.static(watchdog):
+            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
+                record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
+        return True
+
+    @wp.func(inline=True)
     def integrate_points_element(
         w: int,
         i: int,
@@ -73,35 +126,13 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        if wp.static(watchdog):
-            if fail_step[w] != NO_FAILURE:
-                return  # a failed world is frozen where it failed; the others go on
-        x = particle_q[w, i]
-        v = particle_qd[w, i]
+        f = vec3(scalar(0.0))
         if wp.static(mode != 2):
-            row = param_row(world_params, w)
-            inv_m = particle_inv_mass[param_row(particle_inv_mass, w), i]
             f = particle_f[w, i]
-            if wp.static(floor):
-                f = f + floor_force(
-                    world_params[row, P_FLOOR_Y] - x[1],
-                    v,
-                    world_params[row, P_K_FLOOR],
-                    world_params[row, P_C_FLOOR],
-                    world_params[row, P_MU_FLOOR],
-                    dt,
-                    inv_m,
-                )
-            g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
-            v = v + dt * (f * inv_m + g)
-            particle_qd[w, i] = v
-            particle_f[w, i] = vec3(scalar(0.0))
-        if wp.static(mode != 1):
-            x = x + dt * v
-            particle_q[w, i] = x
-        if wp.static(watchdog):
-            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
+        if advance_point(w, i, f, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q,
+                         particle_qd, fail_step, fail_kind):
+            if wp.static(mode != 2):
+                particle_f[w, i] = vec3(scalar(0.0))  # the accumulator, cleared for the next step
 
     @wp.kernel(module="unique", enable_backward=False)
     def integrate_points(
@@ -133,6 +164,7 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
         )
 
     integrate_points.element = integrate_points_element
+    integrate_points.advance = advance_point  # for a caller that has the force already
     return integrate_points
 
 

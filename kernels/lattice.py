@@ -6,8 +6,10 @@ point is the origin of one (possibly virtual) cell, and every element has one ow
 
 - the cell's 5 tets (real cells only: the 5-tet split alternates with the parity of x + y + z);
 - the 3 axis edges leaving its origin (+x, +y, +z) and the diagonals of the 3 faces through its origin
-  (a face's diagonal joins its two even points), so the cells of the last layer own the boundary edges;
-- the surface triangles of its boundary faces (low faces at 0, high faces at n - 2).
+  (a face's diagonal joins its two even points), so the cells of the last layer own the boundary edges.
+
+The surface triangles (a few per cent of the cells, on the boundary) are not the cell's: their code in the cell
+kernel would set its register count for every cell. ``step_forces`` scatters them with the contacts.
 
 A thread loads its 8 corners once (registers, a ``mat83``), evaluates its elements with the same ``@wp.func``
 as the scatter path, advances its edges' Voigt fractions in place (each is read by its owner only) and writes
@@ -24,38 +26,29 @@ import warp as wp
 from .common import (
     FAIL_EDGE,
     FAIL_TET,
-    FAIL_TRIANGLE,
     NO_FAILURE,
     P_CD,
     P_CV,
-    P_K_AREA,
     P_K_VOLUME,
     P_KV,
     helpers,
+    snapshot_step,
     types,
 )
 from .edges import edge_math_func
-from .faces import tri_math_func
 from .tets import tet_math_func
 
 # columns of the per-geometry rest table ``lattice_rest`` [W or 1, REST_COUNT]
 REST_AXIS = 0  # a0 h: rest Voigt length of a cell edge
 REST_DIAG = 1  # a0 h sqrt(2): of a face diagonal
-REST_TRI_A0 = 2  # rest area of a surface triangle
-REST_TRI_G0 = 3  # its mean rest |dA/dx| (gradient shape forces)
-REST_TET_V0 = 4  # [2 parities x 5] signed rest volume of each tet of a cell
-REST_TET_G0 = 14  # [2 x 5] mean rest |dV/dx| (gradient shape forces)
-REST_COUNT = 24
+REST_TET_V0 = 2  # [2 parities x 5] signed rest volume of each tet of a cell
+REST_TET_G0 = 12  # [2 x 5] mean rest |dV/dx| (gradient shape forces)
+REST_COUNT = 22
 
 # v0..v7 of MODEL.md section 1 as (dx, dy, dz); a cell corner's slot is dx + 2 dy + 4 dz
 CORNERS = ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1), (0, 1, 0), (1, 1, 0), (1, 1, 1), (0, 1, 1))
 EVEN_SPLIT = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7, 0))
 ODD_SPLIT = ((0, 1, 4, 3), (2, 3, 6, 1), (5, 4, 1, 6), (7, 6, 3, 4), (4, 1, 6, 3))
-# boundary faces of a cell as (flag, slots c00, c10, c01, c11): c11 is opposite c00
-FACES = (("x_lo", 0, 2, 4, 6), ("x_hi", 1, 3, 5, 7), ("y_lo", 0, 1, 4, 5), ("y_hi", 2, 3, 6, 7),
-         ("z_lo", 0, 1, 2, 3), ("z_hi", 4, 5, 6, 7))
-
-
 def slot(v: int) -> int:
     dx, dy, dz = CORNERS[v]
     return dx + 2 * dy + 4 * dz
@@ -66,37 +59,31 @@ def cell_tets(even: bool) -> tuple:
     return tuple(tuple(slot(v) for v in tet) for tet in (EVEN_SPLIT if even else ODD_SPLIT))
 
 
-def face_triangles(even: bool) -> tuple:
-    """Per boundary face: its 2 triangles as slots, split by the diagonal through the face's even points."""
-    out = []
-    for _, c00, c10, c01, c11 in FACES:
-        c00_even = (bin(c00).count("1") % 2 == 0) == even  # parity of the lattice point at slot c00
-        if c00_even:
-            out.append(((c00, c11, c10), (c00, c11, c01)))
-        else:
-            out.append(((c10, c01, c00), (c10, c01, c11)))
-    return tuple(out)
-
-
-def rest_row(edge_rest_axis, edge_rest_diag, tri_a0, tri_g0, tet_v0_even, tet_v0_odd, tet_g0_even, tet_g0_odd):
+def rest_row(edge_rest_axis, edge_rest_diag, tet_v0_even, tet_v0_odd, tet_g0_even, tet_g0_odd):
     """One row of ``lattice_rest`` from the constants of the element classes."""
     row = [0.0] * REST_COUNT
-    row[REST_AXIS], row[REST_DIAG], row[REST_TRI_A0], row[REST_TRI_G0] = edge_rest_axis, edge_rest_diag, tri_a0, tri_g0
+    row[REST_AXIS], row[REST_DIAG] = edge_rest_axis, edge_rest_diag
     row[REST_TET_V0:REST_TET_V0 + 10] = list(tet_v0_even) + list(tet_v0_odd)
     row[REST_TET_G0:REST_TET_G0 + 10] = list(tet_g0_even) + list(tet_g0_odd)
     return row
 
 
 @functools.cache
-def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_on, volume_on, watchdog, serial):
+def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
+                          snapshot=False, max_registers=None):
+    """The cell kernel; with ``snapshot`` it also takes the step count as the step begins (``step_now``), which
+    ``step_forces`` does where the scene has contacts. ``max_registers`` caps its CUDA registers per thread
+    (more threads resident per SM, spilling past the cap)."""
     _, vec3 = types(scalar)
     mat83 = wp.types.matrix(shape=(8, 3), dtype=scalar)
+    vec6 = wp.types.vector(length=6, dtype=scalar)
+    vec12 = wp.types.vector(length=12, dtype=scalar)
     vec6i = wp.types.vector(length=6, dtype=wp.int32)
+    vec6b = wp.types.vector(length=6, dtype=wp.bool)
     h = helpers(scalar)
     bad_vec, record_failure = h.bad_vec, h.record_failure
     param_row = h.param_row
     edge_math = edge_math_func(scalar, axial, force_clamp)
-    tri_math = tri_math_func(scalar, gradient)
     tet_math = tet_math_func(scalar, gradient)
 
     @wp.func(inline=True)
@@ -107,17 +94,15 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
                 record_failure(fail_step, fail_kind, world_step, w, kind)
 
     @wp.func(inline=True)
-    def add_edge(X: mat83, V: mat83, F: mat83, i: int, j: int, w: int, e: int, rest: scalar, kv: scalar,
-                 cv: scalar, cd: scalar, dt: scalar, edge_voigt_fraction: wp.array2d(dtype=scalar),
-                 force_limit: scalar, world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
-                 fail_kind: wp.array(dtype=wp.int32)):
-        a = edge_voigt_fraction[w, e]
+    def add_edge(X: mat83, V: mat83, F: mat83, i: int, j: int, w: int, a: scalar, rest: scalar, kv: scalar,
+                 cv: scalar, cd: scalar, dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
+                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
+        """Edge (i, j) of the cell's corners, at Voigt fraction a: F with its forces, and a at the step's end."""
         force, da = edge_math(X[i], X[j], V[i], V[j], a, rest, kv, cv, cd)
-        edge_voigt_fraction[w, e] = a + dt * da  # start-of-step reading: this cell is the edge's only reader
         watch(force, FAIL_EDGE, w, force_limit, world_step, fail_step, fail_kind)
         F[i] = F[i] + force
         F[j] = F[j] - force
-        return F
+        return F, a + dt * da
 
     @wp.func(inline=True)
     def add_tet(X: mat83, F: mat83, a: int, b: int, c: int, d: int, w: int, rest: scalar, k_volume: scalar,
@@ -132,74 +117,43 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         F[d] = F[d] + fd
         return F
 
-    @wp.func(inline=True)
-    def add_tri(X: mat83, F: mat83, a: int, b: int, c: int, w: int, rest: scalar, k_area: scalar,
-                rest_grad: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-                fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
-        fa, fb, fc = tri_math(X[a], X[b], X[c], rest, k_area, rest_grad)
-        watch(fa, FAIL_TRIANGLE, w, force_limit, world_step, fail_step, fail_kind)
-        F[a] = F[a] + fa
-        F[b] = F[b] + fb
-        F[c] = F[c] + fc
-        return F
-
     def parity_elements(even: bool):
         """The elements whose slots depend on the cell's parity, unrolled with constant slots."""
         t = cell_tets(even)
-        tri = face_triangles(even)
-        col = REST_TET_V0 + (0 if even else 5)
-        gcol = REST_TET_G0 + (0 if even else 5)
         # face diagonals through the origin's faces (normal x, y, z), as (slot, slot)
         dx_a, dx_b = (0, 6) if even else (2, 4)
         dy_a, dy_b = (0, 5) if even else (1, 4)
         dz_a, dz_b = (0, 3) if even else (1, 2)
-        tri_slots = wp.types.matrix(shape=(6, 6), dtype=wp.int32)(*[s for face in tri for tr in face for s in tr])
         tet_slots = wp.types.matrix(shape=(5, 4), dtype=wp.int32)(*[s for tet in t for s in tet])
 
         @wp.func(module="unique", inline=True)
         def elements(
-            X: mat83, V: mat83, F: mat83, w: int, real: bool, diag_x: bool, diag_y: bool, diag_z: bool,
-            faces: vec6i, e_x: int, e_y: int, e_z: int,
-            lattice_rest: wp.array2d(dtype=scalar), rrow: int, world_params: wp.array2d(dtype=scalar), row: int,
-            kv: scalar, cv: scalar, cd: scalar, dt: scalar, edge_voigt_fraction: wp.array2d(dtype=scalar),
-            force_limit: scalar, world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
+            X: mat83, V: mat83, F: mat83, A: vec6, R: vec12, has: vec6b, real: bool, w: int, kvol: scalar,
+            kv: scalar, cv: scalar, cd: scalar, dt: scalar, force_limit: scalar,
+            world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
             fail_kind: wp.array(dtype=wp.int32),
         ):
             if wp.static(volume_on):
                 if real:
-                    kvol = world_params[row, P_K_VOLUME]
                     for k in range(5):
                         # k is unrolled; the slots of tet k are constants
                         F = add_tet(X, F, wp.static(tet_slots)[k, 0], wp.static(tet_slots)[k, 1],
-                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w,
-                                    lattice_rest[rrow, col + k], kvol, lattice_rest[rrow, gcol + k], force_limit,
-                                    world_step, fail_step, fail_kind)
+                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w, R[2 + k], kvol,
+                                    R[7 + k], force_limit, world_step, fail_step, fail_kind)
             if wp.static(edges_on):
-                rd = lattice_rest[rrow, REST_DIAG]
-                if diag_x:
-                    F = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, e_x, rd, kv, cv, cd, dt,
-                                 edge_voigt_fraction, force_limit, world_step, fail_step, fail_kind)
-                if diag_y:
-                    F = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, e_y, rd, kv, cv, cd, dt,
-                                 edge_voigt_fraction, force_limit, world_step, fail_step, fail_kind)
-                if diag_z:
-                    F = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, e_z, rd, kv, cv, cd, dt,
-                                 edge_voigt_fraction, force_limit, world_step, fail_step, fail_kind)
-            if wp.static(area_on):
-                if real:
-                    ka = world_params[row, P_K_AREA]
-                    a0 = lattice_rest[rrow, REST_TRI_A0]
-                    g0 = lattice_rest[rrow, REST_TRI_G0]
-                    for k in range(6):
-                        if faces[k] != 0:
-                            # k is unrolled; the slots of face k's two triangles are constants
-                            F = add_tri(X, F, wp.static(tri_slots)[k, 0], wp.static(tri_slots)[k, 1],
-                                        wp.static(tri_slots)[k, 2], w, a0, ka, g0, force_limit, world_step,
-                                        fail_step, fail_kind)
-                            F = add_tri(X, F, wp.static(tri_slots)[k, 3], wp.static(tri_slots)[k, 4],
-                                        wp.static(tri_slots)[k, 5], w, a0, ka, g0, force_limit, world_step,
-                                        fail_step, fail_kind)
-            return F
+                if has[3]:
+                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3], R[1], kv, cv, cd, dt,
+                                       force_limit, world_step, fail_step, fail_kind)
+                    A[3] = a_new
+                if has[4]:
+                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4], R[1], kv, cv, cd, dt,
+                                       force_limit, world_step, fail_step, fail_kind)
+                    A[4] = a_new
+                if has[5]:
+                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5], R[1], kv, cv, cd, dt,
+                                       force_limit, world_step, fail_step, fail_kind)
+                    A[5] = a_new
+            return F, A
 
         return elements
 
@@ -207,78 +161,137 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
     odd_elements = parity_elements(False)
 
     @wp.func(inline=True)
-    def one_cell(
-        w: int, x: int, y: int, z: int, nx: int, ny: int, nz: int, row_width: int,
-        lattice_rest: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3), dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar), cell_forces: wp.array3d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+    def cell_elements(
+        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, nx: int, ny: int, nz: int,
+        lattice_rest: wp.array2d(dtype=scalar), rrow: int, kvol: scalar, kv: scalar, cv: scalar, cd: scalar,
+        dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
+        edge_voigt_fraction: wp.array2d(dtype=scalar), fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
     ):
-        sy = nx
-        sz = nx * ny
+        """The elements the (possibly virtual) cell with origin (x, y, z) owns, added into F.
+
+        Every load of the cell (its edges' Voigt fractions, the rest constants) is issued before any of its
+        stores: a store may alias a later load for the compiler, which would chain one round trip to memory
+        per edge."""
         p = (z * ny + y) * nx + x
         hx = x < nx - 1
         hy = y < ny - 1
         hz = z < nz - 1
-        X = mat83()
-        V = mat83()
-        F = mat83()
-        for c in range(8):
-            # corner c of this (possibly virtual) cell; a corner past the lattice's end is never used
-            idx = p
-            if (c & 1 == 0 or hx) and (c & 2 == 0 or hy) and (c & 4 == 0 or hz):
-                idx = p + (c & 1) + ((c >> 1) & 1) * sy + ((c >> 2) & 1) * sz
-            X[c] = particle_q[w, idx]
-            if wp.static(edges_on):
-                V[c] = particle_qd[w, idx]
-        row = param_row(world_params, w)
-        rrow = param_row(lattice_rest, w)
         n_x = (nx - 1) * ny * nz
         n_y = nx * (ny - 1) * nz
-        kv = world_params[row, P_KV]
-        cv = world_params[row, P_CV]
-        cd = world_params[row, P_CD]
-        if wp.static(edges_on):
-            ra = lattice_rest[rrow, REST_AXIS]
-            if hx:
-                F = add_edge(X, V, F, 0, 1, w, (z * ny + y) * (nx - 1) + x, ra, kv, cv, cd, dt, edge_voigt_fraction,
-                             force_limit, world_step, fail_step, fail_kind)
-            if hy:
-                F = add_edge(X, V, F, 0, 2, w, n_x + (z * (ny - 1) + y) * nx + x, ra, kv, cv, cd, dt,
-                             edge_voigt_fraction, force_limit, world_step, fail_step, fail_kind)
-            if hz:
-                F = add_edge(X, V, F, 0, 4, w, n_x + n_y + p, ra, kv, cv, cd, dt, edge_voigt_fraction, force_limit,
-                             world_step, fail_step, fail_kind)
-        # diagonal edge ids of the faces through the origin (normal x, y, z), after the axis edges
+        # edge ids: the axis edges from the origin, then the diagonals of the faces through it (normal x, y, z)
         base = n_x + n_y + nx * ny * (nz - 1)
         n_xn = nx * (ny - 1) * (nz - 1)
         n_yn = (nx - 1) * ny * (nz - 1)
-        e_x = base + (z * (ny - 1) + y) * nx + x
-        e_y = base + n_xn + (z * ny + y) * (nx - 1) + x
-        e_z = base + n_xn + n_yn + (z * (ny - 1) + y) * (nx - 1) + x
-        faces = vec6i(
-            wp.where(x == 0, 1, 0), wp.where(x == nx - 2, 1, 0), wp.where(y == 0, 1, 0), wp.where(y == ny - 2, 1, 0),
-            wp.where(z == 0, 1, 0), wp.where(z == nz - 2, 1, 0))
+        E = vec6i((z * ny + y) * (nx - 1) + x, n_x + (z * (ny - 1) + y) * nx + x, n_x + n_y + p,
+                  base + (z * (ny - 1) + y) * nx + x, base + n_xn + (z * ny + y) * (nx - 1) + x,
+                  base + n_xn + n_yn + (z * (ny - 1) + y) * (nx - 1) + x)
+        has = vec6b(hx, hy, hz, hy and hz, hx and hz, hx and hy)
+        odd = (x + y + z) & 1
+        A = vec6()
+        R = vec12()
+        if wp.static(edges_on):
+            for k in range(6):
+                if has[k]:
+                    A[k] = edge_voigt_fraction[w, E[k]]
+            R[0] = lattice_rest[rrow, REST_AXIS]
+            R[1] = lattice_rest[rrow, REST_DIAG]
+        if wp.static(volume_on):
+            for k in range(5):
+                R[2 + k] = lattice_rest[rrow, REST_TET_V0 + 5 * odd + k]
+                R[7 + k] = lattice_rest[rrow, REST_TET_G0 + 5 * odd + k]
+        if wp.static(edges_on):
+            if hx:
+                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], R[0], kv, cv, cd, dt, force_limit, world_step, fail_step,
+                                   fail_kind)
+                A[0] = a_new
+            if hy:
+                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], R[0], kv, cv, cd, dt, force_limit, world_step, fail_step,
+                                   fail_kind)
+                A[1] = a_new
+            if hz:
+                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], R[0], kv, cv, cd, dt, force_limit, world_step, fail_step,
+                                   fail_kind)
+                A[2] = a_new
         real = hx and hy and hz
-        if ((x + y + z) & 1) == 0:
-            F = even_elements(X, V, F, w, real, hy and hz, hx and hz, hx and hy, faces, e_x, e_y, e_z, lattice_rest,
-                              rrow, world_params, row, kv, cv, cd, dt, edge_voigt_fraction, force_limit, world_step,
-                              fail_step, fail_kind)
+        if odd == 0:
+            F, A = even_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, force_limit, world_step,
+                                 fail_step, fail_kind)
         else:
-            F = odd_elements(X, V, F, w, real, hy and hz, hx and hz, hx and hy, faces, e_x, e_y, e_z, lattice_rest,
-                             rrow, world_params, row, kv, cv, cd, dt, edge_voigt_fraction, force_limit, world_step,
-                             fail_step, fail_kind)
-        slot_index = ((x + y + z) & 1) * (row_width * ny * nz) + (z * ny + y) * row_width + x / 2
-        for c in range(8):
-            cell_forces[w, c, slot_index] = F[c]
+            F, A = odd_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, force_limit, world_step,
+                                fail_step, fail_kind)
+        if wp.static(edges_on):
+            for k in range(6):
+                if has[k]:
+                    # start-of-step reading above: this cell is the edge's only reader and writer
+                    edge_voigt_fraction[w, E[k]] = A[k]
+        return F
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.func(inline=True)
+    def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, nx: int, ny: int,
+                   particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3)):
+        """Corners 4 top + 0..3 of a cell from lattice layer z; a corner past the lattice's end is never used."""
+        p = (z * ny + y) * nx + x
+        hx = x < nx - 1
+        hy = y < ny - 1
+        for c in range(4):
+            idx = p
+            if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
+                idx = p + (c & 1) + ((c >> 1) & 1) * nx
+            X[top + c] = particle_q[w, idx]
+            if wp.static(edges_on):
+                V[top + c] = particle_qd[w, idx]
+        return X, V
+
+    @wp.func(inline=True)
+    def one_column(
+        w: int, x: int, y: int, s: int, nx: int, ny: int, nz: int, row_width: int, segment: int,
+        lattice_rest: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3), dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
+        edge_voigt_fraction: wp.array2d(dtype=scalar), cell_forces: wp.array3d(dtype=vec3),
+        segment_forces: wp.array3d(dtype=vec3), fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        """Segment s of column (x, y): the cells with origins z0 <= z < z1, walked upwards. A layer's 4 corners are
+        loaded once and the forces on them summed in registers: the bottom layer of each cell is complete once the
+        cell is done and goes to ``cell_forces``; the segment's top layer goes to ``segment_forces``."""
+        row = param_row(world_params, w)
+        rrow = param_row(lattice_rest, w)
+        kv = world_params[row, P_KV]
+        cv = world_params[row, P_CV]
+        cd = world_params[row, P_CD]
+        kvol = world_params[row, P_K_VOLUME]
+        z0 = s * segment
+        z1 = wp.min(z0 + segment, nz)
+        column = (x & 1) * row_width + x / 2  # a row's slots are grouped by the parity of x
+        X = mat83()
+        V = mat83()
+        F = mat83()
+        X, V = load_layer(X, V, 0, w, x, y, z0, nx, ny, particle_q, particle_qd)
+        for z in range(z0, z1):
+            if z < nz - 1:
+                X, V = load_layer(X, V, 4, w, x, y, z + 1, nx, ny, particle_q, particle_qd)
+            for c in range(4):
+                F[4 + c] = vec3(scalar(0.0))
+            F = cell_elements(X, V, F, w, x, y, z, nx, ny, nz, lattice_rest, rrow, kvol, kv, cv, cd, dt, force_limit,
+                              world_step, edge_voigt_fraction, fail_step, fail_kind)
+            for c in range(4):
+                cell_forces[w, c, (z * ny + y) * 2 * row_width + column] = F[c]
+                X[c] = X[4 + c]
+                V[c] = V[4 + c]
+                F[c] = F[4 + c]
+        if z1 < nz:
+            for c in range(4):
+                segment_forces[w, c, (s * ny + y) * 2 * row_width + column] = F[c]
+
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
     def lattice_forces(
         nx: int,
         ny: int,
         nz: int,
-        row_width: int,  # threads per (y, z) row of one parity: ceil(nx / 2)
+        row_width: int,  # columns per row of one parity of x: ceil(nx / 2)
+        segment: int,  # cells a thread walks along z
         lattice_rest: wp.array2d(dtype=scalar),  # [W or 1, REST_COUNT]
         world_params: wp.array2d(dtype=scalar),
         particle_q: wp.array2d(dtype=vec3),
@@ -287,58 +300,71 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, area_o
         force_limit: scalar,
         world_step: wp.array(dtype=wp.int32),
         edge_voigt_fraction: wp.array2d(dtype=scalar),  # [W, E] a, advanced in place by each edge's owner cell
-        cell_forces: wp.array3d(dtype=vec3),  # [W, 8, 2 row_width ny nz] out: a cell's force on its corners
+        cell_forces: wp.array3d(dtype=vec3),  # [W, 4, nz ny 2 row_width] out: a column's force on its layer-z corners
+        segment_forces: wp.array3d(dtype=vec3),  # [W, 4, segments ny 2 row_width] out: on a segment's top layer
+        step_now: wp.array(dtype=wp.int32),
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
+        segments = (nz + segment - 1) / segment
         if wp.static(serial):
             w = wp.tid()
+            if wp.static(snapshot):
+                snapshot_step(w, world_step, step_now, fail_step)
             if wp.static(watchdog):
                 if fail_step[w] != NO_FAILURE:
                     return  # a failed world is frozen where it failed
-            for z in range(nz):
+            for s in range(segments):
                 for y in range(ny):
                     for x in range(nx):
-                        one_cell(w, x, y, z, nx, ny, nz, row_width, lattice_rest, world_params, particle_q,
-                                 particle_qd, dt, force_limit, world_step, edge_voigt_fraction, cell_forces, fail_step,
-                                 fail_kind)
+                        one_column(w, x, y, s, nx, ny, nz, row_width, segment, lattice_rest, world_params, particle_q,
+                                   particle_qd, dt, force_limit, world_step, edge_voigt_fraction, cell_forces,
+                                   segment_forces, fail_step, fail_kind)
         else:
             w, par, k = wp.tid()
+            if wp.static(snapshot):
+                if par == 0 and k == 0:
+                    snapshot_step(w, world_step, step_now, fail_step)
             if wp.static(watchdog):
                 if fail_step[w] != NO_FAILURE:
                     return
             j = k % row_width
-            yz = k / row_width
-            y = yz % ny
-            z = yz / ny
-            x = 2 * j + ((par + y + z) & 1)
-            if z < nz and x < nx:
-                one_cell(w, x, y, z, nx, ny, nz, row_width, lattice_rest, world_params, particle_q, particle_qd, dt,
-                         force_limit, world_step, edge_voigt_fraction, cell_forces, fail_step, fail_kind)
+            ys = k / row_width
+            y = ys % ny
+            s = ys / ny
+            # the threads of group par start on cells of parity par and flip together as they walk
+            x = 2 * j + ((par + y + s * segment) & 1)
+            if s < segments and x < nx:
+                one_column(w, x, y, s, nx, ny, nz, row_width, segment, lattice_rest, world_params, particle_q,
+                           particle_qd, dt, force_limit, world_step, edge_voigt_fraction, cell_forces, segment_forces,
+                           fail_step, fail_kind)
 
     return lattice_forces
 
 
 @functools.cache
 def lattice_gather_func(scalar):
-    """Add to point p's force the 8 cell slots that hold it (contacts are already there), in a fixed order."""
+    """The force of the cells on point p: the slots of the 4 columns that hold it, in a fixed order."""
     _, vec3 = types(scalar)
 
     @wp.func(inline=True)
-    def gather_point(w: int, p: int, nx: int, ny: int, nz: int, row_width: int,
-                     cell_forces: wp.array3d(dtype=vec3), particle_f: wp.array2d(dtype=vec3)):
+    def gather_point(w: int, p: int, nx: int, ny: int, row_width: int, segment: int,
+                     cell_forces: wp.array3d(dtype=vec3), segment_forces: wp.array3d(dtype=vec3)):
         x = p % nx
         y = (p / nx) % ny
         z = p / (nx * ny)
-        half = row_width * ny * nz
-        f = particle_f[w, p]
-        for c in range(8):
+        f = vec3(scalar(0.0))
+        # a segment's first layer above the lattice's bottom also holds the top forces of the segment below it
+        seam = z > 0 and z % segment == 0
+        for c in range(4):
             ox = x - (c & 1)
             oy = y - ((c >> 1) & 1)
-            oz = z - ((c >> 2) & 1)
-            if ox >= 0 and oy >= 0 and oz >= 0:
-                # the cell with origin o holds this point in slot c; cells are stored grouped by parity
-                f = f + cell_forces[w, c, ((ox + oy + oz) & 1) * half + (oz * ny + oy) * row_width + ox / 2]
-        particle_f[w, p] = f
+            if ox >= 0 and oy >= 0:
+                # column (ox, oy) holds this point as its corner c
+                column = (ox & 1) * row_width + ox / 2
+                f = f + cell_forces[w, c, (z * ny + oy) * 2 * row_width + column]
+                if seam:
+                    f = f + segment_forces[w, c, ((z / segment - 1) * ny + oy) * 2 * row_width + column]
+        return f
 
     return gather_point

@@ -15,7 +15,7 @@ import functools
 
 import warp as wp
 
-from .common import NO_FAILURE, types
+from .common import NO_FAILURE, snapshot_step, types
 from .contact import face_contact_kernel, feature_contact_kernels
 from .edges import edge_kernel
 from .faces import area_kernel
@@ -105,16 +105,6 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
     vec2, vec3 = types(scalar)
     one_element = element_dispatch(scalar, axial, force_clamp, gradient, watchdog)
     one_contact = contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog)
-
-    @wp.func(inline=True)
-    def snapshot_step(w: int, world_step: wp.array(dtype=wp.int32), step_now: wp.array(dtype=wp.int32),
-                      fail_step: wp.array(dtype=wp.int32)):
-        # a world that failed in the last update may have counted that step: it ends where it failed
-        ws = world_step[w]
-        if fail_step[w] < ws:
-            ws = fail_step[w]
-            world_step[w] = ws
-        step_now[w] = ws
 
     @wp.func(inline=True)
     def one_item(
@@ -223,9 +213,10 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
 
 
 @functools.cache
-def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, lattice):
+def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, lattice, scattered=True):
     """Points and spheres of a step in one launch: thread k < N of a world integrates point k (on the lattice
-    path after gathering its 8 cell slots), thread N integrates the world's spheres and, on a step's last
+    path after gathering its cell slots, and reading the force accumulator only where ``step_forces`` scattered
+    into it: surface triangles or contacts), thread N integrates the world's spheres and, on a step's last
     substep, records them and advances the world's step counter.
 
     No thread of this launch reads ``world_step`` but the one that advances it: failures are recorded with
@@ -234,7 +225,8 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
     reads ``min(world_step, fail_step)``.
     """
     _, vec3 = types(scalar)
-    point_el = point_kernel(scalar, floor, friction, watchdog, 0).element
+    points = point_kernel(scalar, floor, friction, watchdog, 0)
+    point_el, advance_point = points.element, points.advance
     sphere_el = sphere_kernel(scalar, floor, friction, watchdog, last_substep).element
     gather_point = lattice_gather_func(scalar)
 
@@ -255,13 +247,30 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
             if fail_step[w] == NO_FAILURE:
                 world_step[w] = step_now[w] + 1
 
+    @wp.func(inline=True)
+    def lattice_point(
+        w: int, k: int, nx: int, ny: int, row_width: int, segment: int, cell_forces: wp.array3d(dtype=vec3),
+        segment_forces: wp.array3d(dtype=vec3), particle_inv_mass: wp.array2d(dtype=scalar),
+        world_params: wp.array2d(dtype=scalar), dt: scalar, position_limit: scalar, step_now: wp.array(dtype=wp.int32),
+        particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3), particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+    ):
+        f = gather_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces)
+        if wp.static(scattered):
+            f = f + particle_f[w, k]
+        if advance_point(w, k, f, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                         particle_qd, fail_step, fail_kind):
+            if wp.static(scattered):
+                particle_f[w, k] = vec3(scalar(0.0))
+
     @wp.kernel(module="unique", enable_backward=False)
     def update_step(
         nx: int,
         ny: int,
-        nz: int,
         row_width: int,
-        cell_forces: wp.array3d(dtype=vec3),  # lattice path: [W, 8, slots] forces of each cell on its corners
+        segment: int,
+        cell_forces: wp.array3d(dtype=vec3),  # lattice path: the slots of kernels/lattice.py
+        segment_forces: wp.array3d(dtype=vec3),
         particle_inv_mass: wp.array2d(dtype=scalar),
         world_params: wp.array2d(dtype=scalar),
         sphere_params: wp.array2d(dtype=scalar),
@@ -291,9 +300,12 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
                     return  # frozen: do not gather stale cell slots into its force
             for k in range(n):
                 if wp.static(lattice):
-                    gather_point(w, k, nx, ny, nz, row_width, cell_forces, particle_f)
-                point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
-                         particle_qd, particle_f, fail_step, fail_kind)
+                    lattice_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
+                                  world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f,
+                                  fail_step, fail_kind)
+                else:
+                    point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                             particle_qd, particle_f, fail_step, fail_kind)
             finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit, step_now,
                    world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd, fail_step,
                    fail_kind)
@@ -301,12 +313,13 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
             w, k = wp.tid()
             if k < n:
                 if wp.static(lattice):
-                    if wp.static(watchdog):
-                        if fail_step[w] != NO_FAILURE:
-                            return
-                    gather_point(w, k, nx, ny, nz, row_width, cell_forces, particle_f)
-                point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
-                         particle_qd, particle_f, fail_step, fail_kind)
+                    # a failed world's stale cell slots are gathered, never stored (advance_point tests first)
+                    lattice_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
+                                  world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f,
+                                  fail_step, fail_kind)
+                else:
+                    point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                             particle_qd, particle_f, fail_step, fail_kind)
             else:
                 finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
                        step_now, world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd,

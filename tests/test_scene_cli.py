@@ -155,7 +155,7 @@ def test_integrator_key_picks_the_runge_kutta_simulator(tmp_path):
 def test_cli_path_option_selects_the_step_and_refuses_what_does_not_apply(capsys, tmp_path):
     assert main(["run", PAPER, "--explain", "--path", "lattice"]) == 0
     out = capsys.readouterr().out
-    assert "(path lattice)" in out and "lattice_forces[cells=216]" in out
+    assert "(path lattice)" in out and "lattice_forces[cells=216," in out
     code = main(["run", PAPER, "--path", "lattice", "--set", "simulation.edge_state_update=end_of_step",
                  "--quiet", "--out", str(tmp_path / "o")])
     assert code == 2 and "--path lattice" in capsys.readouterr().err

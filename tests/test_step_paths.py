@@ -43,6 +43,8 @@ def test_fused_and_lattice_steps_explain_their_launches():
     assert names("fused") == ["step_forces", "update_step"]
     assert names("lattice") == ["lattice_forces", "step_forces", "update_step"]
     assert names("fused", {"simulation.substeps": 2}) == ["step_forces", "update_step"] * 2
+    # no triangles, nothing to touch: no step_forces, the cell kernel takes the step snapshot
+    assert names("lattice", {"sphere.enabled": False, "material.k_area": 0.0}) == ["lattice_forces", "update_step"]
 
 
 LATTICE_CASES = [{}, {"material.shape_forces": "gradient", "material.voigt_damping": "axial",
@@ -65,6 +67,22 @@ def test_lattice_step_matches_scatter_path(device, over):
         np.testing.assert_allclose(a, b, atol=1e-9, rtol=0)  # summation order only
 
 
+@pytest.mark.parametrize("segment", [1, 3, 100])
+def test_lattice_step_any_column_segment(segment):
+    """A thread walking 1, 3 or all cells of its column (capped at the column) computes the same step."""
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64", "object.points_per_side": [4, 5, 7]})
+    ref = wr.Simulator(scene, device="cpu", path="scatter").run(200).sphere_q
+    sim = wr.Simulator(scene, device="cpu", path="lattice", lattice_segment=segment)
+    assert sim.lattice_segment == min(segment, 7)
+    np.testing.assert_allclose(sim.run(200).sphere_q, ref, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True])
+def test_lattice_segment_must_be_a_positive_integer(bad):
+    with pytest.raises(ValueError, match="lattice_segment"):
+        wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice", lattice_segment=bad)
+
+
 def test_lattice_step_batched_worlds(device):
     base = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"})
     worlds = [base.with_overrides({"material.kv": kv, "object.spacing": h})
@@ -78,9 +96,9 @@ def test_lattice_step_batched_worlds(device):
 def test_lattice_step_needs_a_uniform_rest_state():
     """The lattice step reads one rest constant per element class: a rest state that differs is refused."""
     sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice")
-    area = sim.model.tri_rest_area.numpy()
-    area[0, 7] *= 1.01
-    sim.model.tri_rest_area.assign(area)
+    vol = sim.model.tet_rest_volume.numpy()
+    vol[0, 7] *= 1.01
+    sim.model.tet_rest_volume.assign(vol)
     assert "not a uniform lattice" in sim._lattice_tables()
 
 
@@ -97,19 +115,23 @@ def test_lattice_step_watchdog_freezes_the_failed_world_like_the_fused_step(devi
     assert abs(runs["lattice"].failures[0]["step"] - runs["fused"].failures[0]["step"]) <= 1
 
 
-@pytest.mark.parametrize("path", ["fused", "lattice"])
+LAYOUTS = [("fused", None), ("lattice", 1), ("lattice", 2), ("lattice", 4), ("lattice", None)]
+
+
+@pytest.mark.parametrize("path,segment", LAYOUTS)
 @pytest.mark.parametrize("over", [{}, {"object.points_per_side": [3, 4, 5], "sphere.position": [-1.2, 1.9, 0.1],
-                                       "pointer.enabled": True}])
-def test_gpu_thread_layout_runs_on_the_cpu_too(path, over):
+                                       "pointer.enabled": True}, {"sphere.enabled": False},
+                                  {"sphere.enabled": False, "material.k_area": 0.0}])
+def test_gpu_thread_layout_runs_on_the_cpu_too(path, segment, over):
     """The one-thread-per-element / per-cell launches (the GPU layout) computed on the CPU: the same step.
 
     The CPU normally takes the serial variants; forcing the parallel ones checks their index arithmetic
-    (parity grouping, slot layout, 4-D point launch, element/contact ranges) without a GPU.
+    (parity grouping, column segments and their seams, slot layout, element/contact ranges) without a GPU.
     """
     scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 200, "simulation.precision": "float64", **over})
     ref = wr.Simulator(scene, device="cpu", path="scatter")
     ref_q = ref.run(200).sphere_q
-    sim = wr.Simulator(scene, device="cpu", path=path)
+    sim = wr.Simulator(scene, device="cpu", path=path, lattice_segment=segment)
     sim.serial = False
     assert all(ln.dim[0] == 1 and len(ln.dim) > 1 for ln in sim.launches() if not ln.name.startswith("finish"))
     q = sim.run(200).sphere_q

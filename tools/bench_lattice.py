@@ -94,12 +94,12 @@ def time_steps(step, sync, min_seconds: float) -> tuple[float, int]:
         k = max(2 * k, int(k * min_seconds / max(dt, 1e-6) * 1.2))
 
 
-def bench_warp_rheo(wp, n, device, min_seconds, path="auto"):
+def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None):
     from warp_rheo.sim import Simulator
 
     t0 = time.perf_counter()
     scene = lattice_scene(n)
-    sim = Simulator(scene, device=device, path=path)
+    sim = Simulator(scene, device=device, path=path, lattice_segment=segment)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     sim.step(1)  # compile and capture
@@ -108,12 +108,14 @@ def bench_warp_rheo(wp, n, device, min_seconds, path="auto"):
     per_step, reps = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
     finite = bool(np.isfinite(sim.points()).all()) and not sim.failures()
     arrays = list(sim.model.arrays.values()) + [getattr(sim.state, k) for k in sim.state.__dataclass_fields__]
-    arrays += [a for a in vars(sim).values() if isinstance(a, wp.array)]  # the step's own buffers (cell slots)
+    for a in vars(sim).values():  # the step's own buffers (cell slots)
+        arrays += [b for b in (a if isinstance(a, tuple) else (a,)) if isinstance(b, wp.array)]
     mem = sum(a.capacity for a in {id(a): a for a in arrays}.values())
     return {"n": n, "build_seconds": build_s, "seconds_per_step": per_step, "steps_timed": reps,
             "timing_wall_seconds": time.perf_counter() - t1, "finite": finite, "device_bytes": mem,
             "device_bytes_per_point": mem / sim.model.counts["points"], "kernels": sim.explain(),
-            "path": sim.path, **sim.model.counts}
+            "path": sim.path, "lattice_segment": sim.lattice_segment if sim.path == "lattice" else None,
+            **sim.model.counts}
 
 
 def bench_newton(wp, n, device, min_seconds):
@@ -222,6 +224,8 @@ def main(argv=None):
     p.add_argument("--newton-timeout", type=float, default=300.0, help="seconds per Newton size, compile included")
     p.add_argument("--newton-only", type=int, metavar="N", help=argparse.SUPPRESS)
     p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"))
+    p.add_argument("--segment", type=int, default=None,
+                   help="lattice path: cells a thread walks along z (default: the Simulator's)")
     p.add_argument("--plot-only", metavar="JSON", help="redraw the plot of a results file, then exit")
     args = p.parse_args(argv)
     if args.plot_only:
@@ -246,7 +250,7 @@ def main(argv=None):
     print(f"{'n':>5} {'points':>9} {'edges':>10} {'tets':>10} {'ms/step':>9} {'steps/s':>10} {'MB/step':>8} "
           f"{'GB/s':>7} {'%copy':>6} {'build s':>7} {'newton x':>8}")
     for n in [int(s) for s in args.sizes.split(",")]:
-        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path)
+        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path, args.segment)
         b = least_bytes(r, r["path"])
         r["least_bytes_per_step"] = b
         r["achieved_bandwidth"] = b["total"] / r["seconds_per_step"]

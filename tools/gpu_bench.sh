@@ -4,8 +4,8 @@
 #
 #     bash tools/gpu_bench.sh OUTDIR [DEVICE [STEP ...]]
 #
-# Steps: lattice profile fused tests paper sweep sweep_fused newton (default: all). The limits add up to more than one
-# device call allows (600 s), so a session runs them in groups, e.g. "lattice profile fused", then
+# Steps: segments lattice profile fused tests paper sweep sweep_fused newton (default: all). The limits add up to more
+# than one device call allows (600 s), so a session runs them in groups, e.g. "segments lattice profile fused", then
 # "tests paper sweep sweep_fused", then "newton". Writes OUTDIR/<step>.txt and the benchmarks' JSON / PNG. Kernels compile
 # in seconds (no adjoints), so the limits are mostly run time. Newton runs in a child process with its own
 # limit (its first use compiles every Newton module).
@@ -13,7 +13,7 @@ set -u
 out=${1:?usage: gpu_bench.sh OUTDIR [DEVICE]}
 dev=${2:-cuda:0}
 shift $(($# < 2 ? $# : 2))
-wanted=" ${*:-lattice profile fused tests paper sweep sweep_fused newton} "
+wanted=" ${*:-segments lattice profile fused tests paper sweep sweep_fused newton} "
 mkdir -p "$out"
 step() {
     local name=$1 limit=$2
@@ -24,10 +24,12 @@ step() {
     grep -v "^Module" "$out/$name.txt" | tail -n 12
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+P="python3 tools/profile_step.py --device $dev"
+step segments 150 bash -c "for L in 1 2 4 8 16 32; do $P --n 129 --path lattice --segment \$L \
+    --out $out/profile_129_lattice_segment\$L.json; done"
 B="python3 tools/bench_lattice.py --device $dev --min-seconds 0.3"
 step lattice 240 $B --path lattice --sizes 6,17,33,65,129,193,257 --out "$out/bench_lattice_gpu_lattice.json"
-P="python3 tools/profile_step.py --device $dev"
-step profile 90 bash -c "$P --n 129 --path lattice --out $out/profile_129_lattice.json; \
+step profile 90 bash -c "\
     $P --n 129 --path fused --out $out/profile_129_fused.json; $P --paper --out $out/profile_paper_fused.json; \
     $P --paper --path lattice --out $out/profile_paper_lattice.json"
 step fused 180 $B --path fused --sizes 6,17,33,65,129 --out "$out/bench_lattice_gpu_fused.json"

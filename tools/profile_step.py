@@ -22,8 +22,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 
-def graph_node_seconds(wp, ln, device, copies=200, reps=7) -> float:
-    """Seconds per launch of ``ln`` replayed from a graph holding ``copies`` of it (best of ``reps``)."""
+def graph_node_seconds(wp, ln, device, copies=200, reps=7, reset=None) -> float:
+    """Seconds per launch of ``ln`` replayed from a graph holding ``copies`` of it (best of ``reps``), ``reset()``
+    (untimed) before each replay."""
     with wp.ScopedCapture(device=device) as cap:
         for _ in range(copies):
             ln(device)
@@ -31,6 +32,9 @@ def graph_node_seconds(wp, ln, device, copies=200, reps=7) -> float:
     wp.synchronize_device(device)
     best = float("inf")
     for _ in range(reps):
+        if reset:
+            reset()
+            wp.synchronize_device(device)
         t0 = time.perf_counter()
         wp.capture_launch(cap.graph)
         wp.synchronize_device(device)
@@ -44,6 +48,7 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=129, help="points per side of the benchmark cube")
     p.add_argument("--paper", action="store_true", help="the paper scene instead of the cube")
     p.add_argument("--path", default="auto")
+    p.add_argument("--segment", type=int, default=None, help="lattice path: cells a thread walks along z")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
@@ -61,7 +66,7 @@ def main(argv=None):
         scene, label = load_scene(PAPER_SCENE), "paper scene"
     else:
         scene, label = lattice_scene(args.n), f"n={args.n}"
-    sim = Simulator(scene, device=args.device, path=args.path)
+    sim = Simulator(scene, device=args.device, path=args.path, lattice_segment=args.segment)
     device = sim.device
     launches = sim.launches()
     for _ in range(3):
@@ -77,7 +82,6 @@ def main(argv=None):
         wp.synchronize_device(device)
         for r in wp.timing_end():
             kernel_ms[r.name] += r.elapsed / args.steps
-    node_ms = {ln.name: 1e3 * graph_node_seconds(wp, ln, device) for ln in launches}
     step = sim._step_fn(None, 50)  # the step as runs replay it: a graph of 50 steps
     step()
     wp.synchronize_device(device)
@@ -88,6 +92,17 @@ def main(argv=None):
         wp.synchronize_device(device)
         best = min(best, time.perf_counter() - t0)
     step_ms = 1e3 * best / 50
+    # a launch replayed alone many times over runs its state away (Voigt fractions advanced on fixed positions,
+    # points pushed by fixed forces) into a watchdog failure, after which every thread returns at once: every
+    # replay starts from the same state
+    names = ("particle_q", "particle_qd", "edge_voigt_fraction", "fail_step", "fail_kind")
+    saved = {k: getattr(sim.state, k).numpy() for k in names}
+
+    def reset():
+        for k, v in saved.items():
+            getattr(sim.state, k).assign(v)
+
+    node_ms = {ln.name: 1e3 * graph_node_seconds(wp, ln, device, reset=reset) for ln in launches}
     print(f"{device} ({device.name}) {label} path={sim.path}: {step_ms:.4f} ms per step (50-step graph)")
     print(f"  {'graph node ms':>13} {'kernel ms':>10}  launch")
     for ln in launches:
@@ -95,10 +110,10 @@ def main(argv=None):
         ks = f"{k:10.4f}" if k is not None else f"{'-':>10}"
         print(f"  {node_ms[ln.name]:13.4f} {ks}  {ln.name}")
     if args.out:
-        Path(args.out).write_text(json.dumps({"device": str(device), "device_name": device.name, "scene": label,
-                                              "path": sim.path, "step_ms": step_ms, "graph_node_ms": node_ms,
-                                              "cuda_kernel_ms": kernel_ms}, indent=2))
-
+        doc = {"device": str(device), "device_name": device.name, "scene": label, "path": sim.path,
+               "lattice_segment": sim.lattice_segment, "step_ms": step_ms, "graph_node_ms": node_ms,
+               "cuda_kernel_ms": kernel_ms}
+        Path(args.out).write_text(json.dumps(doc, indent=2))
 
 if __name__ == "__main__":
     main()

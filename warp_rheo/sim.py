@@ -35,9 +35,10 @@ class Launch:
     kernel: object
     dim: tuple
     inputs: list
+    block_dim: int = 256
 
     def __call__(self, device):
-        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, device=device)
+        wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, device=device, block_dim=self.block_dim)
 
 
 @dataclass
@@ -69,13 +70,16 @@ class Simulator:
             "lattice" (the box lattice by index arithmetic: one thread per cell, no atomics, deterministic), or
             "auto": "fused", or "scatter" for ``edge_state_update = "end_of_step"``, which the other two do not
             implement. "lattice" is opt-in: faster paths are chosen automatically only where they are measured.
+        lattice_segment: on the lattice path, the cells along z one thread walks (a layer's corners are loaded
+            once and its forces summed in registers); default: the whole column on the CPU, 8 on a GPU.
     """
 
     position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
     force_limit = 1.0e12  # [N]
+    GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a GPU (tools/bench_lattice.py --segment)
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
-                 path: str = "auto"):
+                 path: str = "auto", lattice_segment: int | None = None):
         self.model: Model
         self.state: State
         self.model, self.state = build_model(scenes, device)
@@ -91,6 +95,11 @@ class Simulator:
         self.serial = self.device.is_cpu
         self._graphs: dict = {}
         _, self._vec3 = types(self.model.scalar)
+        if lattice_segment is not None and (isinstance(lattice_segment, bool) or not isinstance(lattice_segment, int)
+                                            or lattice_segment < 1):
+            raise ValueError(f"lattice_segment must be a positive integer, got {lattice_segment!r}")
+        nz = self.model.lattice.dims[2]
+        self.lattice_segment = min(lattice_segment or (nz if self.device.is_cpu else self.GPU_SEGMENT), nz)
         if path == "lattice":
             # opt-in until it is timed on a GPU: on the CPU the fused serial loop is faster (tools/bench_lattice.py)
             why_not = self._lattice_tables()
@@ -102,15 +111,26 @@ class Simulator:
         W, S = self.model.worlds, self.model.features.spheres
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
         self._step_now = wp.zeros(W, dtype=wp.int32, device=self.device)  # the step count as a step begins
-        self._no_cells = wp.empty((1, 8, 1), dtype=self._vec3, device=self.device)
+        self._no_cells = (wp.empty((1, 4, 1), dtype=self._vec3, device=self.device),) * 2
         self._no_history = (wp.zeros((1, W, S), dtype=self._vec3, device=self.device),
                             wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
 
     # ---- the step -------------------------------------------------------------------------------------
+    SMALL_LAUNCH = 16384  # threads: below this a GPU launch takes blocks of 64 (tools/paper_block_dim.py)
+
     def launches(self, history=None) -> list[Launch]:
-        """The kernel launches of one step (all substeps), chosen from the scene's features."""
-        if self.path in ("fused", "lattice"):
-            return self._fused_launches(history)
+        """The kernel launches of one step (all substeps), chosen from the scene's features.
+
+        On a GPU a launch of few threads (the paper scene's ~3,000) takes blocks of 64 threads instead of 256,
+        spread over 4x the SMs: its step is bound by the latency of its threads, not by their number."""
+        out = self._fused_launches(history) if self.path in ("fused", "lattice") else self._scatter_launches(history)
+        if self.device.is_cuda:
+            for ln in out:
+                if int(np.prod(ln.dim)) < self.SMALL_LAUNCH:
+                    ln.block_dim = 64
+        return out
+
+    def _scatter_launches(self, history=None) -> list[Launch]:
         m, s, f = self.model, self.state, self.model.features
         sc = f.scalar
         W, N, S = m.worlds, m.lattice.point_count, f.spheres
@@ -198,57 +218,64 @@ class Simulator:
         cells = self._cell_forces if lattice else self._no_cells
         nx, ny, nz = lat.dims
         row_width = (nx + 1) // 2
-        n_el = 0 if lattice else ne + nf + nt
+        n_el = nf if lattice else ne + nf + nt  # the lattice path's cell kernel leaves the surface triangles here
         nfc, nse, nsv = len(lat.tris), len(m.sedge), len(m.svert)
         n_feat = nfc + nse + nsv
         for sub in range(f.substeps):
             if lattice:
-                out.append(self._lattice_launch(dt, flim))
-            # always launched: it also snapshots the step count the update reads
-            k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
-                              serial, n_el > 0, S > 0)
-            parts = [f"edges={ne},triangles={nf},tets={nt}"] if n_el else []
-            if S:
-                parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
-                             f"vertices={nsv})")
-            counts = (ne, nf, nt) if n_el else (0, 0, 0)
-            out.append(Launch(f"step_forces[{';'.join(parts)}]", k,
-                              (W,) if serial else (W, max(1, n_el + S * n_feat)),
-                              [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
-                               m.tri_rest_grad, m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, nfc, nse,
-                               n_feat, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr, m.height_map,
-                               m.normal_map, m.sedge, m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris,
-                               m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q,
-                               s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
-                               s.sphere_f, s.sphere_depth_max, self._step_now, *fail]))
+                out.append(self._lattice_launch(dt, flim, snapshot=not (nf or S)))
+            if n_el or S or not lattice:  # else the cell kernel takes the step snapshot
+                k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
+                                  serial, n_el > 0, S > 0)
+                counts = (0, nf, 0) if lattice else (ne, nf, nt)
+                parts = [f"edges={counts[0]},triangles={nf},tets={counts[2]}"] if n_el else []
+                if S:
+                    parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
+                                 f"vertices={nsv})")
+                counts = counts if n_el else (0, 0, 0)
+                out.append(Launch(f"step_forces[{';'.join(parts)}]", k,
+                                  (W,) if serial else (W, max(1, n_el + S * n_feat)),
+                                  [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
+                                   m.tri_rest_grad, m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, nfc, nse,
+                                   n_feat, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr, m.height_map,
+                                   m.normal_map, m.sedge, m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris,
+                                   m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q,
+                                   s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
+                                   s.sphere_f, s.sphere_depth_max, self._step_now, *fail]))
             last = sub == f.substeps - 1
-            uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice)
+            uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice, bool(nf or S))
             out.append(Launch("update_step" + ("[lattice]" if lattice else ""), uk, (W,) if serial else (W, N + 1),
-                              [nx, ny, nz, row_width, cells, m.particle_inv_mass, m.world_params, m.sphere_params,
-                               s.sphere_target_q, s.sphere_target_qd, dt, plim, self._step_now, s.world_step,
-                               self._record_origin, s.particle_q, s.particle_qd, s.particle_f, s.sphere_q,
-                               s.sphere_qd, s.sphere_f, hq, hqd, *fail]))
+                              [nx, ny, row_width, self.lattice_segment, *cells, m.particle_inv_mass, m.world_params,
+                               m.sphere_params, s.sphere_target_q, s.sphere_target_qd, dt, plim, self._step_now,
+                               s.world_step, self._record_origin, s.particle_q, s.particle_qd, s.particle_f,
+                               s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd, *fail]))
         return out
 
-    def _lattice_launch(self, dt, flim) -> Launch:
-        """The lattice path's element forces: one thread per cell (grouped by parity) into the cell slots."""
+    def _lattice_launch(self, dt, flim, snapshot) -> Launch:
+        """The lattice path's edges and tets: a thread per column segment of cells (grouped by parity) into the
+        cell slots; with ``snapshot`` (no ``step_forces`` launch follows: no triangles, no contacts) it also takes
+        the step snapshot."""
         from .kernels.lattice import lattice_forces_kernel
 
         m, s, f = self.model, self.state, self.model.features
         nx, ny, nz = m.lattice.dims
         row_width = (nx + 1) // 2
-        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.area, f.volume,
-                                  self.watchdog, self.serial)
-        return Launch(f"lattice_forces[cells={m.lattice.point_count}]", k,
-                      (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * nz),
-                      [nx, ny, nz, row_width, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt, flim,
-                       s.world_step, s.edge_voigt_fraction, self._cell_forces, s.fail_step, s.fail_kind])
+        L = self.lattice_segment
+        segments = -(-nz // L)
+        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, self.watchdog,
+                                  self.serial, snapshot)
+        return Launch(f"lattice_forces[cells={m.lattice.point_count},segment={L}]", k,
+                      (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * segments),
+                      [nx, ny, nz, row_width, L, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt,
+                       flim, s.world_step, s.edge_voigt_fraction, *self._cell_forces, self._step_now, s.fail_step,
+                       s.fail_kind])
 
     def _lattice_tables(self) -> str | None:
         """Upload the per-class rest constants of the lattice path; the reason it does not apply, or None.
 
         Applies where every element's rest constant equals its class's (axis / diagonal edges, surface
-        triangles, the 5 tets of an even or odd cell) to rounding: the uniform box lattice of MODEL.md.
+        the 5 tets of an even or odd cell) to rounding: the uniform box lattice of MODEL.md. (Its surface triangles
+        go through ``step_forces`` with their own rest constants.)
         """
         from .kernels.lattice import rest_row
 
@@ -265,10 +292,9 @@ class Simulator:
         cx, cy, cz = cells % (nx - 1), (cells // (nx - 1)) % (ny - 1), cells // ((nx - 1) * (ny - 1))
         odd_cell = ((cx + cy + cz) & 1).astype(bool)
         edge_rest = m.edge_rest_voigt_length.numpy()
-        tri_a0, tri_g0 = m.tri_rest_area.numpy(), m.tri_rest_grad.numpy()
         tet_v0 = m.tet_rest_volume.numpy().reshape(-1, len(cells), 5)
         tet_g0 = m.tet_rest_grad.numpy().reshape(-1, len(cells), 5)
-        rows = max(len(edge_rest), len(tri_a0), len(tet_v0))
+        rows = max(len(edge_rest), len(tet_v0))
         worst = []
 
         def fill(values):
@@ -283,15 +309,17 @@ class Simulator:
         def fill_odd(values):  # a single cell has no odd cell: its constants are never read
             return fill(values[:, odd_cell]) if odd_cell.any() else np.zeros((rows, 5))
 
-        parts = [fill(edge_rest[:, :n_axis]), fill(edge_rest[:, n_axis:]), fill(tri_a0), fill(tri_g0),
-                 fill(tet_v0[:, ~odd_cell]), fill_odd(tet_v0), fill(tet_g0[:, ~odd_cell]), fill_odd(tet_g0)]
+        parts = [fill(edge_rest[:, :n_axis]), fill(edge_rest[:, n_axis:]), fill(tet_v0[:, ~odd_cell]), fill_odd(tet_v0),
+                 fill(tet_g0[:, ~odd_cell]), fill_odd(tet_g0)]
         if any(p is None for p in parts):
             return f"its rest state is not a uniform lattice (relative deviation {max(worst):.1e} > {tol:.0e})"
         rest = np.array([rest_row(*(p[r] for p in parts)) for r in range(rows)])
         self.model.arrays["lattice_rest"] = wp.array(rest, dtype=m.scalar, device=self.device)
-        slots = 2 * ((nx + 1) // 2) * ny * nz  # cells grouped by parity, a row of each padded to ceil(nx / 2)
-        # every slot a point reads is written by its cell earlier in the same step: no clearing needed
-        self._cell_forces = wp.empty((m.worlds, 8, slots), dtype=self._vec3, device=self.device)
+        row = 2 * ((nx + 1) // 2) * ny  # a row's columns grouped by the parity of x, each half padded to ceil(nx / 2)
+        segments = -(-nz // self.lattice_segment)
+        # every slot a point reads is written by its column earlier in the same step: no clearing needed
+        self._cell_forces = (wp.empty((m.worlds, 4, row * nz), dtype=self._vec3, device=self.device),
+                             wp.empty((m.worlds, 4, row * segments), dtype=self._vec3, device=self.device))
         return None
 
     def explain(self) -> list[str]:

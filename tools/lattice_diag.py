@@ -1,0 +1,125 @@
+"""Where the lattice path's GPU time goes: its kernels with element classes switched off, other block sizes,
+and the point update split into a bare gather and a bare integration.
+
+    python tools/lattice_diag.py --device cuda:0 --n 129 --out diag.json
+
+Every variant runs on a copy of the same start state (the failure flags are cleared between variants), timed
+with CUDA events over --reps launches. A diagnostic, not a benchmark of the step (tools/bench_lattice.py).
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda:0")
+    p.add_argument("--n", type=int, default=129)
+    p.add_argument("--segment", type=int, default=None)
+    p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+
+    import numpy as np
+    import warp as wp
+    from bench_lattice import lattice_scene
+    from warp_rheo.kernels.common import types
+    from warp_rheo.kernels.integrate import point_kernel
+    from warp_rheo.kernels.lattice import lattice_forces_kernel, lattice_gather_func
+
+    from warp_rheo.sim import Simulator
+
+    wp.config.quiet = True
+    sim = Simulator(lattice_scene(args.n), device=args.device, path="lattice", lattice_segment=args.segment)
+    dev, m, s, f = sim.device, sim.model, sim.state, sim.model.features
+    launches = sim.launches()
+    sim.step(2)
+    saved = {k: getattr(s, k).numpy() for k in ("particle_q", "particle_qd", "edge_voigt_fraction", "fail_step")}
+
+    def restore():
+        for k, v in saved.items():
+            getattr(s, k).assign(v)
+
+    def timed(fn, reps=args.reps):
+        restore()
+        fn()
+        wp.synchronize_device(dev)
+        t = []
+        for _ in range(reps):
+            if dev.is_cuda:
+                e0, e1 = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
+                wp.record_event(e0)
+                fn()
+                wp.record_event(e1)
+                wp.synchronize_device(dev)
+                t.append(wp.get_event_elapsed_time(e0, e1))
+            else:
+                t0 = time.perf_counter()
+                fn()
+                t.append(1e3 * (time.perf_counter() - t0))
+        ok = bool((s.fail_step.numpy() == saved["fail_step"]).all())
+        return {"ms_min": float(np.min(t)), "ms_median": float(np.median(t)), "state_ok": ok}
+
+    res = {}
+    lat = launches[0]
+    for bd in (64, 128, 256):
+        res[f"lattice_forces block {bd}"] = timed(
+            lambda bd=bd: wp.launch(lat.kernel, dim=lat.dim, inputs=lat.inputs, device=dev, block_dim=bd))
+    variants = (("edges only", (True, False)), ("tets only", (False, True)),
+                ("nothing (loads and slots)", (False, False)))
+    for regs in (64, 96, 128, 168):
+        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, sim.watchdog,
+                                  sim.serial, False, regs)
+        for bd in (64, 128):
+            res[f"lattice_forces at most {regs} registers, block {bd}"] = timed(
+                lambda k=k, bd=bd: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev, block_dim=bd))
+    for label, flags in variants:
+        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, *flags, sim.watchdog, sim.serial)
+        res[f"lattice_forces {label}"] = timed(lambda k=k: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev))
+    upd = launches[-1]
+    res["update_step[lattice]"] = timed(lambda: upd(dev))
+    for ln in launches[1:-1]:
+        res[ln.name.split("[")[0]] = timed(lambda ln=ln: ln(dev))
+
+    _, vec3 = types(f.scalar)
+    gather = lattice_gather_func(f.scalar)
+    nx, ny, nz = m.lattice.dims
+
+    @wp.kernel(enable_backward=False)
+    def gather_only(nx: int, ny: int, rw: int, seg: int, cf: wp.array3d(dtype=vec3), sf: wp.array3d(dtype=vec3),
+                    out: wp.array2d(dtype=vec3)):
+        k = wp.tid()
+        out[0, k] = out[0, k] + gather(0, k, nx, ny, rw, seg, cf, sf)
+
+    rw = (nx + 1) // 2
+    res["bare gather (4 slots + seam, into f)"] = timed(lambda: wp.launch(
+        gather_only, dim=m.lattice.point_count, inputs=[nx, ny, rw, sim.lattice_segment, *sim._cell_forces,
+                                                         s.particle_f], device=dev))
+    pk = point_kernel(f.scalar, f.floor, f.friction, sim.watchdog, 0)
+    flim = f.scalar(sim.position_limit)
+    res["bare point integration"] = timed(lambda: wp.launch(
+        pk, dim=(m.worlds, m.lattice.point_count), inputs=[m.particle_inv_mass, m.world_params,
+                                                             f.scalar(m.dt), flim, s.world_step, s.particle_q,
+                                                             s.particle_qd, s.particle_f, s.fail_step, s.fail_kind],
+        device=dev))
+    a = wp.zeros(1 << 28, dtype=wp.float32, device=dev)
+    b = wp.zeros_like(a)
+    res["copy 1 GiB (2 GiB moved)"] = timed(lambda: wp.copy(b, a), reps=5)
+    w = max(len(k) for k in res)
+    print(f"{dev} ({dev.name}) n={args.n} segment={sim.lattice_segment}")
+    for k, v in res.items():
+        print(f"  {k:<{w}} {v['ms_min']:8.4f} ms (median {v['ms_median']:.4f}){'' if v['state_ok'] else '  FAILED'}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"device": str(dev), "device_name": dev.name, "n": args.n,
+                                              "segment": sim.lattice_segment, "results": res}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
