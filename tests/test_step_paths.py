@@ -35,6 +35,15 @@ def test_auto_path_picks_scatter_for_end_of_step_edges():
             wr.Simulator(scene, path=path)
 
 
+def test_auto_path_takes_the_lattice_step_on_large_gpu_lattices():
+    from warp_rheo.sim import AUTO_LATTICE_MIN_POINTS, auto_path
+
+    assert auto_path(True, True, AUTO_LATTICE_MIN_POINTS) == "lattice"
+    assert auto_path(True, True, AUTO_LATTICE_MIN_POINTS - 1) == "fused"
+    assert auto_path(True, False, 10**8) == "fused"
+    assert auto_path(False, True, 10**8) == "scatter"
+
+
 def test_fused_and_lattice_steps_explain_their_launches():
     def names(path, over=None):
         lines = wr.Simulator(wr.load_scene(PAPER_SCENE, over or {}), device="cpu", path=path).explain()

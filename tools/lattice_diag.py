@@ -24,6 +24,7 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=129)
     p.add_argument("--segment", type=int, default=None)
     p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--quick", action="store_true", help="the step's own kernels and one register cap only")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -69,18 +70,18 @@ def main(argv=None):
 
     res = {}
     lat = launches[0]
-    for bd in (64, 128, 256):
+    for bd in (256,) if args.quick else (64, 128, 256):
         res[f"lattice_forces block {bd}"] = timed(
             lambda bd=bd: wp.launch(lat.kernel, dim=lat.dim, inputs=lat.inputs, device=dev, block_dim=bd))
     variants = (("edges only", (True, False)), ("tets only", (False, True)),
                 ("nothing (loads and slots)", (False, False)))
-    for regs in (64, 96, 128, 168):
+    for regs in (128,) if args.quick else (64, 96, 128, 168):
         k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, sim.watchdog,
                                   sim.serial, False, regs)
-        for bd in (64, 128):
+        for bd in (128,) if args.quick else (64, 128):
             res[f"lattice_forces at most {regs} registers, block {bd}"] = timed(
                 lambda k=k, bd=bd: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev, block_dim=bd))
-    for label, flags in variants:
+    for label, flags in () if args.quick else variants:
         k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, *flags, sim.watchdog, sim.serial)
         res[f"lattice_forces {label}"] = timed(lambda k=k: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev))
     upd = launches[-1]

@@ -57,6 +57,23 @@ class RunResult:
         return not self.failures and bool(np.isfinite(self.sphere_q).all() and np.isfinite(self.sphere_qd).all())
 
 
+AUTO_LATTICE_MIN_POINTS = 100_000  # GPU crossover, fused vs lattice path: between 33^3 and 65^3 points (H200)
+
+
+def auto_path(fused_ok: bool, cuda: bool, points: int) -> str:
+    """The step path ``path="auto"`` takes, from measurements (tools/bench_lattice.py, tools/results/):
+
+    - ``scatter`` where the fused paths do not apply (``edge_state_update = "end_of_step"``);
+    - ``lattice`` on a GPU from ``AUTO_LATTICE_MIN_POINTS`` points, where it applies (a uniform box lattice,
+      checked by the caller): 129^3 on an H200 1.08 vs 2.14 ms, 65^3 0.150 vs 0.261 ms; at 33^3 and below the
+      fused step is faster (0.057 vs 0.074 ms);
+    - ``fused`` otherwise (on the CPU the two are within this machine's noise on the paper scene).
+    """
+    if not fused_ok:
+        return "scatter"
+    return "lattice" if cuda and points >= AUTO_LATTICE_MIN_POINTS else "fused"
+
+
 class Simulator:
     """Advance one scene, or W worlds of scenes that share their structure, on one Warp device.
 
@@ -67,16 +84,17 @@ class Simulator:
         watchdog: check every force and state for non-finite or runaway values and freeze a failed world.
         path: "scatter" (one launch per element type, the reference path), "fused" (two launches a step:
             element forces and contacts, then points and spheres; one thread per element, or one per world on the CPU),
-            "lattice" (the box lattice by index arithmetic: one thread per cell, no atomics, deterministic), or
-            "auto": "fused", or "scatter" for ``edge_state_update = "end_of_step"``, which the other two do not
-            implement. "lattice" is opt-in: faster paths are chosen automatically only where they are measured.
+            "lattice" (the box lattice by index arithmetic: a thread per column segment of cells, no atomics for
+            the volume's elements), or "auto": see :func:`auto_path` (the measured crossovers).
         lattice_segment: on the lattice path, the cells along z one thread walks (a layer's corners are loaded
-            once and its forces summed in registers); default: the whole column on the CPU, 8 on a GPU.
+            once and its forces summed in registers); default: the whole column on the CPU; on a GPU 8 where the
+            lattice has a million points or more (enough threads remain to fill it), else 1.
     """
 
     position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
     force_limit = 1.0e12  # [N]
-    GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a GPU (tools/bench_lattice.py --segment)
+    GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a large lattice on a GPU
+    GPU_SEGMENT_MIN_POINTS = 1_000_000  # below this a GPU thread takes one cell (latency, not traffic, bounds it)
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
                  path: str = "auto", lattice_segment: int | None = None):
@@ -99,14 +117,18 @@ class Simulator:
                                             or lattice_segment < 1):
             raise ValueError(f"lattice_segment must be a positive integer, got {lattice_segment!r}")
         nz = self.model.lattice.dims[2]
-        self.lattice_segment = min(lattice_segment or (nz if self.device.is_cpu else self.GPU_SEGMENT), nz)
+        if lattice_segment is None:
+            big = self.model.lattice.point_count >= self.GPU_SEGMENT_MIN_POINTS
+            lattice_segment = nz if self.device.is_cpu else (self.GPU_SEGMENT if big else 1)
+        self.lattice_segment = min(lattice_segment, nz)
         if path == "lattice":
-            # opt-in until it is timed on a GPU: on the CPU the fused serial loop is faster (tools/bench_lattice.py)
             why_not = self._lattice_tables()
             if why_not:
                 raise ValueError(f"the lattice step does not apply: {why_not}; use path='fused'")
         if path == "auto":
-            path = "fused" if fused_ok else "scatter"
+            path = auto_path(fused_ok, self.device.is_cuda, self.model.lattice.point_count)
+            if path == "lattice" and self._lattice_tables():
+                path = "fused"  # not a uniform box lattice
         self.path = path
         W, S = self.model.worlds, self.model.features.spheres
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
