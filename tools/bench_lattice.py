@@ -115,6 +115,7 @@ def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None):
             "timing_wall_seconds": time.perf_counter() - t1, "finite": finite, "device_bytes": mem,
             "device_bytes_per_point": mem / sim.model.counts["points"], "kernels": sim.explain(),
             "path": sim.path, "lattice_segment": sim.lattice_segment if sim.path == "lattice" else None,
+            "lattice_max_registers": sim.LATTICE_MAX_REGISTERS if sim.path == "lattice" else None,
             **sim.model.counts}
 
 
@@ -226,6 +227,8 @@ def main(argv=None):
     p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"))
     p.add_argument("--segment", type=int, default=None,
                    help="lattice path: cells a thread walks along z (default: the Simulator's)")
+    p.add_argument("--max-registers", type=int, default=None,
+                   help="lattice path: CUDA register cap of the cell kernel (default: the Simulator's)")
     p.add_argument("--plot-only", metavar="JSON", help="redraw the plot of a results file, then exit")
     args = p.parse_args(argv)
     if args.plot_only:
@@ -242,6 +245,10 @@ def main(argv=None):
         return
     from warp_rheo.io import machine_info
 
+    if args.max_registers:
+        from warp_rheo.sim import Simulator
+
+        Simulator.LATTICE_MAX_REGISTERS = args.max_registers
     device = wp.get_device(args.device)
     copy_bytes = (1 << 30) if device.is_cuda else (1 << 28)
     bw = copy_bandwidth(wp, device, copy_bytes)
