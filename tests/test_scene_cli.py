@@ -108,16 +108,24 @@ def test_cli_run_writes_csv_and_summary(tmp_path):
 
 
 def test_cli_explain_lists_only_what_the_scene_needs(capsys):
-    assert main(["run", PAPER, "--explain"]) == 0
+    fused = ["--path", "fused"]
+    assert main(["run", PAPER, "--explain", *fused]) == 0
     out = capsys.readouterr().out
     assert "contacts_textured=1x(faces=300" in out and "edges=990,triangles=300,tets=625" in out
-    assert main(["run", PAPER, "--explain", "--set", "texture.enabled=false"]) == 0
+    assert main(["run", PAPER, "--explain", *fused, "--set", "texture.enabled=false"]) == 0
     out = capsys.readouterr().out
     assert "contacts=1x(faces=300" in out and "textured" not in out
-    assert main(["run", PAPER, "--explain", "--set", "texture.enabled=false", "--set", "material.k_area=0",
+    assert main(["run", PAPER, "--explain", *fused, "--set", "texture.enabled=false", "--set", "material.k_area=0",
                  "--set", "sphere.enabled=false"]) == 0
     out = capsys.readouterr().out
     assert "contacts" not in out and "triangles=0," in out and "tets=625" in out
+    # the default on the CPU: the lattice path; nothing to scatter, no step_forces at all
+    assert main(["run", PAPER, "--explain"]) == 0
+    out = capsys.readouterr().out
+    assert "(path lattice)" in out and "edges=0,triangles=300,tets=0;contacts_textured" in out
+    assert main(["run", PAPER, "--explain", "--set", "material.k_area=0", "--set", "sphere.enabled=false"]) == 0
+    out = capsys.readouterr().out
+    assert "lattice_forces" in out and "step_forces" not in out
 
 
 def test_cli_paper_writes_both_trajectories_and_the_figure(tmp_path):

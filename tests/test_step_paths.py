@@ -29,7 +29,7 @@ def test_fused_step_matches_scatter_path(device, over):
 def test_auto_path_picks_scatter_for_end_of_step_edges():
     scene = wr.load_scene(PAPER_SCENE, {"simulation.edge_state_update": "end_of_step"})
     assert wr.Simulator(scene, device="cpu").path == "scatter"
-    assert wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu").path == "fused"
+    assert wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu").path == "lattice"
     for path in ("fused", "lattice"):
         with pytest.raises(ValueError, match="end_of_step"):
             wr.Simulator(scene, path=path)
@@ -40,7 +40,7 @@ def test_auto_path_takes_the_lattice_step_on_large_gpu_lattices():
 
     assert auto_path(True, True, AUTO_LATTICE_MIN_POINTS) == "lattice"
     assert auto_path(True, True, AUTO_LATTICE_MIN_POINTS - 1) == "fused"
-    assert auto_path(True, False, 10**8) == "fused"
+    assert auto_path(True, False, 216) == "lattice"  # the CPU: measured faster at every size but one (noise)
     assert auto_path(False, True, 10**8) == "scatter"
 
 

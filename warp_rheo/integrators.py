@@ -59,7 +59,8 @@ class RungeKuttaSimulator(Simulator):
         # the Voigt fraction is one of the integrated states: there is no start/end of step to choose
         scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
         scenes = [sc.with_overrides({"simulation.edge_state_update": "start_of_step"}) for sc in scenes]
-        super().__init__(scenes, device=device, use_graph=use_graph, watchdog=watchdog)
+        # its stages read the forces from the accumulator: the fused launches (the lattice path leaves them in slots)
+        super().__init__(scenes, device=device, use_graph=use_graph, watchdog=watchdog, path="fused")
         s, dev = self.state, self.device
         _, vec3 = types(self.model.scalar)
 

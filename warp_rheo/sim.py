@@ -61,17 +61,19 @@ AUTO_LATTICE_MIN_POINTS = 100_000  # GPU crossover, fused vs lattice path: betwe
 
 
 def auto_path(fused_ok: bool, cuda: bool, points: int) -> str:
-    """The step path ``path="auto"`` takes, from measurements (tools/bench_lattice.py, tools/results/):
+    """The step path ``path="auto"`` takes, from measurements (tools/bench_lattice.py, tools/bench_paper.py,
+    tools/bench_sweep.py; JSON under tools/results/). The caller falls back to ``fused`` where the lattice path
+    does not apply (not a uniform box lattice).
 
     - ``scatter`` where the fused paths do not apply (``edge_state_update = "end_of_step"``);
-    - ``lattice`` on a GPU from ``AUTO_LATTICE_MIN_POINTS`` points, where it applies (a uniform box lattice,
-      checked by the caller): 129^3 on an H200 1.08 vs 2.14 ms, 65^3 0.150 vs 0.261 ms; at 33^3 and below the
-      fused step is faster (0.057 vs 0.074 ms);
-    - ``fused`` otherwise (on the CPU the two are within this machine's noise on the paper scene).
+    - on the CPU ``lattice``: the paper scene 20.0k-20.7k vs 19.4k-20.1k steps/s (six paired runs), sweeps
+      20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise (21.2 vs 20.8 ms);
+    - on a GPU ``lattice`` from ``AUTO_LATTICE_MIN_POINTS`` points (129^3 on an H200: 1.08 vs 2.14 ms; 65^3:
+      0.150 vs 0.261 ms), ``fused`` below (33^3: 0.057 vs 0.074 ms).
     """
     if not fused_ok:
         return "scatter"
-    return "lattice" if cuda and points >= AUTO_LATTICE_MIN_POINTS else "fused"
+    return "lattice" if not cuda or points >= AUTO_LATTICE_MIN_POINTS else "fused"
 
 
 class Simulator:
