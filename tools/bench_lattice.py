@@ -188,17 +188,20 @@ def newton_in_subprocess(n, device, min_seconds, timeout):
     return r
 
 
-def plot(results, path, device_label):
+def plot(series, path, title):
+    """Log-log time per step against points: ``series`` is [(label, results)], one line each."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4.2), dpi=120)
+    for label, results in series:
+        ax.loglog([r["points"] for r in results], [1e3 * r["seconds_per_step"] for r in results], "o-", label=label)
+    results = series[-1][1]
     pts = [r["points"] for r in results]
     ms = [1e3 * r["seconds_per_step"] for r in results]
-    ax.loglog(pts, ms, "o-", label="warp_rheo step")
-    newton_rows = [r for r in results if r.get("newton")]
+    newton_rows = [r for _, res in series for r in res if r.get("newton", {}).get("seconds_per_step")]
     if newton_rows:
         ax.loglog([r["points"] for r in newton_rows], [1e3 * r["newton"]["seconds_per_step"] for r in newton_rows],
                   "s--", label="Newton SolverSemiImplicit")
@@ -206,7 +209,7 @@ def plot(results, path, device_label):
     ax.loglog(ref, ms[-1] * ref / ref[-1], ":", color="grey", label="linear in points")
     ax.set_xlabel("points")
     ax.set_ylabel("ms per step")
-    ax.set_title(f"Lattice scaling on {device_label}")
+    ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -229,12 +232,20 @@ def main(argv=None):
                    help="lattice path: cells a thread walks along z (default: the Simulator's)")
     p.add_argument("--max-registers", type=int, default=None,
                    help="lattice path: CUDA register cap of the cell kernel (default: the Simulator's)")
-    p.add_argument("--plot-only", metavar="JSON", help="redraw the plot of a results file, then exit")
+    p.add_argument("--plot-only", metavar="JSON[,JSON...]",
+                   help="redraw the plot of results files (one line each), then exit")
+    p.add_argument("--plot-out", help="with --plot-only: the PNG (default: the first JSON's name)")
     args = p.parse_args(argv)
     if args.plot_only:
-        doc = json.loads(Path(args.plot_only).read_text())
-        m = doc["machine"]
-        plot(doc["results"], Path(args.plot_only).with_suffix(".png"), f"{m['device_name']} ({m['device']})")
+        files = [Path(f) for f in args.plot_only.split(",")]
+        series, cards = [], []
+        for f in files:
+            doc = json.loads(f.read_text())
+            card = doc["machine"]["device_name"]
+            cards.append(card)
+            series.append((f"{doc['results'][0].get('path', '?')} path, {card}", doc["results"]))
+        title = f"Lattice scaling on {', '.join(dict.fromkeys(cards))}"
+        plot(series, Path(args.plot_out) if args.plot_out else files[0].with_suffix(".png"), title)
         return
 
     import warp as wp
@@ -285,7 +296,8 @@ def main(argv=None):
     }
     out.write_text(json.dumps(doc, indent=2) + "\n")
     try:
-        plot(results, out.with_suffix(".png"), f"{device.name} ({device})")
+        plot([(f"{results[0]['path']} path", results)], out.with_suffix(".png"),
+             f"Lattice scaling on {device.name} ({device})")
         print(f"wrote {out} and {out.with_suffix('.png')}")
     except ImportError:  # no matplotlib here: plot later with tools/bench_lattice.py --plot-only FILE.json
         print(f"wrote {out} (no matplotlib: no plot)")
