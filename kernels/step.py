@@ -263,6 +263,23 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
             if wp.static(scattered):
                 particle_f[w, k] = vec3(scalar(0.0))
 
+    @wp.func(inline=True)
+    def one_point(
+        w: int, k: int, nx: int, ny: int, row_width: int, segment: int, cell_forces: wp.array3d(dtype=vec3),
+        segment_forces: wp.array3d(dtype=vec3), particle_inv_mass: wp.array2d(dtype=scalar),
+        world_params: wp.array2d(dtype=scalar), dt: scalar, position_limit: scalar, step_now: wp.array(dtype=wp.int32),
+        particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3), particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
+    ):
+        if wp.static(lattice):
+            # a failed world's stale cell slots are gathered, never stored (advance_point tests first)
+            lattice_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
+                          world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f, fail_step,
+                          fail_kind)
+        else:
+            point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q, particle_qd,
+                     particle_f, fail_step, fail_kind)
+
     @wp.kernel(module="unique", enable_backward=False)
     def update_step(
         nx: int,
@@ -299,27 +316,18 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
                 if fail_step[w] != NO_FAILURE:
                     return  # frozen: do not gather stale cell slots into its force
             for k in range(n):
-                if wp.static(lattice):
-                    lattice_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
-                                  world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f,
-                                  fail_step, fail_kind)
-                else:
-                    point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
-                             particle_qd, particle_f, fail_step, fail_kind)
+                one_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
+                          world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f, fail_step,
+                          fail_kind)
             finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit, step_now,
                    world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd, fail_step,
                    fail_kind)
         else:
             w, k = wp.tid()
             if k < n:
-                if wp.static(lattice):
-                    # a failed world's stale cell slots are gathered, never stored (advance_point tests first)
-                    lattice_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
-                                  world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f,
-                                  fail_step, fail_kind)
-                else:
-                    point_el(w, k, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
-                             particle_qd, particle_f, fail_step, fail_kind)
+                one_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
+                          world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f, fail_step,
+                          fail_kind)
             else:
                 finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
                        step_now, world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd,

@@ -11,11 +11,11 @@ component) and on vec4 arrays (16 B aligned), against a device copy of the same 
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
 
 
 def main(argv=None):
@@ -28,6 +28,7 @@ def main(argv=None):
 
     import numpy as np
     import warp as wp
+    from launch_timing import launch_times_ms
     from warp_rheo.kernels.integrate import point_kernel
 
     wp.config.quiet = True
@@ -118,22 +119,7 @@ def main(argv=None):
     big2 = arr(3 * n * 7, float)
 
     def timed(fn):
-        fn()
-        wp.synchronize_device(dev)
-        t = []
-        for _ in range(args.reps):
-            if not dev.is_cuda:
-                t0 = time.perf_counter()
-                fn()
-                t.append(1e3 * (time.perf_counter() - t0))
-                continue
-            e0, e1 = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
-            wp.record_event(e0)
-            fn()
-            wp.record_event(e1)
-            wp.synchronize_device(dev)
-            t.append(wp.get_event_elapsed_time(e0, e1))
-        return float(np.min(t))
+        return float(np.min(launch_times_ms(wp, dev, fn, args.reps)))
 
     moved = {"vec3": 6 * 12 * n + 4 * n, "vec4": 6 * 16 * n + 4 * n}
     res = {}

@@ -10,7 +10,6 @@ with CUDA events over --reps launches. A diagnostic, not a benchmark of the step
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,6 +30,7 @@ def main(argv=None):
     import numpy as np
     import warp as wp
     from bench_lattice import lattice_scene
+    from launch_timing import launch_times_ms
     from warp_rheo.kernels.common import types
     from warp_rheo.kernels.integrate import point_kernel
     from warp_rheo.kernels.lattice import lattice_forces_kernel, lattice_gather_func
@@ -50,21 +50,7 @@ def main(argv=None):
 
     def timed(fn, reps=args.reps):
         restore()
-        fn()
-        wp.synchronize_device(dev)
-        t = []
-        for _ in range(reps):
-            if dev.is_cuda:
-                e0, e1 = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
-                wp.record_event(e0)
-                fn()
-                wp.record_event(e1)
-                wp.synchronize_device(dev)
-                t.append(wp.get_event_elapsed_time(e0, e1))
-            else:
-                t0 = time.perf_counter()
-                fn()
-                t.append(1e3 * (time.perf_counter() - t0))
+        t = launch_times_ms(wp, dev, fn, reps)
         ok = bool((s.fail_step.numpy() == saved["fail_step"]).all())
         return {"ms_min": float(np.min(t)), "ms_median": float(np.median(t)), "state_ok": ok}
 
