@@ -155,18 +155,20 @@ class Simulator:
                     ln.block_dim = 64
         return out
 
-    def _scatter_launches(self, history=None) -> list[Launch]:
+    def _step_setup(self, history):
+        """What both launch builders start from: model, state, features, scalar type, counts, the substep dt,
+        the watchdog limits, the history buffers, the failure arrays and the contact tolerances."""
         m, s, f = self.model, self.state, self.model.features
         sc = f.scalar
-        W, N, S = m.worlds, m.lattice.point_count, f.spheres
-        dt = sc(m.dt / f.substeps)
-        flim, plim = sc(self.force_limit), sc(self.position_limit)
         hq, hqd = history if history is not None else self._no_history
-        fail = [s.fail_step, s.fail_kind]
+        tols = (1e-9, 1e-9) if sc == wp.float64 else (1e-6, 1e-5)  # barycentric, coincident features
+        return (m, s, f, sc, m.worlds, m.lattice.point_count, f.spheres, sc(m.dt / f.substeps), sc(self.force_limit),
+                sc(self.position_limit), hq, hqd, [s.fail_step, s.fail_kind], *tols)
+
+    def _scatter_launches(self, history=None) -> list[Launch]:
+        m, s, f, sc, W, N, S, dt, flim, plim, hq, hqd, fail, bary_tol, coincide_tol = self._step_setup(history)
         wd = self.watchdog
         out: list[Launch] = []
-        bary_tol = 1e-9 if sc == wp.float64 else 1e-6
-        coincide_tol = 1e-9 if sc == wp.float64 else 1e-5
         for sub in range(f.substeps):
             if f.edges:
                 k = edge_kernel(sc, f.axial, f.force_clamp, not f.end_of_step_edges, True, wd)
@@ -224,16 +226,8 @@ class Simulator:
     def _fused_launches(self, history=None) -> list[Launch]:
         from .kernels.step import forces_kernel, update_kernel
 
-        m, s, f = self.model, self.state, self.model.features
-        sc = f.scalar
-        W, N, S = m.worlds, m.lattice.point_count, f.spheres
-        dt = sc(m.dt / f.substeps)
-        flim, plim = sc(self.force_limit), sc(self.position_limit)
-        hq, hqd = history if history is not None else self._no_history
-        fail = [s.fail_step, s.fail_kind]
+        m, s, f, sc, W, N, S, dt, flim, plim, hq, hqd, fail, bary_tol, coincide_tol = self._step_setup(history)
         wd, serial = self.watchdog, self.serial
-        bary_tol = 1e-9 if sc == wp.float64 else 1e-6
-        coincide_tol = 1e-9 if sc == wp.float64 else 1e-5
         lat = m.lattice
         ne = len(lat.edges) if f.edges else 0
         nf = len(lat.tris) if f.area else 0
