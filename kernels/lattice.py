@@ -1,4 +1,4 @@
-"""Regular-lattice step: one thread per cell, no atomics, no index arrays.
+"""Regular-lattice step: a thread per column segment of cells, no atomics and no index arrays for the volume.
 
 The general path scatters every element's force into its points with float atomics (a 129^3 lattice:
 about 200 M atomics a step, which is what bounds it on a GPU). On the box lattice of MODEL.md section 1 every
@@ -11,12 +11,14 @@ point is the origin of one (possibly virtual) cell, and every element has one ow
 The surface triangles (a few per cent of the cells, on the boundary) are not the cell's: their code in the cell
 kernel would set its register count for every cell. ``step_forces`` scatters them with the contacts.
 
-A thread loads its 8 corners once (registers, a ``mat83``), evaluates its elements with the same ``@wp.func``
-as the scatter path, advances its edges' Voigt fractions in place (each is read by its owner only) and writes
-the force on each of its 8 corners into slot ``dx + 2 dy + 4 dz`` of ``cell_forces[w, slot, cell]``. The point
-update then gathers the 8 slots that hold each point (fixed order: deterministic on every device) before it
-integrates. Cells are grouped by parity, threads and slots alike, so that the threads of a warp run the same
-tet split and write whole cache lines.
+A thread walks ``segment`` cells up its column (x, y). It loads each lattice layer's 4 corners once (registers,
+a ``mat83`` holding the cell's bottom and top layers), evaluates the cell's elements with the same ``@wp.func``
+as the scatter path, advances its edges' Voigt fractions in place (each is read by its owner only) and sums the
+forces on each layer in registers. A cell's bottom layer is complete once the cell is done: its 4 forces go to
+``cell_forces[w, corner, slot]`` (corner ``dx + 2 dy``); the segment's top layer goes to ``segment_forces``.
+The point update gathers the slots of the 4 columns that hold it (and the seam slots where a segment begins)
+in a fixed order: deterministic on every device. A row's columns are grouped by the parity of x, threads and
+slots alike, so that the threads of a warp run the same tet split and write whole cache lines.
 """
 
 import functools
@@ -49,6 +51,15 @@ REST_COUNT = 22
 CORNERS = ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1), (0, 1, 0), (1, 1, 0), (1, 1, 1), (0, 1, 1))
 EVEN_SPLIT = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7, 0))
 ODD_SPLIT = ((0, 1, 4, 3), (2, 3, 6, 1), (5, 4, 1, 6), (7, 6, 3, 4), (4, 1, 6, 3))
+
+
+@wp.func(inline=True)
+def column_slot(layer: int, y: int, x: int, ny: int, row_width: int):
+    """Slot of column (x, y) at ``layer`` (a lattice layer in ``cell_forces``, a segment in ``segment_forces``):
+    rows of 2 row_width columns, the even x first, then the odd."""
+    return (layer * ny + y) * 2 * row_width + (x & 1) * row_width + x / 2
+
+
 def slot(v: int) -> int:
     dx, dy, dz = CORNERS[v]
     return dx + 2 * dy + 4 * dz
@@ -72,8 +83,8 @@ def rest_row(edge_rest_axis, edge_rest_diag, tet_v0_even, tet_v0_odd, tet_g0_eve
 def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
                           snapshot=False, max_registers=None):
     """The cell kernel; with ``snapshot`` it also takes the step count as the step begins (``step_now``), which
-    ``step_forces`` does where the scene has contacts. ``max_registers`` caps its CUDA registers per thread
-    (more threads resident per SM, spilling past the cap)."""
+    ``step_forces`` does where the scene has surface triangles or contacts. ``max_registers`` caps its CUDA
+    registers per thread (more threads resident per SM, spilling past the cap)."""
     _, vec3 = types(scalar)
     mat83 = wp.types.matrix(shape=(8, 3), dtype=scalar)
     vec6 = wp.types.vector(length=6, dtype=scalar)
@@ -230,7 +241,8 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
     @wp.func(inline=True)
     def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, nx: int, ny: int,
                    particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3)):
-        """Corners 4 top + 0..3 of a cell from lattice layer z; a corner past the lattice's end is never used."""
+        """Corners top .. top + 3 of a cell (0: its bottom layer, 4: its top) from lattice layer z; a corner past
+        the lattice's end is never used."""
         p = (z * ny + y) * nx + x
         hx = x < nx - 1
         hy = y < ny - 1
@@ -264,7 +276,6 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
         kvol = world_params[row, P_K_VOLUME]
         z0 = s * segment
         z1 = wp.min(z0 + segment, nz)
-        column = (x & 1) * row_width + x / 2  # a row's slots are grouped by the parity of x
         X = mat83()
         V = mat83()
         F = mat83()
@@ -277,13 +288,13 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
             F = cell_elements(X, V, F, w, x, y, z, nx, ny, nz, lattice_rest, rrow, kvol, kv, cv, cd, dt, force_limit,
                               world_step, edge_voigt_fraction, fail_step, fail_kind)
             for c in range(4):
-                cell_forces[w, c, (z * ny + y) * 2 * row_width + column] = F[c]
+                cell_forces[w, c, column_slot(z, y, x, ny, row_width)] = F[c]
                 X[c] = X[4 + c]
                 V[c] = V[4 + c]
                 F[c] = F[4 + c]
         if z1 < nz:
             for c in range(4):
-                segment_forces[w, c, (s * ny + y) * 2 * row_width + column] = F[c]
+                segment_forces[w, c, column_slot(s, y, x, ny, row_width)] = F[c]
 
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
     def lattice_forces(
@@ -361,10 +372,9 @@ def lattice_gather_func(scalar):
             oy = y - ((c >> 1) & 1)
             if ox >= 0 and oy >= 0:
                 # column (ox, oy) holds this point as its corner c
-                column = (ox & 1) * row_width + ox / 2
-                f = f + cell_forces[w, c, (z * ny + oy) * 2 * row_width + column]
+                f = f + cell_forces[w, c, column_slot(z, oy, ox, ny, row_width)]
                 if seam:
-                    f = f + segment_forces[w, c, ((z / segment - 1) * ny + oy) * 2 * row_width + column]
+                    f = f + segment_forces[w, c, column_slot(z / segment - 1, oy, ox, ny, row_width)]
         return f
 
     return gather_point
