@@ -312,9 +312,6 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
         n = particle_q.shape[1]
         if wp.static(serial):
             w = wp.tid()
-            if wp.static(watchdog and lattice):
-                if fail_step[w] != NO_FAILURE:
-                    return  # frozen: do not gather stale cell slots into its force
             for k in range(n):
                 one_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
                           world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f, fail_step,
