@@ -246,12 +246,11 @@ class Simulator:
             if n_el or S or not lattice:  # else the cell kernel takes the step snapshot
                 k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
                                   serial, n_el > 0, S > 0)
-                counts = (0, nf, 0) if lattice else (ne, nf, nt)
-                parts = [f"edges={counts[0]},triangles={nf},tets={counts[2]}"] if n_el else []
+                counts = ((0, nf, 0) if lattice else (ne, nf, nt)) if n_el else (0, 0, 0)
+                parts = ["edges={},triangles={},tets={}".format(*counts)] if n_el else []
                 if S:
                     parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
                                  f"vertices={nsv})")
-                counts = counts if n_el else (0, 0, 0)
                 out.append(Launch(f"step_forces[{';'.join(parts)}]", k,
                                   (W,) if serial else (W, max(1, n_el + S * n_feat)),
                                   [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
@@ -292,8 +291,8 @@ class Simulator:
     def _lattice_tables(self) -> str | None:
         """Upload the per-class rest constants of the lattice path; the reason it does not apply, or None.
 
-        Applies where every element's rest constant equals its class's (axis / diagonal edges, surface
-        the 5 tets of an even or odd cell) to rounding: the uniform box lattice of MODEL.md. (Its surface triangles
+        Applies where every element's rest constant equals its class's (axis / diagonal edges, the 5 tets of
+        an even or odd cell) to rounding: the uniform box lattice of MODEL.md. (Its surface triangles
         go through ``step_forces`` with their own rest constants.)
         """
         from .kernels.lattice import rest_row
