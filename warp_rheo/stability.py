@@ -165,6 +165,16 @@ def single_mode_dt(w2: float, gamma: float) -> float:
 
 # ---- the linearised lattice ------------------------------------------------------------------------------
 
+def _shape_vectors(grad: np.ndarray, gradient: bool) -> np.ndarray:
+    """The per-vertex shape vectors G of MODEL.md's area and volume forces from the measure's gradient
+    [elements, vertices, 3]: grad / mean |grad| (gradient form), or each unit gradient less the mean of the
+    other vertices' (unit form)."""
+    if gradient:
+        return grad / np.linalg.norm(grad, axis=2).mean(1)[:, None, None]
+    u = grad / np.linalg.norm(grad, axis=2, keepdims=True)
+    return u - (u.sum(1, keepdims=True) - u) / (grad.shape[1] - 1)
+
+
 class _Linearised:
     """Stiffness ``K`` and damping ``C`` of the lattice linearised about its rest state, as products with
     [N, 3] arrays (NumPy scatter-adds), and as dense matrices for small lattices."""
@@ -193,12 +203,7 @@ class _Linearised:
         gv = np.stack([np.cross(rb, rc), np.cross(rc, ra), np.cross(ra, rb)], 1) / 6.0
         gv = np.concatenate([gv, -gv.sum(1, keepdims=True)], 1)
         v0 = np.abs(np.einsum("ij,ij->i", ra, gv[:, 0]))
-        if gradient:
-            gshape = gv / np.linalg.norm(gv, axis=2).mean(1)[:, None, None]
-        else:
-            u = gv / np.linalg.norm(gv, axis=2, keepdims=True)
-            gshape = u - (u.sum(1, keepdims=True) - u) / 3.0
-        self.tet = (lat.tets.astype(np.int64), mat.k_volume / v0, gshape, gv)
+        self.tet = (lat.tets.astype(np.int64), mat.k_volume / v0, _shape_vectors(gv, gradient), gv)
         # area: the same with the area gradient of each surface triangle
         p = x[lat.tris]
         nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
@@ -206,12 +211,7 @@ class _Linearised:
         nhat = nrm / (2.0 * a0)[:, None]
         opp = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], 1)  # edge opposite each vertex
         ga = 0.5 * np.cross(opp, nhat[:, None, :])  # dArea/dx_k: in-plane, away from the opposite edge
-        if gradient:
-            gshape = ga / np.linalg.norm(ga, axis=2).mean(1)[:, None, None]
-        else:
-            u = ga / np.linalg.norm(ga, axis=2, keepdims=True)
-            gshape = u - (u.sum(1, keepdims=True) - u) / 2.0
-        self.tri = (lat.tris.astype(np.int64), mat.k_area / a0, gshape, ga)
+        self.tri = (lat.tris.astype(np.int64), mat.k_area / a0, _shape_vectors(ga, gradient), ga)
         self.surface = surface_adjacency(lat)["svert"].astype(np.int64)
 
     # matrix-free products ------------------------------------------------------------------------
