@@ -1,0 +1,90 @@
+"""Registers per thread of the step's CUDA kernels, compiled ahead of time for an architecture (no GPU needed).
+
+    python tools/kernel_registers.py --n 33 --arch 90 [--path lattice] [--max-registers 128]
+
+Builds the lattice scene of tools/bench_lattice.py on the CPU, compiles each of its step's kernels for the CUDA
+architecture with Warp's NVRTC (``wp.compile_aot_module``) and reads every kernel's register count out of the
+cubin's ``.nv.info`` section (attribute EIATTR_REGCOUNT). Occupancy on an SM of 64 K registers is
+``65536 // (regs * 32)`` warps at most. A compile-time check of a kernel change, before any GPU time is spent.
+"""
+
+import argparse
+import json
+import struct
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+EIATTR_REGCOUNT = 0x2F
+
+
+def cubin_registers(path: Path) -> list[int]:
+    """Register counts of the kernels of a cubin (ELF64), in section order."""
+    b = path.read_bytes()
+    (shoff,) = struct.unpack_from("<Q", b, 0x28)
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", b, 0x3A)
+    secs = [struct.unpack_from("<IIQQQQIIQQ", b, shoff + i * shentsize) for i in range(shnum)]
+    stroff = secs[shstrndx][4]
+    regs = []
+    for name_off, _, _, _, off, size, *_ in secs:
+        name = b[stroff + name_off:b.index(b"\0", stroff + name_off)]
+        if name != b".nv.info":
+            continue
+        p = off
+        while p < off + size:
+            fmt, attr = b[p], b[p + 1]
+            if fmt == 0x04:  # EIFMT_SVAL: u16 size, payload
+                (sz,) = struct.unpack_from("<H", b, p + 2)
+                payload, p = b[p + 4:p + 4 + sz], p + 4 + sz
+            elif fmt == 0x03:  # EIFMT_HVAL
+                payload, p = b[p + 2:p + 4], p + 4
+            else:
+                payload, p = b"", p + 2
+            if attr == EIATTR_REGCOUNT:
+                regs.append(struct.unpack_from("<II", payload)[1])
+    return regs
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=33, help="points per side of the lattice scene")
+    p.add_argument("--path", default="lattice", choices=("lattice", "fused", "scatter"))
+    p.add_argument("--arch", type=int, default=90)
+    p.add_argument("--max-registers", type=int, default=None, help="cap the cell kernel (Simulator attribute)")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+
+    import warp as wp
+    from bench_lattice import lattice_scene
+
+    from warp_rheo.sim import Simulator
+
+    wp.config.quiet = True
+    Simulator.LATTICE_MAX_REGISTERS = args.max_registers
+    # a CUDA-sized launch list from a CPU simulator: the CUDA variant (serial=False) of each kernel
+    sim = Simulator(lattice_scene(args.n), device="cpu", path=args.path)
+    sim.serial = False
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, ln in enumerate(sim.launches()):
+            d = Path(tmp) / str(i)
+            wp.compile_aot_module(ln.kernel.module, arch=args.arch, module_dir=str(d))
+            regs = [r for c in sorted(d.glob("*.cubin")) for r in cubin_registers(c)]
+            r = max(regs) if regs else None
+            rows.append({"kernel": ln.name, "registers": r,
+                         "warps_per_sm": 65536 // (r * 32) if r else None})
+    print(f"sm_{args.arch}, {args.path} path, {args.n}^3 lattice scene")
+    print(f"{'registers':>9} {'warps/SM':>9}  kernel")
+    for r in rows:
+        print(f"{r['registers']!s:>9} {r['warps_per_sm']!s:>9}  {r['kernel']}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"arch": args.arch, "path": args.path, "n": args.n, "kernels": rows},
+                                             indent=1))
+
+
+if __name__ == "__main__":
+    main()
