@@ -5,7 +5,8 @@
 Builds the lattice scene of tools/bench_lattice.py on the CPU, compiles each of its step's kernels for the CUDA
 architecture with Warp's NVRTC (``wp.compile_aot_module``) and reads every kernel's register count out of the
 cubin's ``.nv.info`` section (attribute EIATTR_REGCOUNT). Occupancy on an SM of 64 K registers is
-``65536 // (regs * 32)`` warps at most. A compile-time check of a kernel change, before any GPU time is spent.
+``65536 // (regs * 32)`` warps at most; the frame bytes are the thread's local memory (spills, once capped).
+A compile-time check of a kernel change, before any GPU time is spent.
 """
 
 import argparse
@@ -19,17 +20,18 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
+EIATTR_FRAME_SIZE = 0x11  # bytes of local memory per thread: the spills (and any local arrays)
 EIATTR_REGCOUNT = 0x2F
 
 
-def cubin_registers(path: Path) -> list[int]:
-    """Register counts of the kernels of a cubin (ELF64), in section order."""
+def cubin_registers(path: Path) -> list[tuple[int, int]]:
+    """(registers, frame bytes) of the kernels of a cubin (ELF64), in section order."""
     b = path.read_bytes()
     (shoff,) = struct.unpack_from("<Q", b, 0x28)
     shentsize, shnum, shstrndx = struct.unpack_from("<HHH", b, 0x3A)
     secs = [struct.unpack_from("<IIQQQQIIQQ", b, shoff + i * shentsize) for i in range(shnum)]
     stroff = secs[shstrndx][4]
-    regs = []
+    regs, frames = {}, {}  # by the kernel's symbol index
     for name_off, _, _, _, off, size, *_ in secs:
         name = b[stroff + name_off:b.index(b"\0", stroff + name_off)]
         if name != b".nv.info":
@@ -44,9 +46,10 @@ def cubin_registers(path: Path) -> list[int]:
                 payload, p = b[p + 2:p + 4], p + 4
             else:
                 payload, p = b"", p + 2
-            if attr == EIATTR_REGCOUNT:
-                regs.append(struct.unpack_from("<II", payload)[1])
-    return regs
+            if attr in (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE):
+                sym, value = struct.unpack_from("<II", payload)
+                (regs if attr == EIATTR_REGCOUNT else frames)[sym] = value
+    return [(r, frames.get(sym, 0)) for sym, r in regs.items()]
 
 
 def main(argv=None):
@@ -74,13 +77,13 @@ def main(argv=None):
             d = Path(tmp) / str(i)
             wp.compile_aot_module(ln.kernel.module, arch=args.arch, module_dir=str(d))
             regs = [r for c in sorted(d.glob("*.cubin")) for r in cubin_registers(c)]
-            r = max(regs) if regs else None
-            rows.append({"kernel": ln.name, "registers": r,
+            r, frame = max(regs) if regs else (None, None)
+            rows.append({"kernel": ln.name, "registers": r, "frame_bytes": frame,
                          "warps_per_sm": 65536 // (r * 32) if r else None})
     print(f"sm_{args.arch}, {args.path} path, {args.n}^3 lattice scene")
-    print(f"{'registers':>9} {'warps/SM':>9}  kernel")
+    print(f"{'registers':>9} {'spill B':>8} {'warps/SM':>9}  kernel")
     for r in rows:
-        print(f"{r['registers']!s:>9} {r['warps_per_sm']!s:>9}  {r['kernel']}")
+        print(f"{r['registers']!s:>9} {r['frame_bytes']!s:>8} {r['warps_per_sm']!s:>9}  {r['kernel']}")
     if args.out:
         Path(args.out).write_text(json.dumps({"arch": args.arch, "path": args.path, "n": args.n, "kernels": rows},
                                              indent=1))
