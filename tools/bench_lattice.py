@@ -153,10 +153,10 @@ def bench_newton(wp, n, device, min_seconds):
         s1.clear_forces()
         solver.step(s1, s0, control, None, dt)
 
-    two_steps()
+    two_steps()  # loads the modules it uses: the capture need not load every imported Newton module
     graph = None
     try:
-        with wp.ScopedCapture(device=device) as cap:
+        with wp.ScopedCapture(device=device, force_module_load=False) as cap:
             two_steps()
         graph = cap.graph
     except Exception:  # pragma: no cover

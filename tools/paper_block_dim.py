@@ -30,7 +30,9 @@ def main(argv=None):
         dev = sim.device
         launches = sim.launches()
         for bd in (32, 64, 128, 256):
-            with wp.ScopedCapture(device=dev) as cap:
+            for ln in launches:  # loads the block size's module variants: the capture loads no other
+                wp.launch(ln.kernel, dim=ln.dim, inputs=ln.inputs, device=dev, block_dim=bd)
+            with wp.ScopedCapture(device=dev, force_module_load=False) as cap:
                 for _ in range(200):
                     for ln in launches:
                         wp.launch(ln.kernel, dim=ln.dim, inputs=ln.inputs, device=dev, block_dim=bd)

@@ -25,7 +25,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 def graph_node_seconds(wp, ln, device, copies=200, reps=7, reset=None) -> float:
     """Seconds per launch of ``ln`` replayed from a graph holding ``copies`` of it (best of ``reps``), ``reset()``
     (untimed) before each replay."""
-    with wp.ScopedCapture(device=device) as cap:
+    ln(device)  # loads its module: the capture loads no other
+    with wp.ScopedCapture(device=device, force_module_load=False) as cap:
         for _ in range(copies):
             ln(device)
     wp.capture_launch(cap.graph)

@@ -27,7 +27,7 @@ from .kernels.tets import volume_kernel
 from .model import Model, State, build_model
 from .scene import Scene
 
-__all__ = ["Simulator", "RunResult", "Launch"]
+__all__ = ["Simulator", "RunResult", "Launch", "replay_function"]
 
 @dataclass
 class Launch:
@@ -39,6 +39,33 @@ class Launch:
 
     def __call__(self, device):
         wp.launch(self.kernel, dim=self.dim, inputs=self.inputs, device=device, block_dim=self.block_dim)
+
+
+def replay_function(launches: list[Launch], device, steps: int, use_graph: bool):
+    """(fn, graphed): ``fn()`` runs ``steps`` times the launches, a captured graph replay where the device
+    captures (False and direct launches where it does not).
+
+    Only the launches' own modules are loaded before the capture, each with its block size: the capture's
+    ``force_module_load`` would load (and compile) every Warp module imported so far, a peer library's
+    included."""
+
+    def direct():
+        for _ in range(steps):
+            for ln in launches:
+                ln(device)
+
+    if not use_graph:
+        return direct, False
+    try:
+        for bd in sorted({ln.block_dim for ln in launches}):
+            wp.force_load(device=device, modules=list({id(ln.kernel.module): ln.kernel.module for ln in launches
+                                                      if ln.block_dim == bd}.values()), block_dim=bd)
+        with wp.ScopedCapture(device=device, force_module_load=False) as cap:
+            direct()
+    except Exception:  # pragma: no cover - graph capture unsupported here: launch directly
+        return direct, False
+    graph = cap.graph
+    return (lambda: wp.capture_launch(graph)), True
 
 
 @dataclass
@@ -349,26 +376,8 @@ class Simulator:
         cache = self._graphs if cache is None else cache
         if steps_per_call in cache:
             return cache[steps_per_call]
-        launches = self.launches(history)
-        device = self.device
-
-        def run_direct():
-            for _ in range(steps_per_call):
-                for ln in launches:
-                    ln(device)
-
-        fn = run_direct
-        if self.use_graph:
-            try:
-                with wp.ScopedCapture(device=device, force_module_load=True) as cap:
-                    run_direct()
-                graph = cap.graph
-
-                def fn():
-                    wp.capture_launch(graph)
-            except Exception:  # pragma: no cover - graph capture unsupported here: launch directly
-                fn = run_direct
-                self.use_graph = False
+        fn, graphed = replay_function(self.launches(history), self.device, steps_per_call, self.use_graph)
+        self.use_graph = graphed
         cache[steps_per_call] = fn
         return fn
 

@@ -349,26 +349,9 @@ class BatchRunner:
     def _fn(self, n: int):
         if n in self._graphs:
             return self._graphs[n]
-        from ._warp import wp
+        from .sim import replay_function
 
-        launches, device = self._launches, self.device
-
-        def direct():
-            for _ in range(n):
-                for ln in launches:
-                    ln(device)
-
-        fn = direct
-        if self.sim.use_graph:
-            try:
-                with wp.ScopedCapture(device=device, force_module_load=True) as cap:
-                    direct()
-                graph = cap.graph
-
-                def fn():
-                    wp.capture_launch(graph)
-            except Exception:  # pragma: no cover - no graph capture on this device: launch directly
-                fn = direct
+        fn, _ = replay_function(self._launches, self.device, n, self.sim.use_graph)
         self._graphs[n] = fn
         return fn
 
