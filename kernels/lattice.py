@@ -81,10 +81,11 @@ def rest_row(edge_rest_axis, edge_rest_diag, tet_v0_even, tet_v0_odd, tet_g0_eve
 
 @functools.cache
 def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
-                          snapshot=False, max_registers=None):
+                          snapshot=False, max_registers=None, fast_math=False):
     """The cell kernel; with ``snapshot`` it also takes the step count as the step begins (``step_now``), which
     ``step_forces`` does where the scene has surface triangles or contacts. ``max_registers`` caps its CUDA
-    registers per thread (more threads resident per SM, spilling past the cap)."""
+    registers per thread (more threads resident per SM, spilling past the cap); ``fast_math`` compiles it with
+    CUDA's approximate division and square root (a few ulp; denormals flushed to zero)."""
     _, vec3 = types(scalar)
     mat83 = wp.types.matrix(shape=(8, 3), dtype=scalar)
     vec6 = wp.types.vector(length=6, dtype=scalar)
@@ -296,7 +297,8 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
             for c in range(4):
                 segment_forces[w, c, column_slot(s, y, x, ny, row_width)] = F[c]
 
-    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
+               module_options={"fast_math": fast_math})
     def lattice_forces(
         nx: int,
         ny: int,

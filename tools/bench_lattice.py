@@ -116,6 +116,7 @@ def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None):
             "device_bytes_per_point": mem / sim.model.counts["points"], "kernels": sim.explain(),
             "path": sim.path, "lattice_segment": sim.lattice_segment if sim.path == "lattice" else None,
             "lattice_max_registers": sim.LATTICE_MAX_REGISTERS if sim.path == "lattice" else None,
+            "lattice_fast_math": sim.LATTICE_FAST_MATH if sim.path == "lattice" else None,
             **sim.model.counts}
 
 
@@ -232,6 +233,8 @@ def main(argv=None):
                    help="lattice path: cells a thread walks along z (default: the Simulator's)")
     p.add_argument("--max-registers", type=int, default=None,
                    help="lattice path: CUDA register cap of the cell kernel (default: the Simulator's)")
+    p.add_argument("--fast-math", action="store_true",
+                   help="lattice path: compile the cell kernel with CUDA's approximate division and sqrt")
     p.add_argument("--plot-only", metavar="JSON[,JSON...]",
                    help="redraw the plot of results files (one line each), then exit")
     p.add_argument("--plot-out", help="with --plot-only: the PNG (default: the first JSON's name)")
@@ -255,11 +258,11 @@ def main(argv=None):
         print(json.dumps(bench_newton(wp, args.newton_only, wp.get_device(args.device), args.min_seconds)))
         return
     from warp_rheo.io import machine_info
+    from warp_rheo.sim import Simulator
 
     if args.max_registers:
-        from warp_rheo.sim import Simulator
-
         Simulator.LATTICE_MAX_REGISTERS = args.max_registers
+    Simulator.LATTICE_FAST_MATH = args.fast_math
     device = wp.get_device(args.device)
     copy_bytes = (1 << 30) if device.is_cuda else (1 << 28)
     bw = copy_bandwidth(wp, device, copy_bytes)

@@ -58,6 +58,7 @@ def main(argv=None):
     p.add_argument("--path", default="lattice", choices=("lattice", "fused", "scatter"))
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--max-registers", type=int, default=None, help="cap the cell kernel (Simulator attribute)")
+    p.add_argument("--fast-math", action="store_true", help="the cell kernel with CUDA's fast math")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -68,6 +69,7 @@ def main(argv=None):
 
     wp.config.quiet = True
     Simulator.LATTICE_MAX_REGISTERS = args.max_registers
+    Simulator.LATTICE_FAST_MATH = args.fast_math
     # a CUDA-sized launch list from a CPU simulator: the CUDA variant (serial=False) of each kernel
     sim = Simulator(lattice_scene(args.n), device="cpu", path=args.path)
     sim.serial = False

@@ -125,6 +125,7 @@ class Simulator:
     GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a large lattice on a GPU
     GPU_SEGMENT_MIN_POINTS = 1_000_000  # below this a GPU thread takes one cell (latency, not traffic, bounds it)
     LATTICE_MAX_REGISTERS = None  # CUDA register cap of the cell kernel (None: the compiler's choice)
+    LATTICE_FAST_MATH = False  # CUDA approximate division and sqrt in the cell kernel (an experiment: off)
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
                  path: str = "auto", lattice_segment: int | None = None):
@@ -308,7 +309,7 @@ class Simulator:
         L = self.lattice_segment
         segments = -(-nz // L)
         k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, self.watchdog,
-                                  self.serial, snapshot, self.LATTICE_MAX_REGISTERS)
+                                  self.serial, snapshot, self.LATTICE_MAX_REGISTERS, self.LATTICE_FAST_MATH)
         return Launch(f"lattice_forces[cells={m.lattice.point_count},segment={L}]", k,
                       (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * segments),
                       [nx, ny, nz, row_width, L, m.lattice_rest, m.world_params, s.particle_q, s.particle_qd, dt,
