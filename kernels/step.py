@@ -213,11 +213,16 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
 
 
 @functools.cache
-def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, lattice, scattered=True):
+def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, lattice, scattered=True, part="all"):
     """Points and spheres of a step in one launch: thread k < N of a world integrates point k (on the lattice
     path after gathering its cell slots, and reading the force accumulator only where ``step_forces`` scattered
     into it: surface triangles or contacts), thread N integrates the world's spheres and, on a step's last
     substep, records them and advances the world's step counter.
+
+    ``part`` splits the launch in two (CUDA): ``"points"`` (threads k < N only) and ``"spheres"`` (one thread a
+    world, launched after it). A kernel's register count is that of its largest branch: the sphere thread's
+    (coupling, floor, history) would set the points' and halve the warps an SM keeps resident, which a
+    streaming update on a large lattice needs; a small scene keeps the one launch.
 
     No thread of this launch reads ``world_step`` but the one that advances it: failures are recorded with
     ``step_now``, the counter as the step began (written by ``step_forces``). A point failing while the counter
@@ -321,11 +326,15 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
                    fail_kind)
         else:
             w, k = wp.tid()
-            if k < n:
+            if wp.static(part == "spheres"):
+                finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
+                       step_now, world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd,
+                       fail_step, fail_kind)
+            elif k < n:
                 one_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces, particle_inv_mass,
                           world_params, dt, position_limit, step_now, particle_q, particle_qd, particle_f, fail_step,
                           fail_kind)
-            else:
+            elif wp.static(part == "all"):
                 finish(w, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, position_limit,
                        step_now, world_step, record_origin, sphere_q, sphere_qd, sphere_f, history_q, history_qd,
                        fail_step, fail_kind)

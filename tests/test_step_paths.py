@@ -124,25 +124,48 @@ def test_lattice_step_watchdog_freezes_the_failed_world_like_the_fused_step(devi
     assert abs(runs["lattice"].failures[0]["step"] - runs["fused"].failures[0]["step"]) <= 1
 
 
+def test_split_update_freezes_the_failed_world_like_the_one_update():
+    """The large lattice's point update apart from the spheres' (GPU layout, run on the CPU): the same failure,
+    the healthy world's trajectory unchanged."""
+    base = wr.load_scene(PAPER_SCENE)
+    worlds = [base, base.with_overrides({"material.kv": 1e8})]
+    runs = []
+    for split in (False, True):
+        sim = wr.Simulator(worlds, device="cpu", path="lattice")
+        sim.serial = False
+        sim.SPLIT_UPDATE_MIN_POINTS = 0 if split else 10**9
+        runs.append(sim.run(300))
+    one, two = runs
+    assert [f["world"] for f in two.failures] == [1] and two.failures[0]["kind"] == one.failures[0]["kind"]
+    assert abs(two.failures[0]["step"] - one.failures[0]["step"]) <= 1
+    np.testing.assert_array_equal(two.sphere_q[:, 0], one.sphere_q[:, 0])
+
+
 LAYOUTS = [("fused", None), ("lattice", 1), ("lattice", 2), ("lattice", 4), ("lattice", None)]
 
 
+@pytest.mark.parametrize("split", [False, True], ids=["one_update", "split_update"])
 @pytest.mark.parametrize("path,segment", LAYOUTS)
 @pytest.mark.parametrize("over", [{}, {"object.points_per_side": [3, 4, 5], "sphere.position": [-1.2, 1.9, 0.1],
                                        "pointer.enabled": True}, {"sphere.enabled": False},
                                   {"sphere.enabled": False, "material.k_area": 0.0}])
-def test_gpu_thread_layout_runs_on_the_cpu_too(path, segment, over):
+def test_gpu_thread_layout_runs_on_the_cpu_too(path, segment, over, split):
     """The one-thread-per-element / per-cell launches (the GPU layout) computed on the CPU: the same step.
 
     The CPU normally takes the serial variants; forcing the parallel ones checks their index arithmetic
-    (parity grouping, column segments and their seams, slot layout, element/contact ranges) without a GPU.
+    (parity grouping, column segments and their seams, slot layout, element/contact ranges) without a GPU;
+    ``split`` takes the large lattice's point update apart from the spheres' (two launches).
     """
     scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 200, "simulation.precision": "float64", **over})
     ref = wr.Simulator(scene, device="cpu", path="scatter")
     ref_q = ref.run(200).sphere_q
     sim = wr.Simulator(scene, device="cpu", path=path, lattice_segment=segment)
     sim.serial = False
-    assert all(ln.dim[0] == 1 and len(ln.dim) > 1 for ln in sim.launches() if not ln.name.startswith("finish"))
+    if split:
+        sim.SPLIT_UPDATE_MIN_POINTS = 0
+    names = [ln.name for ln in sim.launches()]
+    assert any(n.endswith("[spheres]") for n in names) == split
+    assert all(ln.dim[0] == 1 and len(ln.dim) > 1 for ln in sim.launches())
     q = sim.run(200).sphere_q
     np.testing.assert_allclose(q, ref_q, atol=1e-9, rtol=0)
     np.testing.assert_allclose(sim.points(), ref.points(), atol=1e-9, rtol=0)
@@ -168,6 +191,7 @@ def test_gpu_thread_layout_batched_worlds_on_the_cpu(path):
               for kv, h in ((800.0, 0.6), (1200.0, 0.55), (1000.0, 0.65))]
     sim = wr.Simulator(worlds, device="cpu", path=path)
     sim.serial = False
+    sim.SPLIT_UPDATE_MIN_POINTS = 0  # the large lattice's two update launches
     batch = sim.run(150).sphere_q
     for w, scene in enumerate(worlds):
         alone = wr.Simulator(scene, device="cpu", path="scatter").run(150).sphere_q[:, 0]

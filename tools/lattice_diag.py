@@ -70,10 +70,9 @@ def main(argv=None):
     for label, flags in () if args.quick else variants:
         k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, *flags, sim.watchdog, sim.serial)
         res[f"lattice_forces {label}"] = timed(lambda k=k: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev))
-    upd = launches[-1]
-    res["update_step[lattice]"] = timed(lambda: upd(dev))
-    for ln in launches[1:-1]:
-        res[ln.name.split("[")[0]] = timed(lambda ln=ln: ln(dev))
+    for ln in launches[1:]:  # step_forces (where the scene needs it), the update (one launch or two)
+        name = ln.name if ln.name.startswith("update_step") else ln.name.split("[")[0]
+        res[name] = timed(lambda ln=ln: ln(dev))
 
     _, vec3 = types(f.scalar)
     gather = lattice_gather_func(f.scalar)

@@ -125,6 +125,7 @@ class Simulator:
     GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a large lattice on a GPU
     GPU_SEGMENT_MIN_POINTS = 1_000_000  # below this a GPU thread takes one cell (latency, not traffic, bounds it)
     LATTICE_MAX_REGISTERS = None  # CUDA register cap of the cell kernel (None: the compiler's choice)
+    SPLIT_UPDATE_MIN_POINTS = 100_000  # CUDA: the point update apart from the spheres' (see update_kernel)
     LATTICE_FAST_MATH = False  # CUDA approximate division and sqrt in the cell kernel (an experiment: off)
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
@@ -289,12 +290,18 @@ class Simulator:
                                    s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
                                    s.sphere_f, s.sphere_depth_max, self._step_now, *fail]))
             last = sub == f.substeps - 1
-            uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice, bool(nf or S))
-            out.append(Launch("update_step" + ("[lattice]" if lattice else ""), uk, (W,) if serial else (W, N + 1),
-                              [nx, ny, row_width, self.lattice_segment, *cells, m.particle_inv_mass, m.world_params,
-                               m.sphere_params, s.sphere_target_q, s.sphere_target_qd, dt, plim, self._step_now,
-                               s.world_step, self._record_origin, s.particle_q, s.particle_qd, s.particle_f,
-                               s.sphere_q, s.sphere_qd, s.sphere_f, hq, hqd, *fail]))
+            args = [nx, ny, row_width, self.lattice_segment, *cells, m.particle_inv_mass, m.world_params,
+                    m.sphere_params, s.sphere_target_q, s.sphere_target_qd, dt, plim, self._step_now, s.world_step,
+                    self._record_origin, s.particle_q, s.particle_qd, s.particle_f, s.sphere_q, s.sphere_qd,
+                    s.sphere_f, hq, hqd, *fail]
+            name = "update_step" + ("[lattice]" if lattice else "")
+            if serial or N < self.SPLIT_UPDATE_MIN_POINTS:
+                uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice, bool(nf or S))
+                out.append(Launch(name, uk, (W,) if serial else (W, N + 1), args))
+            else:
+                for part, dim in (("points", (W, N)), ("spheres", (W, 1))):
+                    uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice, bool(nf or S), part)
+                    out.append(Launch(f"{name}[{part}]", uk, dim, args))
         return out
 
     def _lattice_launch(self, dt, flim, snapshot) -> Launch:
