@@ -133,7 +133,7 @@ def test_split_update_freezes_the_failed_world_like_the_one_update():
     for split in (False, True):
         sim = wr.Simulator(worlds, device="cpu", path="lattice")
         sim.serial = False
-        sim.SPLIT_UPDATE_MIN_POINTS = 0 if split else 10**9
+        sim.SPLIT_MIN_POINTS = 0 if split else 10**9
         runs.append(sim.run(300))
     one, two = runs
     assert [f["world"] for f in two.failures] == [1] and two.failures[0]["kind"] == one.failures[0]["kind"]
@@ -162,9 +162,11 @@ def test_gpu_thread_layout_runs_on_the_cpu_too(path, segment, over, split):
     sim = wr.Simulator(scene, device="cpu", path=path, lattice_segment=segment)
     sim.serial = False
     if split:
-        sim.SPLIT_UPDATE_MIN_POINTS = 0
+        sim.SPLIT_MIN_POINTS = 0
     names = [ln.name for ln in sim.launches()]
     assert any(n.endswith("[spheres]") for n in names) == split
+    if split and "sphere.enabled" not in over:  # elements and contacts in two launches
+        assert sum(n.startswith("step_forces") for n in names) == 2
     assert all(ln.dim[0] == 1 and len(ln.dim) > 1 for ln in sim.launches())
     q = sim.run(200).sphere_q
     np.testing.assert_allclose(q, ref_q, atol=1e-9, rtol=0)
@@ -191,7 +193,7 @@ def test_gpu_thread_layout_batched_worlds_on_the_cpu(path):
               for kv, h in ((800.0, 0.6), (1200.0, 0.55), (1000.0, 0.65))]
     sim = wr.Simulator(worlds, device="cpu", path=path)
     sim.serial = False
-    sim.SPLIT_UPDATE_MIN_POINTS = 0  # the large lattice's two update launches
+    sim.SPLIT_MIN_POINTS = 0  # the large lattice's two update launches
     batch = sim.run(150).sphere_q
     for w, scene in enumerate(worlds):
         alone = wr.Simulator(scene, device="cpu", path="scatter").run(150).sphere_q[:, 0]

@@ -125,7 +125,9 @@ class Simulator:
     GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a large lattice on a GPU
     GPU_SEGMENT_MIN_POINTS = 1_000_000  # below this a GPU thread takes one cell (latency, not traffic, bounds it)
     LATTICE_MAX_REGISTERS = None  # CUDA register cap of the cell kernel (None: the compiler's choice)
-    SPLIT_UPDATE_MIN_POINTS = 100_000  # CUDA: the point update apart from the spheres' (see update_kernel)
+    # CUDA, this many points or more: the point update apart from the spheres' and the elements apart from the
+    # contacts (a kernel's registers are those of its largest branch; see update_kernel)
+    SPLIT_MIN_POINTS = 100_000
     LATTICE_FAST_MATH = False  # CUDA approximate division and sqrt in the cell kernel (an experiment: off)
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
@@ -273,29 +275,35 @@ class Simulator:
             if lattice:
                 out.append(self._lattice_launch(dt, flim, snapshot=not (nf or S)))
             if n_el or S or not lattice:  # else the cell kernel takes the step snapshot
-                k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol, wd,
-                                  serial, n_el > 0, S > 0)
                 counts = ((0, nf, 0) if lattice else (ne, nf, nt)) if n_el else (0, 0, 0)
-                parts = ["edges={},triangles={},tets={}".format(*counts)] if n_el else []
-                if S:
-                    parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
-                                 f"vertices={nsv})")
-                out.append(Launch(f"step_forces[{';'.join(parts)}]", k,
-                                  (W,) if serial else (W, max(1, n_el + S * n_feat)),
-                                  [*counts, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices, m.tri_rest_area,
-                                   m.tri_rest_grad, m.tet_indices, m.tet_rest_volume, m.tet_rest_grad, nfc, nse,
-                                   n_feat, m.tri_uv, m.tri_textured, m.tri_nbr_offsets, m.tri_nbr, m.height_map,
-                                   m.normal_map, m.sedge, m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris,
-                                   m.world_params, m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q,
-                                   s.sphere_qd, dt, flim, s.world_step, s.edge_voigt_fraction, s.particle_f,
-                                   s.sphere_f, s.sphere_depth_max, self._step_now, *fail]))
+                # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set
+                # the registers (and halve the resident warps) of every element thread
+                split = not serial and n_el and S and N >= self.SPLIT_MIN_POINTS
+                for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
+                    k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol,
+                                      wd, serial, el, ct)
+                    cn = counts if el else (0, 0, 0)
+                    parts = ["edges={},triangles={},tets={}".format(*cn)] if el else []
+                    if ct:
+                        parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={nfc},edges={nse},"
+                                     f"vertices={nsv})")
+                    threads = sum(cn) + (S * n_feat if ct else 0)
+                    out.append(Launch(f"step_forces[{';'.join(parts)}]", k, (W,) if serial else (W, max(1, threads)),
+                                      [*cn, m.edge_indices, m.edge_rest_voigt_length, m.tri_indices,
+                                       m.tri_rest_area, m.tri_rest_grad, m.tet_indices, m.tet_rest_volume,
+                                       m.tet_rest_grad, nfc, nse, n_feat, m.tri_uv, m.tri_textured,
+                                       m.tri_nbr_offsets, m.tri_nbr, m.height_map, m.normal_map, m.sedge,
+                                       m.sedge_tris, m.svert, m.svert_offsets, m.svert_tris, m.world_params,
+                                       m.sphere_params, s.particle_q, s.particle_qd, s.sphere_q, s.sphere_qd, dt,
+                                       flim, s.world_step, s.edge_voigt_fraction, s.particle_f, s.sphere_f,
+                                       s.sphere_depth_max, self._step_now, *fail]))
             last = sub == f.substeps - 1
             args = [nx, ny, row_width, self.lattice_segment, *cells, m.particle_inv_mass, m.world_params,
                     m.sphere_params, s.sphere_target_q, s.sphere_target_qd, dt, plim, self._step_now, s.world_step,
                     self._record_origin, s.particle_q, s.particle_qd, s.particle_f, s.sphere_q, s.sphere_qd,
                     s.sphere_f, hq, hqd, *fail]
             name = "update_step" + ("[lattice]" if lattice else "")
-            if serial or N < self.SPLIT_UPDATE_MIN_POINTS:
+            if serial or N < self.SPLIT_MIN_POINTS:
                 uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice, bool(nf or S))
                 out.append(Launch(name, uk, (W,) if serial else (W, N + 1), args))
             else:
