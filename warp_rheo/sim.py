@@ -125,8 +125,8 @@ class Simulator:
     GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a large lattice on a GPU
     GPU_SEGMENT_MIN_POINTS = 1_000_000  # below this a GPU thread takes one cell (latency, not traffic, bounds it)
     LATTICE_MAX_REGISTERS = None  # CUDA register cap of the cell kernel (None: the compiler's choice)
-    # CUDA, this many points or more: the point update apart from the spheres' and the elements apart from the
-    # contacts (a kernel's registers are those of its largest branch; see update_kernel)
+    # CUDA, this many points (all worlds together) or more: the point update apart from the spheres' and the
+    # elements apart from the contacts (a kernel's registers are those of its largest branch; see update_kernel)
     SPLIT_MIN_POINTS = 100_000
     LATTICE_FAST_MATH = False  # CUDA approximate division and sqrt in the cell kernel (an experiment: off)
 
@@ -278,7 +278,7 @@ class Simulator:
                 counts = ((0, nf, 0) if lattice else (ne, nf, nt)) if n_el else (0, 0, 0)
                 # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set
                 # the registers (and halve the resident warps) of every element thread
-                split = not serial and n_el and S and N >= self.SPLIT_MIN_POINTS
+                split = not serial and n_el and S and W * N >= self.SPLIT_MIN_POINTS
                 for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
                     k = forces_kernel(sc, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol,
                                       wd, serial, el, ct)
@@ -303,7 +303,7 @@ class Simulator:
                     self._record_origin, s.particle_q, s.particle_qd, s.particle_f, s.sphere_q, s.sphere_qd,
                     s.sphere_f, hq, hqd, *fail]
             name = "update_step" + ("[lattice]" if lattice else "")
-            if serial or N < self.SPLIT_MIN_POINTS:
+            if serial or W * N < self.SPLIT_MIN_POINTS:
                 uk = update_kernel(sc, f.floor, f.friction, wd, last, serial, lattice, bool(nf or S))
                 out.append(Launch(name, uk, (W,) if serial else (W, N + 1), args))
             else:
