@@ -81,8 +81,10 @@ def main(argv=None):
             for ln in launches:
                 ln(device)
         wp.synchronize_device(device)
-        for r in wp.timing_end():
-            kernel_ms[r.name] += r.elapsed / args.steps
+        # one kernel record per launch, in launch order: record i is launch i mod len(launches) (two launches
+        # may run kernels of one name, e.g. the split step_forces)
+        for i, r in enumerate(wp.timing_end()):
+            kernel_ms[i % len(launches)] += r.elapsed / args.steps
     step = sim._step_fn(None, 50)  # the step as runs replay it: a graph of 50 steps
     step()
     wp.synchronize_device(device)
@@ -106,14 +108,14 @@ def main(argv=None):
     node_ms = {ln.name: 1e3 * graph_node_seconds(wp, ln, device, reset=reset) for ln in launches}
     print(f"{device} ({device.name}) {label} path={sim.path}: {step_ms:.4f} ms per step (50-step graph)")
     print(f"  {'graph node ms':>13} {'kernel ms':>10}  launch")
-    for ln in launches:
-        k = sum(v for name, v in kernel_ms.items() if ln.kernel.key.split(".")[-1] in name) if kernel_ms else None
+    for i, ln in enumerate(launches):
+        k = kernel_ms[i] if kernel_ms else None
         ks = f"{k:10.4f}" if k is not None else f"{'-':>10}"
         print(f"  {node_ms[ln.name]:13.4f} {ks}  {ln.name}")
     if args.out:
         doc = {"device": str(device), "device_name": device.name, "scene": label, "path": sim.path,
                "lattice_segment": sim.lattice_segment, "step_ms": step_ms, "graph_node_ms": node_ms,
-               "cuda_kernel_ms": kernel_ms}
+               "cuda_kernel_ms": {launches[i].name: v for i, v in kernel_ms.items()}}
         Path(args.out).write_text(json.dumps(doc, indent=2))
 
 if __name__ == "__main__":

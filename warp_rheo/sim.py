@@ -84,7 +84,9 @@ class RunResult:
         return not self.failures and bool(np.isfinite(self.sphere_q).all() and np.isfinite(self.sphere_qd).all())
 
 
-AUTO_LATTICE_MIN_POINTS = 100_000  # GPU crossover, fused vs lattice path: between 33^3 and 65^3 points (H200)
+# GPU crossover, fused vs lattice path, in points of all worlds together: between 17^3 (4,913) and 33^3 (35,937)
+# points for one world, below 256 paper worlds (55,296) for a batch (H100)
+AUTO_LATTICE_MIN_POINTS = 20_000
 
 
 def auto_path(fused_ok: bool, cuda: bool, points: int) -> str:
@@ -95,8 +97,10 @@ def auto_path(fused_ok: bool, cuda: bool, points: int) -> str:
     - ``scatter`` where the fused paths do not apply (``edge_state_update = "end_of_step"``);
     - on the CPU ``lattice``: the paper scene 20.0k-20.7k vs 19.4k-20.1k steps/s (six paired runs), sweeps
       20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise (21.2 vs 20.8 ms);
-    - on a GPU ``lattice`` from ``AUTO_LATTICE_MIN_POINTS`` points (129^3 on an H200: 1.08 vs 2.14 ms; 65^3:
-      0.150 vs 0.261 ms), ``fused`` below (33^3: 0.057 vs 0.074 ms).
+    - on a GPU ``lattice`` from ``AUTO_LATTICE_MIN_POINTS`` points of all worlds together, ``fused`` below. On
+      one H100: 129^3 0.610 vs 2.234 ms a step, 65^3 0.122 vs 0.297, 33^3 0.033 vs 0.050, 17^3 0.023 vs 0.016,
+      6^3 0.021 vs 0.011; paper-scene sweeps 4.09 M vs 3.47 M world-steps/s at 256 worlds, 6.84 M vs 4.61 M at
+      16,384.
     """
     if not fused_ok:
         return "scatter"
@@ -160,7 +164,7 @@ class Simulator:
             if why_not:
                 raise ValueError(f"the lattice step does not apply: {why_not}; use path='fused'")
         if path == "auto":
-            path = auto_path(fused_ok, self.device.is_cuda, self.model.lattice.point_count)
+            path = auto_path(fused_ok, self.device.is_cuda, self.model.worlds * self.model.lattice.point_count)
             if path == "lattice" and self._lattice_tables():
                 path = "fused"  # not a uniform box lattice
         self.path = path
