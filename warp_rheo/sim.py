@@ -176,18 +176,22 @@ class Simulator:
                             wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
 
     # ---- the step -------------------------------------------------------------------------------------
-    SMALL_LAUNCH = 16384  # threads: below this a GPU launch takes blocks of 64 (tools/paper_block_dim.py)
+    SMALL_LAUNCH = 16384  # threads: below this a GPU launch takes blocks of 64 or 128 (see launches)
 
     def launches(self, history=None) -> list[Launch]:
         """The kernel launches of one step (all substeps), chosen from the scene's features.
 
-        On a GPU a launch of few threads (the paper scene's ~3,000) takes blocks of 64 threads instead of 256,
-        spread over 4x the SMs: its step is bound by the latency of its threads, not by their number."""
+        On a GPU a launch of few threads (the paper scene's ~3,000) takes smaller blocks than 256, spread over
+        more SMs: its step is bound by the latency of its threads, not by their number. 64 threads, or 128 where
+        the sphere meets a texture (the heavier face-contact threads): the faster of the two on both the H100 and
+        the H200 for each scene (tools/paper_block_dim.py: textured 99.0k vs 94.7k steps/s on the H100, 110k vs
+        107k on the H200; untextured 106.8k vs 97.0k and 108.4k vs 99.8k the other way)."""
         out = self._fused_launches(history) if self.path in ("fused", "lattice") else self._scatter_launches(history)
         if self.device.is_cuda:
+            small = 128 if self.model.features.textured else 64
             for ln in out:
                 if int(np.prod(ln.dim)) < self.SMALL_LAUNCH:
-                    ln.block_dim = 64
+                    ln.block_dim = small
         return out
 
     def _step_setup(self, history):
