@@ -76,6 +76,23 @@ def test_lattice_step_matches_scatter_path(device, over):
         np.testing.assert_allclose(a, b, atol=1e-9, rtol=0)  # summation order only
 
 
+@pytest.mark.parametrize("path", ["fused", "lattice"])
+def test_split_launches_match_the_scatter_path(device, path):
+    """The large-scene launch split (point update apart from the spheres', elements apart from contacts)
+    forced on the paper scene, with the pointer too: the same step on every device (on a GPU this is the
+    layout every scene of 100k points or more takes)."""
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.steps": 300, "simulation.precision": "float64",
+                                        "pointer.enabled": True})
+    ref = wr.Simulator(scene, device=device, path="scatter")
+    ref_q = ref.run(300).sphere_q
+    sim = wr.Simulator(scene, device=device, path=path)
+    sim.SPLIT_MIN_POINTS = 0
+    if device != "cpu":
+        assert any(ln.name.endswith("[spheres]") for ln in sim.launches())
+    np.testing.assert_allclose(sim.run(300).sphere_q, ref_q, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(sim.points(), ref.points(), atol=1e-9, rtol=0)
+
+
 @pytest.mark.parametrize("segment", [1, 3, 100])
 def test_lattice_step_any_column_segment(segment):
     """A thread walking 1, 3 or all cells of its column (capped at the column) computes the same step."""
