@@ -112,6 +112,28 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
         return True
 
     @wp.func(inline=True)
+    def advance_accumulated(
+        w: int,
+        i: int,
+        f: vec3,  # the point's force this step not scattered into the accumulator
+        particle_inv_mass: wp.array2d(dtype=scalar),
+        world_params: wp.array2d(dtype=scalar),
+        dt: scalar,
+        position_limit: scalar,
+        world_step: wp.array(dtype=wp.int32),
+        particle_q: wp.array2d(dtype=vec3),
+        particle_qd: wp.array2d(dtype=vec3),
+        particle_f: wp.array2d(dtype=vec3),
+        fail_step: wp.array(dtype=wp.int32),
+        fail_kind: wp.array(dtype=wp.int32),
+    ):
+        """Integrate point i with f plus its force accumulator, which is cleared for the next step (not in a
+        failed world, which stays frozen)."""
+        if advance_point(w, i, f + particle_f[w, i], particle_inv_mass, world_params, dt, position_limit,
+                         world_step, particle_q, particle_qd, fail_step, fail_kind):
+            particle_f[w, i] = vec3(scalar(0.0))
+
+    @wp.func(inline=True)
     def integrate_points_element(
         w: int,
         i: int,
@@ -126,13 +148,12 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
         fail_step: wp.array(dtype=wp.int32),
         fail_kind: wp.array(dtype=wp.int32),
     ):
-        f = vec3(scalar(0.0))
         if wp.static(mode != 2):
-            f = particle_f[w, i]
-        if advance_point(w, i, f, particle_inv_mass, world_params, dt, position_limit, world_step, particle_q,
-                         particle_qd, fail_step, fail_kind):
-            if wp.static(mode != 2):
-                particle_f[w, i] = vec3(scalar(0.0))  # the accumulator, cleared for the next step
+            advance_accumulated(w, i, vec3(scalar(0.0)), particle_inv_mass, world_params, dt, position_limit,
+                                world_step, particle_q, particle_qd, particle_f, fail_step, fail_kind)
+        else:
+            advance_point(w, i, vec3(scalar(0.0)), particle_inv_mass, world_params, dt, position_limit, world_step,
+                          particle_q, particle_qd, fail_step, fail_kind)
 
     @wp.kernel(module="unique", enable_backward=False)
     def integrate_points(
@@ -165,6 +186,7 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
 
     integrate_points.element = integrate_points_element
     integrate_points.advance = advance_point  # for a caller that has the force already
+    integrate_points.advance_accumulated = advance_accumulated  # ... and adds the accumulator
     return integrate_points
 
 

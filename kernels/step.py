@@ -231,7 +231,7 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
     """
     _, vec3 = types(scalar)
     points = point_kernel(scalar, floor, friction, watchdog, 0)
-    point_el, advance_point = points.element, points.advance
+    point_el, advance_point, advance_accumulated = points.element, points.advance, points.advance_accumulated
     sphere_el = sphere_kernel(scalar, floor, friction, watchdog, last_substep).element
     gather_point = lattice_gather_func(scalar)
 
@@ -262,11 +262,11 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
     ):
         f = gather_point(w, k, nx, ny, row_width, segment, cell_forces, segment_forces)
         if wp.static(scattered):
-            f = f + particle_f[w, k]
-        if advance_point(w, k, f, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
-                         particle_qd, fail_step, fail_kind):
-            if wp.static(scattered):
-                particle_f[w, k] = vec3(scalar(0.0))
+            advance_accumulated(w, k, f, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                                particle_qd, particle_f, fail_step, fail_kind)
+        else:
+            advance_point(w, k, f, particle_inv_mass, world_params, dt, position_limit, step_now, particle_q,
+                          particle_qd, fail_step, fail_kind)
 
     @wp.func(inline=True)
     def one_point(
