@@ -6,11 +6,13 @@ threads (12 of 132 SMs on an H100); smaller blocks spread it over more SMs.
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+from launch_timing import best_seconds, graph_replay  # noqa: E402 (after the path)
 
 
 def main(argv=None):
@@ -30,20 +32,9 @@ def main(argv=None):
         dev = sim.device
         launches = sim.launches()
         for bd in (32, 64, 128, 256):
-            for ln in launches:  # loads the block size's module variants: the capture loads no other
-                wp.launch(ln.kernel, dim=ln.dim, inputs=ln.inputs, device=dev, block_dim=bd)
-            with wp.ScopedCapture(device=dev, force_module_load=False) as cap:
-                for _ in range(200):
-                    for ln in launches:
-                        wp.launch(ln.kernel, dim=ln.dim, inputs=ln.inputs, device=dev, block_dim=bd)
-            wp.capture_launch(cap.graph)
-            wp.synchronize_device(dev)
-            best = float("inf")
-            for _ in range(5):
-                t0 = time.perf_counter()
-                wp.capture_launch(cap.graph)
-                wp.synchronize_device(dev)
-                best = min(best, (time.perf_counter() - t0) / 200)
+            for ln in launches:
+                ln.block_dim = bd
+            best = best_seconds(wp, dev, graph_replay(launches, dev, 200), 5) / 200
             print(f"{dev.name} texture={tex} path={sim.path} block_dim={bd}: {1e6 * best:.2f} us/step "
                   f"({1 / best:,.0f} steps/s)", flush=True)
 

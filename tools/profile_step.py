@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -21,26 +20,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
+from launch_timing import best_seconds, graph_replay  # noqa: E402 (after the path)
+
 
 def graph_node_seconds(wp, ln, device, copies=200, reps=7, reset=None) -> float:
     """Seconds per launch of ``ln`` replayed from a graph holding ``copies`` of it (best of ``reps``), ``reset()``
     (untimed) before each replay."""
-    ln(device)  # loads its module: the capture loads no other
-    with wp.ScopedCapture(device=device, force_module_load=False) as cap:
-        for _ in range(copies):
-            ln(device)
-    wp.capture_launch(cap.graph)
-    wp.synchronize_device(device)
-    best = float("inf")
-    for _ in range(reps):
-        if reset:
-            reset()
-            wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        wp.capture_launch(cap.graph)
-        wp.synchronize_device(device)
-        best = min(best, (time.perf_counter() - t0) / copies)
-    return best
+    return best_seconds(wp, device, graph_replay([ln], device, copies), reps, reset) / copies
 
 
 def main(argv=None):
@@ -88,13 +74,7 @@ def main(argv=None):
     step = sim._step_fn(None, 50)  # the step as runs replay it: a graph of 50 steps
     step()
     wp.synchronize_device(device)
-    best = float("inf")
-    for _ in range(7):
-        t0 = time.perf_counter()
-        step()
-        wp.synchronize_device(device)
-        best = min(best, time.perf_counter() - t0)
-    step_ms = 1e3 * best / 50
+    step_ms = 1e3 * best_seconds(wp, device, step, 7) / 50
     # a launch replayed alone many times over runs its state away (Voigt fractions advanced on fixed positions,
     # points pushed by fixed forces) into a watchdog failure, after which every thread returns at once: every
     # replay starts from the same state
