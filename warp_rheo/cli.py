@@ -76,7 +76,7 @@ def cmd_run(args) -> int:
         scene = _load(args)
     if args.explain:
         sim = _simulator(scene, args)
-        print(f"{scene.name}: {sim.model.counts} (path {getattr(sim, 'path', args.path)})")
+        print(f"{scene.name}: {sim.model.counts} (path {sim.path})")
         for line in sim.explain():
             print("  " + line)
         return 0
