@@ -13,51 +13,6 @@ from typing import Any
 
 import warp as wp
 
-# Columns of the per-world parameter table ``world_params`` [W or 1, PARAM_COUNT].
-PARAM_NAMES = (
-    "kv",
-    "cv",
-    "cd",
-    "k_area",
-    "k_volume",
-    "floor_y",
-    "k_floor",
-    "c_floor",
-    "mu_floor",
-    "k_contact",
-    "c_contact",
-    "height_scale",
-    "normal_on",
-    "gravity_x",
-    "gravity_y",
-    "gravity_z",
-)
-P = {name: i for i, name in enumerate(PARAM_NAMES)}
-PARAM_COUNT = len(PARAM_NAMES)
-P_KV = wp.constant(P["kv"])
-P_CV = wp.constant(P["cv"])
-P_CD = wp.constant(P["cd"])
-P_K_AREA = wp.constant(P["k_area"])
-P_K_VOLUME = wp.constant(P["k_volume"])
-P_FLOOR_Y = wp.constant(P["floor_y"])
-P_K_FLOOR = wp.constant(P["k_floor"])
-P_C_FLOOR = wp.constant(P["c_floor"])
-P_MU_FLOOR = wp.constant(P["mu_floor"])
-P_K_CONTACT = wp.constant(P["k_contact"])
-P_C_CONTACT = wp.constant(P["c_contact"])
-P_HEIGHT_SCALE = wp.constant(P["height_scale"])
-P_NORMAL_ON = wp.constant(P["normal_on"])
-P_GX = wp.constant(P["gravity_x"])
-
-# Columns of the per-sphere parameter table ``sphere_params`` [(W or 1) * S, SPHERE_PARAM_COUNT].
-SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
-SPHERE_PARAM_COUNT = len(SPHERE_PARAM_NAMES)
-S_RADIUS = wp.constant(0)
-S_INV_MASS = wp.constant(1)
-S_GRAVITY_ON = wp.constant(2)
-S_K_COUPLING = wp.constant(3)
-S_C_COUPLING = wp.constant(4)
-
 # Watchdog codes in ``fail_kind`` (the first element kind that produced a non-finite or runaway value).
 FAIL_NONE = 0
 FAIL_EDGE = 1
@@ -78,18 +33,6 @@ FAIL_NAMES = {
 NO_FAILURE = 2**31 - 1  # fail_step value of a world that is fine
 
 
-@wp.func(inline=True)
-def snapshot_step(w: int, world_step: wp.array(dtype=wp.int32), step_now: wp.array(dtype=wp.int32),
-                  fail_step: wp.array(dtype=wp.int32)):
-    """Take world w's step count as its step begins. A world that failed in the last update may have counted
-    that step (the update's counter thread does not wait for its points): it ends where it failed."""
-    ws = world_step[w]
-    if fail_step[w] < ws:
-        ws = fail_step[w]
-        world_step[w] = ws
-    step_now[w] = ws
-
-
 @functools.cache
 def types(scalar):
     """(vec2, vec3) Warp vector types of ``scalar``."""
@@ -99,30 +42,54 @@ def types(scalar):
 @functools.cache
 def helpers(scalar):
     """``@wp.func`` helpers specialised to one scalar type, returned as a namespace."""
+    from .roles import roles
+
     vec2, vec3 = types(scalar)
+    R = roles(scalar)
 
     @wp.func(inline=True)
-    def param_row(table: wp.array2d(dtype=scalar), w: int):
+    def param_row(table: Any, w: int):
         # tables have 1 row (broadcast) or one per world: a min, not a modulo (an integer division per element)
         return wp.min(w, table.shape[0] - 1)
 
     @wp.func(inline=True)
-    def sphere_row(sphere_params: wp.array2d(dtype=scalar), sphere_count: int, w: int, s: int):
-        if sphere_params.shape[0] == sphere_count:
-            return s  # broadcast: one row per sphere for every world
-        return w * sphere_count + s
+    def world_of(params: R.Params, w: int):
+        """World w's constants (one row broadcasts to every world)."""
+        return params.world[wp.min(w, params.world.shape[0] - 1)]
 
     @wp.func(inline=True)
-    def record_failure(
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-        world_step: wp.array(dtype=wp.int32),
-        w: int,
-        kind: int,
-    ):
-        old = wp.atomic_min(fail_step, w, world_step[w])
-        if old > world_step[w]:
-            fail_kind[w] = kind
+    def sphere_of(params: R.Params, sphere_count: int, w: int, s: int):
+        """Sphere s of world w's constants (one row per sphere broadcasts to every world)."""
+        if params.sphere.shape[0] == sphere_count:
+            return params.sphere[s]
+        return params.sphere[w * sphere_count + s]
+
+    @wp.func(inline=True)
+    def record_failure_at(wd: R.Watchdog, counter: wp.array(dtype=wp.int32), w: int, kind: int):
+        old = wp.atomic_min(wd.fail_step, w, counter[w])
+        if old > counter[w]:
+            wd.fail_kind[w] = kind
+
+    @wp.func(inline=True)
+    def record_failure(wd: R.Watchdog, w: int, kind: int):
+        """World w failed in this step in an element of ``kind``: the first failure of a step is kept."""
+        record_failure_at(wd, wd.world_step, w, kind)
+
+    @wp.func(inline=True)
+    def record_failure_now(wd: R.Watchdog, w: int, kind: int):
+        """The same, from a launch that may run while the world's counter advances: the count as the step began
+        (``step_now``, taken by :func:`snapshot_step`)."""
+        record_failure_at(wd, wd.step_now, w, kind)
+
+    @wp.func(inline=True)
+    def snapshot_step(w: int, wd: R.Watchdog):
+        """Take world w's step count as its step begins. A world that failed in the last update may have counted
+        that step (the update's counter thread does not wait for its points): it ends where it failed."""
+        ws = wd.world_step[w]
+        if wd.fail_step[w] < ws:
+            ws = wd.fail_step[w]
+            wd.world_step[w] = ws
+        wd.step_now[w] = ws
 
     @wp.func(inline=True)
     def unit(v: vec3):
@@ -217,8 +184,11 @@ def helpers(scalar):
 
     return SimpleNamespace(
         param_row=param_row,
-        sphere_row=sphere_row,
+        world_of=world_of,
+        sphere_of=sphere_of,
         record_failure=record_failure,
+        record_failure_now=record_failure_now,
+        snapshot_step=snapshot_step,
         bad_vec=bad_vec,
         unit=unit,
         sample_bilinear=sample_bilinear,

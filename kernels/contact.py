@@ -10,16 +10,8 @@ import functools
 
 import warp as wp
 
-from .common import (
-    FAIL_CONTACT,
-    P_C_CONTACT,
-    P_HEIGHT_SCALE,
-    P_K_CONTACT,
-    P_NORMAL_ON,
-    S_RADIUS,
-    helpers,
-    types,
-)
+from .common import FAIL_CONTACT, helpers, types
+from .roles import roles
 
 
 @functools.cache
@@ -64,51 +56,31 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
 @functools.cache
 def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in."""
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
-    sphere_row = h.sphere_row
-    param_row, sample_bilinear, bad_vec, record_failure = h.param_row, h.sample_bilinear, h.bad_vec, h.record_failure
+    R = roles(scalar)
+    world_of, sphere_of = h.world_of, h.sphere_of
+    sample_bilinear, bad_vec, record_failure = h.sample_bilinear, h.bad_vec, h.record_failure
     face_candidate = contact_funcs(scalar, textured, bary_tol)
 
     @wp.func(inline=True)
-    def face_contacts_element(
-        w: int,
-        s: int,
-        t: int,
-        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
-        tri_uv: wp.array2d(dtype=vec2),  # [F, 3]
-        tri_textured: wp.array(dtype=wp.int32),  # [F] 1 where the face carries the texture
-        tri_nbr_offsets: wp.array(dtype=wp.int32),  # [F + 1] CSR of lower-index vertex neighbours
-        tri_nbr: wp.array(dtype=wp.int32),
-        height_map: wp.array2d(dtype=scalar),  # [H, W] raw 0..255
-        normal_map: wp.array2d(dtype=vec3),  # [H, W] raw RGB 0..255
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),  # [(W or 1) * S, K]
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3),  # [W, S]
-        sphere_qd: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),  # [W, S] deepest penetration phi so far [m]
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        sphere_count = sphere_q.shape[1]
-        srow = sphere_row(sphere_params, sphere_count, w, s)
-        radius = sphere_params[srow, S_RADIUS]
-        p = sphere_q[w, s]
-        i0 = tri_indices[t, 0]
-        i1 = tri_indices[t, 1]
-        i2 = tri_indices[t, 2]
-        x0 = particle_q[w, i0]
-        x1 = particle_q[w, i1]
-        x2 = particle_q[w, i2]
-        row = param_row(world_params, w)
-        height_scale = world_params[row, P_HEIGHT_SCALE]
-        tex_on = tri_textured[t] != 0
+    def face_contacts_element(w: int, s: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
+                              obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
+        """Sphere s of world w against surface triangle t (docs/model.md §5): a face contact, textured where the
+        face carries the texture; its force to the sphere, the reaction to the triangle's points by weight."""
+        sphere_count = bodies.sphere_q.shape[1]
+        radius = sphere_of(params, sphere_count, w, s).radius
+        p = bodies.sphere_q[w, s]
+        i0 = elements.tri_indices[t, 0]
+        i1 = elements.tri_indices[t, 1]
+        i2 = elements.tri_indices[t, 2]
+        x0 = obj.particle_q[w, i0]
+        x1 = obj.particle_q[w, i1]
+        x2 = obj.particle_q[w, i2]
+        world = world_of(params, w)
+        height_scale = world.height_scale
+        tex_on = surface.tri_textured[t] != 0
         reach = scalar(0.0)
         if wp.static(textured):
             if tex_on:
@@ -128,34 +100,35 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
             return
         if dist_quick >= radius and not (wp.static(textured) and tex_on):
             return
-        uv0 = tri_uv[t, 0]
-        uv1 = tri_uv[t, 1]
-        uv2 = tri_uv[t, 2]
-        ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, tex_on, height_scale, height_map)
+        uv0 = surface.tri_uv[t, 0]
+        uv1 = surface.tri_uv[t, 1]
+        uv2 = surface.tri_uv[t, 2]
+        ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, tex_on, height_scale,
+                                                surface.height_map)
         if not ok:
             return
         # a contact point shared with a lower-index triangle (flat face, centre over a shared edge) is one contact
-        for k in range(tri_nbr_offsets[t], tri_nbr_offsets[t + 1]):
-            o = tri_nbr[k]
+        for k in range(surface.tri_nbr_offsets[t], surface.tri_nbr_offsets[t + 1]):
+            o = surface.tri_nbr[k]
             ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(
                 p,
-                particle_q[w, tri_indices[o, 0]],
-                particle_q[w, tri_indices[o, 1]],
-                particle_q[w, tri_indices[o, 2]],
-                tri_uv[o, 0],
-                tri_uv[o, 1],
-                tri_uv[o, 2],
-                tri_textured[o] != 0,
+                obj.particle_q[w, elements.tri_indices[o, 0]],
+                obj.particle_q[w, elements.tri_indices[o, 1]],
+                obj.particle_q[w, elements.tri_indices[o, 2]],
+                surface.tri_uv[o, 0],
+                surface.tri_uv[o, 1],
+                surface.tri_uv[o, 2],
+                surface.tri_textured[o] != 0,
                 height_scale,
-                height_map,
+                surface.height_map,
             )
             if ok_o and wp.length(c_o - c) <= scalar(coincide_tol):
                 return
         c_low = c - delta * n
         nc = n
         if wp.static(textured):
-            if tex_on and world_params[row, P_NORMAL_ON] > scalar(0.0):
-                rgb = sample_bilinear(normal_map, uv)
+            if tex_on and world.normal_on > scalar(0.0):
+                rgb = sample_bilinear(surface.normal_map, uv)
                 nt = (rgb - vec3(scalar(128.0))) / scalar(127.0)
                 if wp.length(nt) > scalar(0.0):
                     nt = wp.normalize(nt)
@@ -175,69 +148,23 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
         phi = radius - wp.dot(p - c_low, nc)
         if phi <= scalar(0.0):
             return
-        wp.atomic_max(sphere_depth_max, w, s, phi)
-        vc = particle_qd[w, i0] * b[0] + particle_qd[w, i1] * b[1] + particle_qd[w, i2] * b[2]
-        magnitude = world_params[row, P_K_CONTACT] * phi - world_params[row, P_C_CONTACT] * wp.dot(
-            sphere_qd[w, s] - vc, nc
-        )
+        wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
+        vc = obj.particle_qd[w, i0] * b[0] + obj.particle_qd[w, i1] * b[1] + obj.particle_qd[w, i2] * b[2]
+        magnitude = world.k_contact * phi - world.c_contact * wp.dot(bodies.sphere_qd[w, s] - vc, nc)
         force = wp.max(magnitude, scalar(0.0)) * nc
-        if wp.static(watchdog):
-            if bad_vec(force, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
-        wp.atomic_add(sphere_f, w, s, force)
-        wp.atomic_sub(particle_f, w, i0, force * b[0])
-        wp.atomic_sub(particle_f, w, i1, force * b[1])
-        wp.atomic_sub(particle_f, w, i2, force * b[2])
+        if wp.static(guarded):
+            if bad_vec(force, watchdog.force_limit):
+                record_failure(watchdog, w, FAIL_CONTACT)
+        wp.atomic_add(bodies.sphere_f, w, s, force)
+        wp.atomic_sub(obj.particle_f, w, i0, force * b[0])
+        wp.atomic_sub(obj.particle_f, w, i1, force * b[1])
+        wp.atomic_sub(obj.particle_f, w, i2, force * b[2])
 
     @wp.kernel(module="unique", enable_backward=False)
-    def face_contacts(
-        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
-        tri_uv: wp.array2d(dtype=vec2),  # [F, 3]
-        tri_textured: wp.array(dtype=wp.int32),  # [F] 1 where the face carries the texture
-        tri_nbr_offsets: wp.array(dtype=wp.int32),  # [F + 1] CSR of lower-index vertex neighbours
-        tri_nbr: wp.array(dtype=wp.int32),
-        height_map: wp.array2d(dtype=scalar),  # [H, W] raw 0..255
-        normal_map: wp.array2d(dtype=vec3),  # [H, W] raw RGB 0..255
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),  # [(W or 1) * S, K]
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3),  # [W, S]
-        sphere_qd: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),  # [W, S] deepest penetration phi so far [m]
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def face_contacts(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                      bodies: R.Bodies, watchdog: R.Watchdog):
         w, s, t = wp.tid()
-        face_contacts_element(
-            w,
-            s,
-            t,
-            tri_indices,
-            tri_uv,
-            tri_textured,
-            tri_nbr_offsets,
-            tri_nbr,
-            height_map,
-            normal_map,
-            world_params,
-            sphere_params,
-            particle_q,
-            particle_qd,
-            sphere_q,
-            sphere_qd,
-            force_limit,
-            world_step,
-            particle_f,
-            sphere_f,
-            sphere_depth_max,
-            fail_step,
-            fail_kind,
-        )
+        face_contacts_element(w, s, t, elements, surface, params, obj, bodies, watchdog)
 
     face_contacts.element = face_contacts_element
     return face_contacts
@@ -246,10 +173,12 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
 @functools.cache
 def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
     """Edge and vertex contacts (untextured), each computed once per feature."""
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
-    sphere_row = h.sphere_row
-    param_row, plane_barycentric, closest_point_region = h.param_row, h.plane_barycentric, h.closest_point_region
+    R = roles(scalar)
+    world_of, sphere_of = h.world_of, h.sphere_of
+    plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
     bad_vec, record_failure = h.bad_vec, h.record_failure
 
     @wp.func(inline=True)
@@ -275,61 +204,32 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
 
     @wp.func(inline=True)
-    def apply_contact(
-        w: int,
-        s: int,
-        p: vec3,
-        q: vec3,
-        vq: vec3,
-        radius: scalar,
-        k_contact: scalar,
-        c_contact: scalar,
-        sphere_qd: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),
-    ):
+    def apply_contact(w: int, s: int, p: vec3, q: vec3, vq: vec3, radius: scalar, world: R.WorldParams,
+                      bodies: R.Bodies):
+        """The untextured contact of sphere s with the feature point q (velocity vq): its force on the sphere."""
         gap = p - q
         dist = wp.length(gap)
         phi = radius - dist
         force = vec3(scalar(0.0))
         if phi > scalar(0.0) and dist > scalar(0.0):
             normal = gap / dist
-            magnitude = k_contact * phi - c_contact * wp.dot(sphere_qd[w, s] - vq, normal)
+            magnitude = world.k_contact * phi - world.c_contact * wp.dot(bodies.sphere_qd[w, s] - vq, normal)
             force = wp.max(magnitude, scalar(0.0)) * normal
-            wp.atomic_add(sphere_f, w, s, force)
-            wp.atomic_max(sphere_depth_max, w, s, phi)
+            wp.atomic_add(bodies.sphere_f, w, s, force)
+            wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
         return force
 
     @wp.func(inline=True)
-    def edge_contacts_element(
-        w: int,
-        s: int,
-        e: int,
-        tri_indices: wp.array2d(dtype=wp.int32),
-        sedge: wp.array2d(dtype=wp.int32),  # [SE, 2] surface edges
-        sedge_tris: wp.array2d(dtype=wp.int32),  # [SE, 2] the two triangles sharing each
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        sphere_count = sphere_q.shape[1]
-        srow = sphere_row(sphere_params, sphere_count, w, s)
-        radius = sphere_params[srow, S_RADIUS]
-        p = sphere_q[w, s]
-        i = sedge[e, 0]
-        j = sedge[e, 1]
-        xi = particle_q[w, i]
-        xj = particle_q[w, j]
+    def edge_contacts_element(w: int, s: int, e: int, elements: R.Elements, surface: R.Surface, params: R.Params,
+                              obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
+        """Sphere s against surface edge e: a contact where both triangles' closest points lie inside the edge."""
+        sphere_count = bodies.sphere_q.shape[1]
+        radius = sphere_of(params, sphere_count, w, s).radius
+        p = bodies.sphere_q[w, s]
+        i = surface.sedge[e, 0]
+        j = surface.sedge[e, 1]
+        xi = obj.particle_q[w, i]
+        xj = obj.particle_q[w, j]
         seg = xj - xi
         seg_sq = wp.dot(seg, seg)
         di = p - xi
@@ -342,121 +242,52 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         if wp.length(p - q) >= radius:
             return
         for side in range(2):
-            tri = sedge_tris[e, side]
-            x0 = particle_q[w, tri_indices[tri, 0]]
-            x1 = particle_q[w, tri_indices[tri, 1]]
-            x2 = particle_q[w, tri_indices[tri, 2]]
+            tri = surface.sedge_tris[e, side]
+            x0 = obj.particle_q[w, elements.tri_indices[tri, 0]]
+            x1 = obj.particle_q[w, elements.tri_indices[tri, 1]]
+            x2 = obj.particle_q[w, elements.tri_indices[tri, 2]]
             n = wp.cross(x1 - x0, x2 - x0)
             if wp.dot(p - q, n) <= scalar(0.0):
                 return
             if counts_as_face(p, x0, x1, x2):
                 return
             b, region = closest_point_region(p, x0, x1, x2)
-            if not edge_region_of(tri, tri_indices, i, j, region):
+            if not edge_region_of(tri, elements.tri_indices, i, j, region):
                 return
-        vq = particle_qd[w, i] * (scalar(1.0) - t_seg) + particle_qd[w, j] * t_seg
-        row = param_row(world_params, w)
-        force = apply_contact(
-            w,
-            s,
-            p,
-            q,
-            vq,
-            radius,
-            world_params[row, P_K_CONTACT],
-            world_params[row, P_C_CONTACT],
-            sphere_qd,
-            sphere_f,
-            sphere_depth_max,
-        )
-        if wp.static(watchdog):
-            if bad_vec(force, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
-        wp.atomic_sub(particle_f, w, i, force * (scalar(1.0) - t_seg))
-        wp.atomic_sub(particle_f, w, j, force * t_seg)
+        vq = obj.particle_qd[w, i] * (scalar(1.0) - t_seg) + obj.particle_qd[w, j] * t_seg
+        force = apply_contact(w, s, p, q, vq, radius, world_of(params, w), bodies)
+        if wp.static(guarded):
+            if bad_vec(force, watchdog.force_limit):
+                record_failure(watchdog, w, FAIL_CONTACT)
+        wp.atomic_sub(obj.particle_f, w, i, force * (scalar(1.0) - t_seg))
+        wp.atomic_sub(obj.particle_f, w, j, force * t_seg)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def edge_contacts(
-        tri_indices: wp.array2d(dtype=wp.int32),
-        sedge: wp.array2d(dtype=wp.int32),  # [SE, 2] surface edges
-        sedge_tris: wp.array2d(dtype=wp.int32),  # [SE, 2] the two triangles sharing each
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def edge_contacts(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                      bodies: R.Bodies, watchdog: R.Watchdog):
         w, s, e = wp.tid()
-        edge_contacts_element(
-            w,
-            s,
-            e,
-            tri_indices,
-            sedge,
-            sedge_tris,
-            world_params,
-            sphere_params,
-            particle_q,
-            particle_qd,
-            sphere_q,
-            sphere_qd,
-            force_limit,
-            world_step,
-            particle_f,
-            sphere_f,
-            sphere_depth_max,
-            fail_step,
-            fail_kind,
-        )
+        edge_contacts_element(w, s, e, elements, surface, params, obj, bodies, watchdog)
 
     @wp.func(inline=True)
-    def vertex_contacts_element(
-        w: int,
-        s: int,
-        k: int,
-        tri_indices: wp.array2d(dtype=wp.int32),
-        svert: wp.array(dtype=wp.int32),  # [SV] surface points
-        svert_offsets: wp.array(dtype=wp.int32),  # [SV + 1] CSR of the triangles around each
-        svert_tris: wp.array(dtype=wp.int32),
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        sphere_count = sphere_q.shape[1]
-        srow = sphere_row(sphere_params, sphere_count, w, s)
-        radius = sphere_params[srow, S_RADIUS]
-        p = sphere_q[w, s]
-        v = svert[k]
-        xv = particle_q[w, v]
+    def vertex_contacts_element(w: int, s: int, k: int, elements: R.Elements, surface: R.Surface,
+                                params: R.Params, obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
+        """Sphere s against surface point k: a contact where every triangle around it has it as closest point."""
+        sphere_count = bodies.sphere_q.shape[1]
+        radius = sphere_of(params, sphere_count, w, s).radius
+        p = bodies.sphere_q[w, s]
+        v = surface.svert[k]
+        xv = obj.particle_q[w, v]
         dv = p - xv
         if wp.dot(dv, dv) >= radius * radius:
             return
-        for m in range(svert_offsets[k], svert_offsets[k + 1]):
-            tri = svert_tris[m]
-            a = tri_indices[tri, 0]
-            b = tri_indices[tri, 1]
-            c = tri_indices[tri, 2]
-            x0 = particle_q[w, a]
-            x1 = particle_q[w, b]
-            x2 = particle_q[w, c]
+        for m in range(surface.svert_offsets[k], surface.svert_offsets[k + 1]):
+            tri = surface.svert_tris[m]
+            a = elements.tri_indices[tri, 0]
+            b = elements.tri_indices[tri, 1]
+            c = elements.tri_indices[tri, 2]
+            x0 = obj.particle_q[w, a]
+            x1 = obj.particle_q[w, b]
+            x2 = obj.particle_q[w, c]
             n = wp.cross(x1 - x0, x2 - x0)
             if wp.dot(p - xv, n) <= scalar(0.0):
                 return
@@ -470,68 +301,17 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
                 expected = 3
             if region != expected:
                 return
-        row = param_row(world_params, w)
-        force = apply_contact(
-            w,
-            s,
-            p,
-            xv,
-            particle_qd[w, v],
-            radius,
-            world_params[row, P_K_CONTACT],
-            world_params[row, P_C_CONTACT],
-            sphere_qd,
-            sphere_f,
-            sphere_depth_max,
-        )
-        if wp.static(watchdog):
-            if bad_vec(force, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_CONTACT)
-        wp.atomic_sub(particle_f, w, v, force)
+        force = apply_contact(w, s, p, xv, obj.particle_qd[w, v], radius, world_of(params, w), bodies)
+        if wp.static(guarded):
+            if bad_vec(force, watchdog.force_limit):
+                record_failure(watchdog, w, FAIL_CONTACT)
+        wp.atomic_sub(obj.particle_f, w, v, force)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def vertex_contacts(
-        tri_indices: wp.array2d(dtype=wp.int32),
-        svert: wp.array(dtype=wp.int32),  # [SV] surface points
-        svert_offsets: wp.array(dtype=wp.int32),  # [SV + 1] CSR of the triangles around each
-        svert_tris: wp.array(dtype=wp.int32),
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        sphere_depth_max: wp.array2d(dtype=scalar),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def vertex_contacts(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                        bodies: R.Bodies, watchdog: R.Watchdog):
         w, s, k = wp.tid()
-        vertex_contacts_element(
-            w,
-            s,
-            k,
-            tri_indices,
-            svert,
-            svert_offsets,
-            svert_tris,
-            world_params,
-            sphere_params,
-            particle_q,
-            particle_qd,
-            sphere_q,
-            sphere_qd,
-            force_limit,
-            world_step,
-            particle_f,
-            sphere_f,
-            sphere_depth_max,
-            fail_step,
-            fail_kind,
-        )
+        vertex_contacts_element(w, s, k, elements, surface, params, obj, bodies, watchdog)
 
     edge_contacts.element = edge_contacts_element
     vertex_contacts.element = vertex_contacts_element

@@ -7,7 +7,8 @@ import functools
 
 import warp as wp
 
-from .common import FAIL_EDGE, P_CD, P_CV, P_KV, helpers, types
+from .common import FAIL_EDGE, helpers, types
+from .roles import roles
 
 
 @functools.cache
@@ -50,76 +51,37 @@ def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, appl
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
     """
-    _, vec3 = types(scalar)
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
-    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    R = roles(scalar)
+    param_row, world_of, bad_vec, record_failure = h.param_row, h.world_of, h.bad_vec, h.record_failure
     edge_math = edge_math_func(scalar, axial, force_clamp)
 
     @wp.func(inline=True)
-    def edge_forces_element(
-        w: int,
-        e: int,
-        edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
-        edge_rest_voigt_length: wp.array2d(dtype=scalar),  # [W or 1, E] L_e [m]
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),  # [W, N] [m]
-        particle_qd: wp.array2d(dtype=vec3),  # [W, N] [m/s]
-        dt: scalar,
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar),  # [W, E] a, updated in place
-        particle_f: wp.array2d(dtype=vec3),  # [W, N] [N], accumulated
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        i = edge_indices[e, 0]
-        j = edge_indices[e, 1]
-        row = param_row(world_params, w)
-        rest = edge_rest_voigt_length[param_row(edge_rest_voigt_length, w), e]
-        a = edge_voigt_fraction[w, e]
-        force, da = edge_math(particle_q[w, i], particle_q[w, j], particle_qd[w, i], particle_qd[w, j], a, rest,
-                              world_params[row, P_KV], world_params[row, P_CV], world_params[row, P_CD])
+    def edge_forces_element(w: int, e: int, elements: R.Elements, rest: R.Rest, params: R.Params,
+                            obj: R.ObjectState, watchdog: R.Watchdog, dt: scalar):
+        """Edge e of world w: its force scattered into both end points, its Voigt fraction advanced in place."""
+        i = elements.edge_indices[e, 0]
+        j = elements.edge_indices[e, 1]
+        world = world_of(params, w)
+        rest_length = rest.edge_rest_voigt_length[param_row(rest.edge_rest_voigt_length, w), e]
+        a = obj.edge_voigt_fraction[w, e]
+        force, da = edge_math(obj.particle_q[w, i], obj.particle_q[w, j], obj.particle_qd[w, i],
+                              obj.particle_qd[w, j], a, rest_length, world.kv, world.cv, world.cd)
         if wp.static(apply_force):
-            if wp.static(watchdog):
-                if bad_vec(force, force_limit):
-                    record_failure(fail_step, fail_kind, world_step, w, FAIL_EDGE)
-            wp.atomic_add(particle_f, w, i, force)
-            wp.atomic_sub(particle_f, w, j, force)
+            if wp.static(guarded):
+                if bad_vec(force, watchdog.force_limit):
+                    record_failure(watchdog, w, FAIL_EDGE)
+            wp.atomic_add(obj.particle_f, w, i, force)
+            wp.atomic_sub(obj.particle_f, w, j, force)
         if wp.static(update_state):
-            edge_voigt_fraction[w, e] = a + dt * da
+            obj.edge_voigt_fraction[w, e] = a + dt * da
 
     @wp.kernel(module="unique", enable_backward=False)
-    def edge_forces(
-        edge_indices: wp.array2d(dtype=wp.int32),  # [E, 2]
-        edge_rest_voigt_length: wp.array2d(dtype=scalar),  # [W or 1, E] L_e [m]
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),  # [W, N] [m]
-        particle_qd: wp.array2d(dtype=vec3),  # [W, N] [m/s]
-        dt: scalar,
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar),  # [W, E] a, updated in place
-        particle_f: wp.array2d(dtype=vec3),  # [W, N] [N], accumulated
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def edge_forces(elements: R.Elements, rest: R.Rest, params: R.Params, obj: R.ObjectState,
+                    watchdog: R.Watchdog, dt: scalar):
         w, e = wp.tid()
-        edge_forces_element(
-            w,
-            e,
-            edge_indices,
-            edge_rest_voigt_length,
-            world_params,
-            particle_q,
-            particle_qd,
-            dt,
-            force_limit,
-            world_step,
-            edge_voigt_fraction,
-            particle_f,
-            fail_step,
-            fail_kind,
-        )
+        edge_forces_element(w, e, elements, rest, params, obj, watchdog, dt)
 
     edge_forces.element = edge_forces_element
     return edge_forces

@@ -4,7 +4,8 @@ import functools
 
 import warp as wp
 
-from .common import FAIL_TRIANGLE, P_K_AREA, helpers, types
+from .common import FAIL_TRIANGLE, helpers, types
+from .roles import roles
 
 
 @functools.cache
@@ -40,68 +41,33 @@ def tri_math_func(scalar, gradient: bool):
 @functools.cache
 def area_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|)."""
-    _, vec3 = types(scalar)
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
-    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    R = roles(scalar)
+    param_row, world_of, bad_vec, record_failure = h.param_row, h.world_of, h.bad_vec, h.record_failure
     tri_math = tri_math_func(scalar, gradient)
 
     @wp.func(inline=True)
-    def area_forces_element(
-        w: int,
-        t: int,
-        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
-        tri_rest_area: wp.array2d(dtype=scalar),  # [W or 1, F] A0 [m^2]
-        tri_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, F] mean rest |dA/dx_k| [m] (gradient mode)
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        ia = tri_indices[t, 0]
-        ib = tri_indices[t, 1]
-        ic = tri_indices[t, 2]
-        fa, fb, fc = tri_math(particle_q[w, ia], particle_q[w, ib], particle_q[w, ic],
-                              tri_rest_area[param_row(tri_rest_area, w), t],
-                              world_params[param_row(world_params, w), P_K_AREA],
-                              tri_rest_grad[param_row(tri_rest_grad, w), t])
-        if wp.static(watchdog):
-            if bad_vec(fa, force_limit) or bad_vec(fb, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_TRIANGLE)
-        wp.atomic_add(particle_f, w, ia, fa)
-        wp.atomic_add(particle_f, w, ib, fb)
-        wp.atomic_add(particle_f, w, ic, fc)
+    def area_forces_element(w: int, t: int, elements: R.Elements, rest: R.Rest, params: R.Params,
+                            obj: R.ObjectState, watchdog: R.Watchdog):
+        ia = elements.tri_indices[t, 0]
+        ib = elements.tri_indices[t, 1]
+        ic = elements.tri_indices[t, 2]
+        g = param_row(rest.tri_rest_area, w)
+        fa, fb, fc = tri_math(obj.particle_q[w, ia], obj.particle_q[w, ib], obj.particle_q[w, ic],
+                              rest.tri_rest_area[g, t], world_of(params, w).k_area, rest.tri_rest_grad[g, t])
+        if wp.static(guarded):
+            if bad_vec(fa, watchdog.force_limit) or bad_vec(fb, watchdog.force_limit):
+                record_failure(watchdog, w, FAIL_TRIANGLE)
+        wp.atomic_add(obj.particle_f, w, ia, fa)
+        wp.atomic_add(obj.particle_f, w, ib, fb)
+        wp.atomic_add(obj.particle_f, w, ic, fc)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def area_forces(
-        tri_indices: wp.array2d(dtype=wp.int32),  # [F, 3]
-        tri_rest_area: wp.array2d(dtype=scalar),  # [W or 1, F] A0 [m^2]
-        tri_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, F] mean rest |dA/dx_k| [m] (gradient mode)
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def area_forces(elements: R.Elements, rest: R.Rest, params: R.Params, obj: R.ObjectState,
+                    watchdog: R.Watchdog):
         w, t = wp.tid()
-        area_forces_element(
-            w,
-            t,
-            tri_indices,
-            tri_rest_area,
-            tri_rest_grad,
-            world_params,
-            particle_q,
-            force_limit,
-            world_step,
-            particle_f,
-            fail_step,
-            fail_kind,
-        )
+        area_forces_element(w, t, elements, rest, params, obj, watchdog)
 
     area_forces.element = area_forces_element
     return area_forces

@@ -8,23 +8,8 @@ import functools
 
 import warp as wp
 
-from .common import (
-    FAIL_POINT,
-    FAIL_SPHERE,
-    NO_FAILURE,
-    P_C_FLOOR,
-    P_FLOOR_Y,
-    P_GX,
-    P_K_FLOOR,
-    P_MU_FLOOR,
-    S_C_COUPLING,
-    S_GRAVITY_ON,
-    S_INV_MASS,
-    S_K_COUPLING,
-    S_RADIUS,
-    helpers,
-    types,
-)
+from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, types
+from .roles import roles
 
 
 @functools.cache
@@ -51,35 +36,30 @@ def floor_func(scalar, friction: bool):
 
 
 @functools.cache
-def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0):
-    """Point update. mode 0: velocity and position; 1: velocity only; 2: position only (end-of-step edges)."""
+def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0, snapshot: bool = False):
+    """Point update. mode 0: velocity and position; 1: velocity only; 2: position only (end-of-step edges).
+
+    ``snapshot``: failures are recorded with the step count as the step began (``Watchdog.step_now``), for a
+    launch whose counter thread may advance ``world_step`` meanwhile (the fused update)."""
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)
-    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    R = roles(scalar)
+    param_row, world_of, bad_vec = h.param_row, h.world_of, h.bad_vec
+    record_failure = h.record_failure_now if snapshot else h.record_failure
     floor_force = floor_func(scalar, friction)
 
     @wp.func(inline=True)
-    def advance_point(
-        w: int,
-        i: int,
-        f: vec3,  # the point's force this step, the floor's excepted (unused in mode 2)
-        particle_inv_mass: wp.array2d(dtype=scalar),  # [W or 1, N] [1/kg]
-        world_params: wp.array2d(dtype=scalar),
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        """Integrate point i; False (and nothing written) where its world has failed.
+    def advance_point(w: int, i: int, f: vec3, rest: R.Rest, params: R.Params, obj: R.ObjectState,
+                      watchdog: R.Watchdog, dt: scalar):
+        """Integrate point i with the force f (the floor's excepted; unused in mode 2); False (and nothing
+        written) where its world has failed.
 
         Every load comes before the failure test and the stores: the compiler may not move a load past a
         store that could alias it, nor issue it ahead of a branch, so this order is what lets a thread's loads
         travel to memory together (one round trip instead of three)."""
-        x = particle_q[w, i]
-        v = particle_qd[w, i]
+        x = obj.particle_q[w, i]
+        v = obj.particle_qd[w, i]
         inv_m = scalar(0.0)
         floor_y = scalar(0.0)
         k_floor = scalar(0.0)
@@ -87,102 +67,50 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
         mu = scalar(0.0)
         g = vec3(scalar(0.0))
         if wp.static(mode != 2):
-            row = param_row(world_params, w)
-            inv_m = particle_inv_mass[param_row(particle_inv_mass, w), i]
-            g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
+            world = world_of(params, w)
+            inv_m = rest.particle_inv_mass[param_row(rest.particle_inv_mass, w), i]
+            g = world.gravity
             if wp.static(floor):
-                floor_y = world_params[row, P_FLOOR_Y]
-                k_floor = world_params[row, P_K_FLOOR]
-                c_floor = world_params[row, P_C_FLOOR]
-                mu = world_params[row, P_MU_FLOOR]
-        if wp.static(watchdog):
-            if fail_step[w] != NO_FAILURE:
+                floor_y = world.floor_y
+                k_floor = world.k_floor
+                c_floor = world.c_floor
+                mu = world.mu_floor
+        if wp.static(guarded):
+            if watchdog.fail_step[w] != NO_FAILURE:
                 return False  # a failed world is frozen where it failed; the others go on
         if wp.static(mode != 2):
             if wp.static(floor):
                 f = f + floor_force(floor_y - x[1], v, k_floor, c_floor, mu, dt, inv_m)
             v = v + dt * (f * inv_m + g)
-            particle_qd[w, i] = v
+            obj.particle_qd[w, i] = v
         if wp.static(mode != 1):
             x = x + dt * v
-            particle_q[w, i] = x
-        if wp.static(watchdog):
-            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
+            obj.particle_q[w, i] = x
+        if wp.static(guarded):
+            if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.position_limit):
+                record_failure(watchdog, w, FAIL_POINT)
         return True
 
     @wp.func(inline=True)
-    def advance_accumulated(
-        w: int,
-        i: int,
-        f: vec3,  # the point's force this step not scattered into the accumulator
-        particle_inv_mass: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        """Integrate point i with f plus its force accumulator, which is cleared for the next step (not in a
-        failed world, which stays frozen)."""
-        if advance_point(w, i, f + particle_f[w, i], particle_inv_mass, world_params, dt, position_limit,
-                         world_step, particle_q, particle_qd, fail_step, fail_kind):
-            particle_f[w, i] = vec3(scalar(0.0))
+    def advance_accumulated(w: int, i: int, f: vec3, rest: R.Rest, params: R.Params, obj: R.ObjectState,
+                            watchdog: R.Watchdog, dt: scalar):
+        """Integrate point i with f (its force not scattered into the accumulator) plus its force accumulator,
+        which is cleared for the next step (not in a failed world, which stays frozen)."""
+        if advance_point(w, i, f + obj.particle_f[w, i], rest, params, obj, watchdog, dt):
+            obj.particle_f[w, i] = vec3(scalar(0.0))
 
     @wp.func(inline=True)
-    def integrate_points_element(
-        w: int,
-        i: int,
-        particle_inv_mass: wp.array2d(dtype=scalar),  # [W or 1, N] [1/kg]
-        world_params: wp.array2d(dtype=scalar),
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def integrate_points_element(w: int, i: int, rest: R.Rest, params: R.Params, obj: R.ObjectState,
+                                 watchdog: R.Watchdog, dt: scalar):
         if wp.static(mode != 2):
-            advance_accumulated(w, i, vec3(scalar(0.0)), particle_inv_mass, world_params, dt, position_limit,
-                                world_step, particle_q, particle_qd, particle_f, fail_step, fail_kind)
+            advance_accumulated(w, i, vec3(scalar(0.0)), rest, params, obj, watchdog, dt)
         else:
-            advance_point(w, i, vec3(scalar(0.0)), particle_inv_mass, world_params, dt, position_limit, world_step,
-                          particle_q, particle_qd, fail_step, fail_kind)
+            advance_point(w, i, vec3(scalar(0.0)), rest, params, obj, watchdog, dt)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def integrate_points(
-        particle_inv_mass: wp.array2d(dtype=scalar),  # [W or 1, N] [1/kg]
-        world_params: wp.array2d(dtype=scalar),
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def integrate_points(rest: R.Rest, params: R.Params, obj: R.ObjectState, watchdog: R.Watchdog, dt: scalar):
         w, i = wp.tid()
-        integrate_points_element(
-            w,
-            i,
-            particle_inv_mass,
-            world_params,
-            dt,
-            position_limit,
-            world_step,
-            particle_q,
-            particle_qd,
-            particle_f,
-            fail_step,
-            fail_kind,
-        )
+        integrate_points_element(w, i, rest, params, obj, watchdog, dt)
 
     integrate_points.element = integrate_points_element
     integrate_points.advance = advance_point  # for a caller that has the force already
@@ -191,113 +119,63 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
 
 
 @functools.cache
-def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, record: bool):
+def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
-    ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose."""
+    ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose.
+
+    ``records``: write the state into the run's history after the step. ``snapshot``: the step's count is
+    ``Watchdog.step_now`` (the fused update), not ``world_step``."""
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)
-    sphere_row = h.sphere_row
-    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    R = roles(scalar)
+    world_of, sphere_of, bad_vec = h.world_of, h.sphere_of, h.bad_vec
+    record_failure = h.record_failure_now if snapshot else h.record_failure
     floor_force = floor_func(scalar, friction)
 
     @wp.func(inline=True)
-    def integrate_spheres_element(
-        w: int,
-        s: int,
-        sphere_params: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
-        sphere_target_q: wp.array2d(dtype=vec3),  # [W, S] coupling target (device pose) [m]
-        sphere_target_qd: wp.array2d(dtype=vec3),  # [W, S] [m/s]
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        record_origin: wp.array(dtype=wp.int32),  # [W] world_step when recording started
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        history_q: wp.array3d(dtype=vec3),  # [steps + 1, W, S] recorded after every step
-        history_qd: wp.array3d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        if wp.static(watchdog):
-            if fail_step[w] != NO_FAILURE:
+    def step_count(watchdog: R.Watchdog, w: int):
+        if wp.static(snapshot):
+            return watchdog.step_now[w]
+        return watchdog.world_step[w]
+
+    @wp.func(inline=True)
+    def integrate_spheres_element(w: int, s: int, params: R.Params, bodies: R.Bodies, record: R.Record,
+                                  watchdog: R.Watchdog, dt: scalar):
+        if wp.static(guarded):
+            if watchdog.fail_step[w] != NO_FAILURE:
                 return
-        sphere_count = sphere_q.shape[1]
-        srow = sphere_row(sphere_params, sphere_count, w, s)
-        row = param_row(world_params, w)
-        x = sphere_q[w, s]
-        v = sphere_qd[w, s]
-        inv_m = sphere_params[srow, S_INV_MASS]
-        f = sphere_f[w, s]
+        sphere_count = bodies.sphere_q.shape[1]
+        sp = sphere_of(params, sphere_count, w, s)
+        world = world_of(params, w)
+        x = bodies.sphere_q[w, s]
+        v = bodies.sphere_qd[w, s]
+        inv_m = sp.inv_mass
+        f = bodies.sphere_f[w, s]
         if wp.static(floor):
-            f = f + floor_force(
-                world_params[row, P_FLOOR_Y] - (x[1] - sphere_params[srow, S_RADIUS]),
-                v,
-                world_params[row, P_K_FLOOR],
-                world_params[row, P_C_FLOOR],
-                world_params[row, P_MU_FLOOR],
-                dt,
-                inv_m,
-            )
-        f = (
-            f
-            + sphere_params[srow, S_K_COUPLING] * (sphere_target_q[w, s] - x)
-            - sphere_params[srow, S_C_COUPLING] * (v - sphere_target_qd[w, s])
-        )
-        g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
-        v = v + dt * (f * inv_m + g * sphere_params[srow, S_GRAVITY_ON])
+            f = f + floor_force(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor,
+                                world.mu_floor, dt, inv_m)
+        f = (f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x)
+             - sp.c_coupling * (v - bodies.sphere_target_qd[w, s]))
+        v = v + dt * (f * inv_m + world.gravity * sp.gravity_on)
         x = x + dt * v
-        sphere_q[w, s] = x
-        sphere_qd[w, s] = v
-        sphere_f[w, s] = vec3(scalar(0.0))
-        if wp.static(record):
-            slot = world_step[w] + 1 - record_origin[w]
-            if slot >= 0 and slot < history_q.shape[0]:
-                history_q[slot, w, s] = x
-                history_qd[slot, w, s] = v
-        if wp.static(watchdog):
-            if bad_vec(x, position_limit) or bad_vec(v, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_SPHERE)
+        bodies.sphere_q[w, s] = x
+        bodies.sphere_qd[w, s] = v
+        bodies.sphere_f[w, s] = vec3(scalar(0.0))
+        if wp.static(records):
+            slot = step_count(watchdog, w) + 1 - record.origin[w]
+            if slot >= 0 and slot < record.history_q.shape[0]:
+                record.history_q[slot, w, s] = x
+                record.history_qd[slot, w, s] = v
+        if wp.static(guarded):
+            if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.position_limit):
+                record_failure(watchdog, w, FAIL_SPHERE)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def integrate_spheres(
-        sphere_params: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
-        sphere_target_q: wp.array2d(dtype=vec3),  # [W, S] coupling target (device pose) [m]
-        sphere_target_qd: wp.array2d(dtype=vec3),  # [W, S] [m/s]
-        dt: scalar,
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        record_origin: wp.array(dtype=wp.int32),  # [W] world_step when recording started
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        history_q: wp.array3d(dtype=vec3),  # [steps + 1, W, S] recorded after every step
-        history_qd: wp.array3d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def integrate_spheres(params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog,
+                          dt: scalar):
         w, s = wp.tid()
-        integrate_spheres_element(
-            w,
-            s,
-            sphere_params,
-            world_params,
-            sphere_target_q,
-            sphere_target_qd,
-            dt,
-            position_limit,
-            world_step,
-            record_origin,
-            sphere_q,
-            sphere_qd,
-            sphere_f,
-            history_q,
-            history_qd,
-            fail_step,
-            fail_kind,
-        )
+        integrate_spheres_element(w, s, params, bodies, record, watchdog, dt)
 
     integrate_spheres.element = integrate_spheres_element
     return integrate_spheres

@@ -16,32 +16,20 @@ import functools
 
 import warp as wp
 
-from .common import (
-    FAIL_POINT,
-    FAIL_SPHERE,
-    NO_FAILURE,
-    P_C_FLOOR,
-    P_FLOOR_Y,
-    P_GX,
-    P_K_FLOOR,
-    P_MU_FLOOR,
-    S_C_COUPLING,
-    S_GRAVITY_ON,
-    S_INV_MASS,
-    S_K_COUPLING,
-    S_RADIUS,
-    helpers,
-    types,
-)
+from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, types
 from .integrate import floor_func
+from .roles import roles
 
 
 @functools.cache
-def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, record: bool):
+def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool):
     """The per-element stage updates of points, edges and spheres, as ``@wp.func``."""
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)
-    param_row, bad_vec, record_failure, sphere_row = h.param_row, h.bad_vec, h.record_failure, h.sphere_row
+    R = roles(scalar)
+    param_row, world_of, sphere_of, bad_vec, record_failure = (h.param_row, h.world_of, h.sphere_of, h.bad_vec,
+                                                               h.record_failure)
     floor_force = floor_func(scalar, friction)
     sphere_floor = floor_func(scalar, False)
 
@@ -73,96 +61,77 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
         return xn, vn
 
     @wp.func
-    def point_stage(
-        w: int, i: int, particle_inv_mass: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
-        dt: scalar, b_i: scalar, alpha_next: scalar, position_limit: scalar, world_step: wp.array(dtype=wp.int32),
-        particle_q0: wp.array2d(dtype=vec3), particle_qd0: wp.array2d(dtype=vec3), acc_q: wp.array2d(dtype=vec3),
-        acc_qd: wp.array2d(dtype=vec3), particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3), fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32),
-    ):
-        x = particle_q[w, i]
-        v = particle_qd[w, i]
-        row = param_row(world_params, w)
-        inv_m = particle_inv_mass[param_row(particle_inv_mass, w), i]
-        f = particle_f[w, i]
+    def point_stage(w: int, i: int, rest: R.Rest, params: R.Params, obj: R.ObjectState, watchdog: R.Watchdog,
+                    rk: R.RkState, dt: scalar, b_i: scalar, alpha_next: scalar):
+        x = obj.particle_q[w, i]
+        v = obj.particle_qd[w, i]
+        world = world_of(params, w)
+        inv_m = rest.particle_inv_mass[param_row(rest.particle_inv_mass, w), i]
+        f = obj.particle_f[w, i]
         if wp.static(floor):
-            f = f + floor_force(world_params[row, P_FLOOR_Y] - x[1], v, world_params[row, P_K_FLOOR],
-                                world_params[row, P_C_FLOOR], world_params[row, P_MU_FLOOR], dt, inv_m)
-        g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
-        particle_f[w, i] = vec3(scalar(0.0))
-        xn, vn = combine(x, v, v, f * inv_m + g, b_i, alpha_next, dt, particle_q0, particle_qd0, acc_q, acc_qd, w, i)
-        particle_q[w, i] = xn
-        particle_qd[w, i] = vn
-        if wp.static(watchdog):
-            if bad_vec(xn, position_limit) or bad_vec(vn, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_POINT)
+            f = f + floor_force(world.floor_y - x[1], v, world.k_floor, world.c_floor, world.mu_floor, dt, inv_m)
+        obj.particle_f[w, i] = vec3(scalar(0.0))
+        xn, vn = combine(x, v, v, f * inv_m + world.gravity, b_i, alpha_next, dt, rk.particle_q0, rk.particle_qd0,
+                         rk.acc_q, rk.acc_qd, w, i)
+        obj.particle_q[w, i] = xn
+        obj.particle_qd[w, i] = vn
+        if wp.static(guarded):
+            if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.position_limit):
+                record_failure(watchdog, w, FAIL_POINT)
 
     @wp.func
-    def edge_stage(
-        w: int, e: int, dt: scalar, b_i: scalar, alpha_next: scalar, edge_stage_fraction: wp.array2d(dtype=scalar),
-        edge_fraction0: wp.array2d(dtype=scalar), acc_a: wp.array2d(dtype=scalar),
-        edge_voigt_fraction: wp.array2d(dtype=scalar),
-    ):
-        a_i = edge_stage_fraction[w, e]
-        da = edge_voigt_fraction[w, e] - a_i  # the edge kernel left a_i + 1 * da_i
+    def edge_stage(w: int, e: int, obj: R.ObjectState, rk: R.RkState, dt: scalar, b_i: scalar,
+                   alpha_next: scalar):
+        a_i = rk.edge_stage_fraction[w, e]
+        da = obj.edge_voigt_fraction[w, e] - a_i  # the edge kernel left a_i + 1 * da_i
         a0 = a_i
         acc = b_i * da
         if wp.static(first):
-            edge_fraction0[w, e] = a_i
+            rk.edge_fraction0[w, e] = a_i
         else:
-            a0 = edge_fraction0[w, e]
-            acc = acc_a[w, e] + acc
+            a0 = rk.edge_fraction0[w, e]
+            acc = rk.acc_a[w, e] + acc
         a_next = a0 + (dt * alpha_next) * da
         if wp.static(last):
             a_next = a0 + dt * acc
         else:
-            acc_a[w, e] = acc
-        edge_stage_fraction[w, e] = a_next
-        edge_voigt_fraction[w, e] = a_next
+            rk.acc_a[w, e] = acc
+        rk.edge_stage_fraction[w, e] = a_next
+        obj.edge_voigt_fraction[w, e] = a_next
 
     @wp.func
-    def sphere_stage(
-        w: int, s: int, sphere_params: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
-        sphere_target_q: wp.array2d(dtype=vec3), sphere_target_qd: wp.array2d(dtype=vec3), dt: scalar,
-        b_i: scalar, alpha_next: scalar, position_limit: scalar, world_step: wp.array(dtype=wp.int32),
-        record_origin: wp.array(dtype=wp.int32), sphere_q0: wp.array2d(dtype=vec3),
-        sphere_qd0: wp.array2d(dtype=vec3), acc_q: wp.array2d(dtype=vec3), acc_qd: wp.array2d(dtype=vec3),
-        sphere_q: wp.array2d(dtype=vec3), sphere_qd: wp.array2d(dtype=vec3), sphere_f: wp.array2d(dtype=vec3),
-        history_q: wp.array3d(dtype=vec3), history_qd: wp.array3d(dtype=vec3), fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        sphere_count = sphere_q.shape[1]
-        srow = sphere_row(sphere_params, sphere_count, w, s)
-        row = param_row(world_params, w)
-        x = sphere_q[w, s]
-        v = sphere_qd[w, s]
-        inv_m = sphere_params[srow, S_INV_MASS]
-        f = sphere_f[w, s]
+    def sphere_stage(w: int, s: int, params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog,
+                     rk: R.RkState, dt: scalar, b_i: scalar, alpha_next: scalar):
+        sphere_count = bodies.sphere_q.shape[1]
+        sp = sphere_of(params, sphere_count, w, s)
+        world = world_of(params, w)
+        x = bodies.sphere_q[w, s]
+        v = bodies.sphere_qd[w, s]
+        inv_m = sp.inv_mass
+        f = bodies.sphere_f[w, s]
         if wp.static(floor):
-            f = f + sphere_floor(world_params[row, P_FLOOR_Y] - (x[1] - sphere_params[srow, S_RADIUS]), v,
-                                 world_params[row, P_K_FLOOR], world_params[row, P_C_FLOOR], scalar(0.0), dt, inv_m)
-        f = f + sphere_params[srow, S_K_COUPLING] * (sphere_target_q[w, s] - x) - sphere_params[
-            srow, S_C_COUPLING] * (v - sphere_target_qd[w, s])
-        g = vec3(world_params[row, P_GX], world_params[row, P_GX + 1], world_params[row, P_GX + 2])
-        sphere_f[w, s] = vec3(scalar(0.0))
-        kv = f * inv_m + g * sphere_params[srow, S_GRAVITY_ON]
-        xn, vn = combine(x, v, v, kv, b_i, alpha_next, dt, sphere_q0, sphere_qd0, acc_q, acc_qd, w, s)
-        sphere_q[w, s] = xn
-        sphere_qd[w, s] = vn
-        if wp.static(record):
-            slot = world_step[w] + 1 - record_origin[w]
-            if slot >= 0 and slot < history_q.shape[0]:
-                history_q[slot, w, s] = xn
-                history_qd[slot, w, s] = vn
-        if wp.static(watchdog):
-            if bad_vec(xn, position_limit) or bad_vec(vn, position_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_SPHERE)
+            f = f + sphere_floor(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor, scalar(0.0),
+                                 dt, inv_m)
+        f = f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x) - sp.c_coupling * (v - bodies.sphere_target_qd[w, s])
+        bodies.sphere_f[w, s] = vec3(scalar(0.0))
+        kv = f * inv_m + world.gravity * sp.gravity_on
+        xn, vn = combine(x, v, v, kv, b_i, alpha_next, dt, rk.sphere_q0, rk.sphere_qd0, rk.acc_sq, rk.acc_sqd, w, s)
+        bodies.sphere_q[w, s] = xn
+        bodies.sphere_qd[w, s] = vn
+        if wp.static(records):
+            slot = watchdog.world_step[w] + 1 - record.origin[w]
+            if slot >= 0 and slot < record.history_q.shape[0]:
+                record.history_q[slot, w, s] = xn
+                record.history_qd[slot, w, s] = vn
+        if wp.static(guarded):
+            if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.position_limit):
+                record_failure(watchdog, w, FAIL_SPHERE)
 
     return point_stage, edge_stage, sphere_stage
 
 
 @functools.cache
-def rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, record: bool,
+def rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
                     serial: bool, edges: bool, spheres: bool):
     """One stage update of every point, edge and sphere.
 
@@ -170,69 +139,34 @@ def rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: 
     ``max(N, E, S)`` items, launch dim (W, max(N, E, S)); each thread updates the point, edge and sphere of its
     index where those exist (they are independent within a stage).
     """
-    _, vec3 = types(scalar)
-    point_stage, edge_stage, sphere_stage = stage_funcs(scalar, floor, friction, watchdog, first, last, record)
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
+    R = roles(scalar)
+    point_stage, edge_stage, sphere_stage = stage_funcs(scalar, floor, friction, watchdog, first, last, records)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def rk_stage(
-        particle_inv_mass: wp.array2d(dtype=scalar),
-        world_params: wp.array2d(dtype=scalar),
-        sphere_params: wp.array2d(dtype=scalar),
-        sphere_target_q: wp.array2d(dtype=vec3),
-        sphere_target_qd: wp.array2d(dtype=vec3),
-        dt: scalar,  # the RK step h [s]
-        b_i: scalar,  # weight of this stage
-        alpha_next: scalar,  # the next stage is at y0 + h alpha_next k_i
-        position_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        record_origin: wp.array(dtype=wp.int32),
-        particle_q0: wp.array2d(dtype=vec3),  # [W, N] state at the start of the step (written at stage 0)
-        particle_qd0: wp.array2d(dtype=vec3),
-        acc_q: wp.array2d(dtype=vec3),  # [W, N] running sum of b_i k_i
-        acc_qd: wp.array2d(dtype=vec3),
-        edge_stage_fraction: wp.array2d(dtype=scalar),  # [W, E] a_i, the value the forces were computed with
-        edge_fraction0: wp.array2d(dtype=scalar),
-        acc_a: wp.array2d(dtype=scalar),
-        sphere_q0: wp.array2d(dtype=vec3),
-        sphere_qd0: wp.array2d(dtype=vec3),
-        acc_sq: wp.array2d(dtype=vec3),
-        acc_sqd: wp.array2d(dtype=vec3),
-        particle_q: wp.array2d(dtype=vec3),  # stage state in, next stage state (or end of step) out
-        particle_qd: wp.array2d(dtype=vec3),
-        particle_f: wp.array2d(dtype=vec3),  # forces of this stage, cleared
-        edge_voigt_fraction: wp.array2d(dtype=scalar),  # in: a_i + da_i; out: next a
-        sphere_q: wp.array2d(dtype=vec3),
-        sphere_qd: wp.array2d(dtype=vec3),
-        sphere_f: wp.array2d(dtype=vec3),
-        history_q: wp.array3d(dtype=vec3),
-        history_qd: wp.array3d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def rk_stage(rest: R.Rest, params: R.Params, obj: R.ObjectState, bodies: R.Bodies, record: R.Record,
+                 watchdog: R.Watchdog, rk: R.RkState, dt: scalar, b_i: scalar, alpha_next: scalar):
+        """``dt`` the RK step h [s]; ``b_i`` this stage's weight; the next stage is at y0 + h alpha_next k_i.
+        The state holds this stage's state on entry and the next stage's (or the step's end) on exit."""
         if wp.static(serial):
             w = wp.tid()
             lo = 0
-            hi = wp.max(wp.max(particle_q.shape[1], edge_voigt_fraction.shape[1]), sphere_q.shape[1])
+            hi = wp.max(wp.max(obj.particle_q.shape[1], obj.edge_voigt_fraction.shape[1]), bodies.sphere_q.shape[1])
         else:
             w, k = wp.tid()
             lo = k
             hi = k + 1
-        if wp.static(watchdog):
-            if fail_step[w] != NO_FAILURE:
+        if wp.static(guarded):
+            if watchdog.fail_step[w] != NO_FAILURE:
                 return  # a failed world is frozen where it failed
         for i in range(lo, hi):
-            if i < particle_q.shape[1]:
-                point_stage(w, i, particle_inv_mass, world_params, dt, b_i, alpha_next, position_limit, world_step,
-                            particle_q0, particle_qd0, acc_q, acc_qd, particle_q, particle_qd, particle_f, fail_step,
-                            fail_kind)
+            if i < obj.particle_q.shape[1]:
+                point_stage(w, i, rest, params, obj, watchdog, rk, dt, b_i, alpha_next)
             if wp.static(edges):
-                if i < edge_voigt_fraction.shape[1]:
-                    edge_stage(w, i, dt, b_i, alpha_next, edge_stage_fraction, edge_fraction0, acc_a,
-                               edge_voigt_fraction)
+                if i < obj.edge_voigt_fraction.shape[1]:
+                    edge_stage(w, i, obj, rk, dt, b_i, alpha_next)
             if wp.static(spheres):
-                if i < sphere_q.shape[1]:
-                    sphere_stage(w, i, sphere_params, world_params, sphere_target_q, sphere_target_qd, dt, b_i,
-                                 alpha_next, position_limit, world_step, record_origin, sphere_q0, sphere_qd0, acc_sq,
-                                 acc_sqd, sphere_q, sphere_qd, sphere_f, history_q, history_qd, fail_step, fail_kind)
+                if i < bodies.sphere_q.shape[1]:
+                    sphere_stage(w, i, params, bodies, record, watchdog, rk, dt, b_i, alpha_next)
 
     return rk_stage

@@ -25,19 +25,9 @@ import functools
 
 import warp as wp
 
-from .common import (
-    FAIL_EDGE,
-    FAIL_TET,
-    NO_FAILURE,
-    P_CD,
-    P_CV,
-    P_K_VOLUME,
-    P_KV,
-    helpers,
-    snapshot_step,
-    types,
-)
+from .common import FAIL_EDGE, FAIL_TET, NO_FAILURE, helpers, types
 from .edges import edge_math_func
+from .roles import roles
 from .tets import tet_math_func
 
 # columns of the per-geometry rest table ``lattice_rest`` [W or 1, REST_COUNT]
@@ -79,6 +69,27 @@ def rest_row(edge_rest_axis, edge_rest_diag, tet_v0_even, tet_v0_odd, tet_g0_eve
     return row
 
 
+def cell_rest_constants(spacing: float, a0: float) -> list[float]:
+    """One row of ``lattice_rest`` in closed form (float64) for a lattice of spacing h and initial fraction a0:
+    a0 h, a0 h sqrt(2), and the signed rest volume and mean rest |dV/dx| of each tet of an even and an odd cell
+    (the same formulas as kernels/rest.py, on the unit cell scaled by h)."""
+    import numpy as np
+
+    # corner v of MODEL.md at its slot dx + 2 dy + 4 dz
+    by_slot = np.empty((8, 3))
+    for v, corner in enumerate(CORNERS):
+        by_slot[slot(v)] = np.asarray(corner, dtype=np.float64) * spacing
+    v0, g0 = [], []
+    for even in (True, False):
+        for a, b, c, d in cell_tets(even):
+            ra, rb, rc = by_slot[a] - by_slot[d], by_slot[b] - by_slot[d], by_slot[c] - by_slot[d]
+            da, db, dc = np.cross(rb, rc) / 6.0, np.cross(rc, ra) / 6.0, np.cross(ra, rb) / 6.0
+            v0.append(float(ra @ da))
+            g0.append(float((np.linalg.norm(da) + np.linalg.norm(db) + np.linalg.norm(dc)
+                             + np.linalg.norm(da + db + dc)) / 4.0))
+    return rest_row(a0 * spacing, a0 * spacing * np.sqrt(2.0), v0[:5], v0[5:], g0[:5], g0[5:])
+
+
 @functools.cache
 def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
                           snapshot=False, max_registers=None, fast_math=False):
@@ -86,6 +97,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
     ``step_forces`` does where the scene has surface triangles or contacts. ``max_registers`` caps its CUDA
     registers per thread (more threads resident per SM, spilling past the cap); ``fast_math`` compiles it with
     CUDA's approximate division and square root (a few ulp; denormals flushed to zero)."""
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     mat83 = wp.types.matrix(shape=(8, 3), dtype=scalar)
     vec6 = wp.types.vector(length=6, dtype=scalar)
@@ -93,36 +105,34 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
     vec6i = wp.types.vector(length=6, dtype=wp.int32)
     vec6b = wp.types.vector(length=6, dtype=wp.bool)
     h = helpers(scalar)
-    bad_vec, record_failure = h.bad_vec, h.record_failure
-    param_row = h.param_row
+    ro = roles(scalar)
+    bad_vec, record_failure, snapshot_step = h.bad_vec, h.record_failure, h.snapshot_step
+    param_row, world_of = h.param_row, h.world_of
     edge_math = edge_math_func(scalar, axial, force_clamp)
     tet_math = tet_math_func(scalar, gradient)
 
     @wp.func(inline=True)
-    def watch(f: vec3, kind: int, w: int, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-              fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
-        if wp.static(watchdog):
-            if bad_vec(f, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, kind)
+    def watch(f: vec3, kind: int, w: int, wd: ro.Watchdog):
+        if wp.static(guarded):
+            if bad_vec(f, wd.force_limit):
+                record_failure(wd, w, kind)
 
     @wp.func(inline=True)
     def add_edge(X: mat83, V: mat83, F: mat83, i: int, j: int, w: int, a: scalar, rest: scalar, kv: scalar,
-                 cv: scalar, cd: scalar, dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-                 fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
+                 cv: scalar, cd: scalar, dt: scalar, wd: ro.Watchdog):
         """Edge (i, j) of the cell's corners, at Voigt fraction a: F with its forces, and a at the step's end."""
         force, da = edge_math(X[i], X[j], V[i], V[j], a, rest, kv, cv, cd)
-        watch(force, FAIL_EDGE, w, force_limit, world_step, fail_step, fail_kind)
+        watch(force, FAIL_EDGE, w, wd)
         F[i] = F[i] + force
         F[j] = F[j] - force
         return F, a + dt * da
 
     @wp.func(inline=True)
     def add_tet(X: mat83, F: mat83, a: int, b: int, c: int, d: int, w: int, rest: scalar, k_volume: scalar,
-                rest_grad: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-                fail_step: wp.array(dtype=wp.int32), fail_kind: wp.array(dtype=wp.int32)):
+                rest_grad: scalar, wd: ro.Watchdog):
         fa, fb, fc, fd = tet_math(X[a], X[b], X[c], X[d], rest, k_volume, rest_grad)
         # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa
-        watch(fa, FAIL_TET, w, force_limit, world_step, fail_step, fail_kind)
+        watch(fa, FAIL_TET, w, wd)
         F[a] = F[a] + fa
         F[b] = F[b] + fb
         F[c] = F[c] + fc
@@ -141,9 +151,7 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
         @wp.func(module="unique", inline=True)
         def elements(
             X: mat83, V: mat83, F: mat83, A: vec6, R: vec12, has: vec6b, real: bool, w: int, kvol: scalar,
-            kv: scalar, cv: scalar, cd: scalar, dt: scalar, force_limit: scalar,
-            world_step: wp.array(dtype=wp.int32), fail_step: wp.array(dtype=wp.int32),
-            fail_kind: wp.array(dtype=wp.int32),
+            kv: scalar, cv: scalar, cd: scalar, dt: scalar, wd: ro.Watchdog,
         ):
             if wp.static(volume_on):
                 if real:
@@ -151,19 +159,16 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
                         # k is unrolled; the slots of tet k are constants
                         F = add_tet(X, F, wp.static(tet_slots)[k, 0], wp.static(tet_slots)[k, 1],
                                     wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w, R[2 + k], kvol,
-                                    R[7 + k], force_limit, world_step, fail_step, fail_kind)
+                                    R[7 + k], wd)
             if wp.static(edges_on):
                 if has[3]:
-                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3], R[1], kv, cv, cd, dt,
-                                       force_limit, world_step, fail_step, fail_kind)
+                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3], R[1], kv, cv, cd, dt, wd)
                     A[3] = a_new
                 if has[4]:
-                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4], R[1], kv, cv, cd, dt,
-                                       force_limit, world_step, fail_step, fail_kind)
+                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4], R[1], kv, cv, cd, dt, wd)
                     A[4] = a_new
                 if has[5]:
-                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5], R[1], kv, cv, cd, dt,
-                                       force_limit, world_step, fail_step, fail_kind)
+                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5], R[1], kv, cv, cd, dt, wd)
                     A[5] = a_new
             return F, A
 
@@ -174,17 +179,17 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
 
     @wp.func(inline=True)
     def cell_elements(
-        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, nx: int, ny: int, nz: int,
-        lattice_rest: wp.array2d(dtype=scalar), rrow: int, kvol: scalar, kv: scalar, cv: scalar, cd: scalar,
-        dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar), fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
+        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, grid: ro.Grid, rrow: int, kvol: scalar,
+        kv: scalar, cv: scalar, cd: scalar, dt: scalar, obj: ro.ObjectState, wd: ro.Watchdog,
     ):
         """The elements the (possibly virtual) cell with origin (x, y, z) owns, added into F.
 
         Every load of the cell (its edges' Voigt fractions, the rest constants) is issued before any of its
         stores: a store may alias a later load for the compiler, which would chain one round trip to memory
         per edge."""
+        nx = grid.nx
+        ny = grid.ny
+        nz = grid.nz
         p = (z * ny + y) * nx + x
         hx = x < nx - 1
         hy = y < ny - 1
@@ -205,43 +210,38 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
         if wp.static(edges_on):
             for k in range(6):
                 if has[k]:
-                    A[k] = edge_voigt_fraction[w, E[k]]
-            R[0] = lattice_rest[rrow, REST_AXIS]
-            R[1] = lattice_rest[rrow, REST_DIAG]
+                    A[k] = obj.edge_voigt_fraction[w, E[k]]
+            R[0] = grid.rest[rrow, REST_AXIS]
+            R[1] = grid.rest[rrow, REST_DIAG]
         if wp.static(volume_on):
             for k in range(5):
-                R[2 + k] = lattice_rest[rrow, REST_TET_V0 + 5 * odd + k]
-                R[7 + k] = lattice_rest[rrow, REST_TET_G0 + 5 * odd + k]
+                R[2 + k] = grid.rest[rrow, REST_TET_V0 + 5 * odd + k]
+                R[7 + k] = grid.rest[rrow, REST_TET_G0 + 5 * odd + k]
         if wp.static(edges_on):
             if hx:
-                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], R[0], kv, cv, cd, dt, force_limit, world_step, fail_step,
-                                   fail_kind)
+                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], R[0], kv, cv, cd, dt, wd)
                 A[0] = a_new
             if hy:
-                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], R[0], kv, cv, cd, dt, force_limit, world_step, fail_step,
-                                   fail_kind)
+                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], R[0], kv, cv, cd, dt, wd)
                 A[1] = a_new
             if hz:
-                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], R[0], kv, cv, cd, dt, force_limit, world_step, fail_step,
-                                   fail_kind)
+                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], R[0], kv, cv, cd, dt, wd)
                 A[2] = a_new
         real = hx and hy and hz
         if odd == 0:
-            F, A = even_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, force_limit, world_step,
-                                 fail_step, fail_kind)
+            F, A = even_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, wd)
         else:
-            F, A = odd_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, force_limit, world_step,
-                                fail_step, fail_kind)
+            F, A = odd_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, wd)
         if wp.static(edges_on):
             for k in range(6):
                 if has[k]:
                     # start-of-step reading above: this cell is the edge's only reader and writer
-                    edge_voigt_fraction[w, E[k]] = A[k]
+                    obj.edge_voigt_fraction[w, E[k]] = A[k]
         return F
 
     @wp.func(inline=True)
     def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, nx: int, ny: int,
-                   particle_q: wp.array2d(dtype=vec3), particle_qd: wp.array2d(dtype=vec3)):
+                   obj: ro.ObjectState):
         """Corners top .. top + 3 of a cell (0: its bottom layer, 4: its top) from lattice layer z; a corner past
         the lattice's end is never used."""
         p = (z * ny + y) * nx + x
@@ -251,106 +251,79 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
             idx = p
             if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
                 idx = p + (c & 1) + ((c >> 1) & 1) * nx
-            X[top + c] = particle_q[w, idx]
+            X[top + c] = obj.particle_q[w, idx]
             if wp.static(edges_on):
-                V[top + c] = particle_qd[w, idx]
+                V[top + c] = obj.particle_qd[w, idx]
         return X, V
 
     @wp.func(inline=True)
-    def one_column(
-        w: int, x: int, y: int, s: int, nx: int, ny: int, nz: int, row_width: int, segment: int,
-        lattice_rest: wp.array2d(dtype=scalar), world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3), dt: scalar, force_limit: scalar, world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar), cell_forces: wp.array3d(dtype=vec3),
-        segment_forces: wp.array3d(dtype=vec3), fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def one_column(w: int, x: int, y: int, s: int, grid: ro.Grid, params: ro.Params, obj: ro.ObjectState,
+                   watchdog: ro.Watchdog, dt: scalar):
         """Segment s of column (x, y): the cells with origins z0 <= z < z1, walked upwards. A layer's 4 corners are
         loaded once and the forces on them summed in registers: the bottom layer of each cell is complete once the
         cell is done and goes to ``cell_forces``; the segment's top layer goes to ``segment_forces``."""
-        row = param_row(world_params, w)
-        rrow = param_row(lattice_rest, w)
-        kv = world_params[row, P_KV]
-        cv = world_params[row, P_CV]
-        cd = world_params[row, P_CD]
-        kvol = world_params[row, P_K_VOLUME]
-        z0 = s * segment
-        z1 = wp.min(z0 + segment, nz)
+        world = world_of(params, w)
+        rrow = param_row(grid.rest, w)
+        kv = world.kv
+        cv = world.cv
+        cd = world.cd
+        kvol = world.k_volume
+        nx = grid.nx
+        ny = grid.ny
+        nz = grid.nz
+        z0 = s * grid.segment
+        z1 = wp.min(z0 + grid.segment, nz)
         X = mat83()
         V = mat83()
         F = mat83()
-        X, V = load_layer(X, V, 0, w, x, y, z0, nx, ny, particle_q, particle_qd)
+        X, V = load_layer(X, V, 0, w, x, y, z0, nx, ny, obj)
         for z in range(z0, z1):
             if z < nz - 1:
-                X, V = load_layer(X, V, 4, w, x, y, z + 1, nx, ny, particle_q, particle_qd)
+                X, V = load_layer(X, V, 4, w, x, y, z + 1, nx, ny, obj)
             for c in range(4):
                 F[4 + c] = vec3(scalar(0.0))
-            F = cell_elements(X, V, F, w, x, y, z, nx, ny, nz, lattice_rest, rrow, kvol, kv, cv, cd, dt, force_limit,
-                              world_step, edge_voigt_fraction, fail_step, fail_kind)
+            F = cell_elements(X, V, F, w, x, y, z, grid, rrow, kvol, kv, cv, cd, dt, obj, watchdog)
             for c in range(4):
-                cell_forces[w, c, column_slot(z, y, x, ny, row_width)] = F[c]
+                grid.cell_forces[w, c, column_slot(z, y, x, ny, grid.row_width)] = F[c]
                 X[c] = X[4 + c]
                 V[c] = V[4 + c]
                 F[c] = F[4 + c]
         if z1 < nz:
             for c in range(4):
-                segment_forces[w, c, column_slot(s, y, x, ny, row_width)] = F[c]
+                grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
 
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
                module_options={"fast_math": fast_math})
-    def lattice_forces(
-        nx: int,
-        ny: int,
-        nz: int,
-        row_width: int,  # columns per row of one parity of x: ceil(nx / 2)
-        segment: int,  # cells a thread walks along z
-        lattice_rest: wp.array2d(dtype=scalar),  # [W or 1, REST_COUNT]
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        particle_qd: wp.array2d(dtype=vec3),
-        dt: scalar,
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        edge_voigt_fraction: wp.array2d(dtype=scalar),  # [W, E] a, advanced in place by each edge's owner cell
-        cell_forces: wp.array3d(dtype=vec3),  # [W, 4, nz ny 2 row_width] out: a column's force on its layer-z corners
-        segment_forces: wp.array3d(dtype=vec3),  # [W, 4, segments ny 2 row_width] out: on a segment's top layer
-        step_now: wp.array(dtype=wp.int32),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        segments = (nz + segment - 1) / segment
+    def lattice_forces(grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog, dt: scalar):
+        """The edges and tets of every cell into the cell slots; the edges' Voigt fractions advanced in place."""
+        segments = (grid.nz + grid.segment - 1) / grid.segment
         if wp.static(serial):
             w = wp.tid()
             if wp.static(snapshot):
-                snapshot_step(w, world_step, step_now, fail_step)
-            if wp.static(watchdog):
-                if fail_step[w] != NO_FAILURE:
+                snapshot_step(w, watchdog)
+            if wp.static(guarded):
+                if watchdog.fail_step[w] != NO_FAILURE:
                     return  # a failed world is frozen where it failed
             for s in range(segments):
-                for y in range(ny):
-                    for x in range(nx):
-                        one_column(w, x, y, s, nx, ny, nz, row_width, segment, lattice_rest, world_params, particle_q,
-                                   particle_qd, dt, force_limit, world_step, edge_voigt_fraction, cell_forces,
-                                   segment_forces, fail_step, fail_kind)
+                for y in range(grid.ny):
+                    for x in range(grid.nx):
+                        one_column(w, x, y, s, grid, params, obj, watchdog, dt)
         else:
             w, par, k = wp.tid()
             if wp.static(snapshot):
                 if par == 0 and k == 0:
-                    snapshot_step(w, world_step, step_now, fail_step)
-            if wp.static(watchdog):
-                if fail_step[w] != NO_FAILURE:
+                    snapshot_step(w, watchdog)
+            if wp.static(guarded):
+                if watchdog.fail_step[w] != NO_FAILURE:
                     return
-            j = k % row_width
-            ys = k / row_width
-            y = ys % ny
-            s = ys / ny
+            j = k % grid.row_width
+            ys = k / grid.row_width
+            y = ys % grid.ny
+            s = ys / grid.ny
             # the threads of group par start on cells of parity par and flip together as they walk
-            x = 2 * j + ((par + y + s * segment) & 1)
-            if s < segments and x < nx:
-                one_column(w, x, y, s, nx, ny, nz, row_width, segment, lattice_rest, world_params, particle_q,
-                           particle_qd, dt, force_limit, world_step, edge_voigt_fraction, cell_forces, segment_forces,
-                           fail_step, fail_kind)
+            x = 2 * j + ((par + y + s * grid.segment) & 1)
+            if s < segments and x < grid.nx:
+                one_column(w, x, y, s, grid, params, obj, watchdog, dt)
 
     return lattice_forces
 
@@ -359,10 +332,14 @@ def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume
 def lattice_gather_func(scalar):
     """The force of the cells on point p: the slots of the 4 columns that hold it, in a fixed order."""
     _, vec3 = types(scalar)
+    ro = roles(scalar)
 
     @wp.func(inline=True)
-    def gather_point(w: int, p: int, nx: int, ny: int, row_width: int, segment: int,
-                     cell_forces: wp.array3d(dtype=vec3), segment_forces: wp.array3d(dtype=vec3)):
+    def gather_point(w: int, p: int, grid: ro.Grid):
+        nx = grid.nx
+        ny = grid.ny
+        row_width = grid.row_width
+        segment = grid.segment
         x = p % nx
         y = (p / nx) % ny
         z = p / (nx * ny)
@@ -374,9 +351,9 @@ def lattice_gather_func(scalar):
             oy = y - ((c >> 1) & 1)
             if ox >= 0 and oy >= 0:
                 # column (ox, oy) holds this point as its corner c
-                f = f + cell_forces[w, c, column_slot(z, oy, ox, ny, row_width)]
+                f = f + grid.cell_forces[w, c, column_slot(z, oy, ox, ny, row_width)]
                 if seam:
-                    f = f + segment_forces[w, c, column_slot(z / segment - 1, oy, ox, ny, row_width)]
+                    f = f + grid.segment_forces[w, c, column_slot(z / segment - 1, oy, ox, ny, row_width)]
         return f
 
     return gather_point

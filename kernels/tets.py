@@ -4,7 +4,8 @@ import functools
 
 import warp as wp
 
-from .common import FAIL_TET, P_K_VOLUME, helpers, types
+from .common import FAIL_TET, helpers, types
+from .roles import roles
 
 
 @functools.cache
@@ -42,71 +43,37 @@ def tet_math_func(scalar, gradient: bool):
 @functools.cache
 def volume_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""
-    _, vec3 = types(scalar)
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
-    param_row, bad_vec, record_failure = h.param_row, h.bad_vec, h.record_failure
+    R = roles(scalar)
+    param_row, world_of, bad_vec, record_failure = h.param_row, h.world_of, h.bad_vec, h.record_failure
     tet_math = tet_math_func(scalar, gradient)
 
     @wp.func(inline=True)
-    def volume_forces_element(
-        w: int,
-        t: int,
-        tet_indices: wp.array2d(dtype=wp.int32),  # [T, 4]
-        tet_rest_volume: wp.array2d(dtype=scalar),  # [W or 1, T] signed V0 [m^3]
-        tet_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, T] mean rest |dV/dx_k| [m^2] (gradient mode)
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
-        ia = tet_indices[t, 0]
-        ib = tet_indices[t, 1]
-        ic = tet_indices[t, 2]
-        id = tet_indices[t, 3]
-        rest = tet_rest_volume[param_row(tet_rest_volume, w), t]
-        fa, fb, fc, fd = tet_math(particle_q[w, ia], particle_q[w, ib], particle_q[w, ic], particle_q[w, id], rest,
-                                  world_params[param_row(world_params, w), P_K_VOLUME],
-                                  tet_rest_grad[param_row(tet_rest_grad, w), t])
-        if wp.static(watchdog):
+    def volume_forces_element(w: int, t: int, elements: R.Elements, rest: R.Rest, params: R.Params,
+                              obj: R.ObjectState, watchdog: R.Watchdog):
+        ia = elements.tet_indices[t, 0]
+        ib = elements.tet_indices[t, 1]
+        ic = elements.tet_indices[t, 2]
+        id = elements.tet_indices[t, 3]
+        g = param_row(rest.tet_rest_volume, w)
+        fa, fb, fc, fd = tet_math(obj.particle_q[w, ia], obj.particle_q[w, ib], obj.particle_q[w, ic],
+                                  obj.particle_q[w, id], rest.tet_rest_volume[g, t], world_of(params, w).k_volume,
+                                  rest.tet_rest_grad[g, t])
+        if wp.static(guarded):
             # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa
-            if bad_vec(fa, force_limit):
-                record_failure(fail_step, fail_kind, world_step, w, FAIL_TET)
-        wp.atomic_add(particle_f, w, ia, fa)
-        wp.atomic_add(particle_f, w, ib, fb)
-        wp.atomic_add(particle_f, w, ic, fc)
-        wp.atomic_add(particle_f, w, id, fd)
+            if bad_vec(fa, watchdog.force_limit):
+                record_failure(watchdog, w, FAIL_TET)
+        wp.atomic_add(obj.particle_f, w, ia, fa)
+        wp.atomic_add(obj.particle_f, w, ib, fb)
+        wp.atomic_add(obj.particle_f, w, ic, fc)
+        wp.atomic_add(obj.particle_f, w, id, fd)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def volume_forces(
-        tet_indices: wp.array2d(dtype=wp.int32),  # [T, 4]
-        tet_rest_volume: wp.array2d(dtype=scalar),  # [W or 1, T] signed V0 [m^3]
-        tet_rest_grad: wp.array2d(dtype=scalar),  # [W or 1, T] mean rest |dV/dx_k| [m^2] (gradient mode)
-        world_params: wp.array2d(dtype=scalar),
-        particle_q: wp.array2d(dtype=vec3),
-        force_limit: scalar,
-        world_step: wp.array(dtype=wp.int32),
-        particle_f: wp.array2d(dtype=vec3),
-        fail_step: wp.array(dtype=wp.int32),
-        fail_kind: wp.array(dtype=wp.int32),
-    ):
+    def volume_forces(elements: R.Elements, rest: R.Rest, params: R.Params, obj: R.ObjectState,
+                      watchdog: R.Watchdog):
         w, t = wp.tid()
-        volume_forces_element(
-            w,
-            t,
-            tet_indices,
-            tet_rest_volume,
-            tet_rest_grad,
-            world_params,
-            particle_q,
-            force_limit,
-            world_step,
-            particle_f,
-            fail_step,
-            fail_kind,
-        )
+        volume_forces_element(w, t, elements, rest, params, obj, watchdog)
 
     volume_forces.element = volume_forces_element
     return volume_forces

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import reference as ref
 import warp as wp
-from warp_rheo.kernels.common import NO_FAILURE, PARAM_COUNT, P
+from warp_rheo.kernels.common import NO_FAILURE
 from warp_rheo.kernels.edges import edge_kernel
 from warp_rheo.kernels.integrate import point_kernel
+from warp_rheo.kernels.roles import fill, roles
 from warp_rheo.kernels.tets import volume_kernel
 
 import warp_rheo as wr
@@ -19,22 +20,31 @@ class OneEdge:
 
     def __init__(self, device, kv=1000.0, cv=100.0, cd=1000.0, mass=1e-2, length=1.0, a0=0.5, axial=True):
         f64 = wp.float64
+        R = roles(f64)
         self.device = device
         self.dt = 5e-5
-        self.params = np.zeros((1, PARAM_COUNT))
-        self.params[0, P["kv"]], self.params[0, P["cv"]], self.params[0, P["cd"]] = kv, cv, cd
         mk = lambda a, t: wp.array(a, dtype=t, device=device)  # noqa: E731
-        self.edges = mk(np.array([[0, 1]]), wp.int32)
-        self.rest = mk(np.array([[a0 * length]]), f64)
-        self.wparams = mk(self.params, f64)
-        self.inv_mass = mk(np.array([[0.0, 1.0 / mass]]), f64)
+        world = np.zeros(1, dtype=R.WorldParams.numpy_dtype())
+        world["kv"], world["cv"], world["cd"] = kv, cv, cd
+        no_sphere = np.zeros(1, dtype=R.SphereParams.numpy_dtype())
+        self.params = fill(R.Params, world=mk(world, R.WorldParams), sphere=mk(no_sphere, R.SphereParams))
+        none2 = mk(np.zeros((1, 1)), f64)
+        self.elements = fill(R.Elements, edge_indices=mk(np.array([[0, 1]]), wp.int32),
+                             tri_indices=wp.zeros((0, 3), dtype=wp.int32, device=device),
+                             tet_indices=wp.zeros((0, 4), dtype=wp.int32, device=device))
+        self.rest = fill(R.Rest, edge_rest_voigt_length=mk(np.array([[a0 * length]]), f64), tri_rest_area=none2,
+                         tri_rest_grad=none2, tet_rest_volume=none2, tet_rest_grad=none2,
+                         particle_inv_mass=mk(np.array([[0.0, 1.0 / mass]]), f64))
         self.q = mk(np.array([[[0.0, 0, 0], [length, 0, 0]]]), wp.vec3d)
-        self.qd = wp.zeros((1, 2), dtype=wp.vec3d, device=device)
         self.f = wp.zeros((1, 2), dtype=wp.vec3d, device=device)
         self.a = mk(np.array([[a0]]), f64)
-        self.step_count = wp.zeros(1, dtype=wp.int32, device=device)
-        self.fail_step = wp.full(1, NO_FAILURE, dtype=wp.int32, device=device)
-        self.fail_kind = wp.zeros(1, dtype=wp.int32, device=device)
+        self.obj = fill(R.ObjectState, particle_q=self.q, particle_qd=wp.zeros((1, 2), dtype=wp.vec3d, device=device),
+                        particle_f=self.f, edge_voigt_fraction=self.a)
+        counter = wp.zeros(1, dtype=wp.int32, device=device)
+        self.watchdog = fill(R.Watchdog, world_step=counter, step_now=counter,
+                             fail_step=wp.full(1, NO_FAILURE, dtype=wp.int32, device=device),
+                             fail_kind=wp.zeros(1, dtype=wp.int32, device=device), force_limit=f64(1e30),
+                             position_limit=f64(1e30))
         self.k_edge = edge_kernel(f64, axial, False, True, True, False)
         self.k_point = point_kernel(f64, False, False, False, 0)
         self.length = length
@@ -43,15 +53,13 @@ class OneEdge:
         ext = np.zeros((1, 2, 3))
         ext[0, 1, 0] = load
         load_arr = wp.array(ext, dtype=wp.vec3d, device=self.device)
+        dt = wp.float64(self.dt)
         out = []
         for _ in range(steps):
             wp.copy(self.f, load_arr)  # the applied force P at the free end
-            wp.launch(self.k_edge, (1, 1), [self.edges, self.rest, self.wparams, self.q, self.qd, wp.float64(self.dt),
-                                            wp.float64(1e30), self.step_count, self.a, self.f, self.fail_step,
-                                            self.fail_kind], device=self.device)
-            wp.launch(self.k_point, (1, 2), [self.inv_mass, self.wparams, wp.float64(self.dt), wp.float64(1e30),
-                                             self.step_count, self.q, self.qd, self.f, self.fail_step, self.fail_kind],
+            wp.launch(self.k_edge, (1, 1), [self.elements, self.rest, self.params, self.obj, self.watchdog, dt],
                       device=self.device)
+            wp.launch(self.k_point, (1, 2), [self.rest, self.params, self.obj, self.watchdog, dt], device=self.device)
             out.append(self.q.numpy()[0, 1, 0] - self.length)
         return np.array(out)
 
@@ -107,22 +115,31 @@ def test_volume_force_sums_to_zero_and_restores_either_sign(device, flip, gradie
     tet = np.array([[0, 1, 2, 3]]) if not flip else np.array([[1, 0, 2, 3]])
     v0 = ref.tet_volumes(pts, tet)
     assert (v0[0] > 0) == flip
-    params = np.zeros((1, PARAM_COUNT))
-    params[0, P["k_volume"]] = 100.0
+    R = roles(wp.float64)
+    mk = lambda a, t: wp.array(a, dtype=t, device=device)  # noqa: E731
+    world = np.zeros(1, dtype=R.WorldParams.numpy_dtype())
+    world["k_volume"] = 100.0
+    params = fill(R.Params, world=mk(world, R.WorldParams),
+                  sphere=mk(np.zeros(1, dtype=R.SphereParams.numpy_dtype()), R.SphereParams))
+    none2 = mk(np.zeros((1, 1)), wp.float64)
+    no_index = wp.zeros((0, 2), dtype=wp.int32, device=device)
+    elements = fill(R.Elements, edge_indices=no_index, tri_indices=no_index, tet_indices=mk(tet, wp.int32))
+    rest = fill(R.Rest, edge_rest_voigt_length=none2, tri_rest_area=none2, tri_rest_grad=none2,
+                tet_rest_volume=mk(v0[None], wp.float64),
+                tet_rest_grad=mk(np.atleast_1d(ref.rest_gradient_scale_volume(pts, tet))[None], wp.float64),
+                particle_inv_mass=none2)
+    counter = wp.zeros(1, dtype=wp.int32, device=device)
+    watchdog = fill(R.Watchdog, world_step=counter, step_now=counter, fail_step=mk([NO_FAILURE], wp.int32),
+                    fail_kind=wp.zeros(1, dtype=wp.int32, device=device), force_limit=wp.float64(1e30),
+                    position_limit=wp.float64(1e30))
     k = volume_kernel(wp.float64, gradient, False)
     rng = np.random.default_rng(4)
     for trial in range(6):
         x = pts * (1.2 if trial % 2 else 0.8) + rng.normal(scale=0.05, size=pts.shape)
         f = wp.zeros((1, 4), dtype=wp.vec3d, device=device)
-        g0 = ref.rest_gradient_scale_volume(pts, tet)
-        wp.launch(k, (1, 1), [wp.array(tet, dtype=wp.int32, device=device),
-                              wp.array(v0[None], dtype=wp.float64, device=device),
-                              wp.array(np.atleast_1d(g0)[None], dtype=wp.float64, device=device),
-                              wp.array(params, dtype=wp.float64, device=device),
-                              wp.array(x[None], dtype=wp.vec3d, device=device), wp.float64(1e30),
-                              wp.zeros(1, dtype=wp.int32, device=device), f,
-                              wp.full(1, NO_FAILURE, dtype=wp.int32, device=device),
-                              wp.zeros(1, dtype=wp.int32, device=device)], device=device)
+        obj = fill(R.ObjectState, particle_q=mk(x[None], wp.vec3d), particle_qd=mk(np.zeros((1, 4, 3)), wp.vec3d),
+                   particle_f=f, edge_voigt_fraction=none2)
+        wp.launch(k, (1, 1), [elements, rest, params, obj, watchdog], device=device)
         force = f.numpy()[0]
         assert np.abs(force.sum(0)).max() < 1e-12
         a, b, c, d = x[tet[0]]
@@ -166,12 +183,10 @@ def contact_force_now(sim):
     """Force on the sphere from the contact kernels alone, for the current state."""
     sim.state.particle_f.zero_()
     sim.state.sphere_f.zero_()
-    path, sim.path = sim.path, "scatter"  # the scatter path launches the contact kernels on their own
-    try:
-        launches = sim.launches()
-    finally:
-        sim.path = path
-    for ln in launches:
+    from warp_rheo.paths import ScatterPath
+
+    # the scatter path launches the contact kernels on their own
+    for ln in ScatterPath(sim).force_launches(sim.environment()):
         if ln.name in ("face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"):
             ln(sim.device)
     return sim.state.sphere_f.numpy()[0, 0].astype(np.float64)

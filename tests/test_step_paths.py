@@ -121,11 +121,16 @@ def test_lattice_step_batched_worlds(device):
 
 def test_lattice_step_needs_a_uniform_rest_state():
     """The lattice step reads one rest constant per element class: a rest state that differs is refused."""
-    sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="lattice")
+    from warp_rheo.paths import LatticePath
+
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="fused")
     vol = sim.model.tet_rest_volume.numpy()
     vol[0, 7] *= 1.01
     sim.model.tet_rest_volume.assign(vol)
-    assert "not a uniform lattice" in sim._lattice_tables()
+    table, why_not = sim.model.lattice_rest_table()
+    assert table is None and "not a uniform lattice" in why_not
+    with pytest.raises(ValueError, match="not a uniform lattice"):
+        LatticePath(sim, 1)
 
 
 def test_lattice_step_watchdog_freezes_the_failed_world_like_the_fused_step(device):

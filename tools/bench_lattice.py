@@ -107,9 +107,7 @@ def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None):
     fn = sim._step_fn(None, 1)
     per_step, reps = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
     finite = bool(np.isfinite(sim.points()).all()) and not sim.failures()
-    arrays = list(sim.model.arrays.values()) + [getattr(sim.state, k) for k in sim.state.__dataclass_fields__]
-    for a in vars(sim).values():  # the step's own buffers (cell slots)
-        arrays += [b for b in (a if isinstance(a, tuple) else (a,)) if isinstance(b, wp.array)]
+    arrays = sim.device_arrays()
     mem = sum(a.capacity for a in {id(a): a for a in arrays}.values())
     return {"n": n, "build_seconds": build_s, "seconds_per_step": per_step, "steps_timed": reps,
             "timing_wall_seconds": time.perf_counter() - t1, "finite": finite, "device_bytes": mem,

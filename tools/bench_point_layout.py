@@ -123,10 +123,23 @@ def main(argv=None):
 
     moved = {"vec3": 6 * 12 * n + 4 * n, "vec4": 6 * 16 * n + 4 * n}
     res = {}
+    from warp_rheo.kernels.roles import fill, roles
+
+    R = roles(wp.float32)
+    none2 = wp.zeros((1, 1), dtype=float, device=dev)
+    role_args = [
+        fill(R.Rest, edge_rest_voigt_length=none2, tri_rest_area=none2, tri_rest_grad=none2, tet_rest_volume=none2,
+             tet_rest_grad=none2, particle_inv_mass=im),
+        fill(R.Params, world=wp.zeros(1, dtype=R.WorldParams, device=dev),
+             sphere=wp.zeros(1, dtype=R.SphereParams, device=dev)),
+        fill(R.ObjectState, particle_q=q, particle_qd=qd, particle_f=fo, edge_voigt_fraction=none2),
+        fill(R.Watchdog, world_step=step, step_now=step, fail_step=fail, fail_kind=kind, force_limit=1e12,
+             position_limit=1e4),
+        1e-3]
     for wd in (True, False):
         k = point_kernel(wp.float32, True, False, wd, 0)
         res[f"project point kernel, watchdog {'on' if wd else 'off'}"] = (timed(lambda k=k: wp.launch(
-            k, dim=(1, n), inputs=[im, params, 1e-3, 1e4, step, q, qd, fo, fail, kind], device=dev)), moved["vec3"])
+            k, dim=(1, n), inputs=role_args, device=dev)), moved["vec3"])
     for flags in ((True, False, False, False), (True, True, False, False), (True, True, True, False),
                   (True, True, True, True)):
         label = "+".join(name for name, on in zip(("params", "floor", "failcheck", "watch"), flags) if on)

@@ -72,7 +72,7 @@ def main(argv=None):
     Simulator.LATTICE_FAST_MATH = args.fast_math
     # a CUDA-sized launch list from a CPU simulator: the CUDA variant (serial=False) of each kernel
     sim = Simulator(lattice_scene(args.n), device="cpu", path=args.path)
-    sim.serial = False
+    sim.serial = False  # the step path's parallel (GPU) variants
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, ln in enumerate(sim.launches()):

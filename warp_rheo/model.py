@@ -7,13 +7,14 @@ between worlds and [1, ...] (broadcast) when every world shares them. A single r
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from ._warp import wp
 from .builder import Lattice, build_lattice, surface_adjacency
-from .kernels.common import NO_FAILURE, PARAM_COUNT, SPHERE_PARAM_COUNT, P, types
+from .kernels.common import NO_FAILURE, types
+from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
 from .scene import Scene, SceneError
 
 __all__ = ["Model", "State", "Features", "build_model", "STRUCTURAL_KEYS"]
@@ -46,24 +47,66 @@ class Features:
     substeps: int
 
 
-@dataclass
+@dataclass(eq=False)
 class Model:
+    """The static part of W worlds on one device: topology, rest state, constants and images.
+
+    Shapes: W worlds, G geometry rows (W, or 1 broadcast to every world), N points, E edges, F surface
+    triangles, T tets, S spheres a world, SE surface edges, SV surface points. Units are SI.
+    """
+
     device: wp.context.Device
     features: Features
     worlds: int
-    lattice: Lattice
-    scenes: list[Scene]
-    dt: float
-    sphere_names: list[str]
-    arrays: dict[str, wp.array] = field(default_factory=dict)
-    world_params_np: np.ndarray | None = None
-    sphere_params_np: np.ndarray | None = None
+    lattice: Lattice  # the host-side topology (builder.Lattice)
+    scenes: list[Scene]  # one per world; read by observers for names and settings, never by the step
+    dt: float  # [s] the step (each of ``features.substeps`` substeps takes dt / substeps)
+    sphere_names: list[str]  # the S spheres of a world, in order ("sphere", "pointer")
+    # topology, shared by every world
+    edge_indices: wp.array  # [E, 2] int32
+    tri_indices: wp.array  # [F, 3] int32, wound so (p1 - p0) x (p2 - p0) points out (docs/model.md §1)
+    tet_indices: wp.array  # [T, 4] int32, the 5-tet split's vertex order
+    # rest state of each geometry row (docs/model.md §2-§4)
+    edge_rest_voigt_length: wp.array  # [G, E] L_e = a0 X0 [m]
+    tri_rest_area: wp.array  # [G, F] A0 [m^2]
+    tri_rest_grad: wp.array  # [G, F] mean rest |dA/dx_k| [m]
+    tet_rest_volume: wp.array  # [G, T] signed V0 [m^3]
+    tet_rest_grad: wp.array  # [G, T] mean rest |dV/dx_k| [m^2]
+    particle_inv_mass: wp.array  # [G, N] [1/kg]
+    # contact features and texture (docs/model.md §5)
+    tri_uv: wp.array  # [F, 3] vec2 texture coordinates
+    tri_textured: wp.array  # [F] int32, 1 where the face carries the texture
+    tri_nbr_offsets: wp.array  # [F + 1] int32 CSR of the lower-index triangles sharing a vertex
+    tri_nbr: wp.array
+    sedge: wp.array  # [SE, 2] int32 surface edges
+    sedge_tris: wp.array  # [SE, 2] int32 the two triangles of each
+    svert: wp.array  # [SV] int32 surface points
+    svert_offsets: wp.array  # [SV + 1] int32 CSR of the triangles around each
+    svert_tris: wp.array
+    height_map: wp.array  # [H, W] raw 0..255 (1 x 1 white where there is none)
+    normal_map: wp.array  # [H, W] vec3 raw RGB 0..255
+    # constants by name (kernels/roles.py WorldParams, SphereParams)
+    world_params: wp.array  # [W or 1] WorldParams
+    sphere_params: wp.array  # [(W or 1) * S] SphereParams (one placeholder row where S = 0)
+    world_params_np: np.ndarray  # the same on the host, a structured array [W or 1]
+    sphere_params_np: np.ndarray  # [W or 1, S, 5] float64, columns SPHERE_PARAM_NAMES
+    geometry_rows: list[tuple]  # [G] (spacing [m], centre [m], mass [kg], a0) of each rest-state row
 
-    def __getattr__(self, name):
-        arrays = self.__dict__.get("arrays", {})
-        if name in arrays:
-            return arrays[name]
-        raise AttributeError(name)
+    def __post_init__(self):
+        R = roles(self.scalar)
+        # the role structs the kernels take, built once (docs: kernels/roles.py)
+        self.elements = fill(R.Elements, edge_indices=self.edge_indices, tri_indices=self.tri_indices,
+                             tet_indices=self.tet_indices)
+        self.rest = fill(R.Rest, edge_rest_voigt_length=self.edge_rest_voigt_length,
+                         tri_rest_area=self.tri_rest_area, tri_rest_grad=self.tri_rest_grad,
+                         tet_rest_volume=self.tet_rest_volume, tet_rest_grad=self.tet_rest_grad,
+                         particle_inv_mass=self.particle_inv_mass)
+        self.surface = fill(R.Surface, tri_uv=self.tri_uv, tri_textured=self.tri_textured,
+                            tri_nbr_offsets=self.tri_nbr_offsets, tri_nbr=self.tri_nbr, sedge=self.sedge,
+                            sedge_tris=self.sedge_tris, svert=self.svert, svert_offsets=self.svert_offsets,
+                            svert_tris=self.svert_tris, height_map=self.height_map, normal_map=self.normal_map)
+        self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params)
+        self._lattice_rest = None
 
     @property
     def scene(self) -> Scene:
@@ -77,24 +120,88 @@ class Model:
     def scalar(self):
         return self.features.scalar
 
+    def lattice_rest_table(self) -> tuple[wp.array | None, str | None]:
+        """(``lattice_rest`` [G, REST_COUNT], None): the rest constant of each element class of the box lattice
+        (axis and diagonal edges, the 5 tets of an even and an odd cell) for the lattice path, in closed form
+        from each geometry row; or (None, the reason it does not apply).
 
-@dataclass
+        The lattice path reads one constant per class instead of one per element, which is exact where every
+        element's rest constant equals its class's: checked once here against the per-element arrays (float32
+        rest values scatter with the rounding of the positions, 1e-5 at 129^3: the closed form is the better
+        constant)."""
+        if self._lattice_rest is not None:
+            return self._lattice_rest, None
+        from .kernels.lattice import REST_COUNT, cell_rest_constants
+
+        if min(self.lattice.dims) < 2:
+            return None, "the lattice has fewer than 2 points along an axis"
+        rows = np.array([cell_rest_constants(spacing, a0) for spacing, _, _, a0 in self.geometry_rows])
+        assert rows.shape[1] == REST_COUNT
+        dev = self._lattice_rest_deviation(rows)
+        tol = 1e-12 if self.scalar == wp.float64 else 1e-4
+        if dev > tol:
+            return None, f"its rest state is not a uniform lattice (relative deviation {dev:.1e} > {tol:.0e})"
+        self._lattice_rest = wp.array(rows, dtype=self.scalar, device=self.device)
+        return self._lattice_rest, None
+
+    def _lattice_rest_deviation(self, rows: np.ndarray) -> float:
+        """Largest relative difference of an element's rest constant from its class's (rows of lattice_rest)."""
+        from .kernels.lattice import REST_AXIS, REST_DIAG, REST_TET_G0, REST_TET_V0
+
+        nx, ny, nz = self.lattice.dims
+        n_axis = (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
+        cells = np.arange((nx - 1) * (ny - 1) * (nz - 1))
+        cx, cy, cz = cells % (nx - 1), (cells // (nx - 1)) % (ny - 1), cells // ((nx - 1) * (ny - 1))
+        odd = ((cx + cy + cz) & 1).astype(np.int64)
+        worst = 0.0
+
+        def check(values, expected):
+            nonlocal worst
+            values = np.asarray(values, dtype=np.float64)
+            expected = np.broadcast_to(expected, values.shape)
+            rel = np.abs(values - expected) / np.maximum(np.abs(expected), 1e-300)
+            worst = max(worst, float(rel.max()) if rel.size else 0.0)
+
+        edge_rest = self.edge_rest_voigt_length.numpy()
+        tet_v0 = self.tet_rest_volume.numpy().reshape(-1, len(cells), 5)
+        tet_g0 = self.tet_rest_grad.numpy().reshape(-1, len(cells), 5)
+        for g in range(max(len(edge_rest), len(tet_v0))):
+            r = rows[min(g, len(rows) - 1)]
+            check(edge_rest[min(g, len(edge_rest) - 1), :n_axis], r[REST_AXIS])
+            check(edge_rest[min(g, len(edge_rest) - 1), n_axis:], r[REST_DIAG])
+            v0 = r[REST_TET_V0:REST_TET_V0 + 10].reshape(2, 5)
+            g0 = r[REST_TET_G0:REST_TET_G0 + 10].reshape(2, 5)
+            check(tet_v0[min(g, len(tet_v0) - 1)], v0[odd])
+            check(tet_g0[min(g, len(tet_g0) - 1)], g0[odd])
+        return worst
+
+
+@dataclass(eq=False)
 class State:
     """Time-varying arrays of W worlds: points [W, N], edge Voigt fractions [W, E], spheres [W, S]."""
 
-    particle_q: wp.array
-    particle_qd: wp.array
-    particle_f: wp.array
-    edge_voigt_fraction: wp.array
-    sphere_q: wp.array
-    sphere_qd: wp.array
-    sphere_f: wp.array
-    sphere_target_q: wp.array
-    sphere_target_qd: wp.array
+    particle_q: wp.array  # [W, N] vec3 [m]
+    particle_qd: wp.array  # [W, N] vec3 [m/s]
+    particle_f: wp.array  # [W, N] vec3 [N] force accumulator (an external force added here acts for one step)
+    edge_voigt_fraction: wp.array  # [W, E] a
+    sphere_q: wp.array  # [W, S] vec3 [m]
+    sphere_qd: wp.array  # [W, S] vec3 [m/s]
+    sphere_f: wp.array  # [W, S] vec3 [N] contact force accumulator
+    sphere_target_q: wp.array  # [W, S] coupling target (haptic device pose) [m]
+    sphere_target_qd: wp.array  # [W, S] [m/s]
     sphere_depth_max: wp.array  # [W, S] deepest contact penetration phi so far [m]
     world_step: wp.array  # [W] steps completed
+    step_now: wp.array  # [W] the step count as the current step began (written by the fused force launch)
     fail_step: wp.array  # [W] index of the step in which the world failed (NO_FAILURE if fine)
     fail_kind: wp.array  # [W] FAIL_* code of the element kind that failed first
+
+    def __post_init__(self):
+        R = roles(self.particle_f.dtype._wp_scalar_type_)
+        self.obj = fill(R.ObjectState, particle_q=self.particle_q, particle_qd=self.particle_qd,
+                        particle_f=self.particle_f, edge_voigt_fraction=self.edge_voigt_fraction)
+        self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
+                           sphere_target_q=self.sphere_target_q, sphere_target_qd=self.sphere_target_qd,
+                           sphere_depth_max=self.sphere_depth_max)
 
     def numpy(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k).numpy() for k in self.__dataclass_fields__}
@@ -109,18 +216,16 @@ def _structure_check(scenes: list[Scene]) -> None:
                                  f"({first.get(key)!r} vs {s.get(key)!r})")
 
 
-def _world_param_row(s: Scene) -> np.ndarray:
-    row = np.zeros(PARAM_COUNT)
+def _world_param_row(s: Scene) -> dict:
     m, fl, c, tex = s.material, s.floor, s.contact, s.texture
-    row[P["kv"]], row[P["cv"]], row[P["cd"]] = m.kv, m.cv, m.cd
-    row[P["k_area"]], row[P["k_volume"]] = m.k_area, m.k_volume
-    row[P["floor_y"]], row[P["k_floor"]] = fl.y, fl.stiffness
-    row[P["c_floor"]], row[P["mu_floor"]] = fl.damping, fl.friction
-    row[P["k_contact"]], row[P["c_contact"]] = c.stiffness, c.damping
-    row[P["height_scale"]] = tex.height_scale if (tex.enabled and tex.use_height) else 0.0
-    row[P["normal_on"]] = 1.0 if (tex.enabled and tex.use_normal) else 0.0
-    row[P["gravity_x"]:P["gravity_z"] + 1] = s.simulation.gravity
-    return row
+    return {
+        "kv": m.kv, "cv": m.cv, "cd": m.cd, "k_area": m.k_area, "k_volume": m.k_volume,
+        "floor_y": fl.y, "k_floor": fl.stiffness, "c_floor": fl.damping, "mu_floor": fl.friction,
+        "k_contact": c.stiffness, "c_contact": c.damping,
+        "height_scale": tex.height_scale if (tex.enabled and tex.use_height) else 0.0,
+        "normal_on": 1.0 if (tex.enabled and tex.use_normal) else 0.0,
+        "gravity": tuple(s.simulation.gravity),
+    }
 
 
 def _sphere_rows(s: Scene) -> tuple[list[np.ndarray], list[tuple], list[tuple], list[str]]:
@@ -136,8 +241,17 @@ def _sphere_rows(s: Scene) -> tuple[list[np.ndarray], list[tuple], list[tuple], 
         q.append(p.position)
         qd.append((0.0, 0.0, 0.0))
         names.append("pointer")
-    assert all(len(r) == SPHERE_PARAM_COUNT for r in rows)
+    assert all(len(r) == len(SPHERE_PARAM_NAMES) for r in rows)
     return rows, q, qd, names
+
+
+def _struct_rows(struct, names: tuple, rows: np.ndarray) -> np.ndarray:
+    """A structured NumPy array of ``struct`` (fields ``names``) from rows [K, ...] of dicts or value arrays."""
+    out = np.zeros(len(rows), dtype=struct.numpy_dtype())
+    for i, row in enumerate(rows):
+        for j, name in enumerate(names):
+            out[name][i] = row[name] if isinstance(row, dict) else row[j]
+    return out
 
 
 def _stack(rows: list[np.ndarray]) -> np.ndarray:
@@ -251,8 +365,11 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
                                      "tri_rest_grad", "tet_indices", "tet_rest_volume", "tet_rest_grad",
                                      "particle_inv_mass")})
     put("tri_uv", lat.tri_uv.astype(np_scalar), vec2)
-    wparams = _stack([_world_param_row(x) for x in scenes])
-    put("world_params", wparams, scalar)
+    R = roles(scalar)
+    world_rows = [_world_param_row(x) for x in scenes]
+    wparams = _struct_rows(R.WorldParams, WORLD_PARAM_NAMES,
+                           world_rows[:1] if all(r == world_rows[0] for r in world_rows) else world_rows)
+    put("world_params", wparams, R.WorldParams)
     for k in ("sedge", "sedge_tris", "svert", "svert_offsets", "svert_tris", "tri_nbr_offsets", "tri_nbr"):
         put(k, surf[k], wp.int32)
     faces = set(s0.texture.faces) if feat.textured else set()
@@ -270,15 +387,17 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     sph = [_sphere_rows(x) for x in scenes]
     names = sph[0][3]
     S = len(names)
+    K = len(SPHERE_PARAM_NAMES)
     if S:
         sparams = _stack([np.stack(r[0]) for r in sph])  # [W or 1, S, K]
-        put("sphere_params", sparams.reshape(-1, SPHERE_PARAM_COUNT), scalar)
+        put("sphere_params", _struct_rows(R.SphereParams, SPHERE_PARAM_NAMES, sparams.reshape(-1, K)),
+            R.SphereParams)
     else:
-        sparams = np.zeros((1, 0, SPHERE_PARAM_COUNT))
-        put("sphere_params", np.zeros((1, SPHERE_PARAM_COUNT)), scalar)
+        sparams = np.zeros((1, 0, K))
+        put("sphere_params", _struct_rows(R.SphereParams, SPHERE_PARAM_NAMES, np.zeros((1, K))), R.SphereParams)
 
     model = Model(device=device, features=feat, worlds=W, lattice=lat, scenes=scenes, dt=s0.dt,
-                  sphere_names=names, arrays=arr, world_params_np=wparams, sphere_params_np=sparams)
+                  sphere_names=names, world_params_np=wparams, sphere_params_np=sparams, geometry_rows=rows, **arr)
 
     N, E = lat.point_count, len(lat.edges)
     q0 = np.stack([unit * x.object.spacing + np.asarray(x.object.center) for x in scenes])
@@ -297,6 +416,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         sphere_target_qd=wp.zeros((W, S), dtype=vec3, device=device),
         sphere_depth_max=wp.zeros((W, S), dtype=scalar, device=device),
         world_step=wp.zeros(W, dtype=wp.int32, device=device),
+        step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),
         fail_kind=wp.zeros(W, dtype=wp.int32, device=device),
     )

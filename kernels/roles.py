@@ -1,0 +1,195 @@
+"""Role structs: the arguments of every step kernel, grouped by what they are.
+
+A kernel takes a handful of these (``elements``, ``rest``, ``params``, ``obj``, ``watchdog`` ...) instead of
+dozens of arrays by position, and a launch binds them by name (``warp_rheo.launch.bind``). Each struct is small
+and holds one role, never the whole model: a kernel's parameter block and its registers stay what its arrays
+need (MuJoCo Warp removed its whole-Model struct for exactly that reason).
+
+Shapes: ``W`` worlds, ``G`` geometry rows (``W`` or 1: one row broadcasts to every world), ``N`` points, ``E``
+edges, ``F`` surface triangles, ``T`` tets, ``S`` spheres a world. Units are SI. Sections cite docs/model.md.
+"""
+
+import functools
+from types import SimpleNamespace
+
+import warp as wp
+
+from .common import types
+
+# the fields of WorldParams and SphereParams, in order (host code fills them by name)
+WORLD_PARAM_NAMES = ("kv", "cv", "cd", "k_area", "k_volume", "floor_y", "k_floor", "c_floor", "mu_floor",
+                     "k_contact", "c_contact", "height_scale", "normal_on", "gravity")
+SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
+
+
+@functools.cache
+def roles(scalar) -> SimpleNamespace:
+    """The role structs of one scalar type (``wp.float32`` or ``wp.float64``)."""
+    vec2, vec3 = types(scalar)
+
+    @wp.struct
+    class WorldParams:
+        """One world's constants (docs/model.md §2-§5): an element of ``Params.world``."""
+
+        kv: scalar  # Voigt spring [N/m]
+        cv: scalar  # Voigt damper [N s/m]
+        cd: scalar  # series damper [N s/m]
+        k_area: scalar  # area preservation [N]
+        k_volume: scalar  # volume preservation [N]
+        floor_y: scalar  # floor height [m]
+        k_floor: scalar  # [N/m]
+        c_floor: scalar  # [N s/m]
+        mu_floor: scalar  # Coulomb friction of the floor [-]
+        k_contact: scalar  # sphere-object penalty [N/m]
+        c_contact: scalar  # [N s/m]
+        height_scale: scalar  # h_max of the height map [m] (0: no height map)
+        normal_on: scalar  # 1 where the normal map tilts the contact normal
+        gravity: vec3  # [m/s^2]
+
+    @wp.struct
+    class SphereParams:
+        """One rigid sphere's constants (the dropped sphere, the haptic proxy): an element of ``Params.sphere``."""
+
+        radius: scalar  # [m]
+        inv_mass: scalar  # [1/kg]
+        gravity_on: scalar  # 1: gravity acts on it (the proxy hangs on its coupling instead)
+        k_coupling: scalar  # virtual coupling to its target [N/m]
+        c_coupling: scalar  # [N s/m]
+
+    @wp.struct
+    class Params:
+        """Per-world constants, [W or 1] (broadcast), and per-sphere ones, [(W or 1) * S]."""
+
+        world: wp.array(dtype=WorldParams)
+        sphere: wp.array(dtype=SphereParams)
+
+    @wp.struct
+    class Elements:
+        """Connectivity shared by every world."""
+
+        edge_indices: wp.array2d(dtype=wp.int32)  # [E, 2]
+        tri_indices: wp.array2d(dtype=wp.int32)  # [F, 3] surface triangles, wound outwards
+        tet_indices: wp.array2d(dtype=wp.int32)  # [T, 4]
+
+    @wp.struct
+    class Rest:
+        """Rest state of each geometry row, [G, ...]."""
+
+        edge_rest_voigt_length: wp.array2d(dtype=scalar)  # [G, E] L_e = a0 X0 [m]
+        tri_rest_area: wp.array2d(dtype=scalar)  # [G, F] A0 [m^2]
+        tri_rest_grad: wp.array2d(dtype=scalar)  # [G, F] mean rest |dA/dx_k| [m] (gradient shape forces)
+        tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] signed V0 [m^3]
+        tet_rest_grad: wp.array2d(dtype=scalar)  # [G, T] mean rest |dV/dx_k| [m^2]
+        particle_inv_mass: wp.array2d(dtype=scalar)  # [G, N] [1/kg]
+
+    @wp.struct
+    class Surface:
+        """Contact features of the surface and its texture (docs/model.md §5)."""
+
+        tri_uv: wp.array2d(dtype=vec2)  # [F, 3] texture coordinates
+        tri_textured: wp.array(dtype=wp.int32)  # [F] 1 where the face carries the texture
+        tri_nbr_offsets: wp.array(dtype=wp.int32)  # [F + 1] CSR of lower-index triangles sharing a vertex
+        tri_nbr: wp.array(dtype=wp.int32)
+        sedge: wp.array2d(dtype=wp.int32)  # [SE, 2] surface edges
+        sedge_tris: wp.array2d(dtype=wp.int32)  # [SE, 2] the two triangles sharing each
+        svert: wp.array(dtype=wp.int32)  # [SV] surface points
+        svert_offsets: wp.array(dtype=wp.int32)  # [SV + 1] CSR of the triangles around each
+        svert_tris: wp.array(dtype=wp.int32)
+        height_map: wp.array2d(dtype=scalar)  # [H, W] raw 0..255
+        normal_map: wp.array2d(dtype=vec3)  # [H, W] raw RGB 0..255
+
+    @wp.struct
+    class ObjectState:
+        """The object's time-varying state, [W, ...]."""
+
+        particle_q: wp.array2d(dtype=vec3)  # [W, N] [m]
+        particle_qd: wp.array2d(dtype=vec3)  # [W, N] [m/s]
+        particle_f: wp.array2d(dtype=vec3)  # [W, N] [N] force accumulator, cleared by the point update
+        edge_voigt_fraction: wp.array2d(dtype=scalar)  # [W, E] a, the Voigt part's share of the edge
+
+    @wp.struct
+    class Bodies:
+        """The rigid spheres' state, [W, S]."""
+
+        sphere_q: wp.array2d(dtype=vec3)  # [m]
+        sphere_qd: wp.array2d(dtype=vec3)  # [m/s]
+        sphere_f: wp.array2d(dtype=vec3)  # [N] contact force accumulator
+        sphere_target_q: wp.array2d(dtype=vec3)  # coupling target (the device pose) [m]
+        sphere_target_qd: wp.array2d(dtype=vec3)  # [m/s]
+        sphere_depth_max: wp.array2d(dtype=scalar)  # deepest contact penetration so far [m]
+
+    @wp.struct
+    class Watchdog:
+        """Step counters and the failure record (docs/model.md §9)."""
+
+        world_step: wp.array(dtype=wp.int32)  # [W] steps completed
+        step_now: wp.array(dtype=wp.int32)  # [W] the count as this step began (fused paths)
+        fail_step: wp.array(dtype=wp.int32)  # [W] step that failed, NO_FAILURE if none
+        fail_kind: wp.array(dtype=wp.int32)  # [W] FAIL_* of the first element kind that failed
+        force_limit: scalar  # [N]
+        position_limit: scalar  # [m] and [m/s]
+
+    @wp.struct
+    class Record:
+        """The sphere history a run records after every step."""
+
+        origin: wp.array(dtype=wp.int32)  # [W] world_step when the recording began
+        history_q: wp.array3d(dtype=vec3)  # [steps + 1, W, S] [m]
+        history_qd: wp.array3d(dtype=vec3)  # [m/s]
+
+    @wp.struct
+    class Counts:
+        """The items one launch takes per world (0 where a launch leaves a kind to another)."""
+
+        edges: int
+        tris: int
+        tets: int
+        faces: int  # contact features of each sphere: faces, surface edges, surface points
+        sedges: int
+        sverts: int
+
+    @wp.struct
+    class Grid:
+        """The box lattice of the lattice path (kernels/lattice.py)."""
+
+        nx: int
+        ny: int
+        nz: int
+        row_width: int  # columns of one parity in a row, ceil(nx / 2)
+        segment: int  # cells along z one thread walks
+        rest: wp.array2d(dtype=scalar)  # [G, REST_COUNT] rest constant of each element class
+        cell_forces: wp.array3d(dtype=vec3)  # [W, 4, nz ny 2 row_width] a column's forces on its layer-z corners
+        segment_forces: wp.array3d(dtype=vec3)  # [W, 4, segments ny 2 row_width] on a segment's top layer
+
+    @wp.struct
+    class RkState:
+        """Start-of-step state and running sums of the explicit Runge-Kutta step, shaped like the state."""
+
+        particle_q0: wp.array2d(dtype=vec3)
+        particle_qd0: wp.array2d(dtype=vec3)
+        acc_q: wp.array2d(dtype=vec3)
+        acc_qd: wp.array2d(dtype=vec3)
+        edge_stage_fraction: wp.array2d(dtype=scalar)  # a_i, the value this stage's forces were computed with
+        edge_fraction0: wp.array2d(dtype=scalar)
+        acc_a: wp.array2d(dtype=scalar)
+        sphere_q0: wp.array2d(dtype=vec3)
+        sphere_qd0: wp.array2d(dtype=vec3)
+        acc_sq: wp.array2d(dtype=vec3)
+        acc_sqd: wp.array2d(dtype=vec3)
+
+    return SimpleNamespace(WorldParams=WorldParams, SphereParams=SphereParams, Params=Params, Elements=Elements,
+                           Rest=Rest, Surface=Surface, ObjectState=ObjectState, Bodies=Bodies, Watchdog=Watchdog,
+                           Record=Record, Counts=Counts, Grid=Grid, RkState=RkState)
+
+
+def fill(struct, **fields):
+    """A role struct instance with its fields set by name (every field must be given)."""
+    inst = struct()
+    missing = set(struct.vars) - set(fields)
+    if missing:
+        raise TypeError(f"{struct.key}: fields not given: {', '.join(sorted(missing))}")
+    for k, v in fields.items():
+        if k not in struct.vars:
+            raise TypeError(f"{struct.key} has no field {k!r}")
+        setattr(inst, k, v)
+    return inst

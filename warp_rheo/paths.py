@@ -1,0 +1,346 @@
+"""Step paths: the strategies that turn a Model's features into the kernel launches of one step.
+
+Every path computes the same model (docs/model.md §6) from the same element ``@wp.func`` and differs only in
+how the work is laid out:
+
+- :class:`ScatterPath`: one launch per element type, forces scattered with atomics (the reference path; the
+  only one with ``edge_state_update = "end_of_step"``);
+- :class:`FusedPath`: two launches a step, every force in one, every point and sphere update in the other;
+- :class:`LatticePath`: the box lattice by index arithmetic, a thread per column segment of cells;
+- :class:`RungeKuttaPath`: an explicit Runge-Kutta step around the force launches of the scatter or fused path.
+
+A path gives its force launches and its update launches separately (``force_launches``, ``update_launches``),
+so an integrator can reuse the force stage of another path. Launch inputs are bound by name from the step's
+environment (``warp_rheo.launch``).
+"""
+
+from __future__ import annotations
+
+from ._warp import wp
+from .kernels.roles import fill, roles
+from .launch import UPDATE, Launch, launch
+
+__all__ = ["StepPath", "ScatterPath", "FusedPath", "LatticePath", "RungeKuttaPath", "TABLEAUS", "auto_path",
+           "PATHS"]
+
+# low-storage explicit RK: stage i at y0 + h alpha_i k_{i-1}; y1 = y0 + h sum b_i k_i
+TABLEAUS = {
+    "rk4": ((0.0, 0.5, 0.5, 1.0), (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)),
+    "rk2": ((0.0, 1.0), (0.5, 0.5)),  # Heun
+    "midpoint": ((0.0, 0.5), (0.0, 1.0)),
+    "forward_euler": ((0.0,), (1.0,)),  # explicit (forward) Euler, for tests
+}
+
+# GPU crossover, fused vs lattice path, in points of all worlds together: between 17^3 (4,913) and 33^3 (35,937)
+# points for one world, below 256 paper worlds (55,296) for a batch (H100)
+AUTO_LATTICE_MIN_POINTS = 20_000
+
+
+def auto_path(fused_ok: bool, cuda: bool, points: int) -> str:
+    """The step path ``path="auto"`` takes, from measurements (tools/bench_lattice.py, tools/bench_paper.py,
+    tools/bench_sweep.py; JSON under tools/results/). The caller falls back to ``fused`` where the lattice path
+    does not apply (not a uniform box lattice).
+
+    - ``scatter`` where the fused paths do not apply (``edge_state_update = "end_of_step"``);
+    - on the CPU ``lattice``: the paper scene 20.0k-20.7k vs 19.4k-20.1k steps/s (six paired runs), sweeps
+      20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise (21.2 vs 20.8 ms);
+    - on a GPU ``lattice`` from ``AUTO_LATTICE_MIN_POINTS`` points of all worlds together, ``fused`` below. On
+      one H100: 129^3 0.610 vs 2.234 ms a step, 65^3 0.122 vs 0.297, 33^3 0.033 vs 0.050, 17^3 0.023 vs 0.016,
+      6^3 0.021 vs 0.011; paper-scene sweeps 4.09 M vs 3.47 M world-steps/s at 256 worlds, 6.84 M vs 4.61 M at
+      16,384.
+    """
+    if not fused_ok:
+        return "scatter"
+    return "lattice" if not cuda or points >= AUTO_LATTICE_MIN_POINTS else "fused"
+
+
+class StepPath:
+    """One way to lay out a step. ``sim`` is the Simulator (model, state, device, watchdog, settings)."""
+
+    name = ""
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.model = sim.model
+        self.features = sim.model.features
+        self.serial = sim.device.is_cpu  # the CPU runs a launch's threads one after another: a thread a world
+
+    def force_launches(self, env: dict) -> list[Launch]:
+        """The launches that accumulate one (sub)step's forces from its start-of-step state."""
+        raise NotImplementedError
+
+    def update_launches(self, env: dict, last: bool) -> list[Launch]:
+        """The launches that advance the state by one (sub)step; ``last``: the step's last substep (records)."""
+        raise NotImplementedError
+
+    def buffers(self) -> list:
+        """The device arrays this path allocated for itself (for memory figures)."""
+        return []
+
+    def end_launches(self, env: dict) -> list[Launch]:
+        """Launches after a step's last substep (the step counter, where no update launch advances it)."""
+        return []
+
+    def launches(self, env: dict) -> list[Launch]:
+        """Every launch of one step, all substeps."""
+        out: list[Launch] = []
+        n = self.features.substeps
+        for sub in range(n):
+            out += self.force_launches(env)
+            out += self.update_launches(env, sub == n - 1)
+        return out + self.end_launches(env)
+
+    # ---- shared pieces -----------------------------------------------------------------------------------
+    def contact_tolerances(self) -> tuple[float, float]:
+        """(barycentric, coincident-contact) tolerances of docs/model.md §11: float64 1e-9 / 1e-9 m; float32 1e-6
+        (a face's own rounding) / 1e-5 m (the rounding of two triangles' plane points)."""
+        return (1e-9, 1e-9) if self.model.scalar == wp.float64 else (1e-6, 1e-5)
+
+    def advance_counter(self, env) -> Launch:
+        from .kernels.integrate import advance_world_step
+
+        s = self.sim.state
+        return Launch("advance_world_step", advance_world_step, (self.model.worlds,), [s.fail_step, s.world_step],
+                      stage=UPDATE)
+
+
+class ScatterPath(StepPath):
+    """One launch per element type (the reference layout)."""
+
+    name = "scatter"
+
+    def force_launches(self, env):
+        from .kernels.contact import face_contact_kernel, feature_contact_kernels
+        from .kernels.edges import edge_kernel
+        from .kernels.faces import area_kernel
+        from .kernels.tets import volume_kernel
+
+        m, f, wd = self.model, self.features, self.sim.watchdog
+        sc, W, S = f.scalar, m.worlds, f.spheres
+        out = []
+        if f.edges:
+            k = edge_kernel(sc, f.axial, f.force_clamp, not f.end_of_step_edges, True, wd)
+            out.append(launch("edge_forces", k, (W, len(m.lattice.edges)), env))
+        if f.area:
+            out.append(launch("area_forces", area_kernel(sc, f.gradient, wd), (W, len(m.lattice.tris)), env))
+        if f.volume:
+            out.append(launch("volume_forces", volume_kernel(sc, f.gradient, wd), (W, len(m.lattice.tets)), env))
+        if S:
+            bary_tol, coincide_tol = self.contact_tolerances()
+            name = "face_contacts_textured" if f.textured else "face_contacts"
+            out.append(launch(name, face_contact_kernel(sc, f.textured, bary_tol, coincide_tol, wd),
+                              (W, S, len(m.lattice.tris)), env))
+            ek, vk = feature_contact_kernels(sc, bary_tol, wd)
+            out.append(launch("edge_contacts", ek, (W, S, m.sedge.shape[0]), env))
+            out.append(launch("vertex_contacts", vk, (W, S, m.svert.shape[0]), env))
+        return out
+
+    def update_launches(self, env, last):
+        from .kernels.edges import edge_kernel
+        from .kernels.integrate import point_kernel, sphere_kernel
+
+        m, f, wd = self.model, self.features, self.sim.watchdog
+        sc, W, N, S = f.scalar, m.worlds, m.lattice.point_count, f.spheres
+        out = []
+        if f.end_of_step_edges:
+            out.append(launch("integrate_velocities", point_kernel(sc, f.floor, f.friction, wd, 1), (W, N), env,
+                              UPDATE))
+            if f.edges:
+                k = edge_kernel(sc, f.axial, f.force_clamp, True, False, wd)
+                out.append(launch("edge_state_end_of_step", k, (W, len(m.lattice.edges)), env, UPDATE))
+            out.append(launch("integrate_positions", point_kernel(sc, f.floor, f.friction, wd, 2), (W, N), env,
+                              UPDATE))
+        else:
+            out.append(launch("integrate_points", point_kernel(sc, f.floor, f.friction, wd, 0), (W, N), env, UPDATE))
+        if S:
+            out.append(launch("integrate_spheres", sphere_kernel(sc, f.floor, f.friction, wd, last), (W, S), env,
+                              UPDATE))
+        return out
+
+    def end_launches(self, env):
+        return [self.advance_counter(env)]
+
+
+class FusedPath(StepPath):
+    """Two launches a (sub)step: ``step_forces`` (every element and contact feature) and ``update_step``."""
+
+    name = "fused"
+    lattice = False
+
+    def __init__(self, sim):
+        super().__init__(sim)
+        if self.features.end_of_step_edges:
+            raise ValueError(f"the {self.name} step does not implement edge_state_update = 'end_of_step'; "
+                             "use path='scatter'")
+        R = roles(self.model.scalar)
+        vec3 = wp.types.vector(3, self.model.scalar)
+        no_cells = wp.empty((1, 4, 1), dtype=vec3, device=sim.device)
+        self.grid = fill(R.Grid, nx=0, ny=0, nz=0, row_width=1, segment=1,
+                         rest=wp.empty((1, 1), dtype=self.model.scalar, device=sim.device), cell_forces=no_cells,
+                         segment_forces=no_cells)
+
+    def buffers(self):
+        return [self.grid.rest, self.grid.cell_forces, self.grid.segment_forces]
+
+    def _counts(self, edges=0, tris=0, tets=0, contacts=False):
+        m = self.model
+        R = roles(m.scalar)
+        return fill(R.Counts, edges=edges, tris=tris, tets=tets, faces=len(m.lattice.tris) if contacts else 0,
+                    sedges=m.sedge.shape[0] if contacts else 0, sverts=m.svert.shape[0] if contacts else 0)
+
+    def element_counts(self) -> tuple[int, int, int]:
+        """(edges, triangles, tets) that ``step_forces`` takes (the lattice path leaves it the triangles)."""
+        lat, f = self.model.lattice, self.features
+        return (len(lat.edges) if f.edges else 0, len(lat.tris) if f.area else 0, len(lat.tets) if f.volume else 0)
+
+    def force_launches(self, env):
+        from .kernels.step import forces_kernel
+
+        m, f, sim = self.model, self.features, self.sim
+        W, N, S = m.worlds, m.lattice.point_count, f.spheres
+        counts = self.element_counts()
+        n_el = sum(counts)
+        out = []
+        if not (n_el or S or not self.lattice):
+            return out  # the lattice path's cell kernel takes the step snapshot
+        bary_tol, coincide_tol = self.contact_tolerances()
+        n_feat = len(m.lattice.tris) + m.sedge.shape[0] + m.svert.shape[0]
+        # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set the
+        # registers (and halve the resident warps) of every element thread
+        split = not self.serial and n_el and S and W * N >= sim.SPLIT_MIN_POINTS
+        for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
+            k = forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol,
+                              sim.watchdog, self.serial, el, ct)
+            cn = counts if el else (0, 0, 0)
+            parts = ["edges={},triangles={},tets={}".format(*cn)] if el else []
+            if ct:
+                parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={len(m.lattice.tris)},"
+                             f"edges={m.sedge.shape[0]},vertices={m.svert.shape[0]})")
+            threads = sum(cn) + (S * n_feat if ct else 0)
+            out.append(launch(f"step_forces[{';'.join(parts)}]", k, (W,) if self.serial else (W, max(1, threads)),
+                              env, counts=self._counts(*cn, contacts=ct)))
+        return out
+
+    def update_launches(self, env, last):
+        from .kernels.step import update_kernel
+
+        m, f, sim = self.model, self.features, self.sim
+        W, N = m.worlds, m.lattice.point_count
+        # a lattice point reads the force accumulator only where step_forces scattered into it
+        scattered = bool(self.element_counts()[1] or f.spheres)
+        name = "update_step" + ("[lattice]" if self.lattice else "")
+        if self.serial or W * N < sim.SPLIT_MIN_POINTS:
+            uk = update_kernel(f.scalar, f.floor, f.friction, sim.watchdog, last, self.serial, self.lattice,
+                               scattered)
+            return [launch(name, uk, (W,) if self.serial else (W, N + 1), env, UPDATE, grid=self.grid)]
+        out = []
+        for part, dim in (("points", (W, N)), ("spheres", (W, 1))):
+            uk = update_kernel(f.scalar, f.floor, f.friction, sim.watchdog, last, self.serial, self.lattice,
+                               scattered, part)
+            out.append(launch(f"{name}[{part}]", uk, dim, env, UPDATE, grid=self.grid))
+        return out
+
+
+class LatticePath(FusedPath):
+    """The box lattice by index arithmetic: a thread per column segment of cells takes the edges and tets into
+    cell slots (no atomics); ``step_forces`` keeps the surface triangles and contacts."""
+
+    name = "lattice"
+    lattice = True
+
+    def __init__(self, sim, lattice_segment: int):
+        super().__init__(sim)
+        m = self.model
+        table, why_not = m.lattice_rest_table()
+        if why_not:
+            raise ValueError(f"the lattice step does not apply: {why_not}; use path='fused'")
+        nx, ny, nz = m.lattice.dims
+        self.segment = min(lattice_segment, nz)
+        row = 2 * ((nx + 1) // 2) * ny  # a row's columns grouped by the parity of x, each half padded
+        segments = -(-nz // self.segment)
+        vec3 = wp.types.vector(3, m.scalar)
+        # every slot a point reads is written by its column earlier in the same step: no clearing needed
+        self.grid = fill(roles(m.scalar).Grid, nx=nx, ny=ny, nz=nz, row_width=(nx + 1) // 2, segment=self.segment,
+                         rest=table,
+                         cell_forces=wp.empty((m.worlds, 4, row * nz), dtype=vec3, device=sim.device),
+                         segment_forces=wp.empty((m.worlds, 4, row * segments), dtype=vec3, device=sim.device))
+
+    def element_counts(self):
+        return 0, (len(self.model.lattice.tris) if self.features.area else 0), 0
+
+    def force_launches(self, env):
+        from .kernels.lattice import lattice_forces_kernel
+
+        m, f, sim = self.model, self.features, self.sim
+        nx, ny, nz = m.lattice.dims
+        row_width = (nx + 1) // 2
+        segments = -(-nz // self.segment)
+        snapshot = not (self.element_counts()[1] or f.spheres)  # no step_forces launch follows
+        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, sim.watchdog,
+                                  self.serial, snapshot, sim.LATTICE_MAX_REGISTERS, sim.LATTICE_FAST_MATH)
+        cells = launch(f"lattice_forces[cells={m.lattice.point_count},segment={self.segment}]", k,
+                       (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * segments), env, grid=self.grid)
+        return [cells] + super().force_launches(env)
+
+
+class RungeKuttaPath(StepPath):
+    """An explicit Runge-Kutta step of the whole state (points, velocities, Voigt fractions, spheres) around the
+    force launches of ``force_path`` (scatter or fused; the lattice path leaves its forces in cell slots)."""
+
+    def __init__(self, sim, method: str, force_path: StepPath):
+        super().__init__(sim)
+        if method not in TABLEAUS:
+            raise ValueError(f"Runge-Kutta method must be one of {', '.join(TABLEAUS)}, got {method!r}")
+        if force_path.name == "lattice":
+            raise ValueError("a Runge-Kutta integrator reads its stages' forces from the force accumulator, which "
+                             "the lattice path does not fill: use path='fused' or 'scatter'")
+        if self.features.end_of_step_edges:
+            raise ValueError("simulation.edge_state_update = 'end_of_step' has no meaning for a Runge-Kutta "
+                             "integrator (the Voigt fraction is one of its integrated states): use 'start_of_step'")
+        self.method = method
+        self.force_path = force_path
+        self.name = force_path.name
+        s, dev = sim.state, sim.device
+
+        def like(a):
+            return wp.zeros(a.shape, dtype=a.dtype, device=dev)
+
+        self.rk = fill(roles(self.model.scalar).RkState, particle_q0=like(s.particle_q),
+                       particle_qd0=like(s.particle_qd), acc_q=like(s.particle_q), acc_qd=like(s.particle_qd),
+                       edge_stage_fraction=wp.clone(s.edge_voigt_fraction), edge_fraction0=like(s.edge_voigt_fraction),
+                       acc_a=like(s.edge_voigt_fraction), sphere_q0=like(s.sphere_q), sphere_qd0=like(s.sphere_qd),
+                       acc_sq=like(s.sphere_q), acc_sqd=like(s.sphere_qd))
+
+    def buffers(self):
+        return [getattr(self.rk, k) for k in type(self.rk).vars] + self.force_path.buffers()
+
+    def launches(self, env):
+        from .kernels.integrators import rk_stage_kernel
+
+        m, f, sim = self.model, self.features, self.sim
+        W, N, E, S = m.worlds, m.lattice.point_count, len(m.lattice.edges), f.spheres
+        sc = f.scalar
+        alphas, weights = TABLEAUS[self.method]
+        # the edge kernels run with dt = 1: they leave a_i + da_i, from which the stage recovers da_i
+        forces = self.force_path.force_launches({**env, "dt": sc(1.0)})
+        out: list[Launch] = []
+        nstages = len(weights)
+        for sub in range(f.substeps):
+            for i in range(nstages):
+                first, last = i == 0, i == nstages - 1
+                out.extend(forces)
+                records = last and sub == f.substeps - 1
+                k = rk_stage_kernel(sc, f.floor, f.friction, sim.watchdog, first, last, records, self.serial,
+                                    f.edges, S > 0)
+                out.append(launch(f"rk_stage_{i}", k, (W,) if self.serial else (W, max(N, E, S)), env, UPDATE,
+                                  rk=self.rk, b_i=sc(weights[i]), alpha_next=sc(alphas[i + 1] if not last else 0.0)))
+        return out + [self.advance_counter(env)]
+
+
+PATHS = {"scatter": ScatterPath, "fused": FusedPath, "lattice": LatticePath}
+
+
+def lattice_applies(model) -> str | None:
+    """Why the lattice path does not apply to ``model``, or None."""
+    return model.lattice_rest_table()[1]
+
