@@ -167,3 +167,44 @@ def test_cli_path_option_selects_the_step_and_refuses_what_does_not_apply(capsys
     code = main(["run", PAPER, "--path", "lattice", "--set", "simulation.edge_state_update=end_of_step",
                  "--quiet", "--out", str(tmp_path / "o")])
     assert code == 2 and "--path lattice" in capsys.readouterr().err
+
+
+# ---- subcommand registration -------------------------------------------------------------------------------
+
+
+def test_every_subcommand_is_registered():
+    from warp_rheo import cli
+
+    sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
+    assert {"run", "paper", "check", "sweep", "haptic"} <= set(sub.choices)
+
+
+def _raising(exc):
+    def importer():
+        raise exc
+
+    return importer
+
+
+def test_a_missing_optional_package_leaves_a_command_that_says_what_to_install(monkeypatch, capsys):
+    from warp_rheo import cli
+
+    missing = ModuleNotFoundError("No module named 'distributed'", name="distributed")
+    monkeypatch.setattr(cli, "SUBCOMMANDS", (*cli.SUBCOMMANDS, ("fake", _raising(missing))))
+    assert main(["fake", "scene.toml", "--anything"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'distributed'" in err[0] and "pip install 'warp-rheo[cluster]'" in err[0]
+    assert main(["run", PAPER, "--explain"]) == 0  # the other commands are there
+
+
+@pytest.mark.parametrize("exc", [
+    ModuleNotFoundError("No module named 'warp_rheo.nope'", name="warp_rheo.nope"),  # a bug in the package
+    ModuleNotFoundError("No module named 'numpyy'", name="numpyy"),  # a misspelt dependency
+    ImportError("cannot import name 'x' from 'warp_rheo.scene'", name="warp_rheo.scene"),
+])
+def test_a_broken_subcommand_module_stops_the_cli(monkeypatch, exc):
+    from warp_rheo import cli
+
+    monkeypatch.setattr(cli, "SUBCOMMANDS", (*cli.SUBCOMMANDS, ("fake", _raising(exc))))
+    with pytest.raises(ImportError, match=str(exc)):
+        cli.build_parser()

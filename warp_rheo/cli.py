@@ -1,6 +1,9 @@
 """The ``warp-rheo`` command line (also ``python -m warp_rheo``).
 
 Bad input (a malformed scene, a missing texture, an unwritable folder) is one line on stderr and exit code 2.
+
+This module is the top of the package's import graph: nothing imports it but ``__main__``. What subcommands
+share (exit codes, ``--set`` parsing, scene loading, device lookup, CliError) is in :mod:`warp_rheo.cli_common`.
 """
 
 from __future__ import annotations
@@ -10,53 +13,28 @@ import sys
 from pathlib import Path
 
 from . import __version__
-from .errors import UserError
-from .scene import load_scene, parse_value
+from .cli_common import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED_RUN,
+    USER_ERRORS,
+    CliError,
+    get_device,
+    load_scene_args,
+    parse_overrides,
+)
+from .scene import load_scene
 
-EXIT_BAD_INPUT = 2
-EXIT_FAILED_RUN = 3
+__all__ = ["main", "build_parser", "EXIT_BAD_INPUT", "EXIT_FAILED_RUN", "CliError"]
 
-
-class CliError(Exception):
-    """A user error: printed as one line, exit code 2."""
-
-
-def _overrides(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise CliError(f"--set expects key=value, got '{pair}'")
-        out[key.strip()] = parse_value(value.strip())
-    return out
-
-
-def _load(args) -> object:
-    overrides = _overrides(getattr(args, "set", None))
-    if getattr(args, "dt", None) is not None:
-        overrides["simulation.dt"] = args.dt
-    if getattr(args, "steps", None) is not None:
-        overrides["simulation.steps"] = args.steps
-    return load_scene(args.scene, overrides)
-
-
-def _device(name):
-    from ._warp import wp
-
-    if name is None:
-        return None
-    try:
-        return wp.get_device(name)
-    except Exception:
-        available = ", ".join(str(d) for d in wp.get_devices())
-        raise CliError(f"--device: no Warp device '{name}' here (available: {available})") from None
+# kept for code that used the old private names of this module
+_overrides, _load, _device = parse_overrides, load_scene_args, get_device
 
 
 def _simulator(scene, args):
     from .sim import create_simulator
 
     try:
-        return create_simulator(scene, device=_device(args.device), path=args.path)
+        return create_simulator(scene, device=get_device(args.device), path=args.path)
     except ValueError as e:
         raise CliError(f"--path {args.path}: {e}") from None
 
@@ -66,14 +44,14 @@ def cmd_run(args) -> int:
     if scene_path.suffix.lower() in (".usd", ".usda", ".usdc"):
         from .usd_io import scene_from_stage
 
-        overrides = _overrides(args.set)
+        overrides = parse_overrides(args.set)
         if args.dt is not None:
             overrides["simulation.dt"] = args.dt
         if args.steps is not None:
             overrides["simulation.steps"] = args.steps
         scene = scene_from_stage(scene_path, overrides)
     else:
-        scene = _load(args)
+        scene = load_scene_args(args)
     if args.explain:
         sim = _simulator(scene, args)
         print(f"{scene.name}: {sim.model.counts} (path {sim.path})")
@@ -83,14 +61,11 @@ def cmd_run(args) -> int:
     from .runner import run_scene
 
     if not args.force:
-        try:
-            from .stability import check_dt
-        except ImportError:  # pragma: no cover
-            check_dt = None
-        if check_dt is not None:
-            check_dt(scene)
+        from .stability import check_dt
+
+        check_dt(scene)
     try:
-        out = run_scene(scene, args.out, device=_device(args.device), progress=not args.quiet,
+        out = run_scene(scene, args.out, device=get_device(args.device), progress=not args.quiet,
                         usd_path=args.usd, usd_every=args.usd_every, path=args.path)
     except ValueError as e:  # a step path that does not apply to this scene
         raise CliError(f"--path {args.path}: {e}") from None
@@ -108,8 +83,8 @@ def cmd_run(args) -> int:
 def cmd_paper(args) -> int:
     from .paper import paper_scene_path, run_paper
 
-    scene = load_scene(args.scene or paper_scene_path(), _overrides(args.set))
-    rep = run_paper(args.out, device=_device(args.device), scene=scene, progress=not args.quiet, usd=args.usd,
+    scene = load_scene(args.scene or paper_scene_path(), parse_overrides(args.set))
+    rep = run_paper(args.out, device=get_device(args.device), scene=scene, progress=not args.quiet, usd=args.usd,
                     usd_every=args.usd_every)
     print(f"paper experiment on {rep['device']}: sideways displacement with texture {rep['sideways_texture_m']:.3f} m, "
           f"without {rep['sideways_notexture_m']:.3f} m -> {Path(args.out) / 'paper_xy.png'}")
@@ -149,21 +124,71 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--quiet", action="store_true")
     pp.set_defaults(func=cmd_paper)
 
-    for mod in ("stability", "sweep", "haptics.cli"):
-        try:
-            module = __import__(f"warp_rheo.{mod}", fromlist=["register"])
-        except ImportError:
-            continue
-        if hasattr(module, "register"):
-            module.register(sub)
+    for name, importer in SUBCOMMANDS:
+        register_subcommand(sub, name, importer)
     return p
+
+
+# ---- subcommands of other modules --------------------------------------------------------------------------
+# Each module is imported by a plain import statement (so tests/test_imports.py sees the edge) and must have
+# ``register(subparsers)``. An ImportError is a bug and stops the CLI, except a ModuleNotFoundError for one of
+# OPTIONAL_PACKAGES: then the command is still listed and says what to install when it is called.
+
+def _stability():
+    from . import stability
+
+    return stability
+
+
+def _sweeps():
+    from . import sweep
+
+    return sweep
+
+
+def _haptics():
+    from .haptics import cli
+
+    return cli
+
+
+SUBCOMMANDS = (("check", _stability), ("sweep", _sweeps), ("haptic", _haptics))
+
+# third-party packages that only an extra installs: top-level module name -> extra of pyproject.toml
+OPTIONAL_PACKAGES = {"distributed": "cluster", "dask": "cluster"}
+
+
+def register_subcommand(subparsers, name: str, importer) -> None:
+    """``importer().register(subparsers)``; for a missing optional package, a stub ``name`` that says so."""
+    try:
+        module = importer()
+    except ModuleNotFoundError as e:
+        top = (e.name or "").partition(".")[0]
+        if top not in OPTIONAL_PACKAGES:
+            raise
+        _register_unavailable(subparsers, name, e.name, OPTIONAL_PACKAGES[top])
+        return
+    module.register(subparsers)
+
+
+def _register_unavailable(subparsers, name: str, missing: str, extra: str) -> None:
+    message = (f"'warp-rheo {name}' needs the optional package '{missing}', which is not installed "
+               f"(pip install 'warp-rheo[{extra}]')")
+    p = subparsers.add_parser(name, help=f"(unavailable: needs {missing}, pip install 'warp-rheo[{extra}]')",
+                              add_help=False)
+    p.add_argument("args", nargs=argparse.REMAINDER)
+
+    def unavailable(args) -> int:
+        raise CliError(message)
+
+    p.set_defaults(func=unavailable)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, UserError) as e:
+    except USER_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -587,9 +587,9 @@ def cmd_check(args) -> int:
     import json
     import sys
 
-    from .cli import EXIT_BAD_INPUT, _load
+    from .cli_common import EXIT_BAD_INPUT, load_scene_args
 
-    scene = _load(args)
+    scene = load_scene_args(args)
     integrator = args.integrator or getattr(scene.simulation, "integrator", "euler")
     est = estimate_dt(scene, method=args.method, integrator=integrator)
     if args.json:
