@@ -1,4 +1,4 @@
-"""Sweeps: batched worlds equal single runs, the grid syntax, failures, shards and Dask (CPU).
+"""Sweeps: batched worlds equal single runs, the grid syntax, failures, shards and Dask (CPU), shard lifetimes.
 
 Tolerance: on CPU a world of a batch follows the same scene run alone **bitwise** (the kernels are the same and
 each world's sums run in the same order); the tests allow 1e-6 m, the float32 size of a few round-offs on the
@@ -6,6 +6,12 @@ paper scene's metres, so they also hold where atomics reorder sums (CUDA).
 """
 
 import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +21,12 @@ from warp_rheo import load_scene
 from warp_rheo.analysis import plastic_deformation
 from warp_rheo.cli import main
 from warp_rheo.errors import UserError
+from warp_rheo.scene import SceneError
 from warp_rheo.sim import Simulator
-from warp_rheo.sweep import (
+from warp_rheo.sweeps import (
     OUTCOME_DOCS,
     BatchRunner,
+    ShardError,
     SweepError,
     make_grid,
     parse_param,
@@ -26,6 +34,7 @@ from warp_rheo.sweep import (
     resolve_key,
     run_sweep,
 )
+from warp_rheo.sweeps.shard import _pack_exception, _unpack_exception
 
 SCENE = Path(__file__).resolve().parent.parent / "scenes" / "paper_sphere_drop.toml"
 STEPS = 700  # the sphere touches the object at about step 500 and has rebounded by 700
@@ -234,3 +243,123 @@ def test_dask_local_cluster_gives_the_single_run_table(base, swept):
     res = run_sweep(base, PARAMS, device="cpu", dask="local:2")
     assert res.info["run"]["mode"] == "dask" and len(res.info["run"]["shards"]) == 2
     assert_same_table(res.table, swept.table)
+
+
+def test_old_module_names_still_import():
+    import warp_rheo.sweep as old
+
+    assert old.run_sweep is run_sweep and old.BatchRunner is BatchRunner and set(old.__all__) >= {"sweep", "register"}
+
+
+# ---- errors across processes ---------------------------------------------------------------------------
+
+
+def test_a_shard_error_is_raised_as_itself(base):
+    # shard 1 runs on a device that does not exist: the ValueError Warp raises there, not a string about it
+    with pytest.raises(ValueError) as alone:
+        BatchRunner([base], device="nonesuch")
+    with pytest.raises(ValueError) as e:
+        run_sweep(base.with_overrides({"simulation.steps": 5}), ["kv=800,1600"], devices="cpu,nonesuch")
+    assert type(e.value) is type(alone.value) and str(e.value) == str(alone.value)
+    notes = "\n".join(getattr(e.value, "__notes__", []))
+    assert "sweep shard 1" in notes and "Traceback" in notes
+
+
+class _HoldsALock(Exception):
+    def __init__(self, message):
+        super().__init__(message)
+        self.lock = threading.Lock()  # no pickling this, with or without tblib's exception pickling
+
+
+def test_exceptions_cross_as_their_type_or_a_named_shard_error():
+    err = SceneError("texture.height_map: file not found: /x.png")
+    back = _unpack_exception(3, _pack_exception(err), "SceneError", str(err), "tb")
+    assert type(back) is SceneError and str(back) == str(err) and isinstance(back, UserError)
+    assert any("sweep shard 3" in n for n in back.__notes__)
+    odd = _HoldsALock("held")
+    assert _pack_exception(odd) is None
+    back = _unpack_exception(0, None, "_HoldsALock", str(odd), "tb")
+    assert type(back) is ShardError and "sweep shard 0 failed: _HoldsALock: held" in str(back)
+    back = _unpack_exception(1, b"not a pickle", "Gone", "its class is not importable here", "tb")
+    assert type(back) is ShardError and "Gone: its class" in str(back)
+
+
+# ---- shard processes die with the sweep ----------------------------------------------------------------
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rpartition(")")[2].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie nobody has reaped yet counts as gone)."""
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rpartition(")")[2].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _threads(pid: int) -> int:
+    try:
+        return len(list((Path("/proc") / str(pid) / "task").iterdir()))
+    except OSError:
+        return 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_killed_sweep_takes_its_shard_processes_along(tmp_path, sig):
+    # issue 15 item 6: both shard processes used to run on under init, and a reader of the sweep's output hung
+    cmd = [sys.executable, "-m", "warp_rheo", "sweep", str(SCENE), "--param", "kv=800,1600", "--steps", "100000000",
+           "--shards", "2", "--device", "cpu", "--quiet", "--no-plot", "--out", str(tmp_path / "sw")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    workers: list[int] = []
+    others: list[int] = []
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers = [c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)]
+            # a second thread in a worker: it has started its parent watch (and the run)
+            if len(workers) == 2 and all(_threads(w) >= 2 for w in workers):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
+        assert len(workers) == 2, f"shard processes not found under {proc.pid}"
+        others = [c for c in _children(proc.pid) if c not in workers]  # multiprocessing's resource tracker
+        time.sleep(1.0)
+        os.kill(proc.pid, sig)
+        try:  # returns once no process holds the pipes: the workers are gone too
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the sweep's output pipes stayed open 30 s after it was killed (its shards hold them)")
+        assert proc.returncode == (128 + sig if sig == signal.SIGTERM else -sig), err.decode()[-2000:]
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_alive(p) for p in workers + others):
+            time.sleep(0.1)
+        left = [(p, _cmdline(p)) for p in workers + others if _alive(p)]
+        assert not left, f"still running after the sweep was killed: {left}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in workers + others:  # only if the test failed: leave no process of ours behind
+            if _alive(p) and "multiprocessing" in _cmdline(p):  # still ours, not a reused pid
+                os.kill(p, signal.SIGKILL)

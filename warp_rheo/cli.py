@@ -141,9 +141,9 @@ def _stability():
 
 
 def _sweeps():
-    from . import sweep
+    from .sweeps import cli
 
-    return sweep
+    return cli
 
 
 def _haptics():
