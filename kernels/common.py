@@ -13,6 +13,10 @@ from typing import Any
 
 import warp as wp
 
+from .roles import roles, types
+
+__all__ = ["helpers", "types", "roles", "NO_FAILURE", "FAIL_NAMES"]
+
 # Watchdog codes in ``fail_kind`` (the first element kind that produced a non-finite or runaway value).
 FAIL_NONE = 0
 FAIL_EDGE = 1
@@ -33,17 +37,11 @@ FAIL_NAMES = {
 NO_FAILURE = 2**31 - 1  # fail_step value of a world that is fine
 
 
-@functools.cache
-def types(scalar):
-    """(vec2, vec3) Warp vector types of ``scalar``."""
-    return wp.types.vector(2, scalar), wp.types.vector(3, scalar)
 
 
 @functools.cache
 def helpers(scalar):
     """``@wp.func`` helpers specialised to one scalar type, returned as a namespace."""
-    from .roles import roles
-
     vec2, vec3 = types(scalar)
     R = roles(scalar)
 

@@ -1,4 +1,4 @@
-"""Sphere vs. object contact (MODEL.md section 5): textured face contacts, edge and vertex contacts.
+"""Sphere vs. object contact (docs/model.md §5): textured face contacts, edge and vertex contacts.
 
 Face contacts: one thread per (world, sphere, surface triangle); the height-map and normal-map lookups
 happen inside this kernel. Edge contacts: one thread per (world, sphere, surface edge); vertex contacts:

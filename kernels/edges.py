@@ -1,4 +1,4 @@
-"""Three-element edges (MODEL.md section 2): a Voigt element (kv || cv) in series with a damper cd.
+"""Three-element edges (docs/model.md §2): a Voigt element (kv || cv) in series with a damper cd.
 
 One thread per (world, edge); the edge force is scattered atomically into both end points.
 """
@@ -13,7 +13,7 @@ from .roles import roles
 
 @functools.cache
 def edge_math_func(scalar, axial: bool, force_clamp: bool):
-    """The three-element edge of MODEL.md section 2 as a pure function: (force on i, da/dt)."""
+    """The three-element edge of docs/model.md §2 as a pure function: (force on i, da/dt)."""
     _, vec3 = types(scalar)
 
     @wp.func(inline=True)

@@ -1,4 +1,4 @@
-"""Area preservation on surface triangles (MODEL.md section 3). One thread per (world, triangle)."""
+"""Area preservation on surface triangles (docs/model.md §3). One thread per (world, triangle)."""
 
 import functools
 
@@ -10,7 +10,7 @@ from .roles import roles
 
 @functools.cache
 def tri_math_func(scalar, gradient: bool):
-    """Area preservation of one surface triangle (MODEL.md section 3) as a pure function: forces on (A, B, C)."""
+    """Area preservation of one surface triangle (docs/model.md §3) as a pure function: forces on (A, B, C)."""
     _, vec3 = types(scalar)
     unit = helpers(scalar).unit
 

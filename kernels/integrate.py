@@ -1,4 +1,4 @@
-"""Semi-implicit Euler (MODEL.md section 6) for points and spheres, with the floor folded in.
+"""Semi-implicit Euler (docs/model.md §6) for points and spheres, with the floor folded in.
 
 The point kernel adds the floor force (evaluated at the start of the step), integrates, clears the force
 accumulator for the next step and runs the watchdog, so a step costs one pass over the points.
@@ -119,6 +119,52 @@ def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int 
 
 
 @functools.cache
+def sphere_motion_func(scalar, floor: bool, friction: bool):
+    """The motion of a rigid sphere without rotation (the dropped sphere, the haptic proxy): its contact force
+    (``sphere_f``, cleared here for the next step), the floor, the virtual coupling to its target and gravity."""
+    _, vec3 = types(scalar)
+    h = helpers(scalar)
+    R = roles(scalar)
+    world_of, sphere_of = h.world_of, h.sphere_of
+    floor_force = floor_func(scalar, friction)
+
+    @wp.func(inline=True)
+    def sphere_motion(w: int, s: int, params: R.Params, bodies: R.Bodies, dt: scalar):
+        """(position, velocity, acceleration) of sphere s of world w at the start of the step."""
+        sp = sphere_of(params, bodies.sphere_q.shape[1], w, s)
+        world = world_of(params, w)
+        x = bodies.sphere_q[w, s]
+        v = bodies.sphere_qd[w, s]
+        inv_m = sp.inv_mass
+        f = bodies.sphere_f[w, s]
+        if wp.static(floor):
+            f = f + floor_force(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor,
+                                world.mu_floor, dt, inv_m)
+        f = (f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x)
+             - sp.c_coupling * (v - bodies.sphere_target_qd[w, s]))
+        bodies.sphere_f[w, s] = vec3(scalar(0.0))
+        return x, v, f * inv_m + world.gravity * sp.gravity_on
+
+    return sphere_motion
+
+
+@functools.cache
+def record_func(scalar):
+    _, vec3 = types(scalar)
+    R = roles(scalar)
+
+    @wp.func(inline=True)
+    def record_state(record: R.Record, step: int, w: int, s: int, x: vec3, v: vec3):
+        """Sphere s of world w after step ``step`` into the run's history (slot step + 1 - origin, if in range)."""
+        slot = step + 1 - record.origin[w]
+        if slot >= 0 and slot < record.history_q.shape[0]:
+            record.history_q[slot, w, s] = x
+            record.history_qd[slot, w, s] = v
+
+    return record_state
+
+
+@functools.cache
 def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose.
@@ -129,9 +175,10 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: 
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
-    world_of, sphere_of, bad_vec = h.world_of, h.sphere_of, h.bad_vec
+    bad_vec = h.bad_vec
     record_failure = h.record_failure_now if snapshot else h.record_failure
-    floor_force = floor_func(scalar, friction)
+    sphere_motion = sphere_motion_func(scalar, floor, friction)
+    record_state = record_func(scalar)
 
     @wp.func(inline=True)
     def step_count(watchdog: R.Watchdog, w: int):
@@ -145,28 +192,13 @@ def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: 
         if wp.static(guarded):
             if watchdog.fail_step[w] != NO_FAILURE:
                 return
-        sphere_count = bodies.sphere_q.shape[1]
-        sp = sphere_of(params, sphere_count, w, s)
-        world = world_of(params, w)
-        x = bodies.sphere_q[w, s]
-        v = bodies.sphere_qd[w, s]
-        inv_m = sp.inv_mass
-        f = bodies.sphere_f[w, s]
-        if wp.static(floor):
-            f = f + floor_force(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor,
-                                world.mu_floor, dt, inv_m)
-        f = (f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x)
-             - sp.c_coupling * (v - bodies.sphere_target_qd[w, s]))
-        v = v + dt * (f * inv_m + world.gravity * sp.gravity_on)
+        x, v, acc = sphere_motion(w, s, params, bodies, dt)
+        v = v + dt * acc
         x = x + dt * v
         bodies.sphere_q[w, s] = x
         bodies.sphere_qd[w, s] = v
-        bodies.sphere_f[w, s] = vec3(scalar(0.0))
         if wp.static(records):
-            slot = step_count(watchdog, w) + 1 - record.origin[w]
-            if slot >= 0 and slot < record.history_q.shape[0]:
-                record.history_q[slot, w, s] = x
-                record.history_qd[slot, w, s] = v
+            record_state(record, step_count(watchdog, w), w, s, x, v)
         if wp.static(guarded):
             if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.position_limit):
                 record_failure(watchdog, w, FAIL_SPHERE)

@@ -17,7 +17,7 @@ import functools
 import warp as wp
 
 from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, types
-from .integrate import floor_func
+from .integrate import floor_func, record_func, sphere_motion_func
 from .roles import roles
 
 
@@ -28,10 +28,11 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
-    param_row, world_of, sphere_of, bad_vec, record_failure = (h.param_row, h.world_of, h.sphere_of, h.bad_vec,
-                                                               h.record_failure)
+    param_row, world_of, bad_vec, record_failure = h.param_row, h.world_of, h.bad_vec, h.record_failure
     floor_force = floor_func(scalar, friction)
-    sphere_floor = floor_func(scalar, False)
+    # the spheres' floor without friction here (the semi-implicit step gives them the scene's friction)
+    sphere_motion = sphere_motion_func(scalar, floor, False)
+    record_state = record_func(scalar)
 
     @wp.func
     def combine(x: vec3, v: vec3, kx: vec3, kv: vec3, b_i: scalar, alpha_next: scalar, dt: scalar,
@@ -102,27 +103,12 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
     @wp.func
     def sphere_stage(w: int, s: int, params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog,
                      rk: R.RkState, dt: scalar, b_i: scalar, alpha_next: scalar):
-        sphere_count = bodies.sphere_q.shape[1]
-        sp = sphere_of(params, sphere_count, w, s)
-        world = world_of(params, w)
-        x = bodies.sphere_q[w, s]
-        v = bodies.sphere_qd[w, s]
-        inv_m = sp.inv_mass
-        f = bodies.sphere_f[w, s]
-        if wp.static(floor):
-            f = f + sphere_floor(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor, scalar(0.0),
-                                 dt, inv_m)
-        f = f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x) - sp.c_coupling * (v - bodies.sphere_target_qd[w, s])
-        bodies.sphere_f[w, s] = vec3(scalar(0.0))
-        kv = f * inv_m + world.gravity * sp.gravity_on
-        xn, vn = combine(x, v, v, kv, b_i, alpha_next, dt, rk.sphere_q0, rk.sphere_qd0, rk.acc_sq, rk.acc_sqd, w, s)
+        x, v, acc = sphere_motion(w, s, params, bodies, dt)
+        xn, vn = combine(x, v, v, acc, b_i, alpha_next, dt, rk.sphere_q0, rk.sphere_qd0, rk.acc_sq, rk.acc_sqd, w, s)
         bodies.sphere_q[w, s] = xn
         bodies.sphere_qd[w, s] = vn
         if wp.static(records):
-            slot = watchdog.world_step[w] + 1 - record.origin[w]
-            if slot >= 0 and slot < record.history_q.shape[0]:
-                record.history_q[slot, w, s] = xn
-                record.history_qd[slot, w, s] = vn
+            record_state(record, watchdog.world_step[w], w, s, xn, vn)
         if wp.static(guarded):
             if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.position_limit):
                 record_failure(watchdog, w, FAIL_SPHERE)

@@ -1,7 +1,7 @@
 """Regular-lattice step: a thread per column segment of cells, no atomics and no index arrays for the volume.
 
 The general path scatters every element's force into its points with float atomics (a 129^3 lattice:
-about 200 M atomics a step, which is what bounds it on a GPU). On the box lattice of MODEL.md section 1 every
+about 200 M atomics a step, which is what bounds it on a GPU). On the box lattice of docs/model.md §1 every
 point is the origin of one (possibly virtual) cell, and every element has one owner cell:
 
 - the cell's 5 tets (real cells only: the 5-tet split alternates with the parity of x + y + z);
@@ -37,7 +37,7 @@ REST_TET_V0 = 2  # [2 parities x 5] signed rest volume of each tet of a cell
 REST_TET_G0 = 12  # [2 x 5] mean rest |dV/dx| (gradient shape forces)
 REST_COUNT = 22
 
-# v0..v7 of MODEL.md section 1 as (dx, dy, dz); a cell corner's slot is dx + 2 dy + 4 dz
+# v0..v7 of docs/model.md §1 as (dx, dy, dz); a cell corner's slot is dx + 2 dy + 4 dz
 CORNERS = ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1), (0, 1, 0), (1, 1, 0), (1, 1, 1), (0, 1, 1))
 EVEN_SPLIT = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7, 0))
 ODD_SPLIT = ((0, 1, 4, 3), (2, 3, 6, 1), (5, 4, 1, 6), (7, 6, 3, 4), (4, 1, 6, 3))

@@ -14,12 +14,16 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .common import types
-
 # the fields of WorldParams and SphereParams, in order (host code fills them by name)
 WORLD_PARAM_NAMES = ("kv", "cv", "cd", "k_area", "k_volume", "floor_y", "k_floor", "c_floor", "mu_floor",
                      "k_contact", "c_contact", "height_scale", "normal_on", "gravity")
 SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
+
+
+@functools.cache
+def types(scalar):
+    """(vec2, vec3) Warp vector types of ``scalar``."""
+    return wp.types.vector(2, scalar), wp.types.vector(3, scalar)
 
 
 @functools.cache

@@ -1,4 +1,4 @@
-"""Volume preservation on every tet (MODEL.md section 4), either sign of V0. One thread per (world, tet)."""
+"""Volume preservation on every tet (docs/model.md §4), either sign of V0. One thread per (world, tet)."""
 
 import functools
 
@@ -10,7 +10,7 @@ from .roles import roles
 
 @functools.cache
 def tet_math_func(scalar, gradient: bool):
-    """Volume preservation of one tet (MODEL.md section 4) as a pure function: the forces on (A, B, C, D)."""
+    """Volume preservation of one tet (docs/model.md §4) as a pure function: the forces on (A, B, C, D)."""
     _, vec3 = types(scalar)
     unit = helpers(scalar).unit
 

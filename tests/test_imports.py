@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # The circles still being removed elsewhere, each as the set of modules of one strongly connected component.
 # sim <-> integrators is the lead's (issue 14): empty this set when it is gone; the test below says when.
-ALLOWED_KNOWN_CYCLES: set[frozenset[str]] = {frozenset({"warp_rheo.sim", "warp_rheo.integrators"})}
+ALLOWED_KNOWN_CYCLES: set[frozenset[str]] = set()  # none: a new circle fails test_no_import_cycles
 
 # the only module that may import the command line: `python -m warp_rheo`
 CLI_IMPORTERS = {"warp_rheo.__main__"}

@@ -149,13 +149,18 @@ def test_cli_paper_with_usd_writes_a_stage_per_run(tmp_path):
         assert stage.GetEndTimeCode() == 20 and stage.GetPrimAtPath("/World/Sphere")
 
 
-def test_integrator_key_picks_the_runge_kutta_simulator(tmp_path):
-    from warp_rheo.integrators import RungeKuttaSimulator
+def test_integrator_key_picks_the_runge_kutta_step(tmp_path):
+    import warp_rheo as wr
+    from warp_rheo.paths import RungeKuttaPath
     from warp_rheo.runner import run_scene
 
     scene = load_scene(PAPER, {"simulation.integrator": "rk4", "simulation.steps": 20})
     out = run_scene(scene, tmp_path)
-    assert isinstance(out.simulator, RungeKuttaSimulator) and out.summary["finite"]
+    assert isinstance(out.simulator.step_path, RungeKuttaPath) and out.summary["finite"]
+    # the Python API's constructor is the same one: it honours the key too (it used to run Euler)
+    sim = wr.Simulator(scene, device="cpu")
+    assert sim.integrator == "rk4" and isinstance(sim.step_path, RungeKuttaPath)
+    assert any(ln.name.startswith("rk_stage") for ln in sim.launches())
     with pytest.raises(SceneError, match="simulation.integrator"):
         load_scene(PAPER, {"simulation.integrator": "verlet"})
 

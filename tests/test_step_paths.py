@@ -220,3 +220,48 @@ def test_gpu_thread_layout_batched_worlds_on_the_cpu(path):
     for w, scene in enumerate(worlds):
         alone = wr.Simulator(scene, device="cpu", path="scatter").run(150).sphere_q[:, 0]
         np.testing.assert_allclose(batch[:, w], alone, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("over,path,match", [
+    ({"simulation.integrator": "rk4"}, "lattice", "lattice path"),
+    ({"simulation.integrator": "rk4", "simulation.edge_state_update": "end_of_step"}, "auto", "end_of_step"),
+    ({"simulation.edge_state_update": "end_of_step"}, "fused", "end_of_step"),
+    ({"simulation.edge_state_update": "end_of_step"}, "lattice", "end_of_step"),
+])
+def test_unsupported_combinations_are_refused_not_ignored(over, path, match):
+    """A scene key or option no step path implements is a clear error, never silently dropped."""
+    with pytest.raises(ValueError, match=match):
+        wr.Simulator(wr.load_scene(PAPER_SCENE, over), device="cpu", path=path)
+
+
+def test_runge_kutta_takes_the_scatter_force_launches_when_asked():
+    """RK around either force layout computes the same step."""
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.integrator": "rk4", "simulation.precision": "float64"})
+    fused = wr.Simulator(scene, device="cpu").run(150).sphere_q
+    scatter_sim = wr.Simulator(scene, device="cpu", path="scatter")
+    assert scatter_sim.path == "scatter" and any(ln.name == "edge_forces" for ln in scatter_sim.launches())
+    np.testing.assert_allclose(scatter_sim.run(150).sphere_q, fused, atol=1e-9, rtol=0)
+
+
+def test_launches_bind_every_argument_by_name():
+    """Every launch's inputs come from the kernel's own argument names: a missing one is an error naming it."""
+    from warp_rheo.launch import bind
+
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu", path="scatter")
+    env = sim.environment()
+    ln = next(ln for ln in sim.launches() if ln.name == "edge_forces")
+    assert [a.label for a in ln.kernel.adj.args] == ["elements", "rest", "params", "obj", "watchdog", "dt"]
+    del env["rest"]
+    with pytest.raises(KeyError, match="'rest'"):
+        bind(ln.kernel, env)
+
+
+def test_no_step_kernel_takes_more_than_a_dozen_parameters():
+    """Role structs keep every kernel's parameter list short (the positional lists had up to 42)."""
+    over = {"pointer.enabled": True}
+    for path in ("scatter", "fused", "lattice"):
+        for integrator in ("euler", "rk4") if path != "lattice" else ("euler",):
+            sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {**over, "simulation.integrator": integrator}),
+                               device="cpu", path=path)
+            for ln in sim.launches():
+                assert len(ln.kernel.adj.args) <= 12, (ln.name, len(ln.kernel.adj.args))

@@ -1,4 +1,4 @@
-"""Vectorised lattice builder (MODEL.md section 1): points, edges, tets, surface triangles, uv, masses.
+"""Vectorised lattice builder (docs/model.md §1): points, edges, tets, surface triangles, uv, masses.
 
 Everything is closed-form index arithmetic on NumPy arrays, so a 129^3 lattice (2.1 M points, 10.5 M tets)
 builds in seconds; no Python loop runs per element.
@@ -123,7 +123,7 @@ def _uv(points: np.ndarray, tri_face_axis: np.ndarray, tris: np.ndarray) -> np.n
 
 
 def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
-    """Build the 5-tets-per-cell box lattice of MODEL.md section 1.
+    """Build the 5-tets-per-cell box lattice of docs/model.md §1.
 
     Args:
         dims: points per side (nx, ny, nz), each >= 2.

@@ -1,6 +1,6 @@
 """Alternative integrators of the same model, for the work-precision benchmark (``tools/work_precision.py``).
 
-MODEL.md section 6 fixes semi-implicit Euler as the reference integrator; everything here is a named option
+docs/model.md §6 fixes semi-implicit Euler as the reference integrator; everything here is a named option
 compared against it, never a silent change. :class:`RungeKuttaSimulator` is a drop-in
 :class:`~warp_rheo.sim.Simulator` whose step is an explicit Runge-Kutta step of the whole state
 (points, velocities, Voigt fractions, spheres), built from the same force kernels::

@@ -42,7 +42,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "substeps": Field("int", 1, "positive", doc="solver substeps per step"),
         "edge_state_update": Field("str", "start_of_step", choices=("start_of_step", "end_of_step")),
         "integrator": Field("str", "euler", choices=("euler", "rk2", "rk4"),
-                            doc="euler: MODEL.md section 6 (default); rk2, rk4: explicit Runge-Kutta options"),
+                            doc="euler: docs/model.md §6 (default); rk2, rk4: explicit Runge-Kutta options"),
     },
     "object": {
         "points_per_side": Field("int3", (6, 6, 6), doc="nx, ny, nz (each >= 2)"),

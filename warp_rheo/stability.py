@@ -1,4 +1,4 @@
-"""The largest stable time step of a scene, estimated before running (MODEL.md section 6).
+"""The largest stable time step of a scene, estimated before running (docs/model.md §6).
 
 ``warp-rheo check SCENE`` prints the estimate and one line per term; ``warp-rheo run`` calls
 :func:`check_dt` and refuses a step above the estimate (exit code 2) unless ``--force``.
@@ -6,7 +6,7 @@
 How the estimate is made (semi-implicit Euler, every force from the start of the step):
 
 * **Penalty and lattice oscillation.** A mode with ``w^2 = k / m`` and ``gamma = c / m`` is stable for
-  ``w^2 dt^2 + 2 gamma dt < 4`` (MODEL.md section 6), i.e. ``dt < (sqrt(gamma^2 + 4 w^2) - gamma) / w^2``.
+  ``w^2 dt^2 + 2 gamma dt < 4`` (docs/model.md §6), i.e. ``dt < (sqrt(gamma^2 + 4 w^2) - gamma) / w^2``.
   For the floor, the contact and the pointer coupling, ``w^2`` and ``gamma`` are those of one point (the
   lightest) or of the two-body mode sphere/point. For the lattice, ``w^2`` is the largest eigenvalue of the
   mass-weighted linearised stiffness ``M^-1/2 K M^-1/2`` (edges ``kv cd / (cv + cd)``, area and volume at
@@ -334,7 +334,7 @@ def estimate_dt(scene: Scene, method: str = "auto", integrator: str = "euler") -
     Args:
         method: "auto" (dense modal edge-state term when the lattice has at most ``MODAL_MAX_POINTS``
             points, else the bound), "modal" (always dense), or "bound" (cheap, never above "modal").
-        integrator: "euler" (semi-implicit Euler, MODEL.md section 6: what ``warp-rheo run`` uses) or "rk4"
+        integrator: "euler" (semi-implicit Euler, docs/model.md §6: what ``warp-rheo run`` uses) or "rk4"
             (``warp_rheo.integrators.RungeKuttaSimulator``): every oscillation mode ``|lambda| <= max(w, gamma)``
             must lie in RK4's stability region, which holds the left half-disk ``|h lambda| <= 2.6156``; the
             Voigt fraction has no lag; the relaxation needs ``dt kv / (cv + cd) <= 2.785``.

@@ -1,6 +1,6 @@
-"""Texture images for the textured contact (MODEL.md section 5, steps 3 and 4; section 8).
+"""Texture images for the textured contact (docs/model.md §5, steps 3 and 4; section 8).
 
-Conventions (MODEL.md 5.3 and 5.4), shared by everything that reads or writes a texture:
+Conventions (docs/model.md §5.3 and 5.4), shared by everything that reads or writes a texture:
 
 - ``uv = (0, 0)`` is the **bottom-left** corner of the image as stored in the file (OpenGL / USD
   ``UsdUVTexture``). Image row ``i`` (0 = top) of an ``H``-row image has its texel centres at
@@ -171,7 +171,7 @@ def save_png(path, img) -> None:
 
 
 def decode_normal(rgb) -> np.ndarray:
-    """Decode stored normal-map values to unit tangent-space normals (MODEL.md 5.4).
+    """Decode stored normal-map values to unit tangent-space normals (docs/model.md §5.4).
 
     ``nt = normalize((rgb - 128) / 127)``; a component of 128 decodes to exactly 0.
 
@@ -209,7 +209,7 @@ def encode_normal(nt) -> np.ndarray:
 
 
 def texel_uv(shape) -> tuple[np.ndarray, np.ndarray]:
-    """Texture coordinates of texel centres (MODEL.md 5.3).
+    """Texture coordinates of texel centres (docs/model.md §5.3).
 
     Args:
         shape: image shape ``(H, W)`` or ``(H, W, C)``.
@@ -266,14 +266,14 @@ def normal_map_from_height(height_u8, h_max: float, face_size_u: float, face_siz
 
 
 # --------------------------------------------------------------------------------------------------
-# The test texture of MODEL.md section 8
+# The test texture of docs/model.md §8
 
 _PAPER_SLOPE_CENTRE = (0.35, 0.45)  # (u, v) of the deepest point
 _PAPER_SLOPE_SIGMA = 0.15  # Gaussian width in uv units
 
 
 def paper_slope(size: int = 256, h_max: float = 0.3, face_size: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
-    """The test texture ``paper_slope`` of MODEL.md section 8.
+    """The test texture ``paper_slope`` of docs/model.md §8.
 
     ``g(u, v) = 1 - exp(-((u - 0.35)^2 + (v - 0.45)^2) / (2 * 0.15^2))`` sampled at the texel centres
     (:func:`texel_uv`); height map ``round(255 g)``; normal map from the analytic derivative of the

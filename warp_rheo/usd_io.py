@@ -879,7 +879,7 @@ def _author_materials(stage, scene: Scene, tex: dict[str, str | None], sphere_na
             tx.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(asset))
             tx.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
             tx.CreateInput("sourceColorSpace", tok).Set("raw")
-            # MODEL.md 5.3 samples clamped to the edge texels
+            # docs/model.md §5.3 samples clamped to the edge texels
             tx.CreateInput("wrapS", tok).Set("clamp")
             tx.CreateInput("wrapT", tok).Set("clamp")
             tx.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*scale))
@@ -891,7 +891,7 @@ def _author_materials(stage, scene: Scene, tex: dict[str, str | None], sphere_na
             tx = texture("NormalMap", normal, (2.0, 2.0, 2.0, 1.0), (-1.0, -1.0, -1.0, 0.0))
             ps.CreateInput("normal", Sdf.ValueTypeNames.Normal3f).ConnectToSource(tx.CreateOutput("rgb", f3))
         if height:
-            # MODEL.md 5.3: lowered by h_max (255 - x) / 255, i.e. displaced by h_max x - h_max along the normal
+            # docs/model.md §5.3: lowered by h_max (255 - x) / 255, i.e. displaced by h_max x - h_max along the normal
             h = float(t.height_scale)
             tx = texture("HeightMap", height, (h, h, h, 1.0), (-h, -h, -h, 0.0))
             ps.CreateInput("displacement", Sdf.ValueTypeNames.Float).ConnectToSource(

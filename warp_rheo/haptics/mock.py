@@ -16,7 +16,7 @@ __all__ = ["MockSolver"]
 
 
 class _Bilinear:
-    """Bilinear, edge-clamped lookup of an image stored top row first (MODEL.md 5.3)."""
+    """Bilinear, edge-clamped lookup of an image stored top row first (docs/model.md §5.3)."""
 
     def __init__(self, img):
         self.img = img
