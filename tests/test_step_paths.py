@@ -265,3 +265,28 @@ def test_no_step_kernel_takes_more_than_a_dozen_parameters():
                                device="cpu", path=path)
             for ln in sim.launches():
                 assert len(ln.kernel.adj.args) <= 12, (ln.name, len(ln.kernel.adj.args))
+
+
+def test_reset_and_saved_states_replay_the_same_run():
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"}), device="cpu")
+    first = sim.run(120).sphere_q
+    mid = sim.save_state()
+    after = sim.run(60).sphere_q
+    sim.reset()
+    np.testing.assert_array_equal(sim.run(120).sphere_q, first)
+    sim.load_state(mid)
+    np.testing.assert_array_equal(sim.run(60).sphere_q, after)
+    seen = []
+    sim.run(20, chunk=10, callback=lambda s, done: seen.append((s is sim, done)))
+    assert seen == [(True, 10), (True, 20)]
+    with pytest.raises(ValueError, match="particle_q"):
+        sim.load_state({**mid, "particle_q": mid["particle_q"][:, :3]})
+
+
+@pytest.mark.parametrize("bad,err", [(-1, ValueError), (2.5, TypeError), ("10", TypeError), (True, TypeError)])
+def test_run_and_step_validate_their_step_counts(bad, err):
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE), device="cpu")
+    with pytest.raises(err, match="steps"):
+        sim.run(bad)
+    with pytest.raises(err, match="n must"):
+        sim.step(bad)

@@ -115,6 +115,7 @@ class Simulator:
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
         self._no_history = (wp.zeros((1, W, S), dtype=self._vec3, device=self.device),
                             wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
+        self._initial = self.save_state()
 
     def _make_path(self, path: str, integrator: str) -> StepPath:
         f = self.model.features
@@ -217,12 +218,13 @@ class Simulator:
                 fn()
 
     def run(self, steps: int, progress: bool = False, chunk: int = 50, stop_on_failure: bool | None = None,
-            on_chunk=None) -> RunResult:
+            on_chunk=None, callback=None) -> RunResult:
         """Advance ``steps`` steps, recording the spheres after every step.
 
         Stops early when a world fails and ``stop_on_failure`` (default: True for a single world); the
-        result then holds every step up to the failure. ``on_chunk(done)`` is called after every ``chunk``
-        steps with the steps done so far in this run.
+        result then holds every step up to the failure. After every ``chunk`` steps, ``on_chunk(done)`` is
+        called with the steps done so far in this run, and ``callback(sim, done)`` with this simulator too (read
+        its state there: ``sim.points()``, ``sim.sphere_state()``, or zero-copy ``wp.to_torch(sim.state.particle_q)``).
         """
         m = self.model
         W, S = m.worlds, m.features.spheres
@@ -257,6 +259,8 @@ class Simulator:
                 bar.update(n)
             if on_chunk is not None:
                 on_chunk(done)
+            if callback is not None:
+                callback(self, done)
             if self.watchdog and stop_on_failure and (self.state.fail_step.numpy() != NO_FAILURE).any():
                 break
         wp.synchronize_device(self.device)
@@ -276,6 +280,31 @@ class Simulator:
         return RunResult(t, q, qd, steps_done, self.failures(), wall)
 
     # ---- state access -------------------------------------------------------------------------------
+    def save_state(self) -> dict[str, np.ndarray]:
+        """A copy of the whole state on the host (every ``State`` array), for :meth:`load_state`."""
+        return {k: np.array(v, copy=True) for k, v in self.state.numpy().items()}  # a CPU array's numpy() is a view
+
+    def load_state(self, saved: dict[str, np.ndarray]) -> None:
+        """Put back a state from :meth:`save_state` (of this simulator, or one of the same scenes' structure)."""
+        from dataclasses import fields
+
+        if not isinstance(saved, dict):
+            raise TypeError(f"load_state expects the dict of save_state(), got {type(saved).__name__}")
+        for f in fields(self.state):
+            if f.name not in saved:
+                raise ValueError(f"load_state: the saved state has no {f.name!r}")
+            arr = getattr(self.state, f.name)
+            value = np.asarray(saved[f.name])
+            if value.shape != arr.numpy().shape:
+                raise ValueError(f"load_state: {f.name} has shape {value.shape}, this simulator's is "
+                                 f"{arr.numpy().shape}")
+            arr.assign(value)
+        self._plain_ready = False
+
+    def reset(self) -> None:
+        """Back to the state the simulator was built with (the captured step graphs stay valid)."""
+        self.load_state(self._initial)
+
     def device_arrays(self) -> list:
         """Every array this simulator holds on its device (Model, State, the step path's own buffers), each
         once: what its memory figure counts."""
