@@ -63,6 +63,12 @@ def helpers(scalar):
         return params.sphere[w * sphere_count + s]
 
     @wp.func(inline=True)
+    def triangle(elements: R.Elements, obj: R.ObjectState, w: int, t: int):
+        """The corners of surface triangle t in world w."""
+        return (obj.particle_q[w, elements.tri_indices[t, 0]], obj.particle_q[w, elements.tri_indices[t, 1]],
+                obj.particle_q[w, elements.tri_indices[t, 2]])
+
+    @wp.func(inline=True)
     def record_failure_at(wd: R.Watchdog, counter: wp.array(dtype=wp.int32), w: int, kind: int):
         old = wp.atomic_min(wd.fail_step, w, counter[w])
         if old > counter[w]:
@@ -185,6 +191,7 @@ def helpers(scalar):
         world_of=world_of,
         sphere_of=sphere_of,
         record_failure=record_failure,
+        triangle=triangle,
         record_failure_now=record_failure_now,
         snapshot_step=snapshot_step,
         bad_vec=bad_vec,

@@ -53,8 +53,26 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
     return face_candidate
 
 
+def contact_tolerances(scalar) -> tuple[float, float]:
+    """(barycentric, coincident-contact) tolerances of docs/model.md §11: float64 1e-9 / 1e-9 m; float32 1e-6
+    (a face's own rounding) / 1e-5 m (the rounding of two triangles' plane points)."""
+    return (1e-9, 1e-9) if scalar == wp.float64 else (1e-6, 1e-5)
+
+
+def face_contact_kernel(features, *, watchdog: bool):
+    """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
+    bary_tol, coincide_tol = contact_tolerances(features.scalar)
+    return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog)
+
+
+def feature_contact_kernels(features, *, watchdog: bool):
+    """The edge- and vertex-contact kernels of a feature set: one thread per (world, sphere, feature)."""
+    return _feature_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
+                                    features.feature_test == "pseudo_normal")
+
+
 @functools.cache
-def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool):
+def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
@@ -171,15 +189,17 @@ def face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: f
 
 
 @functools.cache
-def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
-    """Edge and vertex contacts (untextured), each computed once per feature."""
+def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool):
+    """Edge and vertex contacts (untextured), each computed once per feature. ``pseudo_normal``: the outer-side
+    test by the feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the
+    ``every_face`` rule (the centre on the outer side of every triangle around the feature)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
     world_of, sphere_of = h.world_of, h.sphere_of
     plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
-    bad_vec, record_failure = h.bad_vec, h.record_failure
+    bad_vec, record_failure, unit, triangle = h.bad_vec, h.record_failure, h.unit, h.triangle
 
     @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
@@ -241,19 +261,23 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         q = xi + t_seg * seg
         if wp.length(p - q) >= radius:
             return
+        pseudo = vec3(scalar(0.0))  # n_A + n_B, the edge's angle-weighted pseudo-normal (up to a factor pi)
         for side in range(2):
             tri = surface.sedge_tris[e, side]
-            x0 = obj.particle_q[w, elements.tri_indices[tri, 0]]
-            x1 = obj.particle_q[w, elements.tri_indices[tri, 1]]
-            x2 = obj.particle_q[w, elements.tri_indices[tri, 2]]
+            x0, x1, x2 = triangle(elements, obj, w, tri)
             n = wp.cross(x1 - x0, x2 - x0)
-            if wp.dot(p - q, n) <= scalar(0.0):
+            if wp.static(pseudo_normal):
+                pseudo = pseudo + unit(n)
+            elif wp.dot(p - q, n) <= scalar(0.0):
                 return
             if counts_as_face(p, x0, x1, x2):
                 return
             b, region = closest_point_region(p, x0, x1, x2)
             if not edge_region_of(tri, elements.tri_indices, i, j, region):
                 return
+        if wp.static(pseudo_normal):
+            if wp.dot(p - q, pseudo) <= scalar(0.0):
+                return  # inside by the pseudo-normal: a concave edge never pushes the sphere in
         vq = obj.particle_qd[w, i] * (scalar(1.0) - t_seg) + obj.particle_qd[w, j] * t_seg
         force = apply_contact(w, s, p, q, vq, radius, world_of(params, w), bodies)
         if wp.static(guarded):
@@ -280,27 +304,37 @@ def feature_contact_kernels(scalar, bary_tol: float, watchdog: bool):
         dv = p - xv
         if wp.dot(dv, dv) >= radius * radius:
             return
+        pseudo = vec3(scalar(0.0))  # sum of alpha_k n_k, the vertex's angle-weighted pseudo-normal
         for m in range(surface.svert_offsets[k], surface.svert_offsets[k + 1]):
             tri = surface.svert_tris[m]
-            a = elements.tri_indices[tri, 0]
             b = elements.tri_indices[tri, 1]
             c = elements.tri_indices[tri, 2]
-            x0 = obj.particle_q[w, a]
-            x1 = obj.particle_q[w, b]
-            x2 = obj.particle_q[w, c]
+            x0, x1, x2 = triangle(elements, obj, w, tri)
             n = wp.cross(x1 - x0, x2 - x0)
-            if wp.dot(p - xv, n) <= scalar(0.0):
+            expected = 1
+            e_a = x1 - x0  # the triangle's two edges leaving v
+            e_b = x2 - x0
+            if v == b:
+                expected = 2
+                e_a = x2 - x1
+                e_b = x0 - x1
+            if v == c:
+                expected = 3
+                e_a = x0 - x2
+                e_b = x1 - x2
+            if wp.static(pseudo_normal):
+                cos_angle = wp.dot(unit(e_a), unit(e_b))
+                pseudo = pseudo + wp.acos(wp.clamp(cos_angle, scalar(-1.0), scalar(1.0))) * unit(n)
+            elif wp.dot(p - xv, n) <= scalar(0.0):
                 return
             if counts_as_face(p, x0, x1, x2):
                 return
             bary, region = closest_point_region(p, x0, x1, x2)
-            expected = 1
-            if v == b:
-                expected = 2
-            if v == c:
-                expected = 3
             if region != expected:
                 return
+        if wp.static(pseudo_normal):
+            if wp.dot(p - xv, pseudo) <= scalar(0.0):
+                return  # inside by the pseudo-normal
         force = apply_contact(w, s, p, xv, obj.particle_qd[w, v], radius, world_of(params, w), bodies)
         if wp.static(guarded):
             if bad_vec(force, watchdog.force_limit):

@@ -41,8 +41,19 @@ def edge_math_func(scalar, axial: bool, force_clamp: bool):
     return edge_math
 
 
+def edge_kernel(features, *, watchdog: bool, update_state: bool = True, apply_force: bool = True):
+    """The edge kernel of a feature set (``kernels.features.Features``): one thread per (world, edge).
+
+    Args:
+        watchdog: check every force and record a failure (docs/model.md §9).
+        update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
+        apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
+    """
+    return _edge_kernel(features.scalar, features.axial, features.force_clamp, update_state, apply_force, watchdog)
+
+
 @functools.cache
-def edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
+def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
     """Build the edge kernel.
 
     Args:

@@ -38,8 +38,13 @@ def tri_math_func(scalar, gradient: bool):
     return tri_math
 
 
+def area_kernel(features, *, watchdog: bool):
+    """The area-preservation kernel of a feature set: one thread per (world, surface triangle)."""
+    return _area_kernel(features.scalar, features.gradient, watchdog)
+
+
 @functools.cache
-def area_kernel(scalar, gradient: bool, watchdog: bool):
+def _area_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)

@@ -9,7 +9,10 @@ import functools
 import warp as wp
 
 from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, types
+from .features import PointUpdate
 from .roles import roles
+
+_MODES = {PointUpdate.FULL: 0, PointUpdate.VELOCITY: 1, PointUpdate.POSITION: 2}
 
 
 @functools.cache
@@ -35,8 +38,20 @@ def floor_func(scalar, friction: bool):
     return floor_force
 
 
+def point_kernel(features, *, watchdog: bool, update: PointUpdate = PointUpdate.FULL, snapshot: bool = False):
+    """The point update of a feature set (floor folded in): one thread per (world, point); ``update`` says what it
+    integrates (``PointUpdate``), ``snapshot`` as in :func:`_point_kernel`."""
+    return _point_kernel(features.scalar, features.floor, features.friction, watchdog, _MODES[PointUpdate(update)],
+                         snapshot)
+
+
+def sphere_kernel(features, *, watchdog: bool, records: bool, snapshot: bool = False):
+    """The sphere update of a feature set: one thread per (world, sphere); ``records``: write the history."""
+    return _sphere_kernel(features.scalar, features.floor, features.friction, watchdog, records, snapshot)
+
+
 @functools.cache
-def point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0, snapshot: bool = False):
+def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0, snapshot: bool = False):
     """Point update. mode 0: velocity and position; 1: velocity only; 2: position only (end-of-step edges).
 
     ``snapshot``: failures are recorded with the step count as the step began (``Watchdog.step_now``), for a
@@ -165,7 +180,7 @@ def record_func(scalar):
 
 
 @functools.cache
-def sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False):
+def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose.
 

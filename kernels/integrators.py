@@ -116,9 +116,16 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
     return point_stage, edge_stage, sphere_stage
 
 
+def rk_stage_kernel(features, *, watchdog: bool, first: bool, last: bool, records: bool, serial: bool):
+    """The Runge-Kutta stage update of a feature set (see :func:`_rk_stage_kernel`)."""
+    f = features
+    return _rk_stage_kernel(f.scalar, f.floor, f.friction, watchdog, first, last, records, serial, f.edges,
+                            f.spheres > 0)
+
+
 @functools.cache
-def rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
-                    serial: bool, edges: bool, spheres: bool):
+def _rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
+                     serial: bool, edges: bool, spheres: bool):
     """One stage update of every point, edge and sphere.
 
     ``serial``: one thread per world, launch dim (W,). Otherwise one thread per (world, item) over

@@ -90,9 +90,17 @@ def cell_rest_constants(spacing: float, a0: float) -> list[float]:
     return rest_row(a0 * spacing, a0 * spacing * np.sqrt(2.0), v0[:5], v0[5:], g0[:5], g0[5:])
 
 
+def lattice_forces_kernel(features, *, watchdog: bool, serial: bool, snapshot: bool = False,
+                          max_registers: int | None = None, fast_math: bool = False):
+    """The cell kernel of a feature set (see :func:`_lattice_forces_kernel`)."""
+    f = features
+    return _lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, watchdog, serial,
+                                  snapshot, max_registers, fast_math)
+
+
 @functools.cache
-def lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
-                          snapshot=False, max_registers=None, fast_math=False):
+def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
+                           snapshot=False, max_registers=None, fast_math=False):
     """The cell kernel; with ``snapshot`` it also takes the step count as the step begins (``step_now``), which
     ``step_forces`` does where the scene has surface triangles or contacts. ``max_registers`` caps its CUDA
     registers per thread (more threads resident per SM, spilling past the cap); ``fast_math`` compiles it with

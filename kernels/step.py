@@ -26,12 +26,13 @@ from .tets import volume_kernel
 
 
 @functools.cache
-def element_dispatch(scalar, axial, force_clamp, gradient, watchdog):
+def element_dispatch(features, watchdog: bool):
     """Element k of a world: edges first, then surface triangles, then tets."""
+    scalar = features.scalar
     R = roles(scalar)
-    edge_el = edge_kernel(scalar, axial, force_clamp, True, True, watchdog).element
-    area_el = area_kernel(scalar, gradient, watchdog).element
-    vol_el = volume_kernel(scalar, gradient, watchdog).element
+    edge_el = edge_kernel(features, watchdog=watchdog).element
+    area_el = area_kernel(features, watchdog=watchdog).element
+    vol_el = volume_kernel(features, watchdog=watchdog).element
 
     @wp.func(inline=True)
     def one_element(w: int, k: int, counts: R.Counts, elements: R.Elements, rest: R.Rest, params: R.Params,
@@ -47,11 +48,11 @@ def element_dispatch(scalar, axial, force_clamp, gradient, watchdog):
 
 
 @functools.cache
-def contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog):
+def contact_dispatch(features, watchdog: bool):
     """Contact feature k of sphere s: faces first, then surface edges, then surface vertices."""
-    R = roles(scalar)
-    face_el = face_contact_kernel(scalar, textured, bary_tol, coincide_tol, watchdog).element
-    ek, vk = feature_contact_kernels(scalar, bary_tol, watchdog)
+    R = roles(features.scalar)
+    face_el = face_contact_kernel(features, watchdog=watchdog).element
+    ek, vk = feature_contact_kernels(features, watchdog=watchdog)
     edge_el, vert_el = ek.element, vk.element
 
     @wp.func(inline=True)
@@ -68,16 +69,16 @@ def contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog):
 
 
 @functools.cache
-def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coincide_tol, watchdog, serial,
-                  elements: bool, contacts: bool):
+def forces_kernel(features, *, watchdog: bool, serial: bool, elements: bool = True, contacts: bool = True):
     """Every force of a step in one launch: thread k of a world takes element k (edges, triangles, tets),
     then the contact features of each sphere. Both read only the start-of-step state and scatter into the
     force accumulators, so one launch holds them; on the CPU one thread per world runs elements then contacts.
     ``elements`` / ``contacts`` compile either part in (a large scene on a GPU launches them apart)."""
+    scalar = features.scalar
     R = roles(scalar)
     snapshot_step = helpers(scalar).snapshot_step
-    one_element = element_dispatch(scalar, axial, force_clamp, gradient, watchdog)
-    one_contact = contact_dispatch(scalar, textured, bary_tol, coincide_tol, watchdog)
+    one_element = element_dispatch(features, watchdog)
+    one_contact = contact_dispatch(features, watchdog)
     with_elements, with_contacts = elements, contacts
 
     @wp.func(inline=True)
@@ -119,7 +120,8 @@ def forces_kernel(scalar, axial, force_clamp, gradient, textured, bary_tol, coin
 
 
 @functools.cache
-def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, lattice, scattered=True, part="all"):
+def update_kernel(features, *, watchdog: bool, last_substep: bool, serial: bool, lattice: bool,
+                  scattered: bool = True, part: str = "all"):
     """Points and spheres of a step in one launch: thread k < N of a world integrates point k (on the lattice
     path after gathering its cell slots, and reading the force accumulator only where ``step_forces`` scattered
     into it: surface triangles or contacts), thread N integrates the world's spheres and, on a step's last
@@ -135,10 +137,13 @@ def update_kernel(scalar, floor, friction, watchdog, last_substep, serial, latti
     advances may leave it one ahead of ``fail_step``; ``step_forces`` clamps it at the next step and the host
     reads ``min(world_step, fail_step)``.
     """
+    if part not in ("all", "points", "spheres"):
+        raise ValueError(f"part must be 'all', 'points' or 'spheres', got {part!r}")
+    scalar = features.scalar
     R = roles(scalar)
-    points = point_kernel(scalar, floor, friction, watchdog, 0, snapshot=True)
+    points = point_kernel(features, watchdog=watchdog, snapshot=True)
     point_el, advance_point, advance_accumulated = points.element, points.advance, points.advance_accumulated
-    sphere_el = sphere_kernel(scalar, floor, friction, watchdog, last_substep, snapshot=True).element
+    sphere_el = sphere_kernel(features, watchdog=watchdog, records=last_substep, snapshot=True).element
     gather_point = lattice_gather_func(scalar)
 
     @wp.func(inline=True)

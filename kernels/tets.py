@@ -40,8 +40,13 @@ def tet_math_func(scalar, gradient: bool):
     return tet_math
 
 
+def volume_kernel(features, *, watchdog: bool):
+    """The volume-preservation kernel of a feature set: one thread per (world, tet)."""
+    return _volume_kernel(features.scalar, features.gradient, watchdog)
+
+
 @functools.cache
-def volume_kernel(scalar, gradient: bool, watchdog: bool):
+def _volume_kernel(scalar, gradient: bool, watchdog: bool):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)

@@ -6,6 +6,7 @@ import reference as ref
 import warp as wp
 from warp_rheo.kernels.common import NO_FAILURE
 from warp_rheo.kernels.edges import edge_kernel
+from warp_rheo.kernels.features import Features
 from warp_rheo.kernels.integrate import point_kernel
 from warp_rheo.kernels.roles import fill, roles
 from warp_rheo.kernels.tets import volume_kernel
@@ -45,8 +46,9 @@ class OneEdge:
                              fail_step=wp.full(1, NO_FAILURE, dtype=wp.int32, device=device),
                              fail_kind=wp.zeros(1, dtype=wp.int32, device=device), force_limit=f64(1e30),
                              position_limit=f64(1e30))
-        self.k_edge = edge_kernel(f64, axial, False, True, True, False)
-        self.k_point = point_kernel(f64, False, False, False, 0)
+        features = Features(f64, axial=axial, floor=False)
+        self.k_edge = edge_kernel(features, watchdog=False)
+        self.k_point = point_kernel(features, watchdog=False)
         self.length = length
 
     def run(self, steps, load):
@@ -132,7 +134,7 @@ def test_volume_force_sums_to_zero_and_restores_either_sign(device, flip, gradie
     watchdog = fill(R.Watchdog, world_step=counter, step_now=counter, fail_step=mk([NO_FAILURE], wp.int32),
                     fail_kind=wp.zeros(1, dtype=wp.int32, device=device), force_limit=wp.float64(1e30),
                     position_limit=wp.float64(1e30))
-    k = volume_kernel(wp.float64, gradient, False)
+    k = volume_kernel(Features(wp.float64, gradient=gradient), watchdog=False)
     rng = np.random.default_rng(4)
     for trial in range(6):
         x = pts * (1.2 if trial % 2 else 0.8) + rng.normal(scale=0.05, size=pts.shape)

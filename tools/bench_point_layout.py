@@ -123,6 +123,7 @@ def main(argv=None):
 
     moved = {"vec3": 6 * 12 * n + 4 * n, "vec4": 6 * 16 * n + 4 * n}
     res = {}
+    from warp_rheo.kernels.features import Features
     from warp_rheo.kernels.roles import fill, roles
 
     R = roles(wp.float32)
@@ -137,7 +138,7 @@ def main(argv=None):
              position_limit=1e4),
         1e-3]
     for wd in (True, False):
-        k = point_kernel(wp.float32, True, False, wd, 0)
+        k = point_kernel(Features(wp.float32), watchdog=wd)
         res[f"project point kernel, watchdog {'on' if wd else 'off'}"] = (timed(lambda k=k: wp.launch(
             k, dim=(1, n), inputs=role_args, device=dev)), moved["vec3"])
     for flags in ((True, False, False, False), (True, True, False, False), (True, True, True, False),

@@ -34,7 +34,9 @@ def main(argv=None):
     from warp_rheo.kernels.common import types
     from warp_rheo.kernels.integrate import point_kernel
     from warp_rheo.kernels.lattice import lattice_forces_kernel, lattice_gather_func
+    from warp_rheo.kernels.roles import roles
 
+    from warp_rheo.launch import bind
     from warp_rheo.sim import Simulator
 
     wp.config.quiet = True
@@ -62,13 +64,13 @@ def main(argv=None):
     variants = (("edges only", (True, False)), ("tets only", (False, True)),
                 ("nothing (loads and slots)", (False, False)))
     for regs in (128,) if args.quick else (64, 96, 128, 168):
-        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, sim.watchdog,
-                                  sim.serial, False, regs)
+        k = lattice_forces_kernel(f, watchdog=sim.watchdog, serial=sim.serial, max_registers=regs)
         for bd in (128,) if args.quick else (64, 128):
             res[f"lattice_forces at most {regs} registers, block {bd}"] = timed(
                 lambda k=k, bd=bd: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev, block_dim=bd))
     for label, flags in () if args.quick else variants:
-        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, *flags, sim.watchdog, sim.serial)
+        edges_on, volume_on = flags
+        k = lattice_forces_kernel(f.but(edges=edges_on, volume=volume_on), watchdog=sim.watchdog, serial=sim.serial)
         res[f"lattice_forces {label}"] = timed(lambda k=k: wp.launch(k, dim=lat.dim, inputs=lat.inputs, device=dev))
     for ln in launches[1:]:  # step_forces (where the scene needs it), the update (one launch or two)
         name = ln.name if ln.name.startswith("update_step") else ln.name.split("[")[0]
@@ -76,25 +78,20 @@ def main(argv=None):
 
     _, vec3 = types(f.scalar)
     gather = lattice_gather_func(f.scalar)
-    nx, ny, nz = m.lattice.dims
+    Grid = roles(f.scalar).Grid
 
     @wp.kernel(enable_backward=False)
-    def gather_only(nx: int, ny: int, rw: int, seg: int, cf: wp.array3d(dtype=vec3), sf: wp.array3d(dtype=vec3),
-                    out: wp.array2d(dtype=vec3)):
+    def gather_only(grid: Grid, out: wp.array2d(dtype=vec3)):
         k = wp.tid()
-        out[0, k] = out[0, k] + gather(0, k, nx, ny, rw, seg, cf, sf)
+        out[0, k] = out[0, k] + gather(0, k, grid)
 
-    rw = (nx + 1) // 2
+    grid = sim.step_path.grid
     res["bare gather (4 slots + seam, into f)"] = timed(lambda: wp.launch(
-        gather_only, dim=m.lattice.point_count, inputs=[nx, ny, rw, sim.lattice_segment, *sim._cell_forces,
-                                                         s.particle_f], device=dev))
-    pk = point_kernel(f.scalar, f.floor, f.friction, sim.watchdog, 0)
-    flim = f.scalar(sim.position_limit)
+        gather_only, dim=m.lattice.point_count, inputs=[grid, s.particle_f], device=dev))
+    pk = point_kernel(f, watchdog=sim.watchdog)
+    env = sim.environment()
     res["bare point integration"] = timed(lambda: wp.launch(
-        pk, dim=(m.worlds, m.lattice.point_count), inputs=[m.particle_inv_mass, m.world_params,
-                                                             f.scalar(m.dt), flim, s.world_step, s.particle_q,
-                                                             s.particle_qd, s.particle_f, s.fail_step, s.fail_kind],
-        device=dev))
+        pk, dim=(m.worlds, m.lattice.point_count), inputs=bind(pk, env), device=dev))
     a = wp.zeros(1 << 28, dtype=wp.float32, device=dev)
     b = wp.zeros_like(a)
     res["copy 1 GiB (2 GiB moved)"] = timed(lambda: wp.copy(b, a), reps=5)

@@ -14,6 +14,7 @@ import numpy as np
 from ._warp import wp
 from .builder import Lattice, build_lattice, surface_adjacency
 from .kernels.common import NO_FAILURE, types
+from .kernels.features import Features
 from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
 from .scene import Scene, SceneError
 
@@ -24,27 +25,9 @@ STRUCTURAL_KEYS = (
     "simulation.dt", "simulation.steps", "simulation.precision", "simulation.substeps",
     "simulation.edge_state_update", "simulation.integrator", "object.points_per_side", "object.mass_distribution",
     "material.voigt_damping", "material.paper_force_clamp", "material.shape_forces", "floor.enabled",
-    "sphere.enabled", "pointer.enabled", "texture.faces", "texture.height_map", "texture.normal_map",
+    "sphere.enabled", "pointer.enabled", "contact.feature_test", "texture.faces", "texture.height_map",
+    "texture.normal_map",
 )
-
-
-@dataclass(frozen=True)
-class Features:
-    """What a scene needs; the step launches only these kernels (and compiles only these variants)."""
-
-    scalar: type
-    edges: bool
-    area: bool
-    volume: bool
-    floor: bool
-    friction: bool
-    spheres: int
-    textured: bool
-    axial: bool
-    force_clamp: bool
-    gradient: bool
-    end_of_step_edges: bool
-    substeps: int
 
 
 @dataclass(eq=False)
@@ -330,6 +313,7 @@ def features_of(scenes: list[Scene]) -> Features:
         gradient=s.material.shape_forces == "gradient",
         end_of_step_edges=s.simulation.edge_state_update == "end_of_step",
         substeps=s.simulation.substeps,
+        feature_test=s.contact.feature_test,
     )
 
 

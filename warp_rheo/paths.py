@@ -91,11 +91,6 @@ class StepPath:
         return out + self.end_launches(env)
 
     # ---- shared pieces -----------------------------------------------------------------------------------
-    def contact_tolerances(self) -> tuple[float, float]:
-        """(barycentric, coincident-contact) tolerances of docs/model.md §11: float64 1e-9 / 1e-9 m; float32 1e-6
-        (a face's own rounding) / 1e-5 m (the rounding of two triangles' plane points)."""
-        return (1e-9, 1e-9) if self.model.scalar == wp.float64 else (1e-6, 1e-5)
-
     def advance_counter(self, env) -> Launch:
         from .kernels.integrate import advance_world_step
 
@@ -116,45 +111,44 @@ class ScatterPath(StepPath):
         from .kernels.tets import volume_kernel
 
         m, f, wd = self.model, self.features, self.sim.watchdog
-        sc, W, S = f.scalar, m.worlds, f.spheres
+        W, S = m.worlds, f.spheres
         out = []
         if f.edges:
-            k = edge_kernel(sc, f.axial, f.force_clamp, not f.end_of_step_edges, True, wd)
+            k = edge_kernel(f, watchdog=wd, update_state=not f.end_of_step_edges)
             out.append(launch("edge_forces", k, (W, len(m.lattice.edges)), env))
         if f.area:
-            out.append(launch("area_forces", area_kernel(sc, f.gradient, wd), (W, len(m.lattice.tris)), env))
+            out.append(launch("area_forces", area_kernel(f, watchdog=wd), (W, len(m.lattice.tris)), env))
         if f.volume:
-            out.append(launch("volume_forces", volume_kernel(sc, f.gradient, wd), (W, len(m.lattice.tets)), env))
+            out.append(launch("volume_forces", volume_kernel(f, watchdog=wd), (W, len(m.lattice.tets)), env))
         if S:
-            bary_tol, coincide_tol = self.contact_tolerances()
             name = "face_contacts_textured" if f.textured else "face_contacts"
-            out.append(launch(name, face_contact_kernel(sc, f.textured, bary_tol, coincide_tol, wd),
-                              (W, S, len(m.lattice.tris)), env))
-            ek, vk = feature_contact_kernels(sc, bary_tol, wd)
+            out.append(launch(name, face_contact_kernel(f, watchdog=wd), (W, S, len(m.lattice.tris)), env))
+            ek, vk = feature_contact_kernels(f, watchdog=wd)
             out.append(launch("edge_contacts", ek, (W, S, m.sedge.shape[0]), env))
             out.append(launch("vertex_contacts", vk, (W, S, m.svert.shape[0]), env))
         return out
 
     def update_launches(self, env, last):
         from .kernels.edges import edge_kernel
+        from .kernels.features import PointUpdate
         from .kernels.integrate import point_kernel, sphere_kernel
 
         m, f, wd = self.model, self.features, self.sim.watchdog
-        sc, W, N, S = f.scalar, m.worlds, m.lattice.point_count, f.spheres
+        W, N, S = m.worlds, m.lattice.point_count, f.spheres
         out = []
         if f.end_of_step_edges:
-            out.append(launch("integrate_velocities", point_kernel(sc, f.floor, f.friction, wd, 1), (W, N), env,
-                              UPDATE))
+            k = point_kernel(f, watchdog=wd, update=PointUpdate.VELOCITY)
+            out.append(launch("integrate_velocities", k, (W, N), env, UPDATE))
             if f.edges:
-                k = edge_kernel(sc, f.axial, f.force_clamp, True, False, wd)
+                k = edge_kernel(f, watchdog=wd, apply_force=False)
                 out.append(launch("edge_state_end_of_step", k, (W, len(m.lattice.edges)), env, UPDATE))
-            out.append(launch("integrate_positions", point_kernel(sc, f.floor, f.friction, wd, 2), (W, N), env,
-                              UPDATE))
+            k = point_kernel(f, watchdog=wd, update=PointUpdate.POSITION)
+            out.append(launch("integrate_positions", k, (W, N), env, UPDATE))
         else:
-            out.append(launch("integrate_points", point_kernel(sc, f.floor, f.friction, wd, 0), (W, N), env, UPDATE))
+            out.append(launch("integrate_points", point_kernel(f, watchdog=wd), (W, N), env, UPDATE))
         if S:
-            out.append(launch("integrate_spheres", sphere_kernel(sc, f.floor, f.friction, wd, last), (W, S), env,
-                              UPDATE))
+            k = sphere_kernel(f, watchdog=wd, records=last)
+            out.append(launch("integrate_spheres", k, (W, S), env, UPDATE))
         return out
 
     def end_launches(self, env):
@@ -203,14 +197,12 @@ class FusedPath(StepPath):
         out = []
         if not (n_el or S or not self.lattice):
             return out  # the lattice path's cell kernel takes the step snapshot
-        bary_tol, coincide_tol = self.contact_tolerances()
         n_feat = len(m.lattice.tris) + m.sedge.shape[0] + m.svert.shape[0]
         # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set the
         # registers (and halve the resident warps) of every element thread
         split = not self.serial and n_el and S and W * N >= sim.SPLIT_MIN_POINTS
         for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
-            k = forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.textured, bary_tol, coincide_tol,
-                              sim.watchdog, self.serial, el, ct)
+            k = forces_kernel(f, watchdog=sim.watchdog, serial=self.serial, elements=el, contacts=ct)
             cn = counts if el else (0, 0, 0)
             parts = ["edges={},triangles={},tets={}".format(*cn)] if el else []
             if ct:
@@ -229,14 +221,14 @@ class FusedPath(StepPath):
         # a lattice point reads the force accumulator only where step_forces scattered into it
         scattered = bool(self.element_counts()[1] or f.spheres)
         name = "update_step" + ("[lattice]" if self.lattice else "")
+        opts = dict(watchdog=sim.watchdog, last_substep=last, serial=self.serial, lattice=self.lattice,
+                    scattered=scattered)
         if self.serial or W * N < sim.SPLIT_MIN_POINTS:
-            uk = update_kernel(f.scalar, f.floor, f.friction, sim.watchdog, last, self.serial, self.lattice,
-                               scattered)
+            uk = update_kernel(f, **opts)
             return [launch(name, uk, (W,) if self.serial else (W, N + 1), env, UPDATE, grid=self.grid)]
         out = []
         for part, dim in (("points", (W, N)), ("spheres", (W, 1))):
-            uk = update_kernel(f.scalar, f.floor, f.friction, sim.watchdog, last, self.serial, self.lattice,
-                               scattered, part)
+            uk = update_kernel(f, **opts, part=part)
             out.append(launch(f"{name}[{part}]", uk, dim, env, UPDATE, grid=self.grid))
         return out
 
@@ -276,8 +268,8 @@ class LatticePath(FusedPath):
         row_width = (nx + 1) // 2
         segments = -(-nz // self.segment)
         snapshot = not (self.element_counts()[1] or f.spheres)  # no step_forces launch follows
-        k = lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, sim.watchdog,
-                                  self.serial, snapshot, sim.LATTICE_MAX_REGISTERS, sim.LATTICE_FAST_MATH)
+        k = lattice_forces_kernel(f, watchdog=sim.watchdog, serial=self.serial, snapshot=snapshot,
+                                  max_registers=sim.LATTICE_MAX_REGISTERS, fast_math=sim.LATTICE_FAST_MATH)
         cells = launch(f"lattice_forces[cells={m.lattice.point_count},segment={self.segment}]", k,
                        (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * segments), env, grid=self.grid)
         return [cells] + super().force_launches(env)
@@ -330,8 +322,8 @@ class RungeKuttaPath(StepPath):
                 first, last = i == 0, i == nstages - 1
                 out.extend(forces)
                 records = last and sub == f.substeps - 1
-                k = rk_stage_kernel(sc, f.floor, f.friction, sim.watchdog, first, last, records, self.serial,
-                                    f.edges, S > 0)
+                k = rk_stage_kernel(f, watchdog=sim.watchdog, first=first, last=last, records=records,
+                                    serial=self.serial)
                 out.append(launch(f"rk_stage_{i}", k, (W,) if self.serial else (W, max(N, E, S)), env, UPDATE,
                                   rk=self.rk, b_i=sc(weights[i]), alpha_next=sc(alphas[i + 1] if not last else 0.0)))
         return out + [self.advance_counter(env)]

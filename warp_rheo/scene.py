@@ -72,6 +72,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "contact": {
         "stiffness": Field("float", 1.0e4, "nonneg", doc="k_contact [N/m]"),
         "damping": Field("float", 10.0, "nonneg", doc="c_contact [N s/m]"),
+        "feature_test": Field("str", "pseudo_normal", choices=("pseudo_normal", "every_face"),
+                              doc="outer-side test of edge and vertex contacts (docs/model.md §5.6)"),
     },
     "sphere": {
         "enabled": Field("bool", True),

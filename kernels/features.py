@@ -1,0 +1,53 @@
+"""The feature set of a scene: what its step needs, fixed when the Model is built (``warp_rheo.model``).
+
+Kernel factories take it plus keyword flags of their own (the watchdog, the CPU's serial variants, a point
+update's part ...) and specialise with ``wp.static``: a scene without texture compiles no texture lookup, a scene
+without a sphere launches no contact kernel.
+"""
+
+from dataclasses import dataclass, replace
+from enum import Enum
+
+import warp as wp
+
+__all__ = ["Features", "PointUpdate", "FEATURE_TESTS"]
+
+FEATURE_TESTS = ("pseudo_normal", "every_face")  # contact.feature_test (docs/model.md §5.6); the first is the default
+
+
+class PointUpdate(Enum):
+    """What a point-update launch integrates (docs/model.md §6.2)."""
+
+    FULL = "full"  # velocity and position (the semi-implicit step)
+    VELOCITY = "velocity"  # velocity only (end-of-step edge state: before the edges' update)
+    POSITION = "position"  # position only (after it)
+
+
+@dataclass(frozen=True)
+class Features:
+    """What a scene needs; the step launches only these kernels (and compiles only these variants)."""
+
+    scalar: type  # wp.float32 or wp.float64
+    edges: bool = True  # three-element edges (kv or cv > 0)
+    area: bool = True  # area preservation (k_area > 0)
+    volume: bool = True  # volume preservation (k_volume > 0)
+    floor: bool = True
+    friction: bool = False  # Coulomb friction on the floor
+    spheres: int = 0  # rigid spheres a world (the dropped sphere, the haptic proxy)
+    textured: bool = False  # a sphere meets a height or normal map
+    axial: bool = False  # voigt_damping = "axial"
+    force_clamp: bool = False  # paper_force_clamp
+    gradient: bool = False  # shape_forces = "gradient"
+    end_of_step_edges: bool = False  # edge_state_update = "end_of_step"
+    substeps: int = 1
+    feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
+
+    def __post_init__(self):
+        if self.scalar not in (wp.float32, wp.float64):
+            raise ValueError(f"Features.scalar must be wp.float32 or wp.float64, got {self.scalar!r}")
+        if self.feature_test not in FEATURE_TESTS:
+            raise ValueError(f"feature_test must be one of {', '.join(FEATURE_TESTS)}, got {self.feature_test!r}")
+
+    def but(self, **changes) -> "Features":
+        """The same features with some changed (for tests and tools that build one kernel)."""
+        return replace(self, **changes)
