@@ -106,13 +106,15 @@ def test_solver_process_death_zeroes_the_device_force_within_the_timeout():
 
 def test_clamp_holds_in_the_running_loop():
     press = Script("deep", (0.0, 0.2), ((0.0, 0.0, 0.0), (0.0, -0.5, 0.0)), ((1.0, 0.0, 0.0, 0.0),) * 2)
-    cfg = _config(press)
+    cfg = _config(press, safety=SafetyConfig(max_force=9.0, timeout=20e-3, workspace=1.0))  # 0.5 m: inside
     with Bridge(cfg) as bridge:
         bridge.start()
         bridge.begin()
         end = time.perf_counter() + 5.0
+        step = 0
         while bridge.trace.count < 300 and time.perf_counter() < end:
-            bridge.block["proxy"].write(1, time.perf_counter_ns(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            step += 1  # a live solver: its step advances (a frozen one is a safety stop)
+            bridge.block["proxy"].write(step, time.perf_counter_ns(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             time.sleep(0.001)
         bridge.stop()
         rows = bridge.trace_rows
@@ -125,17 +127,19 @@ def test_clamp_holds_in_the_running_loop():
     assert np.all(step <= cfg.safety.max_force_rate * dt + 1e-9)
 
 
-def test_a_dead_bridge_is_detected_and_the_solver_carries_on():
+def test_a_dead_bridge_is_detected_and_ends_the_session():
     scene = load_scene(SCENE)
     spec = device_spec("sim", script=builtin_script("idle"))
-    events = []
-    res = run_session(scene, spec, 0.8, make_solver=MockSolver, rt=False, warmup=False,
-                      kill_bridge_at=0.25, on_event=events.append)
+    t0 = time.perf_counter()
+    res = run_session(scene, spec, 3.0, make_solver=MockSolver, rt=False, warmup=False, kill_bridge_at=0.25)
+    assert time.perf_counter() - t0 < 2.5, "the session must end when the bridge dies, not run on"
     assert res.summary["bridge_dead"] is True
-    assert events and "bridge" in events[0]
+    stop = res.summary["safety_stop"]
+    assert stop["reason"] == "bridge_dead" and stop["detected_by"] == "session" and stop["t_s"] >= 0.25
     assert res.summary["bridge_dead_at_s"] >= 0.25
-    assert res.summary["solver_sim_time_s"] > 0.5, "the solver must carry on after the bridge died"
+    assert res.summary["solver_sim_time_s"] < 1.0, "the solver must not carry on after the bridge died"
     assert len(res.trace) > 0  # the trace up to the death survives
+    assert any("bridge" in m for _, m in res.events)
 
 
 def test_bridge_reports_a_device_that_cannot_open():

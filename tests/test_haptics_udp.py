@@ -52,8 +52,10 @@ def test_udp_device_round_trips_with_the_bridge_on_localhost():
             assert drv.sock.getsockname()[0] == "127.0.0.1"
             got = None
             end = time.perf_counter() + 10.0
+            step = 0
             while time.perf_counter() < end:
-                bridge.block["proxy"].write(1, time.perf_counter_ns(), 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+                step += 1  # a live solver's step advances
+                bridge.block["proxy"].write(step, time.perf_counter_ns(), 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
                 drv.send_pose(dev_pos, (0.9238795, 0.3826834, 0.0, 0.0), velocity=(0.0, 0.0, 0.0))
                 got = drv.poll()
                 if got is not None and got[1] >= 20 and got[6] == 0:  # acked a recent pose, force fully on

@@ -19,8 +19,11 @@ record      writer    payload
                       number of missed ticks; its time stamp is the bridge's heartbeat
 ==========  ========  =====================================================================
 
-plus plain cells ``stop`` (solver -> bridge), ``state`` and ``start_ns``. Nobody waits: a reader that
-catches a write in progress retries a few times and otherwise keeps its last snapshot.
+plus plain cells ``stop`` and ``fault`` (solver -> bridge: a safety stop the solver side detected),
+``state``, ``start_ns``, ``trip`` and ``trip_tick`` (bridge: the latched safety stop and its tick) and
+``peer`` (bridge: the UDP driver's port, so that the solver side can zero it if the bridge dies). Nobody
+waits: a reader that catches a write in progress retries a few times and otherwise keeps its last
+snapshot.
 
 Each tick (``BridgeCore.step``): read the device; publish its pose; read the latest proxy state;
 **recompute** the virtual-coupling force from that proxy state and the *current* device pose
@@ -28,6 +31,16 @@ Each tick (``BridgeCore.step``): read the device; publish its pose; read the lat
 so between solver updates the device feels its own motion against the proxy, never a stale constant;
 make it safe (:mod:`~warp_rheo.haptics.safety`: watchdog, clamp, slew limit); send it; publish the
 status; append a trace row.
+
+Safety stop: each tick also checks the device pose (finite, inside the device's workspace, no jump
+faster than the device can move), the proxy (finite, inside ``proxy_slack`` times the workspace mapped
+to the world), that the solver's step keeps advancing while it publishes (a frozen world), and the
+solver's ``fault`` cell. The first failure latches (:meth:`~warp_rheo.haptics.safety.ForceSafety.trip`):
+the force ramps to zero within the timeout and stays zero, every later force carries ``FLAG_FAULT``,
+the target the solver sees is held at the last good pose, and the ``trip`` cell tells the solver side,
+which ends the session. The force age is measured from the publish time of the first proxy state of
+the current solver step, so a solver that republishes a frozen state with fresh time stamps is seen
+ageing like a dead one.
 
 Timing: absolute deadlines ``start + k * period`` on ``perf_counter_ns``; sleep until ``spin`` before
 the deadline (0.6 ms under SCHED_FIFO, 0.15 ms without), then spin. A tick more than half a period
@@ -49,7 +62,7 @@ import os
 import time
 from dataclasses import dataclass, field
 
-from .safety import FLAG_NO_SOLVER, ForceSafety, SafetyConfig
+from .safety import FAULT_SOLVER_FROZEN, FLAG_FAULT, FLAG_NO_SOLVER, FLAG_STALE, ForceSafety, PoseGuard, SafetyConfig
 from .shm import SharedBlock, TraceRing, check_platform
 
 __all__ = ["Workspace", "BridgeConfig", "BridgeCore", "Bridge", "BridgeError", "LAYOUT", "TRACE_COLUMNS",
@@ -67,6 +80,10 @@ LAYOUT = {
     "stop": None,  # solver -> bridge: 1 = stop
     "state": None,  # bridge: STATE_*
     "start_ns": None,  # solver -> bridge: perf_counter_ns of tick 0 (0 = not yet)
+    "fault": None,  # solver -> bridge: FAULT_* code of a safety stop detected by the solver side (0 = none)
+    "trip": None,  # bridge: FAULT_* code of the latched safety stop (0 = none)
+    "trip_tick": None,  # bridge: the tick it latched at
+    "peer": None,  # bridge: UDP driver address, (IPv4 as u32) << 16 | port (0 = none)
     "pose": ("qq3d4d3d3d3dqq", POSE_FIELDS),
     "proxy": ("qqd3d3d3d", PROXY_FIELDS),
     "status": ("qq3d3dqdqqq", STATUS_FIELDS),
@@ -94,6 +111,7 @@ TRACE_COLUMNS = (
     "sim_time",  # [s] solver time of that proxy state
     "work_us",  # [us] compute time of this tick
     "buttons",
+    "fault",  # FAULT_* code of the latched safety stop (0: none; FLAG_FAULT is set from then on)
 )
 
 STATE_NEW, STATE_READY, STATE_RUNNING, STATE_STOPPED, STATE_ERROR = 0, 1, 2, 3, 4
@@ -223,7 +241,19 @@ class BridgeCore:
         self.trace = trace
         self.device = device
         self.t0_ns = t0_ns
-        self.safety = ForceSafety(config.safety, getattr(device, "max_force", None))
+        sc = config.safety
+        self.safety = ForceSafety(sc, getattr(device, "max_force", None))
+        self.guard = PoseGuard(sc.workspace if sc.workspace is not None else getattr(device, "workspace", 0.06),
+                               sc.max_speed if sc.max_speed is not None else getattr(device, "max_speed", 5.0),
+                               sc.jump_tolerance, sc.proxy_slack)
+        self._timeout_ns = int(sc.timeout * 1e9)
+        self._period_s = config.period_ns * 1e-9
+        self._step = None  # solver step of the latest proxy state, and since when [ns] / which version it holds
+        self._step_since = 0
+        self._step_version = 0
+        self._hold = None  # after a safety stop: the target held (last good pose)
+        self._peer = None
+        self.trip_tick = None
         ws = config.workspace
         self._R = tuple(float(c) for c in ws.rotation)
         self._s = float(ws.scale)
@@ -237,37 +267,63 @@ class BridgeCore:
         self.missed = 0
         self.last_force = (0.0, 0.0, 0.0)
 
+    def _trip(self, code: int, tick: int) -> None:
+        if self.safety.trip(code):
+            self.trip_tick = tick
+            self.block.set_cell("trip_tick", tick)
+            self.block.set_cell("trip", code)
+
     def step(self, tick: int, now_ns: int, dt: float, late_ns: int) -> None:
         """Serve one tick at time ``now_ns`` [ns]; ``dt`` [s] since the previous tick."""
         work0 = time.perf_counter_ns()
-        pose = self.device.read(tick, (now_ns - self.t0_ns) * 1e-9)
-        px, py, pz = pose.position
-        if not pose.connected:
+        t_dev = (now_ns - self.t0_ns) * 1e-9
+        pose = self.device.read(tick, t_dev)
+        safety = self.safety
+        if not safety.fault:
+            code = self.block.cell("fault")  # a safety stop the solver side detected
+            if not code and pose.connected:
+                code = self.guard.check_pose(pose.position, pose.velocity, pose.orientation, t_dev,
+                                             tick * self._period_s)
+            if code:
+                self._trip(code, tick)
+        px, py, pz = pose.position  # what the device reported (the trace records it, bad or not)
+        if safety.fault:  # the world is driven no further: the target stays at the last good pose, at rest
+            if self._hold is None:
+                self._hold = self._prev_pos if self._prev_pos is not None else (0.0, 0.0, 0.0)
+            ux, uy, uz = self._hold
             vx = vy = vz = 0.0
-        elif pose.velocity is not None:
-            vx, vy, vz = pose.velocity
-        elif self._prev_pos is None or dt <= 0:
-            vx = vy = vz = 0.0
-        else:  # finite difference through a first-order low-pass
-            a = 1.0 - math.exp(-self._wc * dt)
-            q = self._prev_pos
-            ux, uy, uz = self._vel
-            vx = ux + a * ((px - q[0]) / dt - ux)
-            vy = uy + a * ((py - q[1]) / dt - uy)
-            vz = uz + a * ((pz - q[2]) / dt - uz)
-        self._prev_pos = (px, py, pz)
+        else:
+            ux, uy, uz = px, py, pz
+            if not pose.connected:
+                vx = vy = vz = 0.0
+            elif pose.velocity is not None:
+                vx, vy, vz = pose.velocity
+            elif self._prev_pos is None or dt <= 0:
+                vx = vy = vz = 0.0
+            else:  # finite difference through a first-order low-pass
+                a = 1.0 - math.exp(-self._wc * dt)
+                q = self._prev_pos
+                wx, wy, wz = self._vel
+                vx = wx + a * ((px - q[0]) / dt - wx)
+                vy = wy + a * ((py - q[1]) / dt - wy)
+                vz = wz + a * ((pz - q[2]) / dt - wz)
+            self._prev_pos = (px, py, pz)
         self._vel = (vx, vy, vz)
         R, s, o = self._R, self._s, self._o
-        tx = o[0] + s * (R[0] * px + R[1] * py + R[2] * pz)
-        ty = o[1] + s * (R[3] * px + R[4] * py + R[5] * pz)
-        tz = o[2] + s * (R[6] * px + R[7] * py + R[8] * pz)
+        tx = o[0] + s * (R[0] * ux + R[1] * uy + R[2] * uz)
+        ty = o[1] + s * (R[3] * ux + R[4] * uy + R[5] * uz)
+        tz = o[2] + s * (R[6] * ux + R[7] * uy + R[8] * uz)
         tvx = s * (R[0] * vx + R[1] * vy + R[2] * vz)
         tvy = s * (R[3] * vx + R[4] * vy + R[5] * vz)
         tvz = s * (R[6] * vx + R[7] * vy + R[8] * vz)
         qw, qx, qy, qz = pose.orientation
         pflags = (1 if pose.connected else 0) | (2 if self.device.dof == 6 else 0)
-        self.pose_rec.write(tick, now_ns, px, py, pz, qw, qx, qy, qz, vx, vy, vz, tx, ty, tz, tvx, tvy, tvz,
+        self.pose_rec.write(tick, now_ns, ux, uy, uz, qw, qx, qy, qz, vx, vy, vz, tx, ty, tz, tvx, tvy, tvz,
                             pose.buttons, pflags)
+        peer = getattr(self.device, "peer", None)
+        if peer != self._peer:
+            self._peer = peer
+            self.block.set_cell("peer", _pack_peer(peer))
 
         version, prox = self.proxy_rec.read()
         if prox is None:
@@ -278,7 +334,18 @@ class BridgeCore:
             sim_time = math.nan
         else:
             step, t_pub, sim_time, xpx, xpy, xpz, vpx, vpy, vpz = prox[:9]
-            age = max(0, now_ns - t_pub) * 1e-9
+            if step != self._step:  # the age counts from the first state of this solver step
+                self._step, self._step_since, self._step_version = step, t_pub, version
+            age = max(0, now_ns - self._step_since) * 1e-9
+            if not safety.fault:
+                # proxy in device coordinates: R^T (x - o) / s
+                ex, ey, ez = (xpx - o[0]) / s, (xpy - o[1]) / s, (xpz - o[2]) / s
+                code = self.guard.check_proxy((R[0] * ex + R[3] * ey + R[6] * ez, R[1] * ex + R[4] * ey + R[7] * ez,
+                                               R[2] * ex + R[5] * ey + R[8] * ez), (vpx, vpy, vpz))
+                if not code and version != self._step_version and now_ns - self._step_since > self._timeout_ns:
+                    code = FAULT_SOLVER_FROZEN  # republished, fresh time stamps, but the world no longer steps
+                if code:
+                    self._trip(code, tick)
             k, c = self._k, self._c
             # -F_vc: the device is pulled toward the proxy (MODEL.md 5, virtual coupling)
             rwx = -(k * (tx - xpx) - c * (vpx - tvx))
@@ -288,7 +355,7 @@ class BridgeCore:
         rdx = fs * (R[0] * rwx + R[3] * rwy + R[6] * rwz)  # R^T: world -> device frame
         rdy = fs * (R[1] * rwx + R[4] * rwy + R[7] * rwz)
         rdz = fs * (R[2] * rwx + R[5] * rwy + R[8] * rwz)
-        fx, fy, fz, gain, flags = self.safety.apply(rdx, rdy, rdz, age, dt)
+        fx, fy, fz, gain, flags = safety.apply(rdx, rdy, rdz, age, dt)
         if prox is None:
             flags |= FLAG_NO_SOLVER
         self.device.write((fx, fy, fz), (0.0, 0.0, 0.0), age, flags)
@@ -297,9 +364,33 @@ class BridgeCore:
         self.status_rec.write(tick, now_ns, fx, fy, fz, rwx, rwy, rwz, age_ns, gain, flags, self.missed, version)
         if self.trace is not None:
             self.trace.append((
-                (now_ns - self.t0_ns) * 1e-9, tick, dt * 1e3, late_ns * 1e-3, px, py, pz, qw, qx, qy, qz, vx, vy, vz,
+                t_dev, tick, dt * 1e3, late_ns * 1e-3, px, py, pz, qw, qx, qy, qz, vx, vy, vz,
                 tx, ty, tz, xpx, xpy, xpz, rdx, rdy, rdz, fx, fy, fz, age * 1e3, gain, flags, step, sim_time,
-                (time.perf_counter_ns() - work0) * 1e-3, pose.buttons))
+                (time.perf_counter_ns() - work0) * 1e-3, pose.buttons, safety.fault))
+
+    def final_flags(self) -> int:
+        """Flags of the zero force sent when the loop ends: stale, and the safety stop if one latched."""
+        return FLAG_STALE | (FLAG_FAULT if self.safety.fault else 0)
+
+
+def _pack_peer(peer) -> int:
+    if not peer:
+        return 0
+    try:
+        import socket
+
+        return int.from_bytes(socket.inet_aton(peer[0]), "big") << 16 | (int(peer[1]) & 0xFFFF)
+    except (OSError, ValueError, TypeError, IndexError):
+        return 0
+
+
+def unpack_peer(value: int):
+    """``(host, port)`` of a ``peer`` cell, or None."""
+    if not value:
+        return None
+    import socket
+
+    return socket.inet_ntoa(int(value >> 16).to_bytes(4, "big")), int(value & 0xFFFF)
 
 
 def _bridge_main(config: BridgeConfig, block_name: str, trace_name: str, conn, parent_pid: int) -> None:
@@ -332,7 +423,8 @@ def _bridge_main(config: BridgeConfig, block_name: str, trace_name: str, conn, p
         gc.enable()
         if device is not None:
             try:
-                device.write((0.0, 0.0, 0.0))
+                tripped = block is not None and block.shm is not None and block.cell("trip")
+                device.write((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.inf, FLAG_STALE | (FLAG_FAULT if tripped else 0))
                 device.close()
             except Exception as e:
                 report.setdefault("error", f"closing the device: {e}")
@@ -400,8 +492,10 @@ def _loop(config: BridgeConfig, block: SharedBlock, trace: TraceRing, device, pa
         if not tick & 15 and os.getppid() != parent_pid:
             reason = "parent died"
             break
-    device.write((0.0, 0.0, 0.0))
+    device.write((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.inf, core.final_flags())
     wall = (clock() - start) * 1e-9
+    if core.safety.fault:
+        report["safety_stop"] = {"code": core.safety.fault, "tick": core.trip_tick}
     report.update(stopped=reason, ticks=tick, missed=core.missed, seqlock_retries=core.proxy_rec.retries,
                   seqlock_failures=core.proxy_rec.failures, loop_wall_s=wall, cpu_s=time.process_time(),
                   cpu_share=time.process_time() / wall if wall > 0 else None)

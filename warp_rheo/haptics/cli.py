@@ -6,8 +6,16 @@ devices also ``DIR/haptic_trace_untextured.csv`` (the same motion on the same ob
 texture), ``DIR/haptic_force.png`` and ``DIR/haptic_summary.json`` (loop rate, jitter, force age,
 safety activity, solver rate).
 
-Exit codes: 0 done; 2 bad input (one line on stderr); 3 the run finished but failed a safety
-invariant (a force older than the watchdog allows reached the device) or the bridge died.
+Before anything starts, the scene's time step is checked against the stable estimate like ``warp-rheo
+run`` does (:func:`warp_rheo.stability.check_dt`; ``--force`` runs anyway) and the Warp ``--device`` is
+looked up.
+
+Exit codes: 0 done; 2 bad input (one line on stderr: a bad scene or option, a time step above the stable
+estimate, a missing Warp device); 3 a **safety stop** ended the session (a failed or frozen solver world,
+a non-finite or out-of-workspace proxy, an absurd or jumping device pose, a dead bridge: the device force
+was ramped to zero and held there; one line on stderr, ``safety_stop`` in ``haptic_summary.json``, the
+untextured twin is not run), or the run finished but a force older than the watchdog allows reached the
+device.
 """
 
 from __future__ import annotations
@@ -54,6 +62,14 @@ def register(subparsers) -> argparse.ArgumentParser:
     h.add_argument("--timeout-ms", type=float, default=20.0, help="watchdog: a force older than this is zero")
     h.add_argument("--max-force", type=float, help="[N] force clamp (default: the scene's pointer.max_force)")
     h.add_argument("--max-force-rate", type=float, default=2000.0, help="[N/s] slew-rate limit of the force")
+    h.add_argument("--workspace", type=float, metavar="M",
+                   help="[m] half-extent of the device's workspace box (device frame); a pose outside it, or a proxy "
+                        "outside twice it, is a safety stop (default: the device's: Falcon and udp 0.06, sim and "
+                        "replay 0.15)")
+    h.add_argument("--max-speed", type=float, metavar="M/S",
+                   help="[m/s] fastest the device can move; a pose jump faster than this is a safety stop "
+                        "(default: the device's, 5)")
+    h.add_argument("--force", action="store_true", help="run even if the time step exceeds the stable estimate")
     h.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO or CPU pinning")
     h.add_argument("--compare", dest="compare", action="store_true", default=None,
                    help="also run the untextured twin (default for sim and replay)")
@@ -83,6 +99,7 @@ def _prepare(args):
     """Validate everything before any process starts; returns what the runs need."""
     import math
 
+    from warp_rheo.errors import UserError
     from warp_rheo.scene import SceneError, load_scene
 
     from .devices import DeviceError, falcon_available, load_replay_csv
@@ -96,7 +113,7 @@ def _prepare(args):
         raise _Bad(str(e)) from None
     if not scene.pointer.enabled:
         raise _Bad(f"{args.scene}: the scene has no haptic pointer (set [pointer] enabled = true)")
-    for name in ("duration", "scale", "timeout_ms", "max_force", "max_force_rate"):
+    for name in ("duration", "scale", "timeout_ms", "max_force", "max_force_rate", "workspace", "max_speed"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
             raise _Bad(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
@@ -104,9 +121,16 @@ def _prepare(args):
         raise _Bad(f"--udp-port must be in 0..65535, got {args.udp_port}")
     try:
         safety = SafetyConfig(max_force=args.max_force or scene.pointer.max_force, max_force_rate=args.max_force_rate,
-                              timeout=args.timeout_ms * 1e-3)
+                              timeout=args.timeout_ms * 1e-3, workspace=args.workspace, max_speed=args.max_speed)
     except ValueError as e:
         raise _Bad(str(e)) from None
+    if not args.force:  # the same refusal as `warp-rheo run` (a world that fails pushes the device for nothing)
+        from warp_rheo.stability import check_dt
+
+        try:
+            check_dt(scene)
+        except UserError as e:
+            raise _Bad(str(e)) from None
     script = None
     scale = args.scale
     duration = args.duration
@@ -153,6 +177,12 @@ def _prepare(args):
             import warp_rheo.sim  # noqa: F401
         except ImportError as e:
             raise _Bad(f"the Warp solver is not available ({e}); try --solver mock") from None
+        from warp_rheo.cli import CliError, _device
+
+        try:
+            _device(args.device)
+        except CliError as e:
+            raise _Bad(str(e)) from None
     return scene, script, scale, duration, safety, compare, out
 
 
@@ -205,6 +235,7 @@ def main(args) -> int:
     if compare:
         runs.append(("untextured", untextured_twin(scene)))
     results = {}
+    stop = None
     for label, sc in runs:
         spec, used_script = _spec(args, sc, script, scale)
         say(f"{label}: {args.device_backend} device, {duration:g} s, {args.clock} clock, scale {scale:g} ...")
@@ -217,10 +248,13 @@ def main(args) -> int:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_BAD_INPUT
         results[label] = (res, used_script)
+        if res.summary.get("safety_stop"):  # the session is over: no twin after a safety stop
+            stop = {"run": label, **res.summary["safety_stop"]}
+            break
     names = {"textured": "haptic_trace.csv", "run": "haptic_trace.csv", "untextured": "haptic_trace_untextured.csv"}
     summary = {"scene": str(args.scene), "device_backend": args.device_backend, "script": args.script
                if args.device_backend == "sim" else None, "workspace_scale": scale, "duration_s": duration,
-               "clock": args.clock, "runs": {}}
+               "clock": args.clock, "safety_stop": stop, "runs": {}}
     for label, (res, _) in results.items():
         write_trace_csv(out / names[label], res.trace)
         summary["runs"][label] = res.summary
@@ -243,9 +277,14 @@ def main(args) -> int:
             print(f"error: {label}: {s['stale_force_violations']} ticks sent a force older than the watchdog allows",
                   file=sys.stderr)
             failed = True
-        if s.get("bridge_dead"):
-            failed = True
     say(f"-> {out / 'haptic_trace.csv'}, {out / 'haptic_force.png'}")
+    if stop is not None:
+        tick = f", tick {stop['tick']}" if stop.get("tick") is not None else ""
+        zero = (f"; the device force was ramped to zero in {stop['force_zero_after_ms']:g} ms and held there"
+                if stop.get("force_zero_after_ms") is not None else "; the device force was zeroed")
+        print(f"error: safety stop ({stop['reason']}) in the {stop['run']} run at t = {stop['t_s']:.3f} s{tick}: "
+              f"{stop['message']}{zero}; the session ended", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_FAILED if failed else 0
 
 

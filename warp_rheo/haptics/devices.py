@@ -76,6 +76,8 @@ class Device:
     name = "device"
     dof = 3  # 3: position; 6: position and orientation
     max_force = 9.0  # [N] the device's own limit
+    workspace = 0.06  # [m] half-extent of its workspace box (device frame); a pose outside it is a safety stop
+    max_speed = 5.0  # [m/s] fastest it can move; a pose that jumped faster is a safety stop
 
     def open(self) -> None:
         pass
@@ -90,7 +92,8 @@ class Device:
         pass
 
     def describe(self) -> dict:
-        return {"backend": self.name, "dof": self.dof, "max_force": self.max_force}
+        return {"backend": self.name, "dof": self.dof, "max_force": self.max_force, "workspace_m": self.workspace,
+                "max_speed_m_s": self.max_speed}
 
 
 class SimDevice(Device):
@@ -102,6 +105,7 @@ class SimDevice(Device):
     """
 
     name = "sim"
+    workspace = 0.15  # the built-in scripts reach 0.1 m (the slide) and 0.06 m (the press)
 
     def __init__(self, script, period: float = 1e-3, max_force: float = 9.0):
         self.script = script
@@ -163,6 +167,7 @@ class ReplayDevice(Device):
     """
 
     name = "replay"
+    workspace = 0.15
 
     def __init__(self, path, period: float = 1e-3, max_force: float = 9.0):
         self.path = str(path)
@@ -212,13 +217,15 @@ class UdpDevice(Device):
 
     Binds ``127.0.0.1:port`` only. Each tick drains the socket and keeps the newest pose; a pose older
     than ``stale_after`` [s] marks the device disconnected (the bridge then holds the last position with
-    zero velocity). Forces go to the address of the latest pose datagram.
+    zero velocity). Forces go to the address of the latest pose datagram. A well-formed pose datagram
+    with a non-finite number is passed on as a non-finite pose (the bridge's safety stop), not dropped.
+    ``workspace`` and ``max_speed`` are the driven device's (default: a Falcon's, 0.06 m and 5 m/s).
     """
 
     name = "udp"
 
     def __init__(self, port: int = _udp.DEFAULT_PORT, host: str = "127.0.0.1", stale_after: float = 0.05,
-                 max_force: float = 9.0, dof: int = 6):
+                 max_force: float = 9.0, dof: int = 6, workspace: float | None = None, max_speed: float | None = None):
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise DeviceError(f"udp device binds to localhost only, got host {host!r}")
         self.port = int(port)
@@ -234,6 +241,12 @@ class UdpDevice(Device):
         self.last_rx = None  # time [s] of the last pose datagram
         self.received = 0
         self.rejected = 0
+        self.nonfinite = 0
+        self.last_flags = 0
+        if workspace is not None:
+            self.workspace = workspace
+        if max_speed is not None:
+            self.max_speed = max_speed
 
     def open(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -257,8 +270,11 @@ class UdpDevice(Device):
                 continue
             p = _udp.unpack_pose(data)
             if p is None:
-                self.rejected += 1
-                continue
+                p = _udp.unpack_pose(data, finite=False)
+                if p is None:
+                    self.rejected += 1
+                    continue
+                self.nonfinite += 1
             got, self.peer = p, addr
             self.received += 1
         if got is not None:
@@ -278,6 +294,7 @@ class UdpDevice(Device):
     def write(self, force, torque=ZERO3, age: float = 0.0, flags: int = 0) -> None:
         if self.peer is None:
             return
+        self.last_flags = flags
         age_us = int(age * 1e6) if math.isfinite(age) else 0xFFFFFFFF
         pkt = _udp.pack_force(self.tick, self.ack, time.perf_counter_ns() // 1000, force, torque, age_us, flags)
         try:
@@ -289,14 +306,18 @@ class UdpDevice(Device):
         if self.sock is not None:
             if self.peer is not None:
                 try:
-                    self.sock.sendto(_udp.pack_force(self.tick, self.ack, 0, ZERO3, ZERO3, 0, 2), self.peer)
+                    # zero force, stale (2), and the latched safety stop (32) if there was one
+                    flags = 2 | (self.last_flags & 32)
+                    self.sock.sendto(_udp.pack_force(self.tick + 1, self.ack, time.perf_counter_ns() // 1000, ZERO3,
+                                                     ZERO3, 0xFFFFFFFF, flags), self.peer)
                 except OSError:
                     pass
             self.sock.close()
             self.sock = None
 
     def describe(self) -> dict:
-        return {**super().describe(), "port": self.port, "received": self.received, "rejected": self.rejected}
+        return {**super().describe(), "port": self.port, "received": self.received, "rejected": self.rejected,
+                "nonfinite": self.nonfinite}
 
 
 def _find_falcon_c() -> str | None:
@@ -425,7 +446,7 @@ def make_device(spec: dict) -> Device:
     """Build a device from a picklable spec: ``{"backend": ..., ...backend options}``.
 
     ``sim``: ``script`` (a Script dict), ``period``; ``replay``: ``path``, ``period``; ``udp``: ``port``,
-    ``stale_after``; ``falcon``: ``sdk`` ("auto" | "dhd" | "nifalcon"), ``firmware``.
+    ``stale_after``, ``workspace``, ``max_speed``; ``falcon``: ``sdk`` ("auto" | "dhd" | "nifalcon"), ``firmware``.
     """
     backend = spec.get("backend")
     if backend == "sim":
@@ -436,7 +457,8 @@ def make_device(spec: dict) -> Device:
         return ReplayDevice(spec["path"], spec.get("period", 1e-3), spec.get("max_force", 9.0))
     if backend == "udp":
         return UdpDevice(spec.get("port", _udp.DEFAULT_PORT), spec.get("host", "127.0.0.1"),
-                         spec.get("stale_after", 0.05), spec.get("max_force", 9.0), spec.get("dof", 6))
+                         spec.get("stale_after", 0.05), spec.get("max_force", 9.0), spec.get("dof", 6),
+                         spec.get("workspace"), spec.get("max_speed"))
     if backend == "falcon":
         return FalconDevice(spec.get("sdk", "auto"), firmware=spec.get("firmware"))
     raise DeviceError(f"unknown device backend {backend!r} (backends: {', '.join(BACKENDS)})")

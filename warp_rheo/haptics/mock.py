@@ -1,7 +1,8 @@
 """A NumPy-free stand-in for the solver's pointer API, to test the bridge without Warp.
 
 :class:`MockSolver` has the interface of :class:`warp_rheo.Simulator` that the haptic session uses
-(``set_pointer_target``, ``step``, ``pointer_state``, ``time``, ``scene``), and simulates only the proxy
+(``set_pointer_target``, ``step``, ``pointer_state``, ``completed_steps``, ``failures``, ``time``, ``scene``),
+and simulates only the proxy
 sphere against a **rigid** box top face (the object at rest, no deformation), textured as MODEL.md
 section 5 says (height map lowers the contact point, normal map tilts the contact normal, bilinear
 lookups with ``uv = (0, 0)`` at the image's bottom-left). It is a test double, not physics to report:
@@ -42,9 +43,11 @@ class MockSolver:
         scene: a :class:`warp_rheo.scene.Scene` with ``[pointer]`` (and optionally ``[texture]``).
         gravity: whether the proxy feels the scene's gravity.
         step_cost: [s] busy time added to each step, to mimic a slower solver in tests.
+        fail_at_step: the world fails at this step (tests): like the Simulator's watchdog, it is frozen from
+            then on (``completed_steps`` stops, ``failures()`` names it, the proxy keeps its last state).
     """
 
-    def __init__(self, scene, gravity: bool = True, step_cost: float = 0.0):
+    def __init__(self, scene, gravity: bool = True, step_cost: float = 0.0, fail_at_step: int | None = None):
         self.scene = scene
         p = scene.pointer
         self.r = p.radius
@@ -68,6 +71,8 @@ class MockSolver:
         self.time = 0.0
         self.steps = 0
         self.step_cost = step_cost
+        self.fail_at_step = fail_at_step
+        self.failed_at = None
         tex = scene.texture
         self.height = self.normal = None
         self.h_max = tex.height_scale
@@ -113,9 +118,20 @@ class MockSolver:
         f = max(0.0, self.k * phi - self.c * (v[0] * nx + v[1] * ny + v[2] * nz))
         return f * nx, f * ny, f * nz
 
+    def completed_steps(self):
+        import numpy as np
+
+        return np.array([self.steps], dtype=np.int64)
+
+    def failures(self) -> list[dict]:
+        return [] if self.failed_at is None else [{"world": 0, "step": self.failed_at + 1, "kind": "mock"}]
+
     def step(self, n: int = 1) -> None:
         dt, m = self.dt, self.m
         for _ in range(int(n)):
+            if self.failed_at is not None or (self.fail_at_step is not None and self.steps >= self.fail_at_step):
+                self.failed_at = self.steps
+                return
             x, v, t, tv = self.x, self.v, self.target, self.target_v
             fc = self.contact_force(x, v)
             f = [self.k_vc * (t[i] - x[i]) - self.c_vc * (v[i] - tv[i]) + fc[i] + m * self.g[i] for i in range(3)]

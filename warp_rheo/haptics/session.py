@@ -15,9 +15,21 @@ Two clocks:
 Solver pacing in ``realtime``: ``"realtime"`` (sim time follows the wall clock) or ``"free"`` (step as
 fast as possible: the heaviest load, for the benchmark).
 
-Failure handling: if the bridge dies (or stops beating for ``bridge_timeout``), the solver carries on
-with the last device pose at zero velocity, and the session reports it (``summary["bridge_dead"]``
-and an event); if the solver dies, the bridge's watchdog takes the device force to zero.
+Failure handling (docs/haptics.md, "Safety stop"). A solver that stops updating: the bridge's
+watchdog takes the device force to zero (and back up when it resumes). A **safety stop** ends the
+session instead, with ``summary["safety_stop"]`` (reason, message, time, tick, who detected it):
+
+- the solver's world failed (``Simulator.failures()``, ``completed_steps`` short of the steps asked for):
+  detected here, right after the step, and passed to the bridge through the ``fault`` cell;
+- a frozen world, a non-finite or out-of-workspace proxy, a non-finite, out-of-workspace or jumping
+  device pose: detected by the bridge (:mod:`~warp_rheo.haptics.bridge`), which latches and raises
+  the ``trip`` cell;
+- the bridge process died or stopped beating for ``bridge_timeout``: a silent bridge is killed, and for
+  the ``udp`` device this process sends the driver zero-force datagrams (flags stale and safety stop)
+  from the bridge's port in its place.
+
+After a stop the solver is stepped no more; the session waits (bounded) until the bridge has ramped
+the force to exactly zero, stops it (a final zero force) and returns.
 """
 
 from __future__ import annotations
@@ -29,8 +41,24 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bridge import LAYOUT, TRACE_COLUMNS, Bridge, BridgeConfig, BridgeCore, Workspace
-from .safety import FLAG_CLAMPED, FLAG_RATE_LIMITED, FLAG_STALE, FLAG_WATCHDOG, SafetyConfig
+from .bridge import LAYOUT, TRACE_COLUMNS, Bridge, BridgeConfig, BridgeCore, Workspace, unpack_peer
+from .safety import (
+    FAULT_BRIDGE_DEAD,
+    FAULT_POSE_JUMP,
+    FAULT_POSE_NONFINITE,
+    FAULT_POSE_OUTSIDE,
+    FAULT_PROXY_NONFINITE,
+    FAULT_PROXY_OUTSIDE,
+    FAULT_SOLVER_FAILED,
+    FAULT_SOLVER_FROZEN,
+    FLAG_CLAMPED,
+    FLAG_FAULT,
+    FLAG_RATE_LIMITED,
+    FLAG_STALE,
+    FLAG_WATCHDOG,
+    SafetyConfig,
+    fault_name,
+)
 from .shm import SharedBlock, TraceRing
 
 __all__ = ["SessionResult", "run_session", "make_workspace", "surface_gap", "untextured_twin", "trace_stats",
@@ -47,8 +75,9 @@ class SessionResult:
     Attributes:
         trace: bridge trace, one row per device tick, columns ``TRACE_COLUMNS``, NumPy ``[ticks, ncols]``.
         solver: solver log, one row per solver update, columns ``SOLVER_COLUMNS``.
-        summary: statistics and reports (JSON-serialisable).
-        events: ``(wall time [s], message)`` of notable events (bridge death, ...).
+        summary: statistics and reports (JSON-serialisable); ``summary["safety_stop"]`` is None, or the
+            safety stop that ended the session (:func:`run_session`).
+        events: ``(wall time [s], message)`` of notable events (bridge death, a safety stop, ...).
     """
 
     trace: object
@@ -59,6 +88,10 @@ class SessionResult:
 
     def col(self, name: str):
         return self.trace[:, self.columns.index(name)]
+
+    @property
+    def safety_stop(self) -> dict | None:
+        return self.summary.get("safety_stop")
 
 
 def solver_factory(device: str = "cpu"):
@@ -183,13 +216,90 @@ def run_session(scene, spec: dict, duration: float, *, clock: str = "realtime", 
                          on_ready)
 
 
+def _completed(sim, requested: int) -> int:
+    """Steps world 0 has really completed (a failed world stops counting); ``requested`` if the solver
+    cannot say."""
+    f = getattr(sim, "completed_steps", None)
+    return int(f()[0]) if f is not None else int(requested)
+
+
 def _publish(rec, sim, steps, t_ns, target, tvel, k, c):
+    """Publish the proxy state, stamped with the solver's *completed* step (a frozen world shows as such)."""
     pos, vel = sim.pointer_state()
     x = [float(a) for a in pos]
     v = [float(a) for a in vel]
     f = [k * (target[i] - x[i]) - c * (v[i] - tvel[i]) for i in range(3)]
-    rec.write(steps, t_ns, float(sim.time), *x, *v, *f)
+    rec.write(_completed(sim, steps), t_ns, float(sim.time), *x, *v, *f)
     return x, f
+
+
+def _solver_failure(sim, done: int, requested: int) -> str:
+    fails = getattr(sim, "failures", lambda: [])()
+    if fails:
+        f = fails[0]
+        return (f"the solver's world failed at step {f['step']} ({f['kind']} produced a non-finite or runaway "
+                f"value)")
+    return f"the solver's world stopped advancing at step {done} of {requested}"
+
+
+def _fmt3(v) -> str:
+    return "(" + ", ".join(f"{float(c):.4g}" for c in v) + ")"
+
+
+def _describe_trip(code: int, row, cfg: BridgeConfig, device: dict) -> str:
+    """One sentence for a safety stop the bridge latched, from its trace row at the trip tick."""
+    C = TRACE_COLUMNS.index
+    pose = row[[C("dev_x"), C("dev_y"), C("dev_z")]] if row is not None else None
+    proxy = row[[C("proxy_x"), C("proxy_y"), C("proxy_z")]] if row is not None else None
+    sc = cfg.safety
+    ws = sc.workspace if sc.workspace is not None else device.get("workspace_m")
+    speed = sc.max_speed if sc.max_speed is not None else device.get("max_speed_m_s")
+    at = f" {_fmt3(pose)} m" if pose is not None else ""
+    if code == FAULT_SOLVER_FROZEN:
+        step = int(row[C("proxy_step")]) if row is not None else -1
+        return (f"the solver's world stopped advancing at step {step} while its state kept being published "
+                f"(frozen for over {sc.timeout * 1e3:g} ms)")
+    if code == FAULT_PROXY_NONFINITE:
+        return "the proxy state is not finite (the solver diverged)"
+    if code == FAULT_PROXY_OUTSIDE:
+        return (f"the proxy left the workspace: at {_fmt3(proxy)} m (world), beyond {sc.proxy_slack:g} x the "
+                f"device's +-{ws} m mapped to the world" if proxy is not None else "the proxy left the workspace")
+    if code == FAULT_POSE_NONFINITE:
+        return f"the device reported a non-finite pose{at}"
+    if code == FAULT_POSE_OUTSIDE:
+        return f"the device pose{at} lies outside its workspace (+-{ws} m, device frame; --workspace)"
+    if code == FAULT_POSE_JUMP:
+        return f"the device pose jumped to{at}, faster than the device can move ({speed:g} m/s; --max-speed)"
+    if code == FAULT_SOLVER_FAILED:
+        return "the solver's world failed"
+    return f"safety stop {fault_name(code)}"
+
+
+def _stop_record(code, t_s, tick, by, message) -> dict:
+    return {"reason": fault_name(code), "code": int(code), "message": message, "t_s": round(float(t_s), 6),
+            "tick": None if tick is None else int(tick), "detected_by": by}
+
+
+def _finish_stop(stop: dict | None, rows, cfg: BridgeConfig) -> None:
+    """Fill in the trip tick and when the force reached exactly zero for good, from the trace."""
+    if stop is None or rows is None or len(rows) == 0:
+        return
+    import numpy as np
+
+    C = TRACE_COLUMNS.index
+    flagged = np.nonzero(rows[:, C("flags")].astype(np.int64) & FLAG_FAULT)[0]
+    if len(flagged):
+        i = int(flagged[0])
+        if stop.get("tick") is None:
+            stop["tick"] = int(rows[i, C("tick")])
+            stop["t_s"] = round(float(rows[i, C("t")]), 6)
+        f = np.abs(rows[i:, [C("fx"), C("fy"), C("fz")]]).sum(axis=1)
+        nz = np.nonzero(f > 0)[0]
+        j = i + (int(nz[-1]) + 1 if len(nz) else 0)
+        if j < len(rows):
+            stop["force_zero_tick"] = int(rows[j, C("tick")])
+            stop["force_zero_after_ms"] = round(float(rows[j, C("t")] - rows[i, C("t")]) * 1e3, 3)
+        stop["force_at_trip_n"] = float(np.linalg.norm(rows[max(i - 1, 0), [C("fx"), C("fy"), C("fz")]]))
 
 
 def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> SessionResult:
@@ -213,9 +323,16 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
         sim.set_pointer_target(target, tvel)
         _publish(block["proxy"], sim, 0, 0, target, tvel, k, c)
         steps = 0
+        stop = None
         for tick in range(ticks):
             now = tick * period_ns
             core.step(tick, now, period_ns * 1e-9, 0)
+            if stop is None and core.safety.fault:
+                stop = _stop_record(core.safety.fault, now * 1e-9, core.trip_tick, "bridge", None)
+            if stop is not None:  # the solver is stepped no more; serve zero-going forces until they are zero
+                if core.last_force == (0.0, 0.0, 0.0) and core.trip_tick is not None and tick >= core.trip_tick + 3:
+                    break
+                continue
             _, pose = block["pose"].read()
             target, tvel = list(pose[12:15]), list(pose[15:18])
             sim.set_pointer_target(target, tvel)
@@ -223,16 +340,32 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
             if due > steps:
                 sim.step(due - steps)
                 n, steps = due - steps, due
+                done = _completed(sim, steps)
+                if done < steps:  # the world failed: the bridge latches at the next tick
+                    block.set_cell("fault", FAULT_SOLVER_FAILED)
+                    stop = _stop_record(FAULT_SOLVER_FAILED, now * 1e-9, None, "solver",
+                                        _solver_failure(sim, done, steps))
+                    continue
                 x, f = _publish(block["proxy"], sim, steps, now, target, tvel, k, c)
                 log.append((now * 1e-9, float(sim.time), steps, n, 0.0, *target, *x, *f, 0.0))
+        device.write((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.inf, core.final_flags())
         rows = trace.snapshot()
+        if stop is not None:
+            if stop["message"] is None:
+                C = TRACE_COLUMNS.index
+                hit = rows[rows[:, C("tick")] == stop["tick"]]
+                stop["message"] = _describe_trip(stop["code"], hit[0] if len(hit) else None, cfg, device.describe())
+            stop["tick"] = core.trip_tick
+            _finish_stop(stop, rows, cfg)
     finally:
         device.close()
         trace.close()
         block.close()
     solver = np.array(log, dtype=float).reshape(-1, len(SOLVER_COLUMNS))
-    summary = {"clock": "lockstep", "device": device.describe(), **trace_stats(rows, cfg), **_solver_stats(solver)}
-    return SessionResult(rows, solver, summary)
+    summary = {"clock": "lockstep", "device": device.describe(), "safety_stop": stop, **trace_stats(rows, cfg),
+               **_solver_stats(solver)}
+    events = [(stop["t_s"], f"safety stop ({stop['reason']}): {stop['message']}")] if stop else []
+    return SessionResult(rows, solver, summary, events)
 
 
 def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_timeout, max_batch, on_event,
@@ -243,9 +376,9 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
 
     events = []
 
-    def event(t, msg):
+    def event(t, msg, notify=True):
         events.append((round(t, 4), msg))
-        if on_event is not None:
+        if notify and on_event is not None:
             on_event(msg)
 
     prev_affinity = None
@@ -269,6 +402,9 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
     bridge = Bridge(cfg)
     log = []
     dead_at = None
+    stop = None
+    ready: dict = {}
+    final: dict = {}
     gc.collect()
     gc.freeze()  # the solver's long-lived objects leave the collector's generations: shorter pauses
     try:
@@ -292,6 +428,7 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
         start = bridge.begin(clock() + 30_000_000)
         proxy = bridge.block["proxy"]
         pose_rec = bridge.block["pose"]
+        block = bridge.block
         _publish(proxy, sim, 0, clock(), target, tvel, k, c)
         steps = 0
         end = start + int(duration * 1e9)
@@ -304,26 +441,33 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
                 _publish(proxy, sim, 0, now, target, tvel, k, c)
                 time.sleep(min(-t_rel, 0.001))
                 continue
-            if dead_at is None:
-                _, pose = pose_rec.read()
-                if pose is not None:
-                    target, tvel = list(pose[12:15]), list(pose[15:18])
-                    pose_age = (now - pose[1]) * 1e-6
-                else:
-                    pose_age = math.nan
-                if kill_bridge_at is not None and t_rel >= kill_bridge_at:
-                    kill_bridge_at = None
-                    bridge.kill()
-                hb = bridge.heartbeat_age(now)  # inf until the first tick's status
-                silent = hb > bridge_timeout if math.isfinite(hb) else t_rel > 1.0
-                if silent or not bridge.alive():
-                    dead_at = t_rel
-                    why = "exited" if not bridge.alive() else f"silent for over {bridge_timeout * 1e3:.0f} ms"
-                    event(t_rel, f"bridge process {why} at t = {t_rel:.3f} s; the solver carries on "
-                                 "with the last device pose")
-                    tvel = [0.0, 0.0, 0.0]
+            _, pose = pose_rec.read()
+            if pose is not None:
+                target, tvel = list(pose[12:15]), list(pose[15:18])
+                pose_age = (now - pose[1]) * 1e-6
             else:
                 pose_age = math.nan
+            if kill_bridge_at is not None and t_rel >= kill_bridge_at:
+                kill_bridge_at = None
+                bridge.kill()
+            hb = bridge.heartbeat_age(now)  # inf until the first tick's status
+            silent = hb > bridge_timeout if math.isfinite(hb) else t_rel > 1.0
+            if silent or not bridge.alive():
+                dead_at = t_rel
+                why = "exited" if not bridge.alive() else f"was silent for over {bridge_timeout * 1e3:.0f} ms"
+                bridge.kill()  # a silent bridge must not come back and push a force
+                zeroed = _zero_udp_driver(bridge, cfg)
+                msg = f"the bridge process {why}" + (
+                    f"; {zeroed} zero-force datagrams sent to the udp driver in its place" if zeroed else "")
+                stop = _stop_record(FAULT_BRIDGE_DEAD, t_rel, None, "session", msg)
+                stop["zero_datagrams_sent"] = zeroed
+                break
+            trip = block.cell("trip")
+            if trip:  # the bridge latched a safety stop: step no more, let it ramp the force to zero
+                stop = _stop_record(trip, block.cell("trip_tick") * cfg.period_ns * 1e-9, block.cell("trip_tick"),
+                                    "bridge", None)
+                _wind_down(bridge, cfg)
+                break
             if pacing == "free":
                 n = 1
             else:
@@ -340,6 +484,12 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
             sim.step(n)
             s1 = clock()
             steps += n
+            done = _completed(sim, steps)
+            if done < steps:  # the world failed (the watchdog froze it): tell the bridge, publish no more
+                block.set_cell("fault", FAULT_SOLVER_FAILED)
+                stop = _stop_record(FAULT_SOLVER_FAILED, t_rel, None, "solver", _solver_failure(sim, done, steps))
+                _wind_down(bridge, cfg)
+                break
             x, f = _publish(proxy, sim, steps, clock(), target, tvel, k, c)
             log.append((t_rel, float(sim.time), steps, n, (s1 - s0) * 1e-6, *target, *x, *f, pose_age))
         final = bridge.stop()
@@ -363,10 +513,78 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
             except OSError:
                 pass
     solver = np.array(log, dtype=float).reshape(-1, len(SOLVER_COLUMNS))
+    if stop is not None:
+        if stop["message"] is None:
+            C = TRACE_COLUMNS.index
+            hit = rows[rows[:, C("tick")] == stop["tick"]] if len(rows) else rows
+            stop["message"] = _describe_trip(stop["code"], hit[0] if len(hit) else None, cfg,
+                                             ready.get("device", {}))
+        if stop["code"] != FAULT_BRIDGE_DEAD:
+            if stop["tick"] is None and final.get("safety_stop"):
+                stop["tick"] = final["safety_stop"].get("tick")
+            _finish_stop(stop, rows, cfg)
+        event(stop["t_s"], f"safety stop ({stop['reason']}): {stop['message']}", notify=False)
     summary = {"clock": "realtime", "pacing": pacing, "duration_s": duration, "solver_policy": solver_policy,
                "bridge": {"ready": ready, "final": final}, "bridge_dead": dead_at is not None,
-               "bridge_dead_at_s": dead_at, **trace_stats(rows, cfg), **_solver_stats(solver)}
+               "bridge_dead_at_s": dead_at, "safety_stop": stop, **trace_stats(rows, cfg), **_solver_stats(solver)}
     return SessionResult(rows, solver, summary, events)
+
+
+def _wind_down(bridge: Bridge, cfg: BridgeConfig, limit: float | None = None) -> bool:
+    """After a safety stop: wait until the bridge has latched and sends exactly zero (a few ticks of it).
+    Bounded by ``limit`` [s] (default ten watchdog timeouts, at least 0.5 s); returns whether it got there."""
+    limit = limit if limit is not None else max(0.5, 10 * cfg.safety.timeout)
+    end = time.perf_counter() + limit
+    status = bridge.block["status"]
+    zero_since = None
+    while time.perf_counter() < end and bridge.alive():
+        _, st = status.read()
+        if st is not None and bridge.block.cell("trip") and int(st[10]) & FLAG_FAULT:
+            if st[2] == 0.0 and st[3] == 0.0 and st[4] == 0.0:
+                zero_since = st[0] if zero_since is None else zero_since
+                if st[0] >= zero_since + 3:
+                    return True
+        time.sleep(0.001)
+    return False
+
+
+def _zero_udp_driver(bridge: Bridge, cfg: BridgeConfig, count: int = 5) -> int:
+    """The bridge is dead: send the udp driver (if it ever sent a pose) ``count`` zero-force datagrams with
+    flags stale and safety stop, from the bridge's own port where it is free. Returns how many were sent."""
+    if cfg.device.get("backend") != "udp":
+        return 0
+    import socket
+
+    from . import udp
+
+    try:
+        peer = unpack_peer(bridge.block.cell("peer"))
+    except (OSError, ValueError):
+        peer = None
+    if peer is None:
+        return 0
+    _, st = bridge.block["status"].read()
+    seq = int(st[0]) + 1 if st is not None else 0
+    port = bridge.ready_report.get("device", {}).get("port", 0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 0
+    try:
+        try:
+            sock.bind(("127.0.0.1", int(port)))
+        except OSError:
+            sock.bind(("127.0.0.1", 0))
+        for i in range(count):
+            pkt = udp.pack_force(seq + i, 0, time.perf_counter_ns() // 1000, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                                 0xFFFFFFFF, FLAG_STALE | FLAG_FAULT)
+            try:
+                sock.sendto(pkt, peer)
+                sent += 1
+            except OSError:
+                pass
+            time.sleep(0.001)
+    finally:
+        sock.close()
+    return sent
 
 
 def _pct(a, qs):

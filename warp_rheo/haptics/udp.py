@@ -25,7 +25,8 @@ Force, warp_rheo -> driver (56 bytes, ``<4sHHIIQ3f3fII``)::
       0    4 char[4]  magic "WRHF"
       4    2 u16      version = 1
       6    2 u16      flags: 1 watchdog ramping, 2 stale (force is zero), 4 clamped, 8 rate-limited,
-                      16 no solver update yet (the FLAG_* bits of warp_rheo.haptics.safety)
+                      16 no solver update yet, 32 safety stop: latched, the force ramps to zero and
+                      stays zero until the session ends (the FLAG_* bits of warp_rheo.haptics.safety)
       8    4 u32      seq: bridge tick
      12    4 u32      ack: seq of the latest pose datagram received
      16    8 u64      t_us: bridge clock [us] (CLOCK_MONOTONIC)
@@ -36,7 +37,10 @@ Force, warp_rheo -> driver (56 bytes, ``<4sHHIIQ3f3fII``)::
 
 Driver obligations: send a pose every servo tick; apply the latest force; and keep **its own**
 watchdog: if no force datagram arrived for 20 ms, command zero force (the link, or warp_rheo, is
-gone). A minimal C driver for libnifalcon is in ``README_section.md``.
+gone). On flag 32 (safety stop) the session is over: keep zero force. When the session ends, the
+last datagram is a zero force with flag 2 (and 32 after a safety stop); if the bridge process dies,
+the solver process sends such zero-force datagrams from the bridge's port in its place. A minimal
+C driver for libnifalcon is in ``docs/haptics.md``.
 """
 
 from __future__ import annotations
@@ -71,17 +75,23 @@ def pack_pose(seq: int, t_us: int, position, orientation=(1.0, 0.0, 0.0, 0.0), v
                      buttons & _U32, 0)
 
 
-def unpack_pose(data: bytes):
-    """``(seq, t_us, position, orientation, velocity or None, buttons, flags)``, or None if not a valid pose."""
+def unpack_pose(data: bytes, finite: bool = True):
+    """``(seq, t_us, position, orientation, velocity or None, buttons, flags)``, or None if not a valid pose.
+
+    With ``finite=False`` a well-formed datagram carrying NaN or infinite numbers is returned as it is (the
+    bridge turns it into a safety stop); by default it is invalid."""
     if len(data) != POSE.size:
         return None
     magic, version, flags, seq, t_us, px, py, pz, qw, qx, qy, qz, vx, vy, vz, buttons, _ = POSE.unpack(data)
     if magic != POSE_MAGIC or version != VERSION:
         return None
     vals = (px, py, pz, qw, qx, qy, qz, vx, vy, vz)
-    if not all(math.isfinite(c) for c in vals):
-        return None
     q = (qw, qx, qy, qz) if flags & POSE_ORIENTATION else (1.0, 0.0, 0.0, 0.0)
+    if not all(math.isfinite(c) for c in vals):
+        if finite:
+            return None
+        v = (vx, vy, vz) if flags & POSE_VELOCITY else None
+        return seq, t_us, (px, py, pz), q, v, buttons, flags
     n = math.sqrt(sum(c * c for c in q))
     if not n > 0:
         return None
