@@ -21,8 +21,9 @@ publishing), a non-finite or out-of-workspace proxy, a non-finite or out-of-work
 device pose jump faster than the device can physically move (:class:`PoseGuard`), the solver's own
 report of a failed world, a dead bridge. :meth:`ForceSafety.trip` latches the first one (its ``FAULT_*``
 code): from then on the force ramps linearly from the last force sent to zero over ``timeout - grace``
-(within the watchdog timeout), and stays **exactly 0** with :data:`FLAG_FAULT` set until the session
-ends; nothing un-latches it.
+(within the watchdog timeout; faster where the watchdog's own gain is lower, so no force older than the
+timeout is sent either), and stays **exactly 0** with :data:`FLAG_FAULT` set until the session ends;
+nothing un-latches it.
 
 Pure Python floats (no NumPy): this runs in the 1 kHz loop and costs about 2 us.
 """
@@ -147,6 +148,7 @@ class ForceSafety:
         self.fault = 0  # FAULT_* code of the latched safety stop, 0 while none
         self._fault_force = (0.0, 0.0, 0.0)
         self._fault_elapsed = 0.0
+        self._fault_gain = 1.0
 
     def reset(self) -> None:
         """Forget the last force (not a latched safety stop: that lasts until the session ends)."""
@@ -159,6 +161,7 @@ class ForceSafety:
         self.fault = int(code)
         self._fault_force = self.prev
         self._fault_elapsed = 0.0
+        self._fault_gain = 1.0
         return True
 
     def apply(self, fx: float, fy: float, fz: float, age: float, dt: float):
@@ -174,7 +177,10 @@ class ForceSafety:
         """
         if self.fault:  # latched: ramp the last force sent down to zero, then exactly zero for good
             self._fault_elapsed += max(dt, 0.0)
-            g = 1.0 - self._fault_elapsed / self.ramp
+            # the ramp, never above the watchdog's gain (no force older than the timeout) nor above its last value
+            g = min(self._fault_gain, 1.0 - self._fault_elapsed / self.ramp,
+                    watchdog_gain(age, self.grace, self.timeout))
+            self._fault_gain = g
             if not g > 0.0:
                 self.prev = (0.0, 0.0, 0.0)
                 return 0.0, 0.0, 0.0, 0.0, FLAG_FAULT | FLAG_STALE

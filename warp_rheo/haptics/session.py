@@ -324,14 +324,18 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
         _publish(block["proxy"], sim, 0, 0, target, tvel, k, c)
         steps = 0
         stop = None
+        zero_since = None
+        hold = _zero_hold_ticks(cfg)
         for tick in range(ticks):
             now = tick * period_ns
             core.step(tick, now, period_ns * 1e-9, 0)
             if stop is None and core.safety.fault:
                 stop = _stop_record(core.safety.fault, now * 1e-9, core.trip_tick, "bridge", None)
-            if stop is not None:  # the solver is stepped no more; serve zero-going forces until they are zero
-                if core.last_force == (0.0, 0.0, 0.0) and core.trip_tick is not None and tick >= core.trip_tick + 3:
-                    break
+            if stop is not None:  # the solver is stepped no more; ramp to zero, serve zero a while, end
+                if core.safety.fault and core.last_force == (0.0, 0.0, 0.0):
+                    zero_since = tick if zero_since is None else zero_since
+                    if tick >= zero_since + hold:
+                        break
                 continue
             _, pose = block["pose"].read()
             target, tvel = list(pose[12:15]), list(pose[15:18])
@@ -530,10 +534,18 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
     return SessionResult(rows, solver, summary, events)
 
 
+def _zero_hold_ticks(cfg: BridgeConfig) -> int:
+    """Ticks of exactly zero force served after a safety stop's ramp, before the session ends: one watchdog
+    timeout (at least 3)."""
+    return max(3, int(math.ceil(cfg.safety.timeout * 1e9 / cfg.period_ns)))
+
+
 def _wind_down(bridge: Bridge, cfg: BridgeConfig, limit: float | None = None) -> bool:
-    """After a safety stop: wait until the bridge has latched and sends exactly zero (a few ticks of it).
-    Bounded by ``limit`` [s] (default ten watchdog timeouts, at least 0.5 s); returns whether it got there."""
+    """After a safety stop: wait until the bridge has latched and sends exactly zero, for
+    :func:`_zero_hold_ticks`. Bounded by ``limit`` [s] (default ten watchdog timeouts, at least 0.5 s);
+    returns whether it got there."""
     limit = limit if limit is not None else max(0.5, 10 * cfg.safety.timeout)
+    hold = _zero_hold_ticks(cfg)
     end = time.perf_counter() + limit
     status = bridge.block["status"]
     zero_since = None
@@ -542,7 +554,7 @@ def _wind_down(bridge: Bridge, cfg: BridgeConfig, limit: float | None = None) ->
         if st is not None and bridge.block.cell("trip") and int(st[10]) & FLAG_FAULT:
             if st[2] == 0.0 and st[3] == 0.0 and st[4] == 0.0:
                 zero_since = st[0] if zero_since is None else zero_since
-                if st[0] >= zero_since + 3:
+                if st[0] >= zero_since + hold:
                     return True
         time.sleep(0.001)
     return False
