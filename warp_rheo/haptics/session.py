@@ -224,12 +224,13 @@ def _completed(sim, requested: int) -> int:
 
 
 def _publish(rec, sim, steps, t_ns, target, tvel, k, c):
-    """Publish the proxy state, stamped with the solver's *completed* step (a frozen world shows as such)."""
+    """Publish the proxy state, stamped with ``steps``: the solver's *completed* steps (:func:`_completed`), so
+    that a frozen world shows as one to the bridge."""
     pos, vel = sim.pointer_state()
     x = [float(a) for a in pos]
     v = [float(a) for a in vel]
     f = [k * (target[i] - x[i]) - c * (v[i] - tvel[i]) for i in range(3)]
-    rec.write(_completed(sim, steps), t_ns, float(sim.time), *x, *v, *f)
+    rec.write(int(steps), t_ns, float(sim.time), *x, *v, *f)
     return x, f
 
 
@@ -350,7 +351,7 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
                     stop = _stop_record(FAULT_SOLVER_FAILED, now * 1e-9, None, "solver",
                                         _solver_failure(sim, done, steps))
                     continue
-                x, f = _publish(block["proxy"], sim, steps, now, target, tvel, k, c)
+                x, f = _publish(block["proxy"], sim, done, now, target, tvel, k, c)
                 log.append((now * 1e-9, float(sim.time), steps, n, 0.0, *target, *x, *f, 0.0))
         device.write((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.inf, core.final_flags())
         rows = trace.snapshot()
@@ -463,6 +464,8 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
                 zeroed = _zero_udp_driver(bridge, cfg)
                 msg = f"the bridge process {why}" + (
                     f"; {zeroed} zero-force datagrams sent to the udp driver in its place" if zeroed else "")
+                falcon = _zero_falcon(cfg)
+                msg += f"; {falcon}" if falcon else ""
                 stop = _stop_record(FAULT_BRIDGE_DEAD, t_rel, None, "session", msg)
                 stop["zero_datagrams_sent"] = zeroed
                 break
@@ -494,7 +497,7 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
                 stop = _stop_record(FAULT_SOLVER_FAILED, t_rel, None, "solver", _solver_failure(sim, done, steps))
                 _wind_down(bridge, cfg)
                 break
-            x, f = _publish(proxy, sim, steps, clock(), target, tvel, k, c)
+            x, f = _publish(proxy, sim, done, clock(), target, tvel, k, c)
             log.append((t_rel, float(sim.time), steps, n, (s1 - s0) * 1e-6, *target, *x, *f, pose_age))
         final = bridge.stop()
         rows = bridge.trace.snapshot()
@@ -558,6 +561,25 @@ def _wind_down(bridge: Bridge, cfg: BridgeConfig, limit: float | None = None) ->
                     return True
         time.sleep(0.001)
     return False
+
+
+def _zero_falcon(cfg: BridgeConfig) -> str | None:
+    """The bridge is dead: open the Falcon from this process and command zero force (best effort; untested on
+    hardware). Returns what happened, or None for other devices."""
+    if cfg.device.get("backend") != "falcon":
+        return None
+    try:
+        from .devices import make_device
+
+        dev = make_device(cfg.device)
+        dev.open()
+        try:
+            dev.write((0.0, 0.0, 0.0))
+        finally:
+            dev.close()
+        return "zero force commanded to the Falcon from the solver process"
+    except Exception as e:  # whatever the SDK raises: say so, never mask the stop
+        return f"the Falcon could not be reached to zero it ({type(e).__name__}: {e}); its own firmware must"
 
 
 def _zero_udp_driver(bridge: Bridge, cfg: BridgeConfig, count: int = 5) -> int:
