@@ -252,7 +252,9 @@ def _summary_stop(out: Path):
     if not p.is_file():
         return None
     s = json.loads(p.read_text())
-    return s.get("safety_stop", "absent (no such entry)"), list(s.get("runs", {}))
+    return s.get("safety_stop", "absent (no such entry)"), {k: {"solver_sim_time_s": r.get("solver_sim_time_s"),
+                                                               "ticks": r.get("ticks")}
+                                                           for k, r in s.get("runs", {}).items()}
 
 
 def _datagram_facts(got: list, t_event: float) -> dict:
