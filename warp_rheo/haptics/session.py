@@ -520,6 +520,9 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
             except OSError:
                 pass
     solver = np.array(log, dtype=float).reshape(-1, len(SOLVER_COLUMNS))
+    if stop is None and final.get("safety_stop"):  # latched in the session's last moments
+        fs = final["safety_stop"]
+        stop = _stop_record(fs["code"], (fs.get("tick") or 0) * cfg.period_ns * 1e-9, fs.get("tick"), "bridge", None)
     if stop is not None:
         if stop["message"] is None:
             C = TRACE_COLUMNS.index
