@@ -128,6 +128,30 @@ def test_pose_guard_limits():
         SafetyConfig(max_speed=0.0)
 
 
+def test_udp_device_does_not_let_a_burst_hide_a_bad_pose():
+    """Several datagrams drained in one tick: a non-finite or out-of-workspace one is passed on, not the newest."""
+    from warp_rheo.haptics.devices import UdpDevice
+
+    dev = UdpDevice(port=0)
+    dev.open()
+    try:
+        dev.set_limits((0.06, 0.06, 0.06))
+        with udp.UdpDriver(dev.port) as drv:
+            for bad in ((math.nan, 0.0, 0.0), (0.0, -1e6, 0.0)):
+                drv.send_pose((0.0, 0.0, 0.0))
+                drv.send_pose(bad)
+                drv.send_pose((0.001, 0.0, 0.0))
+                time.sleep(0.05)
+                p = dev.read(1, 0.0).position
+                assert not math.isfinite(p[0]) if math.isnan(bad[0]) else p[1] == -1e6
+            drv.send_pose((0.0, 0.0, 0.0))
+            drv.send_pose((0.001, 0.0, 0.0))
+            time.sleep(0.05)
+            assert dev.read(2, 0.0).position == pytest.approx((0.001, 0.0, 0.0))  # all good: the newest
+    finally:
+        dev.close()
+
+
 # ---- sim backend (lockstep) -------------------------------------------------------------------------------
 def test_sim_failed_world_ramps_the_force_to_zero_and_ends_the_session():
     scene = _scene()

@@ -246,6 +246,8 @@ class BridgeCore:
         self.guard = PoseGuard(sc.workspace if sc.workspace is not None else getattr(device, "workspace", 0.06),
                                sc.max_speed if sc.max_speed is not None else getattr(device, "max_speed", 5.0),
                                sc.jump_tolerance, sc.proxy_slack)
+        if hasattr(device, "set_limits"):  # a device that batches readings screens them with the same box
+            device.set_limits(self.guard.workspace)
         self._timeout_ns = int(sc.timeout * 1e9)
         self._period_s = config.period_ns * 1e-9
         self._step = None  # solver step of the latest proxy state, and since when [ns] / which version it holds

@@ -218,7 +218,9 @@ class UdpDevice(Device):
     Binds ``127.0.0.1:port`` only. Each tick drains the socket and keeps the newest pose; a pose older
     than ``stale_after`` [s] marks the device disconnected (the bridge then holds the last position with
     zero velocity). Forces go to the address of the latest pose datagram. A well-formed pose datagram
-    with a non-finite number is passed on as a non-finite pose (the bridge's safety stop), not dropped.
+    with a non-finite number is passed on as a non-finite pose (the bridge's safety stop), not dropped;
+    and where one tick drains several datagrams, a non-finite or out-of-workspace one among them is
+    passed on rather than the newest (a burst must not hide a bad pose from the bridge's checks).
     ``workspace`` and ``max_speed`` are the driven device's (default: a Falcon's, 0.06 m and 5 m/s).
     """
 
@@ -243,6 +245,7 @@ class UdpDevice(Device):
         self.rejected = 0
         self.nonfinite = 0
         self.last_flags = 0
+        self._box = None  # workspace half-extents the bridge checks (set_limits), to screen drained datagrams
         if workspace is not None:
             self.workspace = workspace
         if max_speed is not None:
@@ -258,9 +261,20 @@ class UdpDevice(Device):
         self.port = self.sock.getsockname()[1]
         self.sock.setblocking(False)
 
+    def set_limits(self, workspace) -> None:
+        """The workspace box [m] the bridge's pose checks use: a drained datagram outside it is passed on."""
+        self._box = tuple(float(c) for c in workspace)
+
+    def _bad(self, pos, vel, quat) -> bool:
+        vals = (*pos, *quat, *(vel or ()))
+        if not all(math.isfinite(c) for c in vals):
+            return True
+        b = self._box
+        return b is not None and (abs(pos[0]) > b[0] or abs(pos[1]) > b[1] or abs(pos[2]) > b[2])
+
     def read(self, tick: int, t: float) -> Pose:
         self.tick = tick
-        got = None
+        got = bad = None
         for _ in range(256):  # bounded drain: never spin on a flood
             try:
                 data, addr = self.sock.recvfrom(256)
@@ -277,6 +291,10 @@ class UdpDevice(Device):
                 self.nonfinite += 1
             got, self.peer = p, addr
             self.received += 1
+            if bad is None and not p[6] & _udp.POSE_GOODBYE and self._bad(p[2], p[4], p[3]):
+                bad = p
+        if bad is not None:
+            got = bad
         if got is not None:
             seq, _t_us, pos, quat, vel, buttons, flags = got
             self.ack = seq
