@@ -26,8 +26,8 @@ from pathlib import Path
 
 __all__ = ["register", "main"]
 
-EXIT_BAD_INPUT = 2
-EXIT_FAILED = 3
+from ..cli_common import EXIT_BAD_INPUT, CliError, get_device, parse_overrides
+from ..cli_common import EXIT_FAILED_RUN as EXIT_FAILED
 
 
 class _Bad(Exception):
@@ -83,18 +83,6 @@ def register(subparsers) -> argparse.ArgumentParser:
     return h
 
 
-def _overrides(pairs) -> dict:
-    from warp_rheo.scene import parse_value
-
-    out = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise _Bad(f"--set expects key=value, got '{pair}'")
-        out[key.strip()] = parse_value(value.strip())
-    return out
-
-
 def _prepare(args):
     """Validate everything before any process starts; returns what the runs need."""
     import math
@@ -108,8 +96,8 @@ def _prepare(args):
     from .session import surface_gap
 
     try:
-        scene = load_scene(args.scene, _overrides(args.set))
-    except SceneError as e:
+        scene = load_scene(args.scene, parse_overrides(args.set))
+    except (CliError, SceneError) as e:
         raise _Bad(str(e)) from None
     if not scene.pointer.enabled:
         raise _Bad(f"{args.scene}: the scene has no haptic pointer (set [pointer] enabled = true)")
@@ -177,10 +165,8 @@ def _prepare(args):
             import warp_rheo.sim  # noqa: F401
         except ImportError as e:
             raise _Bad(f"the Warp solver is not available ({e}); try --solver mock") from None
-        from warp_rheo.cli import CliError, _device
-
         try:
-            _device(args.device)
+            get_device(args.device)
         except CliError as e:
             raise _Bad(str(e)) from None
     return scene, script, scale, duration, safety, compare, out
