@@ -35,10 +35,14 @@ def ensure_dir(path: str | Path) -> Path:
 
 
 def write_sphere_csv(path: str | Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> None:
-    """Write ``step,t,x,y,z,vx,vy,vz``; row 0 is the initial state. q, qd: [rows, 3]."""
+    """Write ``step,t,x,y,z,vx,vy,vz``; row 0 is the initial state. q, qd: [rows, 3]. Through a temporary
+    name in the same folder, renamed when complete."""
+    from .outputs import atomic_path
+
     rows = np.column_stack([np.arange(len(t)), t, q, qd])
     fmt = ["%d", "%.6f"] + ["%.9g"] * 6
-    np.savetxt(path, rows, delimiter=",", header=CSV_HEADER, comments="", fmt=fmt)
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, rows, delimiter=",", header=CSV_HEADER, comments="", fmt=fmt)
 
 
 def read_sphere_csv(path: str | Path) -> np.ndarray:
@@ -60,7 +64,10 @@ def machine_info(device) -> dict:
 
 
 def write_json(path: str | Path, data: dict) -> None:
-    Path(path).write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    """Write ``data`` as JSON through a temporary name in the same folder (never a half-written file)."""
+    from .outputs import atomic_write_text
+
+    atomic_write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n")
 
 
 def _json_default(o):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import ensure_dir, write_json
+from .io import write_json
 from .runner import run_scene
 from .scene import Scene, load_scene
 
@@ -23,35 +23,106 @@ def paper_scene_path() -> Path:
 
 
 def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, progress: bool = True,
-              usd: str | None = None, usd_every: int = 10) -> dict:
+              usd: str | None = None, usd_every: int = 10, force: bool = False, notify=None) -> dict:
     """Run the experiment twice and write sphere_texture.csv, sphere_notexture.csv and paper_xy.png.
 
     ``usd``: also a USD stage of each run, ``paper_texture.<usd>`` and ``paper_notexture.<usd>`` ("usda",
     "usdc" or "usd") in the output folder.
+
+    Validated like ``warp-rheo run`` before anything runs: the sphere must be enabled, the lattice must fit in
+    memory, and ``dt / substeps`` must be within the stable estimate unless ``force`` (recorded in each
+    summary). The output folder is locked for both runs and cleaned of an earlier run's results first. A run
+    that fails (the watchdog, the energy check) ends the experiment: its rows up to the failure are written,
+    ``paper_summary.json`` names it, and no figure is drawn (:func:`failure_line` gives the one line). An
+    interrupt writes what was computed and ``paper_summary.json`` with ``"interrupted": true``, then raises
+    :class:`~warp_rheo.interrupts.RunInterrupted`.
     """
-    out = ensure_dir(out_dir)
+    from .interrupts import RunInterrupted
+    from .outputs import OutputFolder
+    from .runner import _stderr, validate_scene
+    from .scene import SceneError
+
+    notify = _stderr if notify is None else notify
     scene = scene or load_scene(paper_scene_path())
-    runs = {}
-    for label, textured in (("texture", True), ("notexture", False)):
-        s = scene.with_overrides({"texture.enabled": textured})
-        stage = out / f"paper_{label}.{usd}" if usd else None
-        r = run_scene(s, out, device=device, progress=progress, csv_name=f"sphere_{label}.csv",
-                      summary_name=f"summary_{label}.json", usd_path=stage, usd_every=usd_every)
-        runs[label] = r
-    q_tex = runs["texture"].result.sphere_q[:, 0, 0]
-    q_flat = runs["notexture"].result.sphere_q[:, 0, 0]
-    x0 = scene.sphere.position[0]
-    report = {
-        "device": runs["texture"].summary["device"],
-        "sideways_texture_m": float(np.nanmax(np.abs(q_tex[:, 0] - x0))),
-        "sideways_notexture_m": float(np.nanmax(np.abs(q_flat[:, 0] - x0))),
-        "final_texture": q_tex[-1], "final_notexture": q_flat[-1],
-        "steps_per_second": {k: v.summary["steps_per_second"] for k, v in runs.items()},
-        "finite": all(v.summary["finite"] for v in runs.values()),
-    }
-    plot_paper_xy(out / "paper_xy.png", q_flat, q_tex, scene)
-    write_json(out / "paper_summary.json", report)
+    if not scene.sphere.enabled:
+        raise SceneError("sphere.enabled = false: the paper experiment drops the sphere on the object; enable it "
+                         "(or use `warp-rheo run` for a scene without one)")
+    variants = [("texture", scene.with_overrides({"texture.enabled": True})),
+                ("notexture", scene.with_overrides({"texture.enabled": False}))]
+    for _, s in variants:
+        validate_scene(s, device, 1, force)  # both refused before either runs
+    from .interrupts import Interrupts
+
+    folder = OutputFolder(out_dir)
+    with Interrupts(), folder:
+        out = folder.path
+        keep = [scene.path] if scene.path else []
+        removed = folder.clean(keep=keep)
+        if removed:
+            names = ", ".join(p.name for p in removed[:6]) + (", ..." if len(removed) > 6 else "")
+            notify(f"note: removed {len(removed)} file(s) of an earlier run from {out} ({names})")
+        runs: dict = {}
+        report = {"device": None, "complete": False, "interrupted": False, "failure": None, "figure": None,
+                  "forced": False, "runs": {}, "outputs": []}
+        try:
+            for label, s in variants:
+                stage = out / f"paper_{label}.{usd}" if usd else None
+                try:
+                    r = run_scene(s, out, device=device, progress=progress, csv_name=f"sphere_{label}.csv",
+                                  summary_name=f"summary_{label}.json", usd_path=stage, usd_every=usd_every,
+                                  force=force, clean=False, notify=notify)
+                except RunInterrupted as e:
+                    report["interrupted"] = True
+                    report["interrupt_signal"] = e.signal_name
+                    report["runs"][label] = _run_brief(e.summary)
+                    report["outputs"] += e.summary["outputs"] if e.summary else []
+                    raise
+                runs[label] = r
+                report["device"] = r.summary["device"]
+                report["forced"] = report["forced"] or r.summary["forced"]
+                report["runs"][label] = _run_brief(r.summary)
+                report["outputs"] += r.summary["outputs"]
+                if r.summary["failure"] or not r.summary["finite"]:
+                    f = r.summary["failure"] or {"step": r.summary["steps"], "kind": "non-finite result"}
+                    report["failure"] = {"run": label, **f}
+                    break
+            if report["failure"] is None:
+                q_tex = runs["texture"].result.sphere_q[:, 0, 0]
+                q_flat = runs["notexture"].result.sphere_q[:, 0, 0]
+                x0 = scene.sphere.position[0]
+                report.update({
+                    "complete": True,
+                    "sideways_texture_m": float(np.nanmax(np.abs(q_tex[:, 0] - x0))),
+                    "sideways_notexture_m": float(np.nanmax(np.abs(q_flat[:, 0] - x0))),
+                    "final_texture": q_tex[-1], "final_notexture": q_flat[-1],
+                    "steps_per_second": {k: v.summary["steps_per_second"] for k, v in runs.items()},
+                })
+                plot_paper_xy(out / "paper_xy.png", q_flat, q_tex, scene)
+                report["figure"] = "paper_xy.png"
+                report["outputs"].append("paper_xy.png")
+        finally:
+            report["finite"] = all(v.summary["finite"] for v in runs.values()) and report["failure"] is None
+            report["outputs"].append("paper_summary.json")
+            write_json(out / "paper_summary.json", report)
     return report
+
+
+def _run_brief(summary: dict | None) -> dict | None:
+    if summary is None:
+        return None
+    return {k: summary.get(k) for k in ("steps", "steps_requested", "complete", "interrupted", "failure", "finite",
+                                        "forced")}
+
+
+def failure_line(report: dict, out_dir=None) -> str | None:
+    """The one line (without "error: ") naming why the paper experiment failed, or None."""
+    f = report.get("failure")
+    if not f:
+        return None
+    where = f" (rows up to that step in {Path(out_dir) / ('sphere_' + f['run'] + '.csv')})" if out_dir else ""
+    why = f.get("message") or f"{f['kind']} produced a non-finite or runaway value at step {f['step']}"
+    return f"the paper run with{'out' if f['run'] == 'notexture' else ''} texture failed: {why}{where}; no figure " \
+           f"was drawn"
 
 
 def plot_paper_xy(path: Path, q_flat: np.ndarray, q_tex: np.ndarray, scene: Scene) -> None:
@@ -83,5 +154,10 @@ def plot_paper_xy(path: Path, q_flat: np.ndarray, q_tex: np.ndarray, scene: Scen
     ax.grid(alpha=0.3)
     ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    from .outputs import atomic_path
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)

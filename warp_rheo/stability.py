@@ -12,6 +12,9 @@ How the estimate is made (semi-implicit Euler, every force from the start of the
   mass-weighted linearised stiffness ``M^-1/2 K M^-1/2`` (edges ``kv cd / (cv + cd)``, area and volume at
   rest; the unit-vector forms are not symmetric and their symmetric part is used) and ``gamma`` the largest
   of the damping ``M^-1/2 C M^-1/2``, both by power iteration (or a dense eigen-solve for small lattices).
+  Above ``POWER_MAX_POINTS`` points they are the Gershgorin bound, computed on the sub-lattice of
+  :func:`representative_dims` (every local configuration of the lattice, a few hundred points): the same
+  bound as on the full lattice, in milliseconds and without its arrays (150^3 took 79 s and 13.4 GB before).
   The *combined* term adds the floor (on every surface point), the contact and the spheres to the lattice
   with the triangle inequality, so it bounds the whole system. Every oscillation term is ``OSCILLATION_MARGIN``
   (0.75) times its linear limit: a penalty contact is one-sided, and near the linear limit each impact leaves
@@ -54,6 +57,7 @@ EDGE_STRAIN_MARGIN = 0.1  # compression at which beta = rho - a is evaluated (be
 MODAL_MAX_POINTS = 343  # dense modal analysis of the edge-state term up to this many points (7 x 7 x 7)
 POWER_ITERATIONS = 80
 POWER_MAX_POINTS = 20_000  # above this the lattice terms use the Gershgorin bound (one pass) instead
+MODAL_LIMIT_POINTS = 3_000  # `--method modal` above this would need gigabytes for its dense matrices
 POWER_MARGIN = 1.05  # power iteration approaches the largest eigenvalue from below
 RK4_HALF_DISK = 2.6156  # radius of the largest left half-disk inside RK4's stability region
 RK4_REAL_AXIS = 2.7853  # RK4's stability interval on the negative real axis
@@ -179,14 +183,19 @@ class _Linearised:
     """Stiffness ``K`` and damping ``C`` of the lattice linearised about its rest state, as products with
     [N, 3] arrays (NumPy scatter-adds), and as dense matrices for small lattices."""
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, dims=None):
         from .builder import build_lattice, point_masses, surface_adjacency
 
         o, mat = scene.object, scene.material
-        lat = build_lattice(o.points_per_side, o.spacing, o.center)
+        full = tuple(int(d) for d in o.points_per_side)
+        dims = full if dims is None else tuple(int(d) for d in dims)
+        lat = build_lattice(dims, o.spacing, o.center)
         self.lattice = lat
         self.n = lat.point_count
-        self.mass = point_masses(lat, o.mass, o.mass_distribution)
+        # a sub-lattice carries the full lattice's point masses: equal shares of M, or M by lumped tet volume
+        cells = math.prod(d - 1 for d in dims) / math.prod(d - 1 for d in full)
+        share = lat.point_count / math.prod(full) if o.mass_distribution == "equal" else cells
+        self.mass = point_masses(lat, o.mass * share, o.mass_distribution)
         x = lat.points
         self.edges = lat.edges.astype(np.int64)
         d = x[self.edges[:, 1]] - x[self.edges[:, 0]]
@@ -283,6 +292,18 @@ class _Linearised:
         return out
 
 
+def representative_dims(dims) -> tuple[int, int, int]:
+    """Points per side of the smallest lattice that holds every local configuration of a lattice of ``dims``.
+
+    A point's row of ``K`` (and of ``C``, and the floor's diagonal) depends only on the elements around it: on
+    which faces of the box it lies and on the parity of ``x + y + z`` (the alternating 5-tet split). A side of
+    more than 8 points is cut to 6 or 7, the same parity (so the far face keeps its parity), which leaves interior
+    points of both parities next to every face. Its Gershgorin row sums are then those of the full lattice: the
+    same maximum, computed on a few hundred points instead of millions.
+    """
+    return tuple(int(d) if d <= 8 else 6 + (int(d) % 2) for d in dims)
+
+
 def _gershgorin(lin: _Linearised, k_par: float, k_perp: float, shapes: bool, diag=None) -> float:
     """Gershgorin bound of the largest eigenvalue of ``M^-1 K`` (rigorous, one pass: for large lattices).
 
@@ -356,11 +377,17 @@ def estimate_dt(scene: Scene, method: str = "auto", integrator: str = "euler") -
         return f"{OSCILLATION_MARGIN:g} x linear limit {lim:.3g} s" + (" (RK4)" if rk4 else "")
 
     mat, fl, c, sim = scene.material, scene.floor, scene.contact, scene.simulation
-    lin = _Linearised(scene)
+    n_points = math.prod(int(d) for d in scene.object.points_per_side)
+    if method == "modal" and n_points > MODAL_LIMIT_POINTS:
+        raise StabilityError(f"--method modal: a dense eigen-solve of {n_points:,} points needs about "
+                             f"{(3 * n_points) ** 2 * 8 * 3 / 1e9:.3g} GB; use --method auto or bound (at most "
+                             f"{MODAL_LIMIT_POINTS:,} points for modal)")
+    modal = (method == "modal" or (method == "auto" and n_points <= MODAL_MAX_POINTS))
+    big = n_points > POWER_MAX_POINTS and not modal
+    # a large lattice: the Gershgorin bound on the sub-lattice that holds all its local configurations
+    lin = _Linearised(scene, representative_dims(scene.object.points_per_side) if big else None)
     m_min = float(lin.mass.min())
     inv_sqrt_m = 1.0 / np.sqrt(lin.mass)
-    modal = (method == "modal" or (method == "auto" and lin.n <= MODAL_MAX_POINTS))
-    big = lin.n > POWER_MAX_POINTS and not modal
     terms: list[Term] = []
     extra: dict = {}
 

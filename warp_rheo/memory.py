@@ -1,0 +1,178 @@
+"""The memory a scene's lattice needs, estimated from its counts before anything is allocated.
+
+:func:`estimate_bytes` counts the arrays of the Model, the State and the Simulator from the lattice counts
+(points ``N = nx ny nz``, edges, surface triangles, tets; per world where they differ between worlds) in the
+scene's precision, and the host's NumPy arrays of the build (the lattice topology and its largest temporaries).
+:func:`check_memory` compares them with what is available (``MemAvailable`` of ``/proc/meminfo``, else
+``os.sysconf``; a CUDA device's free memory) and raises :class:`MemoryLimitError` with both figures, so a
+lattice that cannot fit is refused in one line instead of ending in a NumPy or CUDA allocation traceback.
+
+The figures follow ``model.build_model`` and ``sim.Simulator`` as they allocate today; the test
+``tests/test_safety_runs.py`` holds them to within 30 % of the arrays a small lattice really allocates.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+from .errors import UserError
+from .scene import Scene
+
+__all__ = ["MemoryLimitError", "lattice_counts", "estimate_bytes", "available_bytes", "check_memory",
+           "format_bytes", "HEADROOM"]
+
+HEADROOM = 0.9  # of the available memory a run may plan to use (the OS, Python and Warp need the rest)
+
+
+class MemoryLimitError(UserError):
+    """A lattice that needs more memory than the machine has; the message gives both figures."""
+
+
+def lattice_counts(dims) -> dict[str, int]:
+    """Element counts of the box lattice of ``dims`` points per side (``builder.build_lattice``), closed form."""
+    nx, ny, nz = (int(d) for d in dims)
+    cx, cy, cz = nx - 1, ny - 1, nz - 1
+    cells = cx * cy * cz
+    axis_edges = cx * ny * nz + nx * cy * nz + nx * ny * cz
+    diagonals = nx * cy * cz + cx * ny * cz + cx * cy * nz  # one per face square, normal to each axis
+    faces = cy * cz + cx * cz + cx * cy
+    tris = 4 * faces
+    inner = max(nx - 2, 0) * max(ny - 2, 0) * max(nz - 2, 0)
+    return {"points": nx * ny * nz, "edges": axis_edges + diagonals, "tets": 5 * cells, "triangles": tris,
+            "cells": cells, "surface_points": nx * ny * nz - inner, "surface_edges": 3 * tris // 2}
+
+
+def _texture_bytes(scene: Scene, real: int) -> int:
+    tex = scene.texture
+    if not (tex.enabled and (scene.sphere.enabled or scene.pointer.enabled)):
+        return 0
+    total = 0
+    for path, channels in ((tex.height_map if tex.use_height else None, 1),
+                           (tex.normal_map if tex.use_normal else None, 3)):
+        if not path:
+            continue
+        try:
+            from PIL import Image
+
+            with Image.open(path) as im:  # reads the header only
+                w, h = im.size
+        except Exception:  # a missing or bad image is reported by the texture loader, not here
+            continue
+        total += w * h * channels * (real + 8 + 1)  # device array, float64 and uint8 host copies
+    return total
+
+
+def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worlds_differ: bool = False,
+                   device=None) -> dict:
+    """Bytes the simulation of ``scene`` needs, by part.
+
+    Args:
+        scene: the scene (its lattice size and precision are what count).
+        worlds: W, batched worlds of this scene's structure.
+        steps: steps one ``Simulator.run`` call records (the sphere history), default ``simulation.steps``.
+        worlds_differ: the worlds differ in geometry (spacing, centre, mass, a0), so the rest-state arrays are
+            [W, ...] instead of one broadcast row.
+        device: the Warp device (a CPU's lattice path keeps one force slot per column, a GPU's one per cell).
+
+    Returns:
+        ``{"device": bytes of the Warp arrays, "host": peak bytes of the host's NumPy arrays, "counts": the
+        lattice counts, "real_bytes": 4 or 8}``. On the CPU device the Warp arrays are host memory too.
+    """
+    c = lattice_counts(scene.object.points_per_side)
+    real = 8 if scene.simulation.precision == "float64" else 4
+    W = max(int(worlds), 1)
+    G = W if worlds_differ else 1
+    N, E, T, F, C = c["points"], c["edges"], c["tets"], c["triangles"], c["cells"]
+    SV, SE = c["surface_points"], c["surface_edges"]
+    S = int(scene.sphere.enabled) + int(scene.pointer.enabled)
+    steps = scene.simulation.steps if steps is None else int(steps)
+    vec = 3 * real
+    # ---- device (Warp arrays): Model, State, the Simulator's cell slots and the run's sphere history
+    topology = 4 * (2 * E + 3 * F + 4 * T)  # int32 edge, triangle, tet indices
+    rest = real * G * (E + 2 * F + 2 * T + N)  # rest lengths, areas and grads, volumes and grads, inverse masses
+    surface = 4 * (2 * SE + 2 * SE + SV + SV + 1 + 3 * F + F + 1 + 7 * F + F)  # sedge(_tris), svert CSR, tri_nbr, flags
+    uv = F * 3 * 2 * real
+    state = W * (3 * N * vec + E * real) + 6 * W * S * vec
+    build_temp = G * N * (vec + real)  # rest-state kernel input points and lumped volumes
+    nx, ny, nz = (int(d) for d in scene.object.points_per_side)
+    cpu = device is None or str(device).startswith("cpu")
+    row = 2 * ((nx + 1) // 2) * ny
+    cells = 4 * W * row * (nz + (1 if cpu else nz)) * vec  # lattice-path force slots: [W, 4, row nz], [W, 4, row seg]
+    history = 2 * (steps + 1) * W * S * vec
+    images = _texture_bytes(scene, real)
+    device = topology + rest + surface + uv + state + build_temp + cells + history + images
+    # ---- host (NumPy): the lattice (float64 points, int32 topology, uv), surface adjacency temporaries, and
+    # the largest transient of the build: the tets made in int64 before their int32 copy
+    lattice = 24 * N + 8 * E + 16 * T + F * (12 + 1 + 48)
+    adjacency = 120 * F + 16 * SV
+    tets_transient = 200 * C
+    initial = W * N * (24 + vec) + G * N * vec  # q0 (float64 and its cast) and the rest-state input points
+    records = 2 * (steps + 1) * W * S * 3 * (8 + real)  # RunResult copies of the history
+    host = lattice + adjacency + max(tets_transient, initial + 8 * E) + records
+    return {"device": int(device), "host": int(host), "counts": c, "real_bytes": real, "worlds": W}
+
+
+def available_bytes(device=None) -> dict:
+    """``{"host": available host RAM, "device": free memory of a CUDA device or None}`` in bytes (None where
+    unknown)."""
+    host = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    host = int(line.split()[1]) * 1024
+                    break
+    except OSError:
+        pass
+    if host is None:
+        try:
+            host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            host = None
+    dev = None
+    if device is not None:
+        from ._warp import wp
+
+        d = wp.get_device(device)
+        if d.is_cuda:
+            dev = int(getattr(d, "free_memory", 0) or getattr(d, "total_memory", 0)) or None
+    return {"host": host, "device": dev}
+
+
+def format_bytes(n: float) -> str:
+    if n < 1024:
+        return f"{int(n)} B"
+    units = ("KB", "MB", "GB", "TB", "PB", "EB")
+    e = min(int(math.log(n, 1000)), len(units))
+    return f"{n / 1000**e:.3g} {units[e - 1]}" if e else f"{n:.0f} B"
+
+
+def check_memory(scene: Scene, worlds: int = 1, device=None, steps: int | None = None,
+                 worlds_differ: bool = False, available: dict | None = None) -> dict:
+    """Raise :class:`MemoryLimitError` if ``scene`` (``worlds`` worlds) cannot fit; return the estimate.
+
+    On the CPU device host and device arrays share the host's RAM; on a CUDA device the Warp arrays must fit
+    its free memory and the host's NumPy arrays the host's RAM. A limit that cannot be read is not checked.
+    ``available``: the figures to check against (default :func:`available_bytes`; tests pass their own).
+    """
+    from ._warp import wp
+
+    d = wp.get_device(device)
+    est = estimate_bytes(scene, worlds, steps, worlds_differ, d)
+    avail = available_bytes(d) if available is None else available
+    n = "x".join(str(int(v)) for v in scene.object.points_per_side)
+    what = f"object.points_per_side = {n} ({est['counts']['points']:,} points" + (
+        f", {est['worlds']} worlds" if est["worlds"] > 1 else "") + f", {scene.simulation.precision})"
+    hint = "; use fewer points per side" + (" or fewer worlds" if est["worlds"] > 1 else "")
+    if d.is_cuda:
+        need_host, need_dev = est["host"], est["device"]
+    else:
+        need_host, need_dev = est["host"] + est["device"], 0
+    if avail.get("host") is not None and need_host > HEADROOM * avail["host"]:
+        raise MemoryLimitError(f"{what} needs about {format_bytes(need_host)} of host memory, more than the "
+                               f"{format_bytes(avail['host'])} available{hint}")
+    if need_dev and avail.get("device") is not None and need_dev > HEADROOM * avail["device"]:
+        raise MemoryLimitError(f"{what} needs about {format_bytes(need_dev)} of memory on {d}, more than its "
+                               f"{format_bytes(avail['device'])} free{hint}")
+    return est
