@@ -152,11 +152,13 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
 
     steps = scene.simulation.steps if steps is None else int(steps)
     notify = notify or (lambda line: None)
+    # refused before the folder is touched: an earlier run's results stay where a run never started
+    checks = validate_scene(scene, device, 1, force, steps=min(steps, 1_000_000))
     folder = OutputFolder(out_dir) if out_dir is not None else None
     with Interrupts() as irq:
         if folder is None:
             return _run(scene, None, None, device, steps, progress, csv_name, summary_name, usd_path, usd_every,
-                        path, force, energy_check, notify, irq)
+                        path, checks, energy_check, notify, irq)
         with folder:
             if clean:
                 keep = [scene.path] if getattr(scene, "path", None) else []
@@ -165,16 +167,15 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
                     names = ", ".join(p.name for p in removed[:6]) + (", ..." if len(removed) > 6 else "")
                     notify(f"note: removed {len(removed)} file(s) of an earlier run from {folder.path} ({names})")
             return _run(scene, folder.path, folder, device, steps, progress, csv_name, summary_name, usd_path,
-                        usd_every, path, force, energy_check, notify, irq)
+                        usd_every, path, checks, energy_check, notify, irq)
 
 
-def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, usd_path, usd_every, path, force,
+def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, usd_path, usd_every, path, checks,
          energy_check, notify, irq) -> RunOutput:
     from .interrupts import RunInterrupted
     from .outputs import CsvStream
     from .sim import RunResult, create_simulator
 
-    checks = validate_scene(scene, device, 1, force, steps=min(steps, 1_000_000))
     try:
         sim = create_simulator(scene, device=device, path=path)
     except UserError:
