@@ -31,11 +31,12 @@ from .io import CSV_HEADER, machine_info, write_json
 from .scene import Scene
 
 __all__ = ["RunOutput", "run_scene", "StepPathError", "failure_line", "run_exit_code", "validate_scene",
-           "EXIT_OK", "EXIT_FAILED_RUN", "SEGMENT_SECONDS"]
+           "EXIT_OK", "EXIT_FAILED_RUN", "SEGMENT_SECONDS", "SEGMENT_MAX_SECONDS"]
 
 EXIT_OK = 0
 EXIT_FAILED_RUN = 3
-SEGMENT_SECONDS = 1.0  # wall time of one Simulator.run call: an interrupt waits at most about this long
+SEGMENT_SECONDS = 1.0  # shortest wall time of one Simulator.run call (segment) once the run is under way
+SEGMENT_MAX_SECONDS = 5.0  # longest: an interrupt waits at most about this long
 CSV_FMT = ["%d", "%.6f"] + ["%.9g"] * 6
 
 
@@ -232,9 +233,12 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
                 bar.update(int(res.steps_done[0]))
             if irq.pending:
                 break
-            # the next segment: about SEGMENT_SECONDS of wall time, a whole number of chunks, at most 8x longer
-            rate = n / max(seconds, 1e-9)
-            seg = int(min(8 * n, max(chunk, rate * SEGMENT_SECONDS)) // chunk * chunk) or chunk
+            # the next segment: a whole number of chunks, at most 64x longer, of a wall time that keeps the cost
+            # of a Simulator.run call (it captures its graph again: ~0.1 s on the CPU) under 5 %, within 1 - 5 s
+            overhead = max(seconds - res.wall_seconds, 0.0)
+            target = min(max(SEGMENT_SECONDS, 20.0 * overhead), SEGMENT_MAX_SECONDS)
+            rate = n / max(res.wall_seconds, 1e-9)  # the steps alone (the first segment's time holds the compile)
+            seg = int(min(64 * n, max(chunk, rate * target)) // chunk * chunk) or chunk
     except RunInterrupted as e:  # a signal during the first segment, or a second signal: keep what is complete
         interrupted = e.signum
     except BaseException:
