@@ -79,7 +79,7 @@ def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, prog
                     raise
                 runs[label] = r
                 report["device"] = r.summary["device"]
-                report["forced"] = report["forced"] or r.summary["forced"]
+                report["forced"] = bool(report["forced"] or r.summary["forced"])
                 report["runs"][label] = _run_brief(r.summary)
                 report["outputs"] += r.summary["outputs"]
                 if r.summary["failure"] or not r.summary["finite"]:

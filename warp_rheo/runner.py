@@ -63,16 +63,18 @@ def validate_scene(scene: Scene, device=None, worlds: int = 1, force: bool | Non
     * the time step (:func:`warp_rheo.stability.check_dt`) unless ``force`` is None (not checked) or True (the
       estimate is computed and returned, and the run goes on).
 
-    Returns ``{"memory": estimate, "stability": estimate dict or None, "forced": bool}`` for summary.json.
+    Returns ``{"memory": estimate, "stability": estimate dict or None, "forced": bool, or None where the step
+    was not checked here}`` for summary.json.
     """
     from .memory import check_memory
     from .stability import StabilityError, check_dt, estimate_dt
 
     mem = check_memory(scene, worlds, device, steps=steps)
     out = {"memory": {"device_bytes": mem["device"], "host_bytes": mem["host"]}, "stability": None,
-           "forced": False}
+           "forced": None}  # None: the caller checked the time step (or did not)
     if force is None:
         return out
+    out["forced"] = False
     try:
         est = check_dt(scene)
     except StabilityError:
