@@ -107,6 +107,24 @@ def test_an_interrupt_writes_the_rows_computed_and_an_interrupted_summary(tmp_pa
     assert not (out / ".warp_rheo.lock").exists()
 
 
+def test_a_signal_waits_while_deferred_and_a_second_one_stops_at_once():
+    """What keeps an interrupt out of the middle of a write: once deferred, the first signal is only recorded."""
+    from warp_rheo.interrupts import Interrupts, RunInterrupted
+
+    with pytest.raises(RunInterrupted) as e, Interrupts() as irq:
+        os.kill(os.getpid(), signal.SIGINT)  # not deferred yet: raises at once
+    assert e.value.exit_code == 130 and e.value.signal_name == "SIGINT"
+    with Interrupts() as irq:
+        irq.defer()
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        assert irq.pending and irq.signum == signal.SIGINT  # recorded, nothing raised
+        with pytest.raises(RunInterrupted):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
 def test_a_full_disk_is_one_line_and_leaves_no_partial_file(tmp_path, monkeypatch):
     from warp_rheo.runner import run_scene
 
@@ -163,7 +181,7 @@ def test_segmented_run_matches_one_simulator_run(tmp_path):
 
 def test_two_concurrent_runs_into_one_folder_one_refuses(tmp_path):
     out = tmp_path / "shared"
-    first = subprocess.Popen([sys.executable, "-m", "warp_rheo", "run", str(PAPER), "--steps", "60000", "--quiet",
+    first = subprocess.Popen([sys.executable, "-m", "warp_rheo", "run", str(PAPER), "--steps", "100000", "--quiet",
                               "--out", str(out)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     try:
@@ -181,8 +199,8 @@ def test_two_concurrent_runs_into_one_folder_one_refuses(tmp_path):
     assert still_running, "the first run ended before the second started: the test proves nothing"
     assert first.returncode == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 60000 and summary["complete"]
-    _check_complete_csv(out / "sphere.csv", 60001)
+    assert summary["steps"] == 100000 and summary["complete"]
+    _check_complete_csv(out / "sphere.csv", 100001)
     assert not (out / ".warp_rheo.lock").exists()
 
 
