@@ -191,13 +191,21 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
 
         recorder = UsdRecorder(sim, usd_path, every=usd_every)
     s_names = sim.model.sphere_names
-    stream = CsvStream(out / csv_name, CSV_HEADER, CSV_FMT) if (out is not None and s_names) else None
-    rows = _Rows(stream)
-    monitor = None
-    if energy_check:
-        from .energy import EnergyMonitor
+    stream = None
+    try:
+        stream = CsvStream(out / csv_name, CSV_HEADER, CSV_FMT) if (out is not None and s_names) else None
+        monitor = None
+        if energy_check:
+            from .energy import EnergyMonitor
 
-        monitor = EnergyMonitor(sim)
+            monitor = EnergyMonitor(sim)
+    except BaseException:
+        if stream is not None:
+            stream.abort()
+        if recorder is not None:
+            recorder.close()
+        raise
+    rows = _Rows(stream)
     chunk = usd_every if recorder else 50
     # row 0: the state before the first step; each segment's own row 0 repeats the row before it
     rows.add(np.array([float(sim.completed_steps()[0]) * scene.dt]), sim.state.sphere_q.numpy()[None].astype(float),
