@@ -33,7 +33,8 @@ def _source_checkout_kernels() -> None:
 
 _source_checkout_kernels()
 
-from .scene import Scene, SceneError, load_scene, scene_from_dict  # noqa: E402
+from . import log  # noqa: E402, F401  (the "warp_rheo" logger, with its NullHandler)
+from .scene import Scene, SceneError, builtin_scene_path, builtin_scenes, load_scene, scene_from_dict  # noqa: E402
 
 
 def __getattr__(name):
@@ -49,5 +50,5 @@ def __getattr__(name):
     raise AttributeError(f"module 'warp_rheo' has no attribute '{name}'")
 
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "Simulator", "RunResult", "build_model",
-           "__version__"]
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "builtin_scenes", "builtin_scene_path",
+           "Simulator", "RunResult", "build_model", "__version__"]

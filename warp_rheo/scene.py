@@ -15,7 +15,8 @@ from typing import Any
 
 from .errors import UserError
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "SCHEMA", "parse_value"]
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "SCHEMA", "parse_value", "builtin_scenes",
+           "builtin_scene_path"]
 
 
 class SceneError(UserError):
@@ -290,11 +291,64 @@ def scene_from_dict(tables: dict, path: str | Path | None = None, overrides: dic
     return _validate(raw, Path(path).resolve() if path is not None else None)
 
 
+def _builtin_dirs() -> list[Path]:
+    """Where the built-in scenes are: the installed package's ``warp_rheo/data/scenes`` (package data, read
+    through importlib.resources), else the source checkout's top-level ``scenes/`` (an editable install, or a
+    script run from the checkout). In both, ``textures/`` sits beside ``scenes/``: the scenes' relative texture
+    paths (``../textures/...``) resolve there."""
+    from importlib.resources import files
+
+    dirs = []
+    try:
+        installed = files("warp_rheo") / "data" / "scenes"
+    except (ImportError, TypeError):  # pragma: no cover - warp_rheo imported in an unusual way
+        installed = None
+    # a wheel installs into a folder; from a zip archive the scenes and textures would need extracting together,
+    # which no supported install does, so only a real folder counts
+    if isinstance(installed, Path) and installed.is_dir():
+        dirs.append(installed)
+    checkout = Path(__file__).resolve().parent.parent / "scenes"
+    if checkout.is_dir():
+        dirs.append(checkout)
+    return dirs
+
+
+def builtin_scenes() -> list[str]:
+    """The names of the scenes shipped with warp_rheo (``load_scene(name)`` runs one), sorted."""
+    return sorted({p.stem for d in _builtin_dirs() for p in d.glob("*.toml")})
+
+
+def builtin_scene_path(name: str) -> Path:
+    """The file of the built-in scene ``name`` (``"paper_sphere_drop"``, with or without ``.toml``)."""
+    stem = name[:-5] if name.endswith(".toml") else name
+    for d in _builtin_dirs():
+        p = d / f"{stem}.toml"
+        if p.is_file():
+            return p
+    names = ", ".join(builtin_scenes()) or "none: this installation has no warp_rheo/data/scenes"
+    raise SceneError(f"no built-in scene '{name}' (built-in scenes: {names})")
+
+
+def _is_bare_name(path: Path) -> bool:
+    return len(path.parts) == 1 and path.suffix in ("", ".toml")
+
+
 def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Scene:
-    """Load and validate a scene TOML file; ``overrides`` maps dotted keys to values."""
+    """Load and validate a scene TOML file; ``overrides`` maps dotted keys to values.
+
+    ``path`` may also name a built-in scene (:func:`builtin_scenes`), e.g. ``load_scene("paper_sphere_drop")``:
+    a file of that name in the current folder comes first.
+    """
     path = Path(path)
+    if not path.is_file() and _is_bare_name(path):
+        stem = path.stem
+        if stem in builtin_scenes():
+            path = builtin_scene_path(stem)
     if not path.is_file():
-        raise SceneError(f"scene file not found: {path}")
+        hint = ""
+        if _is_bare_name(path):
+            hint = f" (nor a built-in scene: {', '.join(builtin_scenes()) or 'none installed'})"
+        raise SceneError(f"scene file not found: {path}{hint}")
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
