@@ -2,13 +2,25 @@
 
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 pxr = pytest.importorskip("pxr")
-from pxr import Sdf, Usd, UsdGeom, UsdValidation  # noqa: E402
+from pxr import Sdf, Usd, UsdGeom  # noqa: E402
+
+try:  # usd-core's validation framework (what usdchecker runs) as these tests use it: 26.3 and newer
+    from pxr import UsdValidation
+except ImportError:
+    UsdValidation = None
+USD_VERSION = Usd.GetVersion()[1:]
+HAS_VALIDATORS = UsdValidation is not None and USD_VERSION >= (26, 3)
+needs_validators = pytest.mark.skipif(
+    not HAS_VALIDATORS, reason=f"usd-core {'.'.join(map(str, USD_VERSION))}: the stage validators "
+    "(pxr.UsdValidation's registry, as usdchecker runs them) need usd-core 26.3 or newer")
 
 from warp_rheo import __version__, load_scene  # noqa: E402
 from warp_rheo.analysis import plastic_deformation  # noqa: E402
@@ -16,8 +28,10 @@ from warp_rheo.cli import main  # noqa: E402
 from warp_rheo.io import read_sphere_csv  # noqa: E402
 from warp_rheo.runner import run_scene  # noqa: E402
 from warp_rheo.usd_io import (  # noqa: E402
+    COLOR_SCALE_FLOOR,
     UsdError,
     UsdRecorder,
+    flatten_stage,
     read_stage_tables,
     samples_layer_path,
     scene_from_stage,
@@ -28,8 +42,12 @@ STEPS, EVERY = 600, 10  # the sphere reaches the object (a dent) well before ste
 
 
 def validation_errors(path) -> list[str]:
-    """Every registered validator of usd-core's validation framework (what usdchecker runs), errors only."""
+    """Every registered validator of usd-core's validation framework (what usdchecker runs), errors only.
+
+    Before usd-core 26.3 (no validators here): that the stage opens, the rest of a test still runs."""
     stage = Usd.Stage.Open(str(path))
+    if not HAS_VALIDATORS:
+        return [] if stage else [f"{path}: does not open"]
     context = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
     return [e.GetErrorAsString() for e in context.Validate(stage)
             if e.GetType() == UsdValidation.ValidationErrorType.Error]
@@ -47,6 +65,7 @@ def paper_run(tmp_path_factory):
     return scene, runs
 
 
+@needs_validators
 def test_stage_opens_and_every_validator_passes(paper_run):
     _, runs = paper_run
     for ext, (stage, _) in runs.items():
@@ -134,6 +153,65 @@ def test_plastic_deformation_primvar_shows_the_dent(paper_run):
     scale = stage.GetDefaultPrim().GetAttribute("warp_rheo:run:colorScale").Get()
     largest = max(float(np.max(pv.Get(t))) for t in pv.GetAttr().GetTimeSamples())
     assert scale == pytest.approx(largest, rel=1e-6) and scale >= expected.max() - 2e-6
+
+
+def test_every_layer_carries_the_clock(paper_run):
+    # players read framesPerSecond (Blender, USD's default 24) or timeCodesPerSecond from the layer they open:
+    # the root layer and the samples layer of the .usda form, the one file of the .usdc form, author both
+    scene, runs = paper_run
+    rate = 1.0 / (EVERY * scene.dt)
+    layers = [runs["usda"][0], samples_layer_path(runs["usda"][0]), runs["usdc"][0]]
+    for path in layers:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+        assert layer.HasTimeCodesPerSecond() and layer.HasFramesPerSecond(), path
+        assert layer.timeCodesPerSecond == pytest.approx(rate) == layer.framesPerSecond, path
+
+
+def test_flattened_text_stage_is_one_layer_with_the_samples(paper_run, tmp_path):
+    scene, runs = paper_run
+    src = runs["usda"][0]
+    dst = flatten_stage(src, src.with_name("flat.usdc"))
+    layer = Sdf.Layer.OpenAsAnonymous(str(dst))
+    assert list(layer.subLayerPaths) == []
+    assert layer.framesPerSecond == pytest.approx(1.0 / (EVERY * scene.dt))
+    flat, composed = Usd.Stage.Open(str(dst)), Usd.Stage.Open(str(runs["usdc"][0]))
+    points = [UsdGeom.Mesh(s.GetPrimAtPath("/World/Object/Surface")).GetPointsAttr() for s in (flat, composed)]
+    assert points[0].GetTimeSamples() == points[1].GetTimeSamples()
+    np.testing.assert_array_equal(np.asarray(points[0].Get(30.0)), np.asarray(points[1].Get(30.0)))
+    assert scene_from_stage(dst).to_dict() == scene_from_stage(src).to_dict()
+    with pytest.raises(UsdError, match="not found"):
+        flatten_stage(tmp_path / "missing.usda", tmp_path / "x.usdc")
+
+
+def test_untouched_object_has_no_red(tmp_path):
+    # falling freely (no floor, no sphere), nothing deforms the object: its plasticDeformation is float32 rounding
+    # (~1e-8 m), which a colour scale of the run's largest value alone would show in full red
+    scene = load_scene(PAPER, {"sphere.enabled": False, "floor.enabled": False, "simulation.steps": 100})
+    stage_path = tmp_path / "still.usdc"
+    run_scene(scene, tmp_path, device="cpu", usd_path=stage_path, usd_every=10)
+    stage = Usd.Stage.Open(str(stage_path))
+    mesh = UsdGeom.PrimvarsAPI(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Object/Surface")))
+    times = mesh.GetPrimvar("plasticDeformation").GetAttr().GetTimeSamples()
+    noise = max(float(np.max(mesh.GetPrimvar("plasticDeformation").Get(t))) for t in times)
+    assert 0 < noise < 1e-6  # rounding, not a dent
+    for t in times:
+        colors = np.asarray(mesh.GetPrimvar("displayColor").Get(t))
+        np.testing.assert_allclose(colors, 0.8, atol=0.01)  # light grey: red and green channels alike
+    scale = stage.GetDefaultPrim().GetAttribute("warp_rheo:run:colorScale").Get()
+    assert scale == pytest.approx(COLOR_SCALE_FLOOR * scene.object.spacing)
+
+
+def test_stage_reads_in_a_fresh_process(paper_run):
+    # re-running a stage reads its root layer through pxr.Sdf; usd-core before 25.8 knows no file format until
+    # pxr.Usd is imported, which a fresh `warp-rheo run STAGE` process had not done
+    _, runs = paper_run
+    code = ("import sys; from warp_rheo.usd_io import read_stage_tables; "
+            "t, r = read_stage_tables(sys.argv[1]); print(t['material']['kv'], r['usdEvery'])")
+    for stage_path, _ in runs.values():
+        out = subprocess.run([sys.executable, "-c", code, str(stage_path)], capture_output=True, text=True,
+                             timeout=120)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert out.stdout.split() == ["1000.0", str(EVERY)]
 
 
 def test_textured_faces_carry_the_maps_relative_to_the_stage(paper_run):

@@ -24,8 +24,18 @@ Per-point primvars of the surface (vertex interpolation, one value per lattice p
 ``plasticDeformation`` [m], the residual deformation of :func:`warp_rheo.analysis.plastic_deformation` (the
 series dampers' change of length, where the object stays dented); ``recoverableDeformation`` [m], the same mean
 over the point's edges of the Voigt elements' change of length ``|a X - a0 X0|`` (what springs back); and
-``displayColor``, a grey-to-red ramp of ``plasticDeformation`` up to its largest value in the run
-(``warp_rheo:run:colorScale``), which the materials read, so that any viewer shows the dents.
+``displayColor``, a grey-to-red ramp of ``plasticDeformation`` up to ``warp_rheo:run:colorScale``, which the
+materials read, so that any viewer shows the dents. The scale is the run's largest ``plasticDeformation``, but at
+least ``COLOR_SCALE_FLOOR`` (1e-4) times the lattice spacing: an object nothing touched (a float32 lattice at
+coordinates of order 1 m carries ~1e-7 m of rounding in its dampers' lengths) stays grey instead of showing its
+rounding noise in full red, while the paper's dent (~1e-3 of the spacing) is red.
+
+Which file to hand to another program: the single ``.usdc`` (or ``.usd``) file is the portable stage, since every
+reader opens one binary layer. The ``.usda`` form is a text root layer whose time samples live in a sublayer; only a
+reader that composes sublayers (usdview, ``pxr.Usd``, Omniverse) sees the animation in it. ``usdcat --flatten
+STAGE.usda -o one.usdc`` makes one file of it (or :func:`flatten_stage`). Both forms author ``timeCodesPerSecond``
+and ``framesPerSecond`` on every layer, so a player's frame rate is the recording's (100 fps for K = 10 at 1 ms)
+rather than USD's default of 24.
 
 Recording stays off the hot loop. :meth:`UsdRecorder.on_chunk` copies the state into a block of samples (a NumPy
 copy on the CPU; on a GPU a device-to-device copy queued behind the step, the state reaching the host 64 samples
@@ -63,7 +73,7 @@ from .errors import UserError
 from .scene import SCHEMA, Scene, SceneError, scene_from_dict
 
 __all__ = ["UsdError", "UsdRecorder", "scene_from_stage", "read_stage_tables", "check_usd_path",
-           "samples_layer_path", "USD_SUFFIXES", "SCENE_PREFIX", "RUN_PREFIX"]
+           "samples_layer_path", "flatten_stage", "USD_SUFFIXES", "SCENE_PREFIX", "RUN_PREFIX", "COLOR_SCALE_FLOOR"]
 
 USD_SUFFIXES = (".usd", ".usda", ".usdc")
 SCENE_PREFIX = "warp_rheo:scene:"
@@ -73,6 +83,7 @@ _BLOCK_BYTES = 64 << 20  # memory of one block of samples at most
 _MAX_BLOCK = 64  # samples per block: on a GPU, at most one host synchronisation every 64 samples
 _AUTHOR_ROWS = 256  # samples per batch of the writer's NumPy work
 _BACKGROUND_CORES = 4  # a writer process by default only where it need not share a core with the simulation
+COLOR_SCALE_FLOOR = 1e-4  # displayColor's full red is at least this fraction of the lattice spacing (see above)
 
 
 class UsdError(UserError):
@@ -654,7 +665,8 @@ class _StageWriter:
 
         steps = np.concatenate(self.steps)
         plastic = self.plastic
-        scale = max((float(p.max()) for p in plastic if p.size), default=0.0)
+        largest = max((float(p.max()) for p in plastic if p.size), default=0.0)
+        scale = max(largest, COLOR_SCALE_FLOOR * float(self.scene.object.spacing))
         with Sdf.ChangeBlock():
             for s, p in zip(self.steps, plastic):
                 colors = _heat(p, scale)
@@ -764,7 +776,8 @@ def _author_run(prim, spec: dict, steps: np.ndarray, scale: float, run: dict) ->
         ("samples", I, len(steps), "time samples of the points"),
         ("world", I, spec["world"], "world of a batched run that was recorded"),
         ("device", S, spec["device"], "Warp device of the run"),
-        ("colorScale", D, scale, "[m] plasticDeformation shown fully red in displayColor"),
+        ("colorScale", D, scale, "[m] plasticDeformation shown fully red in displayColor: the run's largest, "
+         f"at least {COLOR_SCALE_FLOOR:g} of object.spacing"),
     ]
     if spec["scene_file"]:
         values.append(("sourceScene", S, spec["scene_file"], "scene file of the run"))
@@ -966,7 +979,7 @@ def read_stage_tables(path: str | Path) -> tuple[dict[str, dict], dict]:
     Read from the root layer alone, a fresh copy of the file (not another stage's cached layer), uncomposed: the
     recorder authors them there, and the samples layer need not be opened.
     """
-    from pxr import Sdf, Tf
+    from pxr import Sdf, Tf, Usd  # noqa: F401  (usd-core before 25.8 registers the usda/usdc formats with pxr.Usd)
 
     path = Path(path)
     if not path.is_file():
@@ -993,6 +1006,27 @@ def read_stage_tables(path: str | Path) -> tuple[dict[str, dict], dict]:
         raise UsdError(f"{path}: no warp_rheo scene on its default prim (write one with `warp-rheo run SCENE "
                        f"--usd {path.name}`)")
     return tables, run
+
+
+def flatten_stage(src: str | Path, dst: str | Path) -> Path:
+    """One file of a stage and its sublayers (the ``.usda`` form's samples layer), for readers that do not compose
+    sublayers; ``dst`` ``.usdc`` (binary, fast) or ``.usda`` (text, slow for long runs), in the stage's folder (the
+    texture copies are referenced relative to it). Same as ``usdcat --flatten``."""
+    from pxr import Tf, Usd
+
+    src, dst = Path(src), check_usd_path(dst)
+    if not src.is_file():
+        raise UsdError(f"USD stage not found: {src}")
+    try:
+        stage = Usd.Stage.Open(str(src))
+    except Tf.ErrorException as e:
+        raise UsdError(f"{src}: not a readable USD stage ({str(e).strip().splitlines()[-1]})") from None
+    layer = stage.Flatten()
+    # Flatten keeps the root layer's metadata; the clock must survive it for players (see the module docstring)
+    layer.timeCodesPerSecond = stage.GetTimeCodesPerSecond()
+    layer.framesPerSecond = stage.GetFramesPerSecond()
+    _export(layer, dst, dst)
+    return dst
 
 
 def scene_from_stage(path: str | Path, overrides: dict | None = None) -> Scene:
