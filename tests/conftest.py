@@ -15,8 +15,10 @@ PAPER_SCENE = ROOT / "scenes" / "paper_sphere_drop.toml"
 def _devices():
     import warp as wp
 
-    wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    wp.config.log_level = wp.LOG_WARNING  # the test run's choice: no greeting, no per-module compile lines
+    from warp_rheo._warp import init  # wp.init() without the CUDA-driver warning on a CPU-only machine
+
+    init()
     devs = ["cpu"]
     if wp.is_cuda_available():
         devs.append("cuda:0")

@@ -129,7 +129,11 @@ def test_topology_uv_and_tets_are_the_lattice(paper_run):
     np.testing.assert_allclose(np.asarray(st.Get()), lat.tri_uv.reshape(-1, 2), atol=1e-7)
     vol = UsdGeom.TetMesh(stage.GetPrimAtPath("/World/Object/Volume"))
     np.testing.assert_array_equal(np.asarray(vol.GetTetVertexIndicesAttr().Get()), lat.tets)
-    assert len(UsdGeom.TetMesh.FindInvertedElements(vol, Usd.TimeCode(0))) == 0  # consistent orientation
+    q = np.asarray(vol.GetPointsAttr().Get(0.0), dtype=np.float64)[lat.tets]
+    signed = np.einsum("ij,ij->i", np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), q[:, 3] - q[:, 0])
+    assert np.all(signed > 0) or np.all(signed < 0)  # one orientation for every tet
+    if hasattr(UsdGeom.TetMesh, "FindInvertedElements"):  # newer usd-core: USD's own reading of it
+        assert len(UsdGeom.TetMesh.FindInvertedElements(vol, Usd.TimeCode(0))) == 0
     floor = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
     assert {p[1] for p in floor.GetPointsAttr().Get()} == {-2.0}
 
