@@ -344,6 +344,9 @@ def load_scene(path: str | Path, overrides: dict[str, Any] | None = None) -> Sce
         stem = path.stem
         if stem in builtin_scenes():
             path = builtin_scene_path(stem)
+            from .log import get_logger
+
+            get_logger(__name__).info("scene '%s': the built-in %s", stem, path)
     if not path.is_file():
         hint = ""
         if _is_bare_name(path):
