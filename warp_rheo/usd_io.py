@@ -32,8 +32,9 @@ rounding noise in full red, while the paper's dent (~1e-3 of the spacing) is red
 
 Which file to hand to another program: the single ``.usdc`` (or ``.usd``) file is the portable stage, since every
 reader opens one binary layer. The ``.usda`` form is a text root layer whose time samples live in a sublayer; only a
-reader that composes sublayers (usdview, ``pxr.Usd``, Omniverse) sees the animation in it. ``usdcat --flatten
-STAGE.usda -o one.usdc`` makes one file of it (or :func:`flatten_stage`). Both forms author ``timeCodesPerSecond``
+reader that composes sublayers (usdview, ``pxr.Usd``, Omniverse) sees the animation in it. :func:`flatten_stage`
+makes one file of it (as ``usdcat --flatten`` does where USD's tools are installed; the usd-core wheel has none).
+Both forms author ``timeCodesPerSecond``
 and ``framesPerSecond`` on every layer, so a player's frame rate is the recording's (100 fps for K = 10 at 1 ms)
 rather than USD's default of 24.
 
