@@ -28,15 +28,14 @@ over the point's edges of the Voigt elements' change of length ``|a X - a0 X0|``
 materials read, so that any viewer shows the dents. The scale is the run's largest ``plasticDeformation``, but at
 least ``COLOR_SCALE_FLOOR`` (1e-4) times the lattice spacing: an object nothing touched (a float32 lattice at
 coordinates of order 1 m carries ~1e-7 m of rounding in its dampers' lengths) stays grey instead of showing its
-rounding noise in full red, while the paper's dent (~1e-3 of the spacing) is red.
+rounding noise in full red, while the paper's dent (1 mm, ~2e-3 of the spacing) is red.
 
 Which file to hand to another program: the single ``.usdc`` (or ``.usd``) file is the portable stage, since every
 reader opens one binary layer. The ``.usda`` form is a text root layer whose time samples live in a sublayer; only a
 reader that composes sublayers (usdview, ``pxr.Usd``, Omniverse) sees the animation in it. :func:`flatten_stage`
 makes one file of it (as ``usdcat --flatten`` does where USD's tools are installed; the usd-core wheel has none).
-Both forms author ``timeCodesPerSecond``
-and ``framesPerSecond`` on every layer, so a player's frame rate is the recording's (100 fps for K = 10 at 1 ms)
-rather than USD's default of 24.
+Both forms author ``timeCodesPerSecond`` and ``framesPerSecond`` on every layer, so a player's frame rate is the
+recording's (100 fps for K = 10 at 1 ms) rather than USD's default of 24.
 
 Recording stays off the hot loop. :meth:`UsdRecorder.on_chunk` copies the state into a block of samples (a NumPy
 copy on the CPU; on a GPU a device-to-device copy queued behind the step, the state reaching the host 64 samples
