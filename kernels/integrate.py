@@ -102,7 +102,7 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
             x = x + dt * v
             obj.particle_q[w, i] = x
         if wp.static(guarded):
-            if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.position_limit):
+            if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.velocity_limit):
                 record_failure(watchdog, w, FAIL_POINT)
         return True
 
@@ -215,7 +215,7 @@ def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records:
         if wp.static(records):
             record_state(record, step_count(watchdog, w), w, s, x, v)
         if wp.static(guarded):
-            if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.position_limit):
+            if bad_vec(x, watchdog.position_limit) or bad_vec(v, watchdog.velocity_limit):
                 record_failure(watchdog, w, FAIL_SPHERE)
 
     @wp.kernel(module="unique", enable_backward=False)

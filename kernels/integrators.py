@@ -77,7 +77,7 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
         obj.particle_q[w, i] = xn
         obj.particle_qd[w, i] = vn
         if wp.static(guarded):
-            if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.position_limit):
+            if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.velocity_limit):
                 record_failure(watchdog, w, FAIL_POINT)
 
     @wp.func
@@ -110,7 +110,7 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
         if wp.static(records):
             record_state(record, watchdog.world_step[w], w, s, xn, vn)
         if wp.static(guarded):
-            if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.position_limit):
+            if bad_vec(xn, watchdog.position_limit) or bad_vec(vn, watchdog.velocity_limit):
                 record_failure(watchdog, w, FAIL_SPHERE)
 
     return point_stage, edge_stage, sphere_stage

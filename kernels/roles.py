@@ -131,7 +131,8 @@ def roles(scalar) -> SimpleNamespace:
         fail_step: wp.array(dtype=wp.int32)  # [W] step that failed, NO_FAILURE if none
         fail_kind: wp.array(dtype=wp.int32)  # [W] FAIL_* of the first element kind that failed
         force_limit: scalar  # [N]
-        position_limit: scalar  # [m] and [m/s]
+        position_limit: scalar  # [m] a runaway (an overflow guard: the energy check catches bounded explosions)
+        velocity_limit: scalar  # [m/s] a runaway
 
     @wp.struct
     class Record:

@@ -76,8 +76,6 @@ def _python(code: str, cwd) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=cwd)
 
 
-@pytest.mark.xfail(strict=True, reason="kernels/__init__.py still sets wp.config.log_level at import (line 8): "
-                   "remove that line and this marker together")
 def test_import_leaves_warp_log_level_alone(tmp_path):
     out = _python("import warp as wp; wp.config.log_level = wp.LOG_DEBUG; import warp_rheo; warp_rheo.Simulator; "
                   "import warp_rheo._warp; print(wp.config.log_level)", tmp_path)

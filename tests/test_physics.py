@@ -45,7 +45,7 @@ class OneEdge:
         self.watchdog = fill(R.Watchdog, world_step=counter, step_now=counter,
                              fail_step=wp.full(1, NO_FAILURE, dtype=wp.int32, device=device),
                              fail_kind=wp.zeros(1, dtype=wp.int32, device=device), force_limit=f64(1e30),
-                             position_limit=f64(1e30))
+                             position_limit=f64(1e30), velocity_limit=f64(1e30))
         features = Features(f64, axial=axial, floor=False)
         self.k_edge = edge_kernel(features, watchdog=False)
         self.k_point = point_kernel(features, watchdog=False)
@@ -133,7 +133,7 @@ def test_volume_force_sums_to_zero_and_restores_either_sign(device, flip, gradie
     counter = wp.zeros(1, dtype=wp.int32, device=device)
     watchdog = fill(R.Watchdog, world_step=counter, step_now=counter, fail_step=mk([NO_FAILURE], wp.int32),
                     fail_kind=wp.zeros(1, dtype=wp.int32, device=device), force_limit=wp.float64(1e30),
-                    position_limit=wp.float64(1e30))
+                    position_limit=wp.float64(1e30), velocity_limit=wp.float64(1e30))
     k = volume_kernel(Features(wp.float64, gradient=gradient), watchdog=False)
     rng = np.random.default_rng(4)
     for trial in range(6):

@@ -376,8 +376,6 @@ def test_steady_motion_far_away_is_not_an_energy_failure(tmp_path):
     assert s["final"]["sphere"]["position"][0] > 350.0  # 400 m away, same energy
 
 
-@pytest.mark.xfail(wr.Simulator.position_limit <= 1e4, strict=True,
-                   reason="sim.py: position_limit = 1e4 m is also a distance limit (reported to the lead)")
 def test_a_sphere_sliding_past_ten_km_is_not_unstable(tmp_path):
     from warp_rheo.runner import run_scene
 

@@ -135,7 +135,7 @@ def main(argv=None):
              sphere=wp.zeros(1, dtype=R.SphereParams, device=dev)),
         fill(R.ObjectState, particle_q=q, particle_qd=qd, particle_f=fo, edge_voigt_fraction=none2),
         fill(R.Watchdog, world_step=step, step_now=step, fail_step=fail, fail_kind=kind, force_limit=1e12,
-             position_limit=1e4),
+             position_limit=1e6, velocity_limit=1e4),
         1e-3]
     for wd in (True, False):
         k = point_kernel(Features(wp.float32), watchdog=wd)

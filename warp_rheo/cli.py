@@ -22,6 +22,7 @@ from .cli_common import (
     load_scene_args,
     parse_overrides,
 )
+from .errors import UserError
 from .scene import load_scene
 
 __all__ = ["main", "build_parser", "EXIT_BAD_INPUT", "EXIT_FAILED_RUN", "CliError"]
@@ -35,6 +36,8 @@ def _simulator(scene, args):
 
     try:
         return create_simulator(scene, device=get_device(args.device), path=args.path)
+    except UserError:  # a texture, a folder, the memory: its own one line, not the step path's
+        raise
     except ValueError as e:
         raise CliError(f"--path {args.path}: {e}") from None
 
@@ -53,51 +56,57 @@ def cmd_run(args) -> int:
     else:
         scene = load_scene_args(args)
     if args.explain:
+        from .memory import check_memory
+
+        check_memory(scene, 1, get_device(args.device))
         sim = _simulator(scene, args)
         print(f"{scene.name}: {sim.model.counts} (path {sim.path})")
         for line in sim.explain():
             print("  " + line)
         return 0
-    from .runner import run_scene
+    from .runner import failure_line, run_exit_code, run_scene
 
-    if not args.force:
-        from .stability import check_dt
-
-        check_dt(scene)
-    try:
-        out = run_scene(scene, args.out, device=get_device(args.device), progress=not args.quiet,
-                        usd_path=args.usd, usd_every=args.usd_every, path=args.path)
-    except ValueError as e:  # a step path that does not apply to this scene
-        raise CliError(f"--path {args.path}: {e}") from None
+    out = run_scene(scene, args.out, device=get_device(args.device), progress=not args.quiet,
+                    usd_path=args.usd, usd_every=args.usd_every, path=args.path, force=args.force,
+                    inputs=[scene_path])
     s = out.summary
-    print(f"{s['steps']} steps of {s['dt']:g} s on {s['device']}: {s['wall_seconds']:.3f} s "
-          f"({s['steps_per_second']:.0f} steps/s) -> {args.out}")
-    if s["failure"]:
-        f = s["failure"]
-        print(f"error: the run went unstable at step {f['step']} ({f['kind']} produced a non-finite or runaway "
-              f"value); results up to that step are in {args.out}", file=sys.stderr)
-        return EXIT_FAILED_RUN
-    return 0
+    rate = f"{s['steps_per_second']:.0f} steps/s" if s["steps_per_second"] else "no steps"
+    print(f"{s['steps']} steps of {s['dt']:g} s on {s['device']}: {s['wall_seconds']:.3f} s ({rate}) -> {args.out}")
+    line = failure_line(s, args.out)
+    if line:
+        print(f"error: {line}", file=sys.stderr)
+    return run_exit_code(s)
 
 
 def cmd_paper(args) -> int:
-    from .paper import paper_scene_path, run_paper
+    from .paper import failure_line, paper_scene_path, run_paper
 
     scene = load_scene(args.scene or paper_scene_path(), parse_overrides(args.set))
     rep = run_paper(args.out, device=get_device(args.device), scene=scene, progress=not args.quiet, usd=args.usd,
-                    usd_every=args.usd_every)
-    print(f"paper experiment on {rep['device']}: sideways displacement with texture {rep['sideways_texture_m']:.3f} m, "
-          f"without {rep['sideways_notexture_m']:.3f} m -> {Path(args.out) / 'paper_xy.png'}")
-    return 0 if rep["finite"] else EXIT_FAILED_RUN
+                    usd_every=args.usd_every, force=args.force)
+    line = failure_line(rep, args.out)
+    if line:
+        print(f"error: {line}", file=sys.stderr)
+        return EXIT_FAILED_RUN
+    print(f"paper experiment on {rep['device']}: sideways displacement (X only) with texture "
+          f"{rep['sideways_texture_m']:.3f} m, without {rep['sideways_notexture_m']:.3f} m "
+          f"-> {Path(args.out) / 'paper_xy.png'}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="warp-rheo", description="Haptic rheological soft-object simulation (Warp).")
+    p = argparse.ArgumentParser(prog="warp-rheo", description="Haptic rheological soft-object simulation (Warp).",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--version", action="version", version=f"warp-rheo {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more messages on stderr (-v: what warp_rheo does; -vv: also Warp's own, with compile times)")
+    p.add_argument("-q", "--silent", dest="silent", action="count", default=0, help="errors only on stderr")
     sub = p.add_subparsers(dest="command", required=True)
 
-    r = sub.add_parser("run", help="run a scene (TOML, or a USD stage written by --usd)")
-    r.add_argument("scene")
+    r = sub.add_parser("run", help="run a scene (TOML, or a USD stage written by --usd)",
+                       description="Run a scene and write sphere.csv and summary.json (and a USD stage with --usd).",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("scene", help="scene file (.toml), built-in scene name (e.g. paper_sphere_drop) or USD stage")
     r.add_argument("--device", help="Warp device: cpu, cuda:0, ... (default: Warp's default)")
     r.add_argument("--steps", type=int, help="number of steps (default simulation.steps)")
     r.add_argument("--dt", type=float, help="time step [s] (default simulation.dt)")
@@ -113,15 +122,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 
-    pp = sub.add_parser("paper", help="the paper's experiment with and without texture, and its figure")
-    pp.add_argument("--device")
-    pp.add_argument("--out", default="out/paper")
-    pp.add_argument("--scene", help="scene file (default scenes/paper_sphere_drop.toml)")
-    pp.add_argument("--set", action="append", metavar="KEY=VALUE")
+    pp = sub.add_parser("paper", help="the paper's experiment with and without texture, and its figure",
+                        description="The sphere dropped on the object with and without texture (paper Fig. 10): "
+                                    "paper_xy.png, both runs' CSV and summaries.",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    pp.add_argument("--device", help="Warp device: cpu, cuda:0, ... (default: Warp's default)")
+    pp.add_argument("--out", default="out/paper", help="output folder")
+    pp.add_argument("--scene", help="scene file or built-in name (default: the built-in paper_sphere_drop)")
+    pp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key")
+    pp.add_argument("--force", action="store_true",
+                    help="run even if dt exceeds the stable estimate (recorded in the summaries)")
     pp.add_argument("--usd", choices=("usda", "usdc", "usd"), help="also write paper_texture.EXT and "
                     "paper_notexture.EXT, USD stages of the two runs, into --out")
     pp.add_argument("--usd-every", type=int, default=10, help="time-sample every K steps")
-    pp.add_argument("--quiet", action="store_true")
+    pp.add_argument("--quiet", action="store_true", help="no progress bar")
     pp.set_defaults(func=cmd_paper)
 
     for name, importer in SUBCOMMANDS:
@@ -186,6 +200,9 @@ def _register_unavailable(subparsers, name: str, missing: str, extra: str) -> No
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .log import set_verbosity
+
+    set_verbosity(args.verbose, args.silent)
     try:
         return int(args.func(args) or 0)
     except USER_ERRORS as e:

@@ -34,13 +34,21 @@ def ensure_dir(path: str | Path) -> Path:
     return path
 
 
-def write_sphere_csv(path: str | Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray) -> None:
+def csv_format(precision: str = "float32") -> list[str]:
+    """The columns' formats of sphere.csv: every digit the run's precision has (17 significant digits for a
+    float64 run, 9 for float32: both read back to the same value), the time to 12."""
+    digits = 17 if precision == "float64" else 9
+    return ["%d", "%.12g"] + [f"%.{digits}g"] * 6
+
+
+def write_sphere_csv(path: str | Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray,
+                     precision: str = "float32") -> None:
     """Write ``step,t,x,y,z,vx,vy,vz``; row 0 is the initial state. q, qd: [rows, 3]. Through a temporary
     name in the same folder, renamed when complete."""
     from .outputs import atomic_path
 
     rows = np.column_stack([np.arange(len(t)), t, q, qd])
-    fmt = ["%d", "%.6f"] + ["%.9g"] * 6
+    fmt = csv_format(precision)
     with atomic_path(path) as tmp:
         np.savetxt(tmp, rows, delimiter=",", header=CSV_HEADER, comments="", fmt=fmt)
 

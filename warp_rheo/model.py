@@ -324,6 +324,11 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         raise SceneError("no worlds to build")
     _structure_check(scenes)
     device = wp.get_device(device)
+    from .memory import check_memory
+
+    # before anything is allocated: a lattice that cannot fit is one line with the bytes it needs
+    geometry = {(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes}
+    check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1)
     feat = features_of(scenes)
     scalar = feat.scalar
     vec2, vec3 = types(scalar)

@@ -10,16 +10,15 @@ from .io import write_json
 from .runner import run_scene
 from .scene import Scene, load_scene
 
-PAPER_SCENE = Path(__file__).resolve().parent.parent / "scenes" / "paper_sphere_drop.toml"
-
 
 def paper_scene_path() -> Path:
-    """The paper scene of the source checkout (``scenes/paper_sphere_drop.toml``)."""
-    from .scene import SceneError
+    """The built-in paper scene (``scenes/paper_sphere_drop.toml``, shipped in the package)."""
+    from .scene import builtin_scene_path
 
-    if not PAPER_SCENE.is_file():
-        raise SceneError(f"paper scene not found at {PAPER_SCENE}: run from a source checkout or pass --scene")
-    return PAPER_SCENE
+    return builtin_scene_path("paper_sphere_drop")
+
+
+PAPER_SCENE = paper_scene_path()
 
 
 def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, progress: bool = True,

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .io import CSV_HEADER, machine_info, write_json
+from .io import CSV_HEADER, csv_format, machine_info, write_json
 from .scene import Scene
 
 __all__ = ["RunOutput", "run_scene", "StepPathError", "failure_line", "run_exit_code", "validate_scene",
@@ -37,7 +37,6 @@ EXIT_OK = 0
 EXIT_FAILED_RUN = 3
 SEGMENT_SECONDS = 1.0  # shortest wall time of one Simulator.run call (segment) once the run is under way
 SEGMENT_MAX_SECONDS = 5.0  # longest: an interrupt waits at most about this long
-CSV_FMT = ["%d", "%.6f"] + ["%.9g"] * 6
 
 
 class StepPathError(UserError):
@@ -193,7 +192,8 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
     s_names = sim.model.sphere_names
     stream = None
     try:
-        stream = CsvStream(out / csv_name, CSV_HEADER, CSV_FMT) if (out is not None and s_names) else None
+        fmt = csv_format(scene.simulation.precision)
+        stream = CsvStream(out / csv_name, CSV_HEADER, fmt) if (out is not None and s_names) else None
         monitor = None
         if energy_check:
             from .energy import EnergyMonitor

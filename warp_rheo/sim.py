@@ -74,7 +74,11 @@ class Simulator:
             are refused with it.
     """
 
-    position_limit = 1.0e4  # [m] and [m/s]: beyond this a world is a runaway
+    # beyond these a world is a runaway (docs/model.md §9). A distance is not an instability: the position limit only
+    # guards against overflow (a sphere sliding on a frictionless floor may travel kilometres), the run's energy
+    # check (warp_rheo.energy) catches a bounded explosion; a speed of 10 km/s is one
+    position_limit = 1.0e6  # [m]
+    velocity_limit = 1.0e4  # [m/s]
     force_limit = 1.0e12  # [N]
     GPU_SEGMENT = 8  # cells a lattice-path thread walks along z on a large lattice on a GPU
     GPU_SEGMENT_MIN_POINTS = 1_000_000  # below this a GPU thread takes one cell (latency, not traffic, bounds it)
@@ -115,6 +119,8 @@ class Simulator:
         self._record_origin = wp.zeros(W, dtype=wp.int32, device=self.device)
         self._no_history = (wp.zeros((1, W, S), dtype=self._vec3, device=self.device),
                             wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
+        self._history = None  # the sphere history of run(): (q, qd) [rows, W, S], reused by the next run
+        self._run_graphs: dict = {}
         self._initial = self.save_state()
 
     def _make_path(self, path: str, integrator: str) -> StepPath:
@@ -158,7 +164,7 @@ class Simulator:
         hq, hqd = history if history is not None else self._no_history
         watchdog = fill(R.Watchdog, world_step=s.world_step, step_now=s.step_now, fail_step=s.fail_step,
                         fail_kind=s.fail_kind, force_limit=sc(self.force_limit),
-                        position_limit=sc(self.position_limit))
+                        position_limit=sc(self.position_limit), velocity_limit=sc(self.velocity_limit))
         record = fill(R.Record, origin=self._record_origin, history_q=hq, history_qd=hqd)
         return {"elements": m.elements, "rest": m.rest, "surface": m.surface, "params": m.params, "obj": s.obj,
                 "bodies": s.bodies, "watchdog": watchdog, "record": record, "dt": sc(m.dt / m.features.substeps)}
@@ -232,15 +238,20 @@ class Simulator:
         chunk = _count("chunk", chunk, minimum=1)
         if stop_on_failure is None:
             stop_on_failure = W == 1
-        hq = wp.zeros((steps + 1, W, S), dtype=self._vec3, device=self.device)
-        hqd = wp.zeros((steps + 1, W, S), dtype=self._vec3, device=self.device)
+        # the history buffers and the graphs that write them are kept for the next run of at most as many steps
+        # (a run in segments, the CLI's, captures once, not once a segment)
+        if self._history is None or self._history[0].shape[0] < steps + 1:
+            self._history = (wp.zeros((steps + 1, W, S), dtype=self._vec3, device=self.device),
+                             wp.zeros((steps + 1, W, S), dtype=self._vec3, device=self.device))
+            self._run_graphs = {}
+        hq, hqd = self._history
         if S:
             wp.copy(hq, self.state.sphere_q, count=W * S)
             wp.copy(hqd, self.state.sphere_qd, count=W * S)
         self._record_origin_update((hq, hqd))
         self._plain_ready = False
         start_steps = self.completed_steps()
-        graphs: dict = {}  # graphs of this run's history arrays: chunk steps, and the remainder
+        graphs = self._run_graphs  # graphs of the history arrays: chunk steps, and the remainder
         for n in {min(chunk, steps), steps % chunk} - {0}:
             self._step_fn((hq, hqd), n, graphs)  # compile and capture before the clock starts
         bar = None

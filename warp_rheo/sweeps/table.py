@@ -62,24 +62,25 @@ def _fmt(v) -> str:
     if isinstance(v, np.bool_ | bool):
         return "true" if v else "false"
     if isinstance(v, np.floating | float):
-        text = f"{float(v):.9g}"
+        text = repr(float(v))  # the shortest text that reads back to the same double
         return text if any(c in text for c in ".eEn") else text + ".0"  # a float column stays float when read
     return str(v)
 
 
+def column_docs(table: np.ndarray) -> dict:
+    """What each column of sweep.csv means (written into sweep.json, next to the plain CSV)."""
+    docs = {name: OUTCOME_DOCS[name] for name in table.dtype.names if name in OUTCOME_DOCS}
+    return {"columns": docs, "failed_worlds": NOTE_FAILED}
+
+
 def write_csv(path: str | Path, table: np.ndarray, info: dict | None = None) -> None:
-    """sweep.csv: ``#`` comment lines defining the columns, a header row, one row per world."""
+    """sweep.csv: a plain CSV (a header row, one row per world), readable by ``pandas.read_csv`` and
+    ``np.genfromtxt(names=True)``; the columns' definitions are in sweep.json (:func:`column_docs`)."""
     import csv
 
-    with open(path, "w", newline="", encoding="utf-8") as fh:
-        fh.write("# warp-rheo sweep: one row per world; outcome definitions:\n")
-        for name in table.dtype.names:
-            if name in OUTCOME_DOCS:
-                fh.write(f"#   {name}: {OUTCOME_DOCS[name]}\n")
-        fh.write(f"#   {NOTE_FAILED}\n")
-        if info is not None:
-            fh.write(f"# scene: {info['scene']['path']}; grid: "
-                     + "; ".join(f"{g['key']} = {g['values']}" for g in info["grid"]) + "\n")
+    from ..outputs import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(table.dtype.names)
         for row in table:
@@ -138,6 +139,7 @@ def write_outputs(res, out: str | Path, plot: bool = True) -> Path:
     if plot:
         png = plot_sweep(out / "sweep.png", res.table, res.info)
     res.info["table"] = "sweep.csv"
+    res.info["table_columns"] = column_docs(res.table)
     res.info["plot"] = png.name if png else None
     write_json(out / "sweep.json", res.info)
     return out
@@ -165,6 +167,13 @@ def plot_sweep(path: Path, table: np.ndarray, info: dict) -> Path | None:
     finite = table["finite"]
     for ax, (name, title) in zip(axes.flat, PLOT_OUTCOMES):
         vals = table[name].astype(np.float64)
+        top = None  # the residual deformation's scale has a floor: float noise of an untouched object is not red
+        if name == "residual_deformation_m":
+            from ..usd_io import COLOR_SCALE_FLOOR
+
+            spacing = float(info["scene"]["values"]["object"]["spacing"])
+            finite_vals = vals[np.isfinite(vals)]
+            top = max(float(finite_vals.max()) if finite_vals.size else 0.0, COLOR_SCALE_FLOOR * spacing)
         if len(grid) == 1:
             g = grid[0]
             numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in g["values"])
@@ -178,13 +187,16 @@ def plot_sweep(path: Path, table: np.ndarray, info: dict) -> Path | None:
                 ax.set_xscale("log")
             if not numeric:
                 ax.set_xticks(x, labels[0])
+            if top is not None:
+                ax.set_ylim(0.0, 1.05 * top)
             ax.set_xlabel(g["key"])
         else:
             img = vals.reshape(shape).T  # first key along x, second along y
             m = np.ma.masked_invalid(img)
             cmap = plt.get_cmap("viridis").copy()
             cmap.set_bad("lightgrey")
-            im = ax.imshow(m, origin="lower", aspect="auto", cmap=cmap, interpolation="nearest")
+            im = ax.imshow(m, origin="lower", aspect="auto", cmap=cmap, interpolation="nearest",
+                           **({"vmin": 0.0, "vmax": top} if top is not None else {}))
             fig.colorbar(im, ax=ax, shrink=0.85)
             bad = ~finite.reshape(shape).T
             ys, xs = np.nonzero(bad)
