@@ -269,10 +269,7 @@ def test_memory_estimate_matches_what_a_lattice_allocates(precision):
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert lattice_counts([n, n, n]) | sim.model.counts == lattice_counts([n, n, n])  # the closed-form counts
-    st = sim.state
-    device = (sum(a.capacity for a in sim.model.arrays.values())
-              + sum(getattr(st, k).capacity for k in st.__dataclass_fields__)
-              + sum(a.capacity for a in getattr(sim, "_cell_forces", ())))
+    device = sum(a.capacity for a in sim.device_arrays())
     est = estimate_bytes(scene, device="cpu")
     # the estimate counts what the arrays hold, plus the build's transients: within 0.9x - 1.5x of the arrays
     assert 0.9 * device <= est["device"] <= 1.5 * device

@@ -214,7 +214,10 @@ def test_cli_writes_table_json_and_plot(tmp_path, capsys):
     assert set(OUTCOME_DOCS) <= set(info["outcomes"]) and info["run"]["world_steps"] == 500
     assert info["plot"] == "sweep.png" and (out / "sweep.png").stat().st_size > 1000
     text = (out / "sweep.csv").read_text()
-    assert "# " in text and "rebound_apex_y_m:" in text
+    assert not text.startswith("#") and text.splitlines()[0].split(",")[:2] == ["world", "batch"]
+    assert "rebound_apex_y_m" in info["table_columns"]["columns"]  # the definitions live in sweep.json
+    plain = np.genfromtxt(out / "sweep.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert len(plain) == 2 and list(plain["materialkv"]) == [800.0, 1600.0]  # a plain CSV for any reader
     table = read_sweep_csv(out / "sweep.csv")
     assert list(table["material.kv"]) == [800.0, 1600.0] and table["finite"].all()
     assert (table["steps"] == 250).all() and (table["contact_step"] == -1).all()  # not yet landed

@@ -3,3 +3,7 @@
 
 class UserError(ValueError):
     """Bad input named in one line (a scene key, a file, a folder, a time step)."""
+
+
+class OutputError(UserError):
+    """An output path that cannot be written; the message names it."""

@@ -8,30 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
+from .errors import OutputError
+from .outputs import atomic_path, atomic_write_text, ensure_dir
+
+__all__ = ["OutputError", "ensure_dir", "CSV_HEADER", "csv_format", "write_sphere_csv", "read_sphere_csv",
+           "machine_info", "write_json"]
 
 CSV_HEADER = "step,t,x,y,z,vx,vy,vz"
-
-
-class OutputError(UserError):
-    """An output path that cannot be written; the message names it."""
-
-
-def ensure_dir(path: str | Path) -> Path:
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise OutputError(f"cannot create output folder {path}: {e.strerror}") from None
-    if not path.is_dir():
-        raise OutputError(f"output path {path} is not a folder")
-    probe = path / ".warp_rheo_write_test"
-    try:
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise OutputError(f"output folder {path} is not writable: {e.strerror}") from None
-    return path
 
 
 def csv_format(precision: str = "float32") -> list[str]:
@@ -45,8 +28,6 @@ def write_sphere_csv(path: str | Path, t: np.ndarray, q: np.ndarray, qd: np.ndar
                      precision: str = "float32") -> None:
     """Write ``step,t,x,y,z,vx,vy,vz``; row 0 is the initial state. q, qd: [rows, 3]. Through a temporary
     name in the same folder, renamed when complete."""
-    from .outputs import atomic_path
-
     rows = np.column_stack([np.arange(len(t)), t, q, qd])
     fmt = csv_format(precision)
     with atomic_path(path) as tmp:
@@ -73,7 +54,6 @@ def machine_info(device) -> dict:
 
 def write_json(path: str | Path, data: dict) -> None:
     """Write ``data`` as JSON through a temporary name in the same folder (never a half-written file)."""
-    from .outputs import atomic_write_text
 
     atomic_write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n")
 

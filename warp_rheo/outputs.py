@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import OutputError
+from .errors import OutputError
 
 __all__ = ["OutputFolder", "FolderBusyError", "atomic_path", "atomic_write_text", "CsvStream", "LOCK_NAME",
            "RESULT_PATTERNS", "os_error_message"]
@@ -37,6 +37,24 @@ RESULT_PATTERNS = ("sphere.csv", "summary.json", "sphere_texture.csv", "sphere_n
                    "summary_texture.json", "summary_notexture.json", "paper_xy.png", "paper_summary.json",
                    f".*{PARTIAL_SUFFIX}", f".*{PARTIAL_SUFFIX}.*", ".warp_rheo-partial-*")
 
+
+
+def ensure_dir(path: str | Path) -> Path:
+    """``path`` as a writable folder (created if missing); OutputError naming the problem otherwise."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create output folder {path}: {e.strerror}") from None
+    if not path.is_dir():
+        raise OutputError(f"output path {path} is not a folder")
+    probe = path / ".warp_rheo_write_test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise OutputError(f"output folder {path} is not writable: {e.strerror}") from None
+    return path
 
 class FolderBusyError(OutputError):
     """Another live process writes into this output folder."""
@@ -72,8 +90,6 @@ class OutputFolder:
     """
 
     def __init__(self, path: str | Path, extra_patterns: tuple[str, ...] = ()):
-        from .io import ensure_dir
-
         self.path = ensure_dir(path)
         self.lock_path = self.path / LOCK_NAME
         self.patterns = RESULT_PATTERNS + tuple(extra_patterns)
