@@ -319,11 +319,41 @@ def volume_forces(x, tets, rest_volume, k_volume, shape_forces="unit", *, rest_g
 # --------------------------------------------------------------------------------------------
 
 
-def floor_force(y, vy, floor_y, k_floor, c_floor):
-    """+Y floor force [N] where depth = floor_y - y > 0: max(0, k depth - c vy); 0 elsewhere."""
+CONTACT_DAMPING = ("linear", "hunt_crossley")
+DAMPING_DEPTH_CONTACT = 0.01  # [m] phi_ref of the sphere / pointer contact: hunt_crossley damps like c there
+DAMPING_DEPTH_FLOOR = 1e-3  # [m] phi_ref of the floor
+
+
+def penalty_magnitude(k, c, phi, vn, contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT):
+    """Normal force magnitude [N] of a penalty contact with penetration phi > 0 [m] (section 5).
+
+    vn [m/s] is the separating normal velocity (negative while approaching).
+    ``"linear"`` (default, MODEL.md): max(0, k phi - c vn), which jumps to c |vn| as phi crosses 0.
+    ``"hunt_crossley"``: max(0, k phi - c (phi / phi_ref) vn) = max(0, k phi (1 + 1.5 alpha (-vn))) with
+    1.5 alpha = c / (k phi_ref): the damping grows from 0 at phi = 0 and equals the linear c at the
+    reference depth phi_ref = ``damping_depth``; the force is continuous in phi.
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    vn = np.asarray(vn, dtype=np.float64)
+    if contact_damping == "linear":
+        return np.maximum(0.0, k * phi - c * vn)
+    if contact_damping == "hunt_crossley":
+        if not damping_depth > 0.0:
+            raise ValueError(f"damping_depth must be > 0 m, got {damping_depth!r}")
+        return np.maximum(0.0, k * phi - c * (phi / damping_depth) * vn)
+    raise ValueError(f"unknown contact_damping {contact_damping!r}")
+
+
+def floor_force(y, vy, floor_y, k_floor, c_floor, contact_damping="linear", damping_depth=DAMPING_DEPTH_FLOOR):
+    """+Y floor force [N] where depth = floor_y - y > 0: max(0, k depth - c vy) (``"linear"``); 0 elsewhere.
+
+    ``contact_damping="hunt_crossley"``: max(0, k depth - c (depth / damping_depth) vy), see
+    :func:`penalty_magnitude`.
+    """
     y, vy = np.asarray(y, dtype=np.float64), np.asarray(vy, dtype=np.float64)
     depth = floor_y - y
-    return np.where(depth > 0.0, np.maximum(0.0, k_floor * depth - c_floor * vy), 0.0)
+    mag = penalty_magnitude(k_floor, c_floor, np.maximum(depth, 0.0), vy, contact_damping, damping_depth)
+    return np.where(depth > 0.0, mag, 0.0)
 
 
 def floor_friction(v, normal_force, mu, mass, dt):
@@ -472,9 +502,83 @@ def tangent_frame(p0, p1, p2, uv, n):
     return tangent, math.copysign(1.0, nxt @ b_raw) * nxt
 
 
+FEATURE_TESTS = ("pseudo_normal", "every_face")
+TEXTURED_CONTACTS = ("face_region", "nearest")
+# closest-point regions of closest_points_triangles: 0 face, 1 + k vertex k, 4 edge (0, 1), 5 edge (1, 2), 6 edge (2, 0)
+_REGION_EDGES = {4: (0, 1), 5: (1, 2), 6: (2, 0)}
+
+
+def closest_points_triangles(p, p0, p1, p2):
+    """Ericson 5.1.5 for many triangles at once: closest points q (F, 3) of triangles (p0, p1, p2) to p.
+
+    Returns (q, w, region): q = w0 p0 + w1 p1 + w2 p2 with weights exactly 0 off the region's feature;
+    region 0 = face, 1/2/3 = vertex 0/1/2, 4 = edge (0, 1), 5 = edge (1, 2), 6 = edge (2, 0). The tests
+    are taken in Ericson's order, so a point on a region boundary gets the region tested first.
+    """
+    ab, ac = p1 - p0, p2 - p0
+    ap, bp, cp = p - p0, p - p1, p - p2
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    vc, vb, va = d1 * d4 - d3 * d2, d5 * d2 - d1 * d6, d3 * d6 - d5 * d4
+    nf = len(p0)
+    w = np.zeros((nf, 3))
+    region = np.full(nf, -1, dtype=np.int64)
+    one = np.ones(nf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        denom = 1.0 / (va + vb + vc)
+    tests = [
+        ((d1 <= 0.0) & (d2 <= 0.0), 1, (one, 0 * one, 0 * one)),
+        ((d3 >= 0.0) & (d4 <= d3), 2, (0 * one, one, 0 * one)),
+        ((vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0), 4, (1.0 - t_ab, t_ab, 0 * one)),
+        ((d6 >= 0.0) & (d5 <= d6), 3, (0 * one, 0 * one, one)),
+        ((vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0), 6, (1.0 - t_ac, 0 * one, t_ac)),
+        ((va <= 0.0) & (d4 - d3 >= 0.0) & (d5 - d6 >= 0.0), 5, (0 * one, 1.0 - t_bc, t_bc)),
+        (np.ones(nf, dtype=bool), 0, (1.0 - (vb + vc) * denom, vb * denom, vc * denom)),
+    ]
+    for mask, code, weights in tests:
+        take = mask & (region < 0)
+        region[take] = code
+        w[take] = np.stack(weights, axis=1)[take]
+    # q as Ericson forms it: the vertex itself, a + t (b - a) on an edge, a + v ab + w ac on the face
+    q = p0 + w[:, 1:2] * ab + w[:, 2:] * ac
+    q[region == 1], q[region == 2], q[region == 3] = p0[region == 1], p1[region == 2], p2[region == 3]
+    bc = region == 5
+    q[bc] = p1[bc] + w[bc, 2:] * (p2[bc] - p1[bc])
+    return q, w, region
+
+
+def pseudo_normal(x, tris, around, feature):
+    """Angle-weighted pseudo-normal (Baerentzen & Aanaes 2005) of a surface edge or vertex, not normalised.
+
+    Edge (i, j): n_A + n_B of its two triangles. Vertex i: sum of alpha_k n_k over the triangles around
+    it, alpha_k the triangle's angle at i. ``feature`` is ("edge", (i, j)) or ("vertex", i).
+    """
+    kind, ident = feature
+    total = np.zeros(3)
+    for f in around:
+        a, b, c = x[tris[f]]
+        nrm = np.cross(b - a, c - a)
+        nrm = nrm / np.linalg.norm(nrm)
+        if kind == "edge":
+            total += nrm
+            continue
+        k = int(np.flatnonzero(tris[f] == ident)[0])
+        e1 = x[tris[f, (k + 1) % 3]] - x[ident]
+        e2 = x[tris[f, (k + 2) % 3]] - x[ident]
+        cosang = np.clip(e1 @ e2 / (np.linalg.norm(e1) * np.linalg.norm(e2)), -1.0, 1.0)
+        total += math.acos(cosang) * nrm
+    return total
+
+
 def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textured, height_img=None,
-                   normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9):
-    """Sphere vs. object contact, MODEL.md section 5 (face, edge and vertex contacts).
+                   normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
+                   feature_test="pseudo_normal", textured_contact="face_region", contact_damping="linear",
+                   damping_depth=DAMPING_DEPTH_CONTACT):
+    """Sphere (or haptic pointer) vs. object contact, MODEL.md section 5 (face, edge and vertex contacts).
 
     Args:
         x, v: point positions [m] and velocities [m/s], (N, 3).
@@ -485,12 +589,29 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
         height_img: uint8 (H, W) grey height map; normal_img: uint8 (H, W, 3) RGB normal map.
         h_max: [m] height scale. use_height, use_normal: switch each map.
         coincide_tol: [m] face contacts whose plane points c coincide within this are one contact.
+        feature_test: outer-side test of edge and vertex contacts. ``"pseudo_normal"`` (default,
+            MODEL.md 2026-12-17): (p - q) . N > 0 with N the angle-weighted pseudo-normal;
+            ``"every_face"`` (the earlier rule): (p - q) . n >= 0 for every triangle around the feature.
+        textured_contact: ``"face_region"`` (MODEL.md default): only face contacts are textured; edges and
+            vertices are untextured contacts on the outer side only. ``"nearest"`` (docs/contact.md): an edge
+            or vertex all of whose triangles are textured is a textured contact on either side of the
+            surface, from its closest point q with normal +-(p - q) / |p - q| (sign by the pseudo-normal),
+            lowered by the texture at q and normal-mapped in the frame of its lowest-index triangle, so that
+            a centre behind a convex crease (the wedge) keeps one continuous contact.
+        contact_damping, damping_depth: ``"linear"`` (default) or ``"hunt_crossley"`` with its reference
+            depth [m], see :func:`penalty_magnitude`.
 
     Returns:
         (f_points (N, 3) reactions [N], f_sphere (3,) [N], contacts): one dict per contact with
-        phi > 0: ``kind`` ('face' | 'edge' | 'vertex'), ``tri`` (lowest triangle index involved),
-        ``normal`` (3,), ``phi`` [m], ``points``, ``weights``, ``force`` (on the sphere, (3,)).
+        phi > 0: ``kind`` ('face' | 'edge' | 'vertex'), ``textured`` (bool), ``tri`` (lowest triangle
+        index involved), ``normal`` (3,), ``phi`` [m], ``points``, ``weights``, ``force`` (on the sphere, (3,)).
     """
+    if feature_test not in FEATURE_TESTS:
+        raise ValueError(f"unknown feature_test {feature_test!r} (expected one of {FEATURE_TESTS})")
+    if textured_contact not in TEXTURED_CONTACTS:
+        raise ValueError(f"unknown textured_contact {textured_contact!r} (expected one of {TEXTURED_CONTACTS})")
+    if contact_damping not in CONTACT_DAMPING:
+        raise ValueError(f"unknown contact_damping {contact_damping!r} (expected one of {CONTACT_DAMPING})")
     x = np.asarray(x, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     p = np.asarray(p, dtype=np.float64)
@@ -501,6 +622,7 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     tri_textured = np.asarray(tri_textured, dtype=bool)
     use_h = use_height and height_img is not None
     use_n = use_normal and normal_img is not None
+    tex_features = textured_contact == "nearest" and (use_h or use_n)
 
     p0, p1, p2 = (x[tris[:, k]] for k in range(3))
     n = _unit(np.cross(p1 - p0, p2 - p0))
@@ -522,13 +644,22 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     f_sphere = np.zeros(3)
     contacts = []
 
-    def apply(kind, tri, normal, phi, pts, weights, v_feature):
-        mag = max(0.0, k_contact * phi - c_contact * float((u - v_feature) @ normal))
+    def apply(kind, tri, normal, phi, pts, weights, v_feature, textured):
+        vn = float((u - v_feature) @ normal)
+        mag = float(penalty_magnitude(k_contact, c_contact, phi, vn, contact_damping, damping_depth))
         fs = mag * normal
         np.add.at(f_points, pts, -np.outer(weights, fs))
         f_sphere[:] += fs
-        contacts.append({"kind": kind, "tri": int(tri), "normal": normal, "phi": float(phi),
-                         "points": np.asarray(pts), "weights": np.asarray(weights), "force": fs})
+        contacts.append({"kind": kind, "textured": bool(textured), "tri": int(tri), "normal": normal,
+                         "phi": float(phi), "points": np.asarray(pts), "weights": np.asarray(weights),
+                         "force": fs})
+
+    def mapped_normal(f, uv, base):
+        """Normal-mapped contact normal at uv in triangle f's tangent frame, orthonormalised against base."""
+        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        tangent, bitangent = tangent_frame(p0[f], p1[f], p2[f], tri_uv[f], base)
+        nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * base
+        return nc / np.linalg.norm(nc)
 
     # Face contacts; among coinciding plane points c the lowest triangle index wins.
     for rank, f in enumerate(candidates):
@@ -537,49 +668,74 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
             continue
         nc = n[f]
         if use_n and tri_textured[f]:
-            nt = decode_normal(sample_bilinear(normal_img, uv_c[f, 0], uv_c[f, 1]))
-            tangent, bitangent = tangent_frame(p0[f], p1[f], p2[f], tri_uv[f], n[f])
-            nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n[f]
-            nc = nc / np.linalg.norm(nc)
+            nc = mapped_normal(f, uv_c[f], n[f])
         phi = radius - float((p - c_low[f]) @ nc)
         if phi > 0.0:
-            apply("face", f, nc, phi, tris[f], bary[f], bary[f] @ v[tris[f]])
+            apply("face", f, nc, phi, tris[f], bary[f], bary[f] @ v[tris[f]], tri_textured[f] and (use_h or use_n))
 
-    # Edge and vertex contacts. Only triangles within the radius can take part in one with phi > 0.
-    centroid = (p0 + p1 + p2) / 3.0
-    reach = np.max(np.stack([_norm(q - centroid) for q in (p0, p1, p2)]), axis=0)
-    near = np.flatnonzero(_norm(p - centroid) - reach < radius)
-    closest = {}  # tri -> (feature key, q, weights by point)
-    for f in near:
-        if inside[f]:
-            closest[f] = ("face", None, None)
-            continue
-        q, w = closest_point_triangle(p, p0[f], p1[f], p2[f])
-        on = [k for k in range(3) if w[k] != 0.0]
-        if len(on) == 1:
-            key = ("vertex", int(tris[f, on[0]]))
-        else:
-            i, j = int(tris[f, on[0]]), int(tris[f, on[1]])
-            key = ("edge", (min(i, j), max(i, j)))
-        closest[f] = (key, q, {int(tris[f, k]): w[k] for k in on})
+    # Edge and vertex contacts. Every triangle reports the feature of its exact closest point; a triangle
+    # whose face region contains c counts as a face, never an edge. A feature counts when every triangle
+    # around it reports it.
+    q_all, w_all, region = closest_points_triangles(p, p0, p1, p2)
+    region = np.where(inside, 0, region)
+    d_all = _norm(p - q_all)
+    # Pruning only: an untextured feature contact needs |p - q| < r; a textured one (nearest) |p - q| < h_max
+    # behind the surface, or in front (s + delta) (n~ . nc) < r, taken as |p - q| < 2 r + h_max (normal-map
+    # tilts beyond 60 degrees are not looked for).
+    limit = 2.0 * radius + h_max if tex_features else radius
 
-    features = sorted({entry[0] for entry in closest.values() if entry[0] != "face"})
-    for kind, ident in features:
+    def feature_of(f):
+        reg = int(region[f])
+        if reg == 0:
+            return None
+        if reg <= 3:
+            return ("vertex", int(tris[f, reg - 1]))
+        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
+        return ("edge", (min(i, j), max(i, j)))
+
+    keys = {f: feature_of(f) for f in np.flatnonzero((region != 0) & (d_all < limit))}
+    for feature in sorted({k for k in keys.values()}):
+        kind, ident = feature
         around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
-        if any(f not in closest or closest[f][0] != (kind, ident) for f in around):
+        if any(feature_of(f) != feature for f in around):
             continue
         first = min(around)
-        q, wmap = closest[first][1], closest[first][2]
-        if any(float((p - q) @ n[f]) <= 0.0 for f in around):
-            continue  # a concave feature never pushes the sphere inwards
+        q = q_all[first]
+        on = np.flatnonzero(w_all[first] != 0.0)
+        pts = tris[first, on]
+        order = np.argsort(pts)
+        pts, weights = pts[order], w_all[first, on][order]
+        v_feature = weights @ v[pts]
         gap = p - q
         dist_q = float(np.linalg.norm(gap))
+        pnormal = pseudo_normal(x, tris, around, feature)
+        side = float(gap @ pnormal)
+        if tex_features and all(tri_textured[f] for f in around):
+            # Textured feature contact (textured_contact = "nearest"), on either side of the surface.
+            if dist_q > 0.0:
+                sign = 1.0 if side >= 0.0 else -1.0
+                base = sign * gap / dist_q
+                s = sign * dist_q
+            else:
+                base, s = pnormal / np.linalg.norm(pnormal), 0.0
+            uv = w_all[first] @ tri_uv[first]
+            d_low = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0 if use_h else 0.0
+            if s + d_low <= 0.0:
+                continue  # behind the lowered surface
+            nc = mapped_normal(first, uv, base) if use_n else base
+            phi = radius - float((p - (q - d_low * base)) @ nc)
+            if phi > 0.0:
+                apply(kind, first, nc, phi, pts, weights, v_feature, True)
+            continue
         phi = radius - dist_q
         if phi <= 0.0 or dist_q == 0.0:
             continue
-        pts = np.array(sorted(wmap), dtype=np.int64)
-        weights = np.array([wmap[i] for i in pts])
-        apply(kind, first, gap / dist_q, phi, pts, weights, weights @ v[pts])
+        if feature_test == "pseudo_normal":
+            if side <= 0.0:
+                continue  # inside by the pseudo-normal: a concave feature never pushes the sphere inwards
+        elif any(float(gap @ n[f]) < 0.0 for f in around):
+            continue
+        apply(kind, first, gap / dist_q, phi, pts, weights, v_feature, False)
 
     return f_points, f_sphere, contacts
 
@@ -595,8 +751,13 @@ SCENE_DEFAULTS = {
                "mass_distribution": "equal"},
     "material": {"kv": 1000.0, "cv": 0.8, "cd": 100000.0, "a0": 0.5, "k_area": 100.0, "k_volume": 100.0,
                  "voigt_damping": "paper", "paper_force_clamp": False, "shape_forces": "unit"},
-    "floor": {"enabled": True, "y": -2.0, "stiffness": 1.0e5, "damping": 1.0e2, "friction": 0.0},
-    "contact": {"stiffness": 1.0e4, "damping": 10.0},
+    "floor": {"enabled": True, "y": -2.0, "stiffness": 1.0e5, "damping": 1.0e2, "friction": 0.0,
+              "damping_depth": DAMPING_DEPTH_FLOOR},
+    # feature_test, textured_contact, contact_damping (sphere, pointer and floor) and damping_depth: options
+    # of docs/contact.md, reference-only keys until the simulator's scene schema has them.
+    "contact": {"stiffness": 1.0e4, "damping": 10.0, "feature_test": "pseudo_normal",
+                "textured_contact": "face_region", "contact_damping": "linear",
+                "damping_depth": DAMPING_DEPTH_CONTACT},
     "sphere": {"enabled": True, "radius": 0.5, "mass": 1.0, "position": [-1.7, 2.5, 0.0],
                "velocity": [0.0, 0.0, 0.0]},
     "texture": {"enabled": True, "faces": ["+y"], "height_map": "../textures/paper_slope_height.png",
@@ -696,6 +857,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     us = np.asarray(sph["velocity"], dtype=np.float64).copy()
     ms, radius = float(sph["mass"]), float(sph["radius"])
     mu = float(flo["friction"])
+    damping_model = con["contact_damping"]
     history = np.full((steps + 1, 6), np.nan)
     if sphere_on:
         history[0] = np.concatenate([ps, us])
@@ -708,18 +870,23 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
             f += volume_forces(x, tets, rest_vol, mat["k_volume"], mode, rest_g0=g0_vol)
             fs = np.zeros(3)
             if flo["enabled"]:
-                fn = floor_force(x[:, 1], vel[:, 1], flo["y"], flo["stiffness"], flo["damping"])
+                fn = floor_force(x[:, 1], vel[:, 1], flo["y"], flo["stiffness"], flo["damping"], damping_model,
+                                 flo["damping_depth"])
                 f[:, 1] += fn
                 if mu > 0.0:
                     f += floor_friction(vel, fn, mu, m, h)
             if sphere_on:
                 fp, fsph, _ = sphere_contact(x, vel, lat, ps, us, radius, con["stiffness"], con["damping"],
                                              textured, height_img, normal_img, float(tex["height_scale"]),
-                                             bool(tex["use_height"]), bool(tex["use_normal"]))
+                                             bool(tex["use_height"]), bool(tex["use_normal"]),
+                                             feature_test=con["feature_test"],
+                                             textured_contact=con["textured_contact"],
+                                             contact_damping=damping_model, damping_depth=con["damping_depth"])
                 f += fp
                 fs += fsph
                 if flo["enabled"]:
-                    fn_s = floor_force(ps[1] - radius, us[1], flo["y"], flo["stiffness"], flo["damping"])
+                    fn_s = floor_force(ps[1] - radius, us[1], flo["y"], flo["stiffness"], flo["damping"],
+                                       damping_model, flo["damping_depth"])
                     fs[1] += fn_s
                     if mu > 0.0:
                         fs += floor_friction(us, fn_s, mu, ms, h)[0]

@@ -497,13 +497,14 @@ def _in_face_plane_beyond_a_corner(p, lo, hi):
     return bool(on_plane.any() and outside.sum() == 2)
 
 
-@pytest.mark.xfail(strict=True, reason="MODEL.md section 5: a vertex contact needs (p - q) . n > 0 for every "
-                   "triangle around the vertex, which is 0 when p lies exactly in the plane of one of them")
-def test_vertex_contact_in_a_face_plane(lattice):
+@pytest.mark.parametrize("feature_test", ["pseudo_normal", "every_face"])
+def test_vertex_contact_in_a_face_plane(lattice, feature_test):
+    """In the plane of one face beyond a corner: the pseudo-normal is strictly positive there, and the
+    every_face rule of MODEL.md 2026-12-17 takes (p - q) . n >= 0 (the earlier strict > 0 lost it)."""
     lo, hi = lattice["points"].min(0), lattice["points"].max(0)
     p = np.array([lo[0] - 0.3, hi[1] + 0.2, lo[2]])  # beyond the -X/+Y box edge, exactly in the -Z plane
-    _, _, cs = contact(lattice, p)
-    assert len(cs) == 1
+    _, _, cs = contact(lattice, p, feature_test=feature_test)
+    assert len(cs) == 1 and cs[0]["kind"] == "vertex"
 
 
 def test_edge_and_vertex_contacts_at_box_edge_and_corner(lattice):
