@@ -640,6 +640,34 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     c_low = c - delta[:, None] * n
     candidates = np.flatnonzero(inside & (dist + delta > 0.0))  # (p - c') . n > 0
 
+    # Every triangle's exact closest point and its feature; a triangle whose face region contains c counts
+    # as a face, never an edge.
+    q_all, w_all, region = closest_points_triangles(p, p0, p1, p2)
+    region = np.where(inside, 0, region)
+    d_all = _norm(p - q_all)
+
+    def feature_of(f):
+        reg = int(region[f])
+        if reg == 0:
+            return None
+        if reg <= 3:
+            return ("vertex", int(tris[f, reg - 1]))
+        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
+        return ("edge", (min(i, j), max(i, j)))
+
+    def around_of(feature):
+        kind, ident = feature
+        return topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
+
+    centre_inside = False
+    if tex_features:
+        # "nearest": contacts from behind the un-lowered surface need the centre inside the object, by the
+        # nearest surface point (lowest triangle index on ties) and its pseudo-normal (the face normal there).
+        nearest = int(np.argmin(d_all))
+        feat = feature_of(nearest)
+        axis = n[nearest] if feat is None else pseudo_normal(x, tris, around_of(feat), feat)
+        centre_inside = float((p - q_all[nearest]) @ axis) < 0.0
+
     f_points = np.zeros_like(x)
     f_sphere = np.zeros(3)
     contacts = []
@@ -666,6 +694,8 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
         earlier = candidates[:rank]
         if len(earlier) and np.any(_norm(c[earlier] - c[f]) <= coincide_tol):
             continue
+        if tex_features and dist[f] < 0.0 and not centre_inside:
+            continue  # from behind a textured plane, but outside the object (an acute textured edge)
         nc = n[f]
         if use_n and tri_textured[f]:
             nc = mapped_normal(f, uv_c[f], n[f])
@@ -673,30 +703,15 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
         if phi > 0.0:
             apply("face", f, nc, phi, tris[f], bary[f], bary[f] @ v[tris[f]], tri_textured[f] and (use_h or use_n))
 
-    # Edge and vertex contacts. Every triangle reports the feature of its exact closest point; a triangle
-    # whose face region contains c counts as a face, never an edge. A feature counts when every triangle
-    # around it reports it.
-    q_all, w_all, region = closest_points_triangles(p, p0, p1, p2)
-    region = np.where(inside, 0, region)
-    d_all = _norm(p - q_all)
+    # Edge and vertex contacts: a feature counts when every triangle around it reports it.
     # Pruning only: an untextured feature contact needs |p - q| < r; a textured one (nearest) |p - q| < h_max
     # behind the surface, or in front (s + delta) (n~ . nc) < r, taken as |p - q| < 2 r + h_max (normal-map
     # tilts beyond 60 degrees are not looked for).
     limit = 2.0 * radius + h_max if tex_features else radius
-
-    def feature_of(f):
-        reg = int(region[f])
-        if reg == 0:
-            return None
-        if reg <= 3:
-            return ("vertex", int(tris[f, reg - 1]))
-        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
-        return ("edge", (min(i, j), max(i, j)))
-
     keys = {f: feature_of(f) for f in np.flatnonzero((region != 0) & (d_all < limit))}
     for feature in sorted({k for k in keys.values()}):
         kind, ident = feature
-        around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
+        around = around_of(feature)
         if any(feature_of(f) != feature for f in around):
             continue
         first = min(around)
@@ -720,8 +735,8 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
                 base, s = pnormal / np.linalg.norm(pnormal), 0.0
             uv = w_all[first] @ tri_uv[first]
             d_low = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0 if use_h else 0.0
-            if s + d_low <= 0.0:
-                continue  # behind the lowered surface
+            if s + d_low <= 0.0 or (s < 0.0 and not centre_inside):
+                continue  # behind the lowered surface, or behind the surface but outside the object
             nc = mapped_normal(first, uv, base) if use_n else base
             phi = radius - float((p - (q - d_low * base)) @ nc)
             if phi > 0.0:

@@ -1,0 +1,392 @@
+"""Contact that never loses a force and never invents one (issue 16, MODEL.md section 5, docs/contact.md).
+
+Property checks of the sphere contact over random deformed lattices (2x2x2 to 3x3x3 points, flattened,
+sheared and mirrored so that box edges turn acute and tet volumes take either sign, plus per-point noise
+that makes convex and concave creases), against oracles that do not use the contact code: the
+generalised winding number of the surface triangles says inside or outside, and a brute-force
+point-triangle distance gives the nearest surface point q*.
+
+- Every centre OUTSIDE the object that overlaps it (|p - q*| < r) gets a force with a positive outward
+  component F . (p - q*) > 0.
+- No centre is pushed further in: F . (p - q*) >= 0 outside, F . (q* - p) >= 0 inside (inside centres
+  within h_max behind a textured face are the textured contact's business and are left out).
+- On a flat face exactly one contact.
+- Continuity: along paths over edges, corners, diagonals and creases (with and without texture) the
+  force changes by at most a constant times the path step, except where the texture itself jumps.
+
+Everything runs on the float64 reference now. The same checks run on the Warp kernels once an adapter
+is registered in ``ADAPTERS`` (see :func:`warp_contact`) and ``CONTACT_IMPL=warp`` is set.
+``tools/contact_rules.py`` runs the random checks over many more states and counts the failures of each rule.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+try:
+    from . import reference as ref
+except ImportError:  # tests/ is not a package: pytest puts it on sys.path
+    import reference as ref
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_SCENE = ROOT / "scenes" / "paper_sphere_drop.toml"
+K_CONTACT, C_CONTACT = 1e4, 10.0
+SPACING = 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# adapter: the contact force on a sphere for a given deformed lattice state
+# --------------------------------------------------------------------------------------------
+
+
+def reference_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0.0, **options):
+    """Contact of a sphere at rest with centre p [m] on the object at rest in the deformed state x (N, 3).
+
+    Args:
+        lattice: a :func:`random_state` lattice dict (``tris`` wound outward in x, ``tri_uv``, ``topology``).
+        textured: (F,) bool, or None (no texture). textures: (height (H, W), normal (H, W, 3)) uint8 or None.
+        h_max: [m] height scale. options: ``feature_test``, ``textured_contact``, ``use_height``,
+            ``use_normal``, ``contact_damping`` as :func:`reference.sphere_contact` takes them.
+
+    Returns:
+        (f_sphere (3,) [N], contacts): contacts a list of dicts with at least ``kind`` and ``textured``.
+    """
+    nf = len(lattice["tris"])
+    tex = np.zeros(nf, bool) if textured is None else np.asarray(textured, bool)
+    height, normal = textures if textures is not None else (None, None)
+    _, f_s, cs = ref.sphere_contact(x, np.zeros_like(x), lattice, np.asarray(p, float), np.zeros(3), radius,
+                                    K_CONTACT, C_CONTACT, tex, height, normal, h_max, **options)
+    return f_s, cs
+
+
+def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0.0, **options):
+    """Adapter hook for the Warp kernels (the lead fills it in after porting the rules).
+
+    It must return what :func:`reference_contact` returns for the same arguments: build a one-world scene
+    with ``lattice["dims"]`` points per side and spacing 1, assign the points ``x`` (the reference's point
+    order is MODEL.md's, the simulator's too) and zero velocities, put one sphere of ``radius`` at ``p``
+    at rest, run only the contact kernels (tests/test_kernels_reference.py: ``kernel_forces``) and return
+    the sphere's force and, where the kernels can report it, the list of contacts (kinds). Options that the
+    kernels do not have must raise, never be ignored. The triangle order of the simulator may differ from
+    the reference's: map ``textured`` by the triangles' point sets, and note that mirrored states
+    (``lattice["mirrored"]``) wind every triangle the other way round.
+    """
+    raise NotImplementedError("no Warp adapter yet: set CONTACT_IMPL=reference or fill in warp_contact")
+
+
+ADAPTERS = {"reference": reference_contact, "warp": warp_contact}
+
+
+def contact_force(*args, **kwargs):
+    """The contact of the implementation under test: ``CONTACT_IMPL`` (default ``reference``)."""
+    return ADAPTERS[os.environ.get("CONTACT_IMPL", "reference")](*args, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# random deformed states and geometric oracles (independent of the contact code)
+# --------------------------------------------------------------------------------------------
+
+
+def _rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def random_state(rng, dims=None, noise=None, max_tries=50):
+    """A random deformed lattice: affine (flatten, shear, rotate, maybe mirror) plus per-point noise.
+
+    Returns (x (N, 3), lattice dict): the lattice's ``tris`` are wound outward in x (mirrored states have
+    every triangle flipped), ``topology`` matches, ``dims``, ``mirrored`` and ``affine`` are recorded. No tet is
+    inverted or flatter than 5% of its rest volume (the surface stays embedded).
+    """
+    if dims is None:
+        dims = tuple(int(d) for d in rng.integers(2, 4, size=3))
+    base = ref.build_lattice(*dims, SPACING, (0.0, 0.0, 0.0))
+    rest_vol = ref.tet_volumes(base["points"], base["tets"])
+    for _ in range(max_tries):
+        a = np.eye(3)
+        a[rng.integers(3)] *= rng.uniform(0.3, 1.0)  # flatten one axis
+        for _ in range(rng.integers(0, 3)):  # shear: box edges turn acute on one side, obtuse on the other
+            i, j = rng.choice(3, size=2, replace=False)
+            a[i, j] += rng.uniform(-0.8, 0.8)
+        a = _rotation(rng) @ a
+        mirrored = bool(rng.random() < 0.5)
+        if mirrored:
+            a = a @ np.diag([-1.0, 1.0, 1.0])
+        sigma = rng.uniform(0.0, 0.15) if noise is None else noise
+        x = base["points"] @ a.T + sigma * SPACING * rng.normal(size=base["points"].shape)
+        vol = ref.tet_volumes(x, base["tets"])
+        ratio = vol / rest_vol * (-1.0 if mirrored else 1.0)
+        if np.all(ratio > 0.05 * abs(np.linalg.det(a))):
+            break
+    else:
+        raise RuntimeError("no valid random state")
+    tris, tri_uv = base["tris"], base["tri_uv"]
+    if mirrored:
+        tris, tri_uv = tris[:, [0, 2, 1]], tri_uv[:, [0, 2, 1]]
+    lattice = dict(base, tris=tris, tri_uv=tri_uv, topology=ref.surface_topology(tris), dims=dims,
+                   mirrored=mirrored, affine=a)
+    return x, lattice
+
+
+def winding_numbers(q, x, tris):
+    """Generalised winding number (Jacobson et al. 2013) of the surface at points q (Q, 3): ~1 inside, ~0 outside."""
+    a, b, c = (x[tris[:, k]][None, :, :] - q[:, None, :] for k in range(3))
+    la, lb, lc = (np.linalg.norm(t, axis=-1) for t in (a, b, c))
+    det = np.einsum("qfi,qfi->qf", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("qfi,qfi->qf", a, b) * lc + np.einsum("qfi,qfi->qf", b, c) * la
+           + np.einsum("qfi,qfi->qf", c, a) * lb)
+    return (2.0 * np.arctan2(det, den)).sum(axis=1) / (4.0 * np.pi)
+
+
+def nearest_surface_points(q, x, tris):
+    """Brute force nearest point of the surface to each q (Q, 3): min over plane projections that fall
+    inside a triangle and over the closest points of all triangle sides. Returns (points (Q, 3), distances)."""
+    a, b, c = (x[tris[:, k]][None, :, :] for k in range(3))
+    qq = q[:, None, :]
+    nrm = np.cross(b - a, c - a)
+    nrm = nrm / np.linalg.norm(nrm, axis=-1, keepdims=True)
+    h = np.einsum("qfi,qfi->qf", qq - a, nrm)
+    proj = qq - h[..., None] * nrm
+    inside = np.ones(h.shape, bool)
+    for s, t in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("qfi,qfi->qf", np.cross(t - s, proj - s), nrm) >= 0.0
+    cands = [np.where(inside[..., None], proj, np.inf)]
+    for s, t in ((a, b), (b, c), (c, a)):
+        e = t - s
+        tt = np.clip(np.einsum("qfi,qfi->qf", qq - s, e) / np.einsum("qfi,qfi->qf", e, e), 0.0, 1.0)
+        cands.append(s + tt[..., None] * e)
+    pts = np.concatenate([np.broadcast_to(cd, proj.shape) for cd in cands], axis=1)  # (Q, 4F, 3)
+    with np.errstate(invalid="ignore"):
+        d = np.linalg.norm(pts - qq, axis=-1)
+    d = np.where(np.isfinite(d), d, np.inf)
+    j = np.argmin(d, axis=1)
+    idx = np.arange(len(q))
+    return pts[idx, j], d[idx, j]
+
+
+def sample_centres(rng, x, lattice, m, radius):
+    """m sphere centres near random surface features: a third each near faces, edges and vertices
+    (corners and creases), at up to 1.3 r from the feature point, in random directions biased outward
+    and inward along the local normal."""
+    tris = lattice["tris"]
+    edges = sorted(lattice["topology"]["edge_tris"])
+    verts = sorted(lattice["topology"]["vertex_tris"])
+    p0, p1, p2 = (x[tris[:, k]] for k in range(3))
+    n = np.cross(p1 - p0, p2 - p0)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    out = np.empty((m, 3))
+    for s in range(m):
+        kind = s % 3
+        if kind == 0:
+            f = rng.integers(len(tris))
+            w = rng.dirichlet(np.ones(3))
+            base, nrm = w @ x[tris[f]], n[f]
+        elif kind == 1:
+            e = edges[rng.integers(len(edges))]
+            t = rng.random()
+            base = (1.0 - t) * x[e[0]] + t * x[e[1]]
+            nrm = n[lattice["topology"]["edge_tris"][e]].sum(0)
+        else:
+            i = verts[rng.integers(len(verts))]
+            base = x[i]
+            nrm = n[lattice["topology"]["vertex_tris"][i]].sum(0)
+        nrm = nrm / np.linalg.norm(nrm)
+        direction = rng.uniform(-1.0, 1.0) * nrm + 0.8 * rng.normal(size=3)
+        out[s] = base + direction / np.linalg.norm(direction) * rng.uniform(0.0, 1.3) * radius
+    return out
+
+
+def classify(x, lattice, centres, radius):
+    """Oracle per centre: ``outside`` (winding < 1/2), ``ambiguous`` (winding within 0.1 of 1/2 or the centre
+    within 1e-7 m of the surface), the nearest surface point ``q`` and distance ``d``, ``out_dir`` (unit,
+    away from the object: (p - q) outside, (q - p) inside) and ``overlap`` (d < r)."""
+    wn = winding_numbers(centres, x, lattice["tris"])
+    q, d = nearest_surface_points(centres, x, lattice["tris"])
+    outside = wn < 0.5
+    sign = np.where(outside, 1.0, -1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out_dir = sign[:, None] * (centres - q) / d[:, None]
+    return {"outside": outside, "ambiguous": (np.abs(wn - 0.5) < 0.4) | (d < 1e-7), "q": q, "d": d,
+            "out_dir": out_dir, "overlap": d < radius}
+
+
+def check_placements(x, lattice, centres, radius, textured=None, textures=None, h_max=0.0, **options):
+    """Evaluate the contact at every centre and judge it against the oracle.
+
+    Returns a dict of (M,) arrays: ``lost`` (outside, overlapping by more than 1e-9 m, no positive outward
+    force), ``pushed_in`` (an inward force component beyond 1e-9 k r, inside centres within h_max behind a
+    textured face excepted), ``outward`` (F . out_dir [N]), ``n_contacts``, plus the oracle's fields.
+    """
+    info = classify(x, lattice, centres, radius)
+    tol = 1e-9 * K_CONTACT * radius
+    forces = np.empty((len(centres), 3))
+    counts = np.empty(len(centres), dtype=np.int64)
+    for s, p in enumerate(centres):
+        forces[s], cs = contact_force(x, lattice, p, radius, textured=textured, textures=textures, h_max=h_max,
+                                      **options)
+        counts[s] = len(cs)
+    outward = np.einsum("si,si->s", forces, info["out_dir"])
+    valid = ~info["ambiguous"]
+    near_textured = np.zeros(len(centres), bool)
+    if textured is not None and np.any(textured):
+        tex_lat = dict(lattice, tris=lattice["tris"][np.asarray(textured, bool)])
+        _, d_tex = nearest_surface_points(centres, x, tex_lat["tris"])
+        near_textured = d_tex <= h_max
+    lost = valid & info["outside"] & (info["d"] < radius - 1e-9) & (outward <= tol)
+    pushed_in = valid & (outward < -tol) & (info["outside"] | ~near_textured)
+    return dict(info, lost=lost, pushed_in=pushed_in, outward=outward, forces=forces, n_contacts=counts,
+                valid=valid)
+
+
+# --------------------------------------------------------------------------------------------
+# the oracles themselves
+# --------------------------------------------------------------------------------------------
+
+
+def test_oracles_on_the_box():
+    x, lat = random_state(np.random.default_rng(0), dims=(3, 3, 3), noise=0.0)
+    lat_box = ref.build_lattice(3, 3, 3, SPACING, (0.0, 0.0, 0.0))
+    xb = lat_box["points"]
+    q = np.array([[0.0, 0.0, 0.0], [0.9, 0.1, 0.2], [1.2, 0.0, 0.0], [1.3, 1.4, 0.0], [2.0, 2.0, 2.0]])
+    np.testing.assert_allclose(winding_numbers(q, xb, lat_box["tris"]), [1, 1, 0, 0, 0], atol=1e-12)
+    _, d = nearest_surface_points(q, xb, lat_box["tris"])
+    np.testing.assert_allclose(d, [1.0, 0.1, 0.2, np.hypot(0.3, 0.4), np.sqrt(3.0)], atol=1e-12)
+    # a random state is outward wound whether mirrored or not: the centroid is inside
+    for seed in range(20):
+        x, lat = random_state(np.random.default_rng(seed))
+        assert winding_numbers(x.mean(0)[None], x, lat["tris"])[0] == pytest.approx(1.0, abs=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# random deformed lattices: never lose a force, never push inwards
+# --------------------------------------------------------------------------------------------
+
+
+def run_random(seed, states, per_state, **options):
+    """Totals of :func:`check_placements` over ``states`` random states (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    tot = {"placements": 0, "outside_overlapping": 0, "inside": 0, "lost": 0, "pushed_in": 0}
+    examples = []
+    for _ in range(states):
+        x, lat = random_state(rng)
+        radius = rng.uniform(0.1, 0.5) * SPACING
+        centres = sample_centres(rng, x, lat, per_state, radius)
+        res = check_placements(x, lat, centres, radius, **options)
+        v = res["valid"]
+        tot["placements"] += int(v.sum())
+        tot["outside_overlapping"] += int((v & res["outside"] & res["overlap"]).sum())
+        tot["inside"] += int((v & ~res["outside"]).sum())
+        tot["lost"] += int(res["lost"].sum())
+        tot["pushed_in"] += int(res["pushed_in"].sum())
+        for s in np.flatnonzero(res["lost"] | res["pushed_in"])[:1]:
+            if len(examples) < 5:
+                examples.append({"radius": radius, "centre": centres[s].tolist(), "depth": float(radius - res["d"][s]),
+                                 "outward": float(res["outward"][s]), "lost": bool(res["lost"][s])})
+    tot["examples"] = examples
+    return tot
+
+
+def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards():
+    tot = run_random(16, 120, 12)
+    assert tot["outside_overlapping"] > 300 and tot["inside"] > 100
+    assert tot["lost"] == 0 and tot["pushed_in"] == 0, tot
+
+
+def test_every_face_rule_loses_forces_on_acute_edges():
+    """The earlier rule drops real contacts on deformed objects (the test can fail: same placements)."""
+    tot = run_random(16, 120, 12, feature_test="every_face")
+    assert tot["lost"] > 0, tot
+
+
+def uniform_height(value=0):
+    """A height map of one grey value: the surface is lowered by h_max (255 - value) / 255 everywhere."""
+    return np.full((8, 8), value, np.uint8)
+
+
+def run_random_textured(seed, states, per_state, **options):
+    """All faces textured with a uniform height map (delta = h_max = 0.6 r): the lowered surface is the
+    surface offset inwards by h_max. Counts: outside centres overlapping the lowered surface without a
+    positive outward force (``lost``), inward pushes (outside, or inside deeper than h_max: ``pushed_in``),
+    inside centres within h_max without any textured contact (``no_textured``)."""
+    rng = np.random.default_rng(seed)
+    tot = {"outside_overlapping_lowered": 0, "behind": 0, "lost": 0, "pushed_in": 0, "no_textured": 0}
+    for _ in range(states):
+        x, lat = random_state(rng)
+        radius = rng.uniform(0.1, 0.5) * SPACING
+        h_max = 0.6 * radius
+        tex = np.ones(len(lat["tris"]), bool)
+        centres = sample_centres(rng, x, lat, per_state, radius)
+        info = classify(x, lat, centres, radius)
+        tol = 1e-9 * K_CONTACT * radius
+        for s, p in enumerate(centres):
+            if info["ambiguous"][s]:
+                continue
+            f, cs = contact_force(x, lat, p, radius, textured=tex, textures=(uniform_height(), None), h_max=h_max,
+                                  **options)
+            out = f @ info["out_dir"][s]
+            if info["outside"][s] and info["d"][s] + h_max < radius - 1e-9:
+                tot["outside_overlapping_lowered"] += 1
+                tot["lost"] += int(out <= tol)
+            if not info["outside"][s] and info["d"][s] < h_max:
+                tot["behind"] += 1
+                tot["no_textured"] += int(not any(c["textured"] for c in cs))
+            elif out < -tol:
+                tot["pushed_in"] += 1
+    return tot
+
+
+def test_nearest_textured_contact_on_random_states():
+    tot = run_random_textured(7, 60, 12, textured_contact="nearest")
+    assert tot["outside_overlapping_lowered"] > 200 and tot["behind"] > 150, tot
+    assert tot["lost"] == 0 and tot["pushed_in"] == 0 and tot["no_textured"] == 0, tot
+
+
+def test_face_region_textured_contact_has_gaps_and_inward_pushes():
+    """The MODEL.md default on the same placements: centres behind a concave crease get no contact, and a
+    face contact from behind an acute textured edge pushes an outside centre inwards."""
+    tot = run_random_textured(7, 60, 12, textured_contact="face_region")
+    assert tot["no_textured"] > 0 and tot["pushed_in"] > 0, tot
+
+
+# --------------------------------------------------------------------------------------------
+# flat faces: exactly one contact
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("textured_contact", ["face_region", "nearest"])
+def test_flat_face_exactly_one_contact(textured_contact):
+    """Affine states keep every box face flat: a centre over a face whose surroundings within r are that
+    face alone meets exactly one triangle, in front of it (textured or not) and, textured, behind it."""
+    rng = np.random.default_rng(11)
+    checked = behind = 0
+    while checked < 300:
+        x, lat = random_state(rng, dims=(3, 3, 3), noise=0.0)
+        tris = lat["tris"]
+        for _ in range(40):
+            radius = rng.uniform(0.05, 0.3) * SPACING
+            h_max = 0.6 * radius
+            f = rng.integers(len(tris))
+            a, b, c = x[tris[f]]
+            n = np.cross(b - a, c - a)
+            n /= np.linalg.norm(n)
+            textured = rng.random() < 0.5
+            lowered = h_max if textured else 0.0
+            height = rng.uniform(-0.9 * lowered, 0.95 * (radius - lowered))
+            p = rng.dirichlet(np.ones(3)) @ x[tris[f]] + height * n
+            _, d = nearest_surface_points(p[None], x, tris[lat["tri_face"] != lat["tri_face"][f]])
+            if d[0] <= radius + h_max:
+                continue  # another box face is within reach
+            tex = np.ones(len(tris), bool) if textured else None
+            _, cs = contact_force(x, lat, p, radius, textured=tex, textures=(uniform_height(), None), h_max=h_max,
+                                  textured_contact=textured_contact)
+            assert len(cs) == 1 and cs[0]["kind"] == "face", (p, cs)
+            assert cs[0]["phi"] == pytest.approx(radius - height - lowered, abs=1e-9)
+            checked += 1
+            behind += height < 0.0
+    assert behind > 30
