@@ -268,6 +268,9 @@ def test_oracles_on_the_box():
 # --------------------------------------------------------------------------------------------
 
 
+RANDOM_STATES = 80  # fixed seed; tools/contact_rules.py runs thousands
+
+
 def run_random(seed, states, per_state, **options):
     """Totals of :func:`check_placements` over ``states`` random states (fixed seed)."""
     rng = np.random.default_rng(seed)
@@ -293,14 +296,14 @@ def run_random(seed, states, per_state, **options):
 
 
 def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards():
-    tot = run_random(16, 120, 12)
+    tot = run_random(16, RANDOM_STATES, 12)
     assert tot["outside_overlapping"] > 300 and tot["inside"] > 100
     assert tot["lost"] == 0 and tot["pushed_in"] == 0, tot
 
 
 def test_every_face_rule_loses_forces_on_acute_edges():
     """The earlier rule drops real contacts on deformed objects (the test can fail: same placements)."""
-    tot = run_random(16, 120, 12, feature_test="every_face")
+    tot = run_random(16, RANDOM_STATES, 12, feature_test="every_face")
     assert tot["lost"] > 0, tot
 
 
@@ -390,3 +393,253 @@ def test_flat_face_exactly_one_contact(textured_contact):
             checked += 1
             behind += height < 0.0
     assert behind > 30
+
+
+# --------------------------------------------------------------------------------------------
+# continuity along paths
+# --------------------------------------------------------------------------------------------
+
+RADIUS = 0.3
+H_MAX = 0.2
+PATH_STEPS = 300  # centres per path; tools/contact_rules.py --many uses finer paths
+
+
+def box_state(shear=0.0, bump=0.0):
+    """The 3x3x3 box [-1, 1]^3, sheared by x += shear * y (shear 0.5 makes the +X/+Y edge acute, 63 deg),
+    with the middle row of top points (grid x = 1, the line x = 0 on top) moved up by ``bump``: a convex
+    crease along Z for bump > 0 (a ridge), a concave one for bump < 0 (a valley)."""
+    lat = ref.build_lattice(3, 3, 3, SPACING, (0.0, 0.0, 0.0))
+    x = lat["points"].copy()
+    g = lat["grid"]
+    x[(g[:, 1] == 2) & (g[:, 0] == 1), 1] += bump
+    x[:, 0] += shear * x[:, 1]
+    return x, dict(lat, dims=(3, 3, 3), mirrored=False)
+
+
+def top_y(xx, bump):
+    return 1.0 + bump * (1.0 - np.abs(xx))
+
+
+def texture_slope(height, normal, h_max, extent):
+    """Bounds of the texture's own rates along the surface: |d delta / ds| and |d nt / ds| [1/m] of the
+    bilinear lookups (the largest neighbouring texel difference over a texel's width)."""
+    w = height.shape[1] / extent
+    hgt = height.astype(float)
+    dh = max(np.abs(np.diff(hgt, axis=0)).max(), np.abs(np.diff(hgt, axis=1)).max())
+    dn = 0.0
+    if normal is not None:
+        nt = ref.decode_normal(normal)
+        dn = max(np.linalg.norm(np.diff(nt, axis=0), axis=-1).max(), np.linalg.norm(np.diff(nt, axis=1), axis=-1).max())
+    return h_max * dh / 255.0 * w, dn * w
+
+
+def path_rate(x, lat, path, radius=RADIUS, **kw):
+    """Largest |F(p_{i+1}) - F(p_i)| / |p_{i+1} - p_i| along a polyline of centres, with where it happened."""
+    forces = np.array([contact_force(x, lat, p, radius, **kw)[0] for p in path])
+    rate = np.linalg.norm(np.diff(forces, axis=0), axis=1) / np.linalg.norm(np.diff(path, axis=0), axis=1)
+    i = int(np.argmax(rate))
+    return rate[i], path[i], forces
+
+
+def lipschitz_bound(clearance, radius=RADIUS, h_max=0.0, slopes=(0.0, 0.0), contacts=3):
+    """Rate bound of a static penalty contact F = k phi n~: |dphi| <= (1 + |grad delta|) |dp| and
+    |dn~| <= (1 / clearance + r |grad nt|) |dp| with phi <= r + h_max, clearance the path's least distance
+    to the surface's edges and vertices; summed over at most ``contacts`` contacts."""
+    dd, dn = slopes
+    return contacts * K_CONTACT * (1.0 + dd + (radius + h_max) * (1.0 / clearance + dn))
+
+
+def arc_around(centre, n_from, n_to, rho, overshoot=0.35, steps=PATH_STEPS):
+    """Centres on a circle of radius rho about ``centre``, from n_from to n_to (unit, same plane), going
+    ``overshoot`` radians past each end."""
+    e1 = n_from
+    e2 = n_to - (n_to @ e1) * e1
+    e2 /= np.linalg.norm(e2)
+    total = np.arccos(np.clip(n_from @ n_to, -1, 1))
+    ang = np.linspace(-overshoot, total + overshoot, steps)
+    return centre + rho * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
+
+
+ACUTE_TOP = np.array([0.0, 1.0, 0.0])
+ACUTE_SIDE = np.array([1.0, -0.5, 0.0]) / np.hypot(1.0, 0.5)
+
+
+@pytest.mark.parametrize("feature_test", ["pseudo_normal", "every_face"])
+def test_continuous_around_an_acute_edge_and_corner(feature_test):
+    x, lat = box_state(shear=0.5)
+    rho = 0.6 * RADIUS
+    edge_path = arc_around(np.array([1.5, 1.0, 0.3]), ACUTE_TOP, ACUTE_SIDE, rho)
+    rate, where, forces = path_rate(x, lat, edge_path, feature_test=feature_test)
+    bound = lipschitz_bound(rho)
+    lost = np.linalg.norm(forces, axis=1) == 0.0
+    if feature_test == "every_face":
+        assert rate > bound and lost.any()  # the old rule drops the contact on part of the arc
+        return
+    assert rate <= bound, (rate, bound, where)
+    assert not lost.any()
+    # around the acute corner (1.5, 1, 1): top -> side -> front
+    corner = np.array([1.5, 1.0, 1.0])
+    front = np.array([0.0, 0.0, 1.0])
+    path = np.concatenate([arc_around(corner, ACUTE_TOP, ACUTE_SIDE, rho, 0.3, PATH_STEPS // 3),
+                           arc_around(corner, ACUTE_SIDE, front, rho, 0.0, PATH_STEPS // 3)[1:],
+                           arc_around(corner, front, ACUTE_TOP, rho, 0.3, PATH_STEPS // 3)[1:]])
+    rate, where, forces = path_rate(x, lat, path)
+    assert rate <= bound and np.all(np.linalg.norm(forces, axis=1) > 0), (rate, bound, where)
+
+
+@pytest.mark.parametrize("textured", [False, True])
+def test_continuous_across_the_top_face_diagonals_and_vertices(textured):
+    """Over the flat top face through its shared diagonals and the vertex where six triangles meet, with
+    and without the paper_slope texture (height and normal map, both continuous bilinear lookups)."""
+    x, lat = box_state()
+    height, normal = ref.paper_slope_images(64, H_MAX, 2.0)
+    t = np.linspace(0.0, 1.0, PATH_STEPS)[:, None]
+    path = np.array([-0.9, 1.0 + 0.02, -0.7]) * (1 - t) + np.array([0.8, 1.0 + 0.02, 0.9]) * t
+    kw = {}
+    slopes = (0.0, 0.0)
+    if textured:
+        kw = dict(textured=lat["tri_face"] == "+y", textures=(height, normal), h_max=H_MAX)
+        slopes = texture_slope(height, normal, H_MAX, 2.0)
+    for tc in ("face_region", "nearest"):
+        rate, where, forces = path_rate(x, lat, path, textured_contact=tc, **kw)
+        assert rate <= lipschitz_bound(0.5 * RADIUS, h_max=H_MAX, slopes=slopes, contacts=1), (tc, rate, where)
+        assert np.all(np.linalg.norm(forces, axis=1) > 0)
+
+
+CONCAVE_OPEN = ("docs/contact.md, open: in front of a concave crease both faces count, and a face contact ends "
+                "with phi > 0 where the centre's projection leaves its triangle (MODEL.md's rule, both feature tests)")
+
+
+@pytest.mark.parametrize("bump,textured", [(0.3, False), (0.3, True)]
+                         + [pytest.param(-0.3, tex, marks=pytest.mark.xfail(strict=True, reason=CONCAVE_OPEN))
+                            for tex in (False, True)],
+                         ids=["ridge", "ridge-textured", "valley", "valley-textured"])
+def test_continuous_over_creases_in_front(bump, textured):
+    """Across a convex (ridge) and a concave (valley) crease of the top face, centres 0.6 r in front of the
+    (lowered) surface.
+    Textured (uniform height: the texture itself is continuous), the face_region rule steps by k delta where
+    its untextured edge contact takes over from the lowered face contacts at the ridge; nearest does not."""
+    x, lat = box_state(bump=bump)
+    xs = np.linspace(-0.6, 0.6, PATH_STEPS)
+    delta = H_MAX * 127 / 255 if textured else 0.0  # uniform grey 128
+    path = np.stack([xs, top_y(xs, bump) + 0.6 * RADIUS - delta, np.full_like(xs, 0.3)], axis=1)
+    kw = dict(textured=lat["tri_face"] == "+y", textures=(uniform_height(128), None), h_max=H_MAX) if textured else {}
+    bound = lipschitz_bound(0.5 * RADIUS, h_max=H_MAX)
+    rate, where, forces = path_rate(x, lat, path, textured_contact="nearest", **kw)
+    assert rate <= bound, (rate, bound, where)
+    assert np.all(np.linalg.norm(forces, axis=1) > 0)
+    if textured and bump > 0:
+        _, _, forces_old = path_rate(x, lat, path, textured_contact="face_region", **kw)
+        step = np.linalg.norm(np.diff(forces_old, axis=0), axis=1).max()
+        assert step > 0.5 * K_CONTACT * delta  # the step k delta between lowered faces and the unlowered edge
+
+
+def test_continuous_behind_a_concave_crease_the_wedge():
+    """MODEL.md section 5 item 6: a centre behind two textured faces that meet in a valley projects outside
+    both. face_region: no contact there, the force drops to zero and back; nearest: one continuous contact."""
+    bump = -0.3
+    x, lat = box_state(bump=bump)
+    xs = np.linspace(-0.6, 0.6, PATH_STEPS)
+    path = np.stack([xs, top_y(xs, bump) - 0.08, np.full_like(xs, 0.3)], axis=1)
+    kw = dict(textured=lat["tri_face"] == "+y", textures=(uniform_height(64), None), h_max=H_MAX)  # delta 0.15
+    bound = lipschitz_bound(0.07, h_max=H_MAX)
+    rate, where, forces = path_rate(x, lat, path, textured_contact="nearest", **kw)
+    assert rate <= bound, (rate, bound, where)
+    counts = [len(contact_force(x, lat, p, RADIUS, textured_contact="nearest", **kw)[1]) for p in path]
+    assert set(counts) == {1}
+    _, _, forces_old = path_rate(x, lat, path, textured_contact="face_region", **kw)
+    assert np.any(np.linalg.norm(forces_old, axis=1) == 0.0)
+
+
+@pytest.mark.parametrize("textured_contact", ["face_region", "nearest"])
+def test_continuous_from_in_front_to_behind_a_textured_face(textured_contact):
+    x, lat = box_state()
+    height, _ = ref.paper_slope_images(64, H_MAX, 2.0)
+    ys = np.linspace(1.0 + 0.1, 1.0 - 0.1, PATH_STEPS)  # delta is about 0.17 there
+    path = np.stack([np.full_like(ys, -0.45), ys, np.full_like(ys, 0.2)], axis=1)
+    kw = dict(textured=lat["tri_face"] == "+y", textures=(height, None), h_max=H_MAX)
+    rate, where, forces = path_rate(x, lat, path, textured_contact=textured_contact, **kw)
+    assert rate <= lipschitz_bound(0.2, h_max=H_MAX, slopes=texture_slope(height, None, H_MAX, 2.0), contacts=1)
+    assert np.all(np.linalg.norm(forces, axis=1) > 0)
+
+
+@pytest.mark.xfail(strict=True, reason="docs/contact.md, open: behind a ridge both lowered planes count (the same "
+                   "under face_region and nearest), and the second switches on with phi > 0 where the centre's "
+                   "projection enters its triangle")
+def test_continuous_behind_a_convex_crease():
+    bump = 0.3
+    x, lat = box_state(bump=bump)
+    xs = np.linspace(-0.6, 0.6, PATH_STEPS)
+    path = np.stack([xs, top_y(xs, bump) - 0.08, np.full_like(xs, 0.3)], axis=1)
+    kw = dict(textured=lat["tri_face"] == "+y", textures=(uniform_height(64), None), h_max=H_MAX)
+    rate, where, _ = path_rate(x, lat, path, textured_contact="nearest", **kw)
+    assert rate <= lipschitz_bound(0.07, h_max=H_MAX), (rate, where)
+
+
+# --------------------------------------------------------------------------------------------
+# Hunt-Crossley damping
+# --------------------------------------------------------------------------------------------
+
+
+def test_hunt_crossley_ramps_in_and_matches_linear_at_the_reference_depth():
+    k, c, ref_depth = 1e4, 10.0, ref.DAMPING_DEPTH_CONTACT
+    vn = -5.0  # approaching
+    tiny = 1e-9
+    lin = ref.penalty_magnitude(k, c, tiny, vn)
+    hc = ref.penalty_magnitude(k, c, tiny, vn, "hunt_crossley", ref_depth)
+    assert lin == pytest.approx(c * 5.0, rel=1e-6)  # the linear law jumps to c |vn| at first touch
+    assert hc == pytest.approx(k * tiny * (1.0 + c * 5.0 / (k * ref_depth)), rel=1e-12)  # Hunt-Crossley: -> 0
+    phi = np.array([0.5, 1.0, 2.0]) * ref_depth
+    np.testing.assert_allclose(ref.penalty_magnitude(k, c, phi, vn, "hunt_crossley", ref_depth),
+                               k * phi - c * (phi / ref_depth) * vn)
+    assert ref.penalty_magnitude(k, c, ref_depth, vn, "hunt_crossley", ref_depth) == ref.penalty_magnitude(
+        k, c, ref_depth, vn)
+    assert ref.penalty_magnitude(k, c, 1e-3, 1e3, "hunt_crossley", ref_depth) == 0.0  # never pulls
+    with pytest.raises(ValueError, match="contact_damping"):
+        ref.penalty_magnitude(k, c, 1e-3, 0.0, "quadratic")
+    # the floor: the same law, its own reference depth
+    y = np.array([-2.0 - 1e-9, -2.0 - 1e-3])
+    depth = -2.0 - y
+    fl = ref.floor_force(y, np.array([-3.0, -3.0]), -2.0, 1e5, 1e2, "hunt_crossley", 1e-3)
+    np.testing.assert_allclose(fl, 1e5 * depth + 1e2 * depth / 1e-3 * 3.0, rtol=1e-12)
+    np.testing.assert_allclose(ref.floor_force(y, np.array([-3.0, -3.0]), -2.0, 1e5, 1e2), 1e5 * depth + 3e2)
+    # the sphere contact uses it on every contact kind
+    x, lat = box_state()
+    for p in ([0.1, 1.0 + 0.25, 0.2], [1.2, 1.2, 0.1], [1.15, 1.15, 1.15]):
+        _, f_s, cs = ref.sphere_contact(x, np.zeros_like(x), lat, np.array(p), np.array([0.0, -2.0, 0.0]), 0.3,
+                                        k, c, np.zeros(len(lat["tris"]), bool), contact_damping="hunt_crossley")
+        (con,) = cs
+        vn = -2.0 * con["normal"][1]
+        assert np.linalg.norm(f_s) == pytest.approx(k * con["phi"] - c * con["phi"] / ref_depth * vn, rel=1e-12)
+
+
+def test_hunt_crossley_paper_run_lands_and_bounces():
+    """The paper scene (no texture) with Hunt-Crossley on the sphere and the floor: stable, and the sphere
+    lands on the object and is thrown back up as with the linear law."""
+    hist = ref.simulate(PAPER_SCENE, {"texture.enabled": False, "simulation.steps": 700,
+                                      "contact.contact_damping": "hunt_crossley"})["sphere"]
+    assert np.all(np.isfinite(hist)) and hist[:, 4].min() < -4.0 and hist[-1, 4] > 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# the paper experiment: face contacts only, so unchanged by the new rules
+# --------------------------------------------------------------------------------------------
+
+
+def test_paper_run_unchanged_by_the_feature_and_textured_rules(monkeypatch):
+    kinds = []
+    original = ref.sphere_contact
+
+    def recording(*args, **kwargs):
+        out = original(*args, **kwargs)
+        kinds.extend(c["kind"] for c in out[2])
+        return out
+
+    monkeypatch.setattr(ref, "sphere_contact", recording)
+    steps = 650  # the sphere lands at about 0.5 s; 1000 steps: tools/contact_rules.py --paper
+    new = ref.simulate(PAPER_SCENE, {"simulation.steps": steps, "contact.feature_test": "pseudo_normal",
+                                     "contact.textured_contact": "nearest"})["sphere"]
+    assert len(kinds) > 20 and set(kinds) == {"face"}
+    old = ref.simulate(PAPER_SCENE, {"simulation.steps": steps, "contact.feature_test": "every_face",
+                                     "contact.textured_contact": "face_region"})["sphere"]
+    np.testing.assert_array_equal(new, old)
