@@ -449,14 +449,14 @@ def lipschitz_bound(clearance, radius=RADIUS, h_max=0.0, slopes=(0.0, 0.0), cont
     return contacts * K_CONTACT * (1.0 + dd + (radius + h_max) * (1.0 / clearance + dn))
 
 
-def arc_around(centre, n_from, n_to, rho, overshoot=0.35, steps=PATH_STEPS):
+def arc_around(centre, n_from, n_to, rho, overshoot=0.35, steps=None):
     """Centres on a circle of radius rho about ``centre``, from n_from to n_to (unit, same plane), going
     ``overshoot`` radians past each end."""
     e1 = n_from
     e2 = n_to - (n_to @ e1) * e1
     e2 /= np.linalg.norm(e2)
     total = np.arccos(np.clip(n_from @ n_to, -1, 1))
-    ang = np.linspace(-overshoot, total + overshoot, steps)
+    ang = np.linspace(-overshoot, total + overshoot, PATH_STEPS if steps is None else steps)
     return centre + rho * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
 
 
