@@ -274,7 +274,8 @@ RANDOM_STATES = 80  # fixed seed; tools/contact_rules.py runs thousands
 def run_random(seed, states, per_state, **options):
     """Totals of :func:`check_placements` over ``states`` random states (fixed seed)."""
     rng = np.random.default_rng(seed)
-    tot = {"placements": 0, "outside_overlapping": 0, "inside": 0, "lost": 0, "pushed_in": 0}
+    tot = {"placements": 0, "outside_overlapping": 0, "inside": 0, "lost": 0, "pushed_in": 0,
+           "pushed_in_outside": 0, "pushed_in_inside": 0}
     examples = []
     for _ in range(states):
         x, lat = random_state(rng)
@@ -287,18 +288,28 @@ def run_random(seed, states, per_state, **options):
         tot["inside"] += int((v & ~res["outside"]).sum())
         tot["lost"] += int(res["lost"].sum())
         tot["pushed_in"] += int(res["pushed_in"].sum())
+        tot["pushed_in_outside"] += int((res["pushed_in"] & res["outside"]).sum())
+        tot["pushed_in_inside"] += int((res["pushed_in"] & ~res["outside"]).sum())
         for s in np.flatnonzero(res["lost"] | res["pushed_in"])[:1]:
-            if len(examples) < 5:
-                examples.append({"radius": radius, "centre": centres[s].tolist(), "depth": float(radius - res["d"][s]),
-                                 "outward": float(res["outward"][s]), "lost": bool(res["lost"][s])})
+            if len(examples) < 8:
+                _, cs = contact_force(x, lat, centres[s], radius, **options)
+                examples.append({"radius": radius, "centre": centres[s].tolist(), "distance": float(res["d"][s]),
+                                 "outside": bool(res["outside"][s]), "outward": float(res["outward"][s]),
+                                 "lost": bool(res["lost"][s]), "contacts": [c["kind"] for c in cs],
+                                 "contact_normal_dot_out": [float(c["normal"] @ res["out_dir"][s]) for c in cs]})
     tot["examples"] = examples
     return tot
 
 
 def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards():
+    """Outside: never lost, never pushed in. Inside, the only inward pushes left are ordinary face contacts
+    of a centre that is inside the object yet in front of a face folded back over it (a concave fold
+    sharper than 90 degrees, n_face . (q* - p) < 0): MODEL.md's face rule, the same under both feature
+    tests, 1 in 9131 inside placements over 2300 states (seed 2026); none with this seed."""
     tot = run_random(16, RANDOM_STATES, 12)
     assert tot["outside_overlapping"] > 300 and tot["inside"] > 100
-    assert tot["lost"] == 0 and tot["pushed_in"] == 0, tot
+    assert tot["lost"] == 0 and tot["pushed_in_outside"] == 0, tot
+    assert tot["pushed_in_inside"] <= tot["inside"] // 1000, tot
 
 
 def test_every_face_rule_loses_forces_on_acute_edges():

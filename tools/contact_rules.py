@@ -16,6 +16,7 @@ a brute-force nearest surface point:
     python tools/contact_rules.py                 # 5000 states, seed 2026 -> tools/results/contact_rules.json
     python tools/contact_rules.py --states 200    # quicker
     python tools/contact_rules.py --many          # also the continuity paths at 4x finer steps
+    python tools/contact_rules.py --paper         # also the 1000-step paper run under every rule pair
 
 Prints a short table; the JSON has the totals and a few failing placements per rule.
 """
@@ -42,6 +43,8 @@ def parse_args(argv):
     ap.add_argument("--per-state", type=int, default=12, help="sphere placements per state (12)")
     ap.add_argument("--seed", type=int, default=2026, help="random seed (2026)")
     ap.add_argument("--many", action="store_true", help="also run the continuity paths with 4x finer steps")
+    ap.add_argument("--paper", action="store_true",
+                    help="also run the paper experiment (1000 steps) under every feature x textured rule")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"JSON output ({DEFAULT_OUT.relative_to(ROOT)})")
     args = ap.parse_args(argv)
     for name in ("states", "per_state"):
@@ -80,6 +83,39 @@ def continuity(props, steps):
     return results
 
 
+def paper_runs():
+    """The paper experiment under every feature_test x textured_contact, with and without the texture:
+    the contact kinds met and the largest sphere-trajectory difference from the defaults."""
+    import numpy as np
+    import reference as ref
+
+    scene = ROOT / "scenes" / "paper_sphere_drop.toml"
+    original = ref.sphere_contact
+    out = {}
+    for tex in (True, False):
+        base = None
+        for ft in ("pseudo_normal", "every_face"):
+            for tc in ("face_region", "nearest"):
+                kinds = {}
+
+                def recording(*a, _kinds=kinds, **k):
+                    res = original(*a, **k)
+                    for c in res[2]:
+                        _kinds[c["kind"]] = _kinds.get(c["kind"], 0) + 1
+                    return res
+
+                ref.sphere_contact = recording
+                try:
+                    hist = ref.simulate(scene, {"texture.enabled": tex, "contact.feature_test": ft,
+                                                "contact.textured_contact": tc})["sphere"]
+                finally:
+                    ref.sphere_contact = original
+                base = hist if base is None else base
+                out[f"texture={tex} {ft} {tc}"] = {"contacts": kinds,
+                                                   "max_diff_m": float(np.abs(hist - base)[:, :3].max())}
+    return out
+
+
 def main(argv=None):
     args = parse_args(argv)
     import test_contact_properties as props
@@ -95,6 +131,8 @@ def main(argv=None):
                                                                        args.per_state, textured_contact=rule)
     if args.many:
         report["continuity"] = continuity(props, 4 * props.PATH_STEPS)
+    if args.paper:
+        report["paper"] = paper_runs()
     report["seconds"] = round(time.perf_counter() - t0, 1)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -114,6 +152,8 @@ def main(argv=None):
                   f"{t['pushed_in']:>11}{t['no_textured']:>12}")
     for label, res in report.get("continuity", {}).items():
         print(f"continuity {label:<40} {res}")
+    for label, res in report.get("paper", {}).items():
+        print(f"paper {label:<40} contacts {res['contacts']}  max |dx| {res['max_diff_m']:.3g} m")
     print(f"{report['seconds']} s -> {args.out}")
     return 0
 
