@@ -275,7 +275,7 @@ def run_random(seed, states, per_state, **options):
     """Totals of :func:`check_placements` over ``states`` random states (fixed seed)."""
     rng = np.random.default_rng(seed)
     tot = {"placements": 0, "outside_overlapping": 0, "inside": 0, "lost": 0, "pushed_in": 0,
-           "pushed_in_outside": 0, "pushed_in_inside": 0}
+           "pushed_in_outside": 0, "pushed_in_inside": 0, "lost_depth_max": 0.0}
     examples = []
     for _ in range(states):
         x, lat = random_state(rng)
@@ -290,6 +290,8 @@ def run_random(seed, states, per_state, **options):
         tot["pushed_in"] += int(res["pushed_in"].sum())
         tot["pushed_in_outside"] += int((res["pushed_in"] & res["outside"]).sum())
         tot["pushed_in_inside"] += int((res["pushed_in"] & ~res["outside"]).sum())
+        if res["lost"].any():
+            tot["lost_depth_max"] = max(tot["lost_depth_max"], float((radius - res["d"][res["lost"]]).max()))
         for s in np.flatnonzero(res["lost"] | res["pushed_in"])[:1]:
             if len(examples) < 8:
                 _, cs = contact_force(x, lat, centres[s], radius, **options)
@@ -302,10 +304,11 @@ def run_random(seed, states, per_state, **options):
 
 
 def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards():
-    """Outside: never lost, never pushed in. Inside, the only inward pushes left are ordinary face contacts
-    of a centre that is inside the object yet in front of a face folded back over it (a concave fold
-    sharper than 90 degrees, n_face . (q* - p) < 0): MODEL.md's face rule, the same under both feature
-    tests, 1 in 9131 inside placements over 2300 states (seed 2026); none with this seed."""
+    """Outside: never lost, never pushed in. Inside, the only inward pushes left come from a face or a
+    feature that is a local, not the global, closest point of a centre inside the object, seen through a
+    concave fold sharper than 90 degrees (contact normal . (q* - p) < 0): tools/contact_rules.py, 5000
+    states, seed 2026: 4 of 19683 inside placements (3 face contacts, MODEL.md's face rule, the same 3 under
+    every_face; 1 edge contact); none with this seed."""
     tot = run_random(16, RANDOM_STATES, 12)
     assert tot["outside_overlapping"] > 300 and tot["inside"] > 100
     assert tot["lost"] == 0 and tot["pushed_in_outside"] == 0, tot

@@ -139,10 +139,11 @@ def main(argv=None):
     args.out.write_text(json.dumps(report, indent=1) + "\n")
 
     print(f"{args.states} random deformed states x {args.per_state} placements, seed {args.seed} (untextured)")
-    print(f"{'feature rule':<16}{'placements':>11}{'outside+overlap':>17}{'inside':>8}{'lost':>7}{'pushed in':>11}")
+    print(f"{'feature rule':<16}{'placements':>11}{'outside+overlap':>17}{'inside':>8}{'lost':>7}"
+          f"{'deepest lost':>14}{'pushed in (outside/inside)':>28}")
     for rule, t in report["feature_rules"].items():
         print(f"{rule:<16}{t['placements']:>11}{t['outside_overlapping']:>17}{t['inside']:>8}{t['lost']:>7}"
-              f"{t['pushed_in']:>11}")
+              f"{t['lost_depth_max'] * 1e3:>11.1f} mm{t['pushed_in_outside']:>22}/{t['pushed_in_inside']}")
     if report["textured_rules"]:
         print(f"\n{args.textured_states} states, every face textured, delta = h_max = 0.6 r")
         print(f"{'textured rule':<16}{'outside+overlap':>17}{'behind':>8}{'lost':>7}{'pushed in':>11}"
