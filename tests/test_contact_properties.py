@@ -657,3 +657,41 @@ def test_paper_run_unchanged_by_the_feature_and_textured_rules(monkeypatch):
     old = ref.simulate(PAPER_SCENE, {"simulation.steps": steps, "contact.feature_test": "every_face",
                                      "contact.textured_contact": "face_region"})["sphere"]
     np.testing.assert_array_equal(new, old)
+
+
+# --------------------------------------------------------------------------------------------
+# building blocks of the rules
+# --------------------------------------------------------------------------------------------
+
+
+def test_vectorised_closest_points_match_ericson_and_brute_force():
+    rng = np.random.default_rng(4)
+    tri = rng.normal(size=(200, 3, 3))
+    for _ in range(20):
+        p = rng.normal(size=3) * 2.0
+        q, w, region = ref.closest_points_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
+        for f in range(len(tri)):
+            q1, w1 = ref.closest_point_triangle(p, *tri[f])
+            np.testing.assert_allclose(q[f], q1, atol=1e-12)
+            np.testing.assert_array_equal(w[f] != 0.0, w1 != 0.0)
+            assert (np.count_nonzero(w[f]), region[f] == 0) in ((1, False), (2, False), (3, True))
+        _, d = nearest_surface_points(p[None], tri.reshape(-1, 3), np.arange(600).reshape(-1, 3))
+        assert d[0] == pytest.approx(np.linalg.norm(p - q, axis=1).min(), abs=1e-12)
+
+
+def test_pseudo_normals_of_a_box_edge_and_corner():
+    x, lat = box_state()
+    topo, tris = lat["topology"], lat["tris"]
+    corner = int(np.flatnonzero(np.all(x == 1.0, axis=1))[0])  # (+1, +1, +1), 2 or 1 triangles per face
+    n = ref.pseudo_normal(x, tris, topo["vertex_tris"][corner], ("vertex", corner))
+    np.testing.assert_allclose(n, np.full(3, np.pi / 2), atol=1e-12)  # 90 degrees per box face
+    edge_point = int(np.flatnonzero(np.all(x == [1.0, 1.0, 0.0], axis=1))[0])
+    ident = min(corner, edge_point), max(corner, edge_point)
+    np.testing.assert_allclose(ref.pseudo_normal(x, tris, topo["edge_tris"][ident], ("edge", ident)), [1, 1, 0],
+                               atol=1e-12)
+    with pytest.raises(ValueError, match="feature_test"):
+        ref.sphere_contact(x, np.zeros_like(x), lat, np.ones(3) * 1.1, np.zeros(3), 0.3, 1e4, 10.0,
+                           np.zeros(len(tris), bool), feature_test="all_faces")
+    with pytest.raises(ValueError, match="textured_contact"):
+        ref.sphere_contact(x, np.zeros_like(x), lat, np.ones(3) * 1.1, np.zeros(3), 0.3, 1e4, 10.0,
+                           np.zeros(len(tris), bool), textured_contact="closest")
