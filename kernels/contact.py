@@ -268,7 +268,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
             n = wp.cross(x1 - x0, x2 - x0)
             if wp.static(pseudo_normal):
                 pseudo = pseudo + unit(n)
-            elif wp.dot(p - q, n) <= scalar(0.0):
+            elif wp.dot(p - q, n) < scalar(0.0):  # every_face: (p - q) . n >= 0 for every triangle
                 return
             if counts_as_face(p, x0, x1, x2):
                 return
@@ -325,7 +325,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
             if wp.static(pseudo_normal):
                 cos_angle = wp.dot(unit(e_a), unit(e_b))
                 pseudo = pseudo + wp.acos(wp.clamp(cos_angle, scalar(-1.0), scalar(1.0))) * unit(n)
-            elif wp.dot(p - xv, n) <= scalar(0.0):
+            elif wp.dot(p - xv, n) < scalar(0.0):  # every_face: (p - q) . n >= 0 for every triangle
                 return
             if counts_as_face(p, x0, x1, x2):
                 return
