@@ -50,7 +50,7 @@ def base():
 
 @pytest.fixture(scope="module")
 def swept(base):
-    return run_sweep(base, PARAMS, device="cpu")
+    return run_sweep(base, PARAMS, device="cpu", force=True)  # kv = 1e9 is over the stable step on purpose
 
 
 def reference_outcomes(scene, steps):
@@ -138,7 +138,7 @@ def test_residual_deformation_matches_analysis(base):
 
 
 def test_row_does_not_depend_on_its_launch(base, swept):
-    small = run_sweep(base, PARAMS, device="cpu", max_batch=2)
+    small = run_sweep(base, PARAMS, device="cpu", max_batch=2, force=True)
     assert len(small.info["run"]["launch_sets"]) == 4  # 2 batches of 3 worlds, 2 + 1 each
     assert_same_table(small.table, swept.table)
 
@@ -234,7 +234,7 @@ def assert_same_table(a, b):
 
 
 def test_two_shard_processes_give_the_single_run_table(base, swept):
-    res = run_sweep(base, PARAMS, device="cpu", shards=2)
+    res = run_sweep(base, PARAMS, device="cpu", shards=2, force=True)
     assert res.info["run"]["mode"] == "processes"
     shards = res.info["run"]["shards"]
     assert len(shards) == 2 and len({s["pid"] for s in shards}) == 2 and sum(s["worlds"] for s in shards) == 6
@@ -243,7 +243,7 @@ def test_two_shard_processes_give_the_single_run_table(base, swept):
 
 def test_dask_local_cluster_gives_the_single_run_table(base, swept):
     pytest.importorskip("distributed")
-    res = run_sweep(base, PARAMS, device="cpu", dask="local:2")
+    res = run_sweep(base, PARAMS, device="cpu", dask="local:2", force=True)
     assert res.info["run"]["mode"] == "dask" and len(res.info["run"]["shards"]) == 2
     assert_same_table(res.table, swept.table)
 
@@ -366,3 +366,28 @@ def test_killed_sweep_takes_its_shard_processes_along(tmp_path, sig):
         for p in workers + others:  # only if the test failed: leave no process of ours behind
             if _alive(p) and "multiprocessing" in _cmdline(p):  # still ours, not a reused pid
                 os.kill(p, signal.SIGKILL)
+
+
+def test_sweep_refuses_worlds_over_their_stable_step_unless_forced(tmp_path):
+    """issue 15 item 8: the dt refusal applies to sweeps too; --force runs them and sweep.json says so."""
+    from warp_rheo.cli import main
+
+    args = ["sweep", str(SCENE), "--param", "dt=0.001,0.01", "--steps", "30", "--device", "cpu", "--quiet",
+            "--no-plot", "--out", str(tmp_path / "a")]
+    assert main(args) == 2 and not (tmp_path / "a" / "sweep.csv").exists()
+    assert main([*args[:-1], str(tmp_path / "b"), "--force"]) == 0
+    import json
+
+    checks = json.loads((tmp_path / "b" / "sweep.json").read_text())["checks"]
+    assert checks["forced"] and checks["over_stable_estimate"] == [1]
+
+
+def test_sweep_into_a_folder_of_an_earlier_sweep_replaces_its_files(tmp_path):
+    from warp_rheo.cli import main
+
+    out = tmp_path / "sw"
+    out.mkdir()
+    (out / "sweep.png").write_bytes(b"old")
+    assert main(["sweep", str(SCENE), "--param", "kv=800,1600", "--steps", "20", "--device", "cpu", "--quiet",
+                 "--no-plot", "--out", str(out)]) == 0
+    assert not (out / "sweep.png").exists() and (out / "sweep.csv").exists()

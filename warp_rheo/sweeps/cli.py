@@ -49,6 +49,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="out/sweep", help="output folder")
     p.add_argument("--no-plot", action="store_true", help="skip sweep.png")
     p.add_argument("--dry-run", action="store_true", help="print the grid and its batches, then exit")
+    p.add_argument("--force", action="store_true",
+                   help="run worlds whose time step exceeds their stable estimate (recorded in sweep.json)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)
 
@@ -84,7 +86,7 @@ def cmd_sweep(args) -> int:
             get_device(device)
     res = run_sweep(scene, args.param, device=device, devices=args.devices, shards=args.shards, dask=args.dask,
                     out=args.out, progress=not args.quiet, plot=not args.no_plot, chunk=args.chunk,
-                    max_batch=args.max_batch)
+                    max_batch=args.max_batch, force=args.force, notify=lambda line: print(line, file=sys.stderr))
     r, t = res.info["run"], res.table
     nshards = len(r.get("shards", [])) or 1
     rate = r["world_steps_per_second"]

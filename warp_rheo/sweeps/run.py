@@ -53,7 +53,7 @@ def _plan_devices(device, devices, shards, dask) -> list[str] | None:
 def run_sweep(scene: Scene | str | Path, params, *, steps: int | None = None, overrides: dict | None = None,
               device=None, devices=None, shards: int | None = None, dask: str | None = None,
               out: str | Path | None = None, progress: bool = False, plot: bool = True, chunk: int = 50,
-              max_batch: int | None = None) -> SweepResult:
+              max_batch: int | None = None, force: bool = False, notify=None) -> SweepResult:
     """Run a sweep and (with ``out``) write sweep.csv, sweep.json and sweep.png.
 
     Args:
@@ -67,6 +67,9 @@ def run_sweep(scene: Scene | str | Path, params, *, steps: int | None = None, ov
         dask: a Dask scheduler address ("tcp://host:8786") or "local:N" (a LocalCluster of N workers);
             shards become Dask tasks (one per worker unless ``shards`` says otherwise).
         max_batch: most worlds in one launch set (default: a whole batch).
+        force: run worlds whose time step exceeds their stable estimate (default: refuse the sweep, naming them);
+            sweep.json records which worlds were over it.
+        notify: ``notify(line)`` for one-line notes (the output folder's cleaning); default: none.
     Returns:
         SweepResult: ``table`` (structured array, one row per world in grid order) and ``info``.
     """
@@ -80,12 +83,73 @@ def run_sweep(scene: Scene | str | Path, params, *, steps: int | None = None, ov
     grid = make_grid(params)
     scenes = world_scenes(scene, grid)
     batches = plan_batches(scenes)
-    if out is not None:
-        from ..io import ensure_dir
-
-        ensure_dir(out)  # an unwritable folder fails now, not after the run
     if chunk < 1:
         raise SweepError(f"--chunk must be >= 1, got {chunk}")
+    # the checks a run makes, before anything is allocated or a folder touched
+    checks = check_worlds(scenes, batches, device if device not in ("cuda", "default") else None, force, max_batch)
+    if out is None:
+        return _sweep(scene, grid, scenes, batches, None, device, devices, shards, dask, progress, plot, chunk,
+                      max_batch, checks, t_start)
+    from ..interrupts import Interrupts
+    from ..outputs import OutputFolder
+
+    # one writer; an earlier sweep's files go; SIGINT / SIGTERM end it with a note, never a half-written table
+    with Interrupts(), OutputFolder(out, extra_patterns=SWEEP_OUTPUTS) as folder:
+        removed = folder.clean()
+        if removed and notify is not None:
+            notify(f"note: removed {len(removed)} file(s) of an earlier run from {folder.path} "
+                   f"({', '.join(p.name for p in removed[:6])})")
+        try:
+            return _sweep(scene, grid, scenes, batches, out, device, devices, shards, dask, progress, plot, chunk,
+                          max_batch, checks, t_start)
+        except KeyboardInterrupt as e:  # SIGINT / SIGTERM: say what was not computed, leave no table
+            from ..io import write_json
+
+            write_json(Path(out) / "sweep.json", {"interrupted": True, "worlds": grid.worlds, "grid": grid.to_dict(),
+                                                  "note": "interrupted before the batches finished: no sweep.csv "
+                                                          "(a batch's worlds finish together)", "checks": checks})
+            if notify is not None:
+                notify(f"interrupted: the sweep's {grid.worlds} worlds did not finish; nothing but "
+                       f"{Path(out) / 'sweep.json'} (\"interrupted\": true) was written")
+            raise e
+
+
+SWEEP_OUTPUTS = ("sweep.csv", "sweep.json", "sweep.png")
+DT_CHECK_MAX_WORLDS = 512  # the stable-step estimate is ~10 ms a world: larger grids check a spread sample
+
+
+def check_worlds(scenes, batches, device, force: bool, max_batch: int | None) -> dict:
+    """Memory for the largest launch set, and each world's time step against its stable estimate (all worlds up to
+    ``DT_CHECK_MAX_WORLDS``, else an even spread including the first and last). A world over its estimate refuses
+    the sweep (one line naming it) unless ``force``; the result goes into sweep.json."""
+    from collections import Counter
+
+    from ..memory import check_memory
+    from ..stability import StabilityError, check_dt
+
+    sizes = Counter(batches)
+    largest = max(sizes.values()) if sizes else 1
+    if max_batch:
+        largest = min(largest, max_batch)
+    check_memory(scenes[0], largest, device, worlds_differ=True)
+    W = len(scenes)
+    picks = range(W) if W <= DT_CHECK_MAX_WORLDS else sorted(
+        {round(i * (W - 1) / (DT_CHECK_MAX_WORLDS - 1)) for i in range(DT_CHECK_MAX_WORLDS)})
+    over, first_error = [], None
+    for w in picks:
+        try:
+            check_dt(scenes[w])
+        except StabilityError as e:
+            over.append(w)
+            first_error = first_error or f"world {w}: {e}"
+    if over and not force:
+        more = f" [{len(over)} of the {len(picks)} worlds checked are over their estimate]" if len(over) > 1 else ""
+        raise SweepError(f"{first_error}{more}")
+    return {"dt_checked_worlds": len(picks), "over_stable_estimate": over, "forced": bool(over and force)}
+
+
+def _sweep(scene, grid, scenes, batches, out, device, devices, shards, dask, progress, plot, chunk, max_batch,
+           checks, t_start) -> SweepResult:
     total_ws = sum(s.simulation.steps for s in scenes)
     bar = None
     if progress:
@@ -133,6 +197,7 @@ def run_sweep(scene: Scene | str | Path, params, *, steps: int | None = None, ov
     })
     run_info["devices"] = sorted({b["device"] for b in launch_sets})
     info = _info(scene, grid, scenes, batches, table, run_info)
+    info["checks"] = checks
     info["machine"] = _machine(parts, launch_sets)
     res = SweepResult(table, info)
     if out is not None:
