@@ -370,3 +370,14 @@ def test_stage_without_warp_rheo_data_is_a_clear_error(tmp_path, capsys):
     assert main(["run", str(tmp_path / "junk.usda"), "--out", str(tmp_path / "o")]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 3 and all(line.startswith("error: ") for line in errors)
+
+
+def test_check_reads_a_stage_like_run_does(tmp_path, capsys):
+    """`warp-rheo check` takes a USD stage a run wrote, as `run` does (its scene is read back from the stage)."""
+    stage = tmp_path / "drop.usdc"
+    assert main(["run", str(PAPER), "--steps", "10", "--usd", str(stage), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["check", str(stage)]) == 0
+    out = capsys.readouterr().out
+    assert "6x6x6 points" in out and "dt" in out

@@ -44,17 +44,7 @@ def _simulator(scene, args):
 
 def cmd_run(args) -> int:
     scene_path = Path(args.scene)
-    if scene_path.suffix.lower() in (".usd", ".usda", ".usdc"):
-        from .usd_io import scene_from_stage
-
-        overrides = parse_overrides(args.set)
-        if args.dt is not None:
-            overrides["simulation.dt"] = args.dt
-        if args.steps is not None:
-            overrides["simulation.steps"] = args.steps
-        scene = scene_from_stage(scene_path, overrides)
-    else:
-        scene = load_scene_args(args)
+    scene = load_scene_args(args)  # a scene file, a built-in name, or a USD stage
     if args.explain:
         from .memory import check_memory
 

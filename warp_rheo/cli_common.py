@@ -41,13 +41,21 @@ def parse_overrides(pairs: list[str] | None) -> dict:
     return out
 
 
+USD_SUFFIXES = (".usd", ".usda", ".usdc")
+
+
 def load_scene_args(args):
-    """The scene of ``args.scene`` with ``args.set``, and ``args.dt`` / ``args.steps`` where the parser has them."""
+    """The scene of ``args.scene`` with ``args.set``, and ``args.dt`` / ``args.steps`` where the parser has them.
+    ``args.scene`` is a scene file, a built-in scene's name, or a USD stage a run wrote (its scene is read back)."""
     overrides = parse_overrides(getattr(args, "set", None))
     if getattr(args, "dt", None) is not None:
         overrides["simulation.dt"] = args.dt
     if getattr(args, "steps", None) is not None:
         overrides["simulation.steps"] = args.steps
+    if str(args.scene).lower().endswith(USD_SUFFIXES):
+        from .usd_io import scene_from_stage
+
+        return scene_from_stage(args.scene, overrides)
     return load_scene(args.scene, overrides)
 
 
