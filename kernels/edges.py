@@ -7,7 +7,7 @@ import functools
 
 import warp as wp
 
-from .common import FAIL_EDGE, helpers, types
+from .common import FAIL_EDGE, NO_FAILURE, helpers, types
 from .roles import roles
 
 
@@ -86,6 +86,9 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
             wp.atomic_add(obj.particle_f, w, i, force)
             wp.atomic_sub(obj.particle_f, w, j, force)
         if wp.static(update_state):
+            if wp.static(guarded):
+                if watchdog.fail_step[w] != NO_FAILURE:
+                    return  # a failed world is frozen where it failed: its Voigt fractions too
             obj.edge_voigt_fraction[w, e] = a + dt * da
 
     @wp.kernel(module="unique", enable_backward=False)

@@ -290,3 +290,18 @@ def test_run_and_step_validate_their_step_counts(bad, err):
         sim.run(bad)
     with pytest.raises(err, match="n must"):
         sim.step(bad)
+
+
+@pytest.mark.parametrize("path", ["scatter", "fused", "lattice"])
+def test_a_failed_world_is_frozen_voigt_fractions_included(path):
+    """After the watchdog stops a world, nothing of its state changes: points, spheres and edge states."""
+    base = wr.load_scene(PAPER_SCENE)
+    sim = wr.Simulator([base, base.with_overrides({"material.kv": 1e8})], device="cpu", path=path)
+    sim.run(300)
+    assert [f["world"] for f in sim.failures()] == [1]
+    frozen = sim.save_state()
+    sim.run(20)
+    after = sim.save_state()
+    for k in ("particle_q", "particle_qd", "edge_voigt_fraction", "sphere_q", "sphere_qd"):
+        np.testing.assert_array_equal(after[k][1], frozen[k][1], err_msg=k)
+    assert not np.array_equal(after["particle_q"][0], frozen["particle_q"][0])  # the healthy world went on
