@@ -200,10 +200,7 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
 
             monitor = EnergyMonitor(sim)
     except BaseException:
-        if stream is not None:
-            stream.abort()
-        if recorder is not None:
-            recorder.close()
+        _abort(stream, recorder)
         raise
     rows = _Rows(stream)
     chunk = usd_every if recorder else 50
@@ -252,10 +249,7 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
     except RunInterrupted as e:  # a signal during the first segment, or a second signal: keep what is complete
         interrupted = e.signum
     except BaseException:
-        if stream is not None:
-            stream.abort()
-        if recorder is not None:
-            recorder.close()
+        _abort(stream, recorder)
         raise
     finally:
         if bar is not None:
@@ -328,6 +322,14 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
         notify(line)
         raise RunInterrupted(interrupted, line, summary)
     return output
+
+
+def _abort(stream, recorder) -> None:
+    """A run that ends by an error: no partial CSV under a final name, the USD writer closed."""
+    if stream is not None:
+        stream.abort()
+    if recorder is not None:
+        recorder.close()
 
 
 def _signame(signum) -> str | None:
