@@ -218,6 +218,9 @@ def test_cli_writes_table_json_and_plot(tmp_path, capsys):
     assert "rebound_apex_y_m" in info["table_columns"]["columns"]  # the definitions live in sweep.json
     plain = np.genfromtxt(out / "sweep.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert len(plain) == 2 and list(plain["materialkv"]) == [800.0, 1600.0]  # a plain CSV for any reader
+    pd = pytest.importorskip("pandas")
+    frame = pd.read_csv(out / "sweep.csv")
+    assert list(frame["material.kv"]) == [800.0, 1600.0] and frame["finite"].all()
     table = read_sweep_csv(out / "sweep.csv")
     assert list(table["material.kv"]) == [800.0, 1600.0] and table["finite"].all()
     assert (table["steps"] == 250).all() and (table["contact_step"] == -1).all()  # not yet landed

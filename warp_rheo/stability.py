@@ -42,6 +42,7 @@ stiffness), the paper force clamp (it switches damping off), large rotations of 
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, field
 
@@ -595,7 +596,8 @@ def m_state(sim, name: str) -> np.ndarray:
 def register(subparsers) -> None:
     """Add ``warp-rheo check`` to the CLI."""
     p = subparsers.add_parser(
-        "check", help="estimate the largest stable time step of a scene and print the terms that limit it",
+        "check", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        help="estimate the largest stable time step of a scene and print the terms that limit it",
         description="Estimate the largest stable dt of SCENE before running (floor and contact penalties, the "
                     "lattice stiffness eigenvalue, the edge-state lag and relaxation) and print it with one line "
                     "per term. Exit code 0 if the scene's dt / substeps is within the estimate, 2 if not.")

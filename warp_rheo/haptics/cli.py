@@ -37,7 +37,8 @@ class _Bad(Exception):
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``haptic`` subcommand to an argparse subparsers object."""
     h = subparsers.add_parser(
-        "haptic", help="serve a haptic device at 1 kHz on a scene's pointer (sim, replay, udp, falcon)",
+        "haptic", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        help="serve a haptic device at 1 kHz on a scene's pointer (sim, replay, udp, falcon)",
         description="Run the solver and the 1 kHz device-loop process together; write the device trace and "
                     "a force plot (textured against untextured for scripted devices).")
     h.add_argument("scene", help="scene TOML with [pointer] enabled = true (e.g. scenes/haptic_poke.toml)")

@@ -1,5 +1,6 @@
 """``warp-rheo sweep``: the subcommand's parser and its run."""
 
+import argparse
 from pathlib import Path
 
 from ..cli_common import get_device, parse_overrides
@@ -29,7 +30,8 @@ def check_device_name(name: str, option: str) -> None:
 def register(subparsers) -> None:
     """Add ``warp-rheo sweep`` to the CLI."""
     p = subparsers.add_parser(
-        "sweep", help="run a scene over a grid of parameter values as batched worlds; write sweep.csv/json/png",
+        "sweep", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        help="run a scene over a grid of parameter values as batched worlds; write sweep.csv/json/png",
         description="Run SCENE for every point of the grid of --param values (the first varies slowest), as "
                     "batched worlds in one launch per batch, and write DIR/sweep.csv (one row per world), "
                     "DIR/sweep.json (scene, grid, definitions, throughput) and DIR/sweep.png.")
