@@ -317,6 +317,33 @@ def features_of(scenes: list[Scene]) -> Features:
     )
 
 
+def _initial_values(scenes: list[Scene], lat: Lattice):
+    """The worlds' start: points [W, N, 3], Voigt fractions [W, E], sphere centres and velocities [W, S, 3]."""
+    unit = (lat.points - lat.points.mean(0)) / lat.spacing
+    sph = [_sphere_rows(x) for x in scenes]
+    W, S = len(scenes), len(sph[0][3])
+    q0 = np.stack([unit * x.object.spacing + np.asarray(x.object.center) for x in scenes])
+    a0 = np.repeat(np.array([x.material.a0 for x in scenes])[:, None], len(lat.edges), axis=1)
+    sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
+    sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
+    return q0, a0, sq, sqd
+
+
+def initial_state(model: Model) -> dict[str, np.ndarray]:
+    """The State every world of ``model`` starts from, on the host (what :func:`build_model` uploads), in the
+    shapes of ``State.numpy()``."""
+    q0, a0, sq, sqd = _initial_values(model.scenes, model.lattice)
+    W, N, S = q0.shape[0], q0.shape[1], sq.shape[1]
+    np_scalar = np.float64 if model.scalar == wp.float64 else np.float32
+    zeros = lambda *shape: np.zeros(shape, dtype=np_scalar)  # noqa: E731
+    return {"particle_q": q0.astype(np_scalar), "particle_qd": zeros(W, N, 3), "particle_f": zeros(W, N, 3),
+            "edge_voigt_fraction": a0.astype(np_scalar), "sphere_q": sq.astype(np_scalar),
+            "sphere_qd": sqd.astype(np_scalar), "sphere_f": zeros(W, S, 3), "sphere_target_q": sq.astype(np_scalar),
+            "sphere_target_qd": zeros(W, S, 3), "sphere_depth_max": zeros(W, S),
+            "world_step": np.zeros(W, np.int32), "step_now": np.zeros(W, np.int32),
+            "fail_step": np.full(W, NO_FAILURE, np.int32), "fail_kind": np.zeros(W, np.int32)}
+
+
 def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]:
     """Build the Model and the initial State of one or more worlds (one Scene per world, same structure)."""
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
@@ -388,11 +415,8 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     model = Model(device=device, features=feat, worlds=W, lattice=lat, scenes=scenes, dt=s0.dt,
                   sphere_names=names, world_params_np=wparams, sphere_params_np=sparams, geometry_rows=rows, **arr)
 
-    N, E = lat.point_count, len(lat.edges)
-    q0 = np.stack([unit * x.object.spacing + np.asarray(x.object.center) for x in scenes])
-    a0 = np.repeat(np.array([x.material.a0 for x in scenes])[:, None], E, axis=1)
-    sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
-    sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
+    N = lat.point_count
+    q0, a0, sq, sqd = _initial_values(scenes, lat)
     state = State(
         particle_q=wp.array(q0.astype(np_scalar), dtype=vec3, device=device),
         particle_qd=wp.zeros((W, N), dtype=vec3, device=device),

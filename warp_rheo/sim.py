@@ -121,7 +121,6 @@ class Simulator:
                             wp.zeros((1, W, S), dtype=self._vec3, device=self.device))
         self._history = None  # the sphere history of run(): (q, qd) [rows, W, S], reused by the next run
         self._run_graphs: dict = {}
-        self._initial = self.save_state()
 
     def _make_path(self, path: str, integrator: str) -> StepPath:
         f = self.model.features
@@ -314,7 +313,9 @@ class Simulator:
 
     def reset(self) -> None:
         """Back to the state the simulator was built with (the captured step graphs stay valid)."""
-        self.load_state(self._initial)
+        from .model import initial_state
+
+        self.load_state(initial_state(self.model))
 
     def device_arrays(self) -> list:
         """Every array this simulator holds on its device (Model, State, the step path's own buffers), each
