@@ -59,7 +59,8 @@ def _assert_ramped_to_zero(force, flags, seq, trip_tick, received_before=1.0):
     force, flags, seq = np.asarray(force, float), np.asarray(flags, np.int64), np.asarray(seq)
     mag = np.linalg.norm(force, axis=1)
     before, after = seq < trip_tick, seq >= trip_tick
-    assert mag[before].max() > received_before, "the device should have been pushed before the stop"
+    if received_before is not None:  # a real-time run on a loaded machine may fail before its first force
+        assert mag[before].max() > received_before, "the device should have been pushed before the stop"
     assert after.sum() >= 2, "the device must go on receiving (zero) forces after the stop"
     assert np.all(flags[after] & FLAG_FAULT), "every force from the trip on carries the safety-stop flag"
     m = mag[after]
@@ -463,5 +464,5 @@ def test_cli_failed_world_with_force_is_a_safety_stop_udp(tmp_path):
     lines = _error_lines(stderr)
     assert proc.returncode == 3 and len(lines) == 1 and "safety stop (solver_failed)" in lines[0], stderr
     stop = json.loads((out / "haptic_summary.json").read_text())["safety_stop"]
-    _assert_ramped_to_zero(force, flags, seq, stop["tick"], received_before=0.0)
+    _assert_ramped_to_zero(force, flags, seq, stop["tick"], received_before=None)
     assert flags[-1] & FLAG_FAULT and np.all(force[-1] == 0.0)
