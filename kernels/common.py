@@ -200,3 +200,23 @@ def helpers(scalar):
         plane_barycentric=plane_barycentric,
         closest_point_region=closest_point_region,
     )
+
+
+@functools.cache
+def penalty_func(scalar, hunt_crossley: bool):
+    """The normal force magnitude of a penalty contact (docs/model.md §5.8, docs/contact.md §3), as a ``@wp.func``
+    ``penalty(k, c, phi, vn, phi_ref)``: ``phi > 0`` the penetration [m], ``vn`` the separating normal velocity
+    [m/s] (negative while approaching).
+
+    ``hunt_crossley`` False (``contact.damping_model = "linear"``): ``max(0, k phi - c vn)``, which jumps to
+    ``c |vn|`` as ``phi`` crosses 0; True: ``max(0, k phi - c (phi / phi_ref) vn)``, damping that ramps in from 0
+    at first touch and equals ``c`` at the reference depth ``phi_ref`` (``phi_ref`` unused by the linear law)."""
+
+    @wp.func(inline=True)
+    def penalty(k: scalar, c: scalar, phi: scalar, vn: scalar, phi_ref: scalar):
+        damping = c
+        if wp.static(hunt_crossley):
+            damping = c * (phi / phi_ref)
+        return wp.max(k * phi - damping * vn, scalar(0.0))
+
+    return penalty

@@ -10,7 +10,7 @@ import functools
 
 import warp as wp
 
-from .common import FAIL_CONTACT, helpers, types
+from .common import FAIL_CONTACT, helpers, penalty_func, types
 from .roles import roles
 
 
@@ -62,18 +62,21 @@ def contact_tolerances(scalar) -> tuple[float, float]:
 def face_contact_kernel(features, *, watchdog: bool):
     """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
     bary_tol, coincide_tol = contact_tolerances(features.scalar)
-    return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog)
+    return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog,
+                                features.hunt_crossley)
 
 
 def feature_contact_kernels(features, *, watchdog: bool):
     """The edge- and vertex-contact kernels of a feature set: one thread per (world, sphere, feature)."""
     return _feature_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
-                                    features.feature_test == "pseudo_normal")
+                                    features.feature_test == "pseudo_normal", features.hunt_crossley)
 
 
 @functools.cache
-def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool):
-    """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in."""
+def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool,
+                         hunt_crossley: bool = False):
+    """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in, ``hunt_crossley``
+    the damping ramp of docs/model.md §5.8."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
@@ -81,6 +84,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     world_of, sphere_of = h.world_of, h.sphere_of
     sample_bilinear, bad_vec, record_failure = h.sample_bilinear, h.bad_vec, h.record_failure
     face_candidate = contact_funcs(scalar, textured, bary_tol)
+    penalty = penalty_func(scalar, hunt_crossley)
 
     @wp.func(inline=True)
     def face_contacts_element(w: int, s: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
@@ -168,8 +172,8 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
             return
         wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
         vc = obj.particle_qd[w, i0] * b[0] + obj.particle_qd[w, i1] * b[1] + obj.particle_qd[w, i2] * b[2]
-        magnitude = world.k_contact * phi - world.c_contact * wp.dot(bodies.sphere_qd[w, s] - vc, nc)
-        force = wp.max(magnitude, scalar(0.0)) * nc
+        vn = wp.dot(bodies.sphere_qd[w, s] - vc, nc)
+        force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * nc
         if wp.static(guarded):
             if bad_vec(force, watchdog.force_limit):
                 record_failure(watchdog, w, FAIL_CONTACT)
@@ -189,7 +193,8 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
 
 
 @functools.cache
-def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool):
+def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool,
+                             hunt_crossley: bool = False):
     """Edge and vertex contacts (untextured), each computed once per feature. ``pseudo_normal``: the outer-side
     test by the feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the
     ``every_face`` rule (the centre on the outer side of every triangle around the feature)."""
@@ -200,6 +205,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     world_of, sphere_of = h.world_of, h.sphere_of
     plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
     bad_vec, record_failure, unit, triangle = h.bad_vec, h.record_failure, h.unit, h.triangle
+    penalty = penalty_func(scalar, hunt_crossley)
 
     @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
@@ -233,8 +239,8 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         force = vec3(scalar(0.0))
         if phi > scalar(0.0) and dist > scalar(0.0):
             normal = gap / dist
-            magnitude = world.k_contact * phi - world.c_contact * wp.dot(bodies.sphere_qd[w, s] - vq, normal)
-            force = wp.max(magnitude, scalar(0.0)) * normal
+            vn = wp.dot(bodies.sphere_qd[w, s] - vq, normal)
+            force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * normal
             wp.atomic_add(bodies.sphere_f, w, s, force)
             wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
         return force

@@ -10,9 +10,10 @@ from enum import Enum
 
 import warp as wp
 
-__all__ = ["Features", "PointUpdate", "FEATURE_TESTS"]
+__all__ = ["Features", "PointUpdate", "FEATURE_TESTS", "DAMPING_MODELS"]
 
 FEATURE_TESTS = ("pseudo_normal", "every_face")  # contact.feature_test (docs/model.md §5.6); the first is the default
+DAMPING_MODELS = ("linear", "hunt_crossley")  # contact.damping_model (docs/model.md §5.8); the first is the default
 
 
 class PointUpdate(Enum):
@@ -41,12 +42,20 @@ class Features:
     end_of_step_edges: bool = False  # edge_state_update = "end_of_step"
     substeps: int = 1
     feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
+    damping_model: str = DAMPING_MODELS[0]  # penalty damping of the sphere, pointer and floor contacts
 
     def __post_init__(self):
         if self.scalar not in (wp.float32, wp.float64):
             raise ValueError(f"Features.scalar must be wp.float32 or wp.float64, got {self.scalar!r}")
         if self.feature_test not in FEATURE_TESTS:
             raise ValueError(f"feature_test must be one of {', '.join(FEATURE_TESTS)}, got {self.feature_test!r}")
+        if self.damping_model not in DAMPING_MODELS:
+            raise ValueError(f"damping_model must be one of {', '.join(DAMPING_MODELS)}, got {self.damping_model!r}")
+
+    @property
+    def hunt_crossley(self) -> bool:
+        """Hunt-Crossley damping (``contact.damping_model = "hunt_crossley"``), a static switch of the kernels."""
+        return self.damping_model == "hunt_crossley"
 
     def but(self, **changes) -> "Features":
         """The same features with some changed (for tests and tools that build one kernel)."""

@@ -8,7 +8,7 @@ import functools
 
 import warp as wp
 
-from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, types
+from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, penalty_func, types
 from .features import PointUpdate
 from .roles import roles
 
@@ -16,17 +16,21 @@ _MODES = {PointUpdate.FULL: 0, PointUpdate.VELOCITY: 1, PointUpdate.POSITION: 2}
 
 
 @functools.cache
-def floor_func(scalar, friction: bool):
+def floor_func(scalar, friction: bool, hunt_crossley: bool = False):
+    """``floor_force(depth, vel, k_floor, c_floor, phi_ref, mu, dt, inv_mass)``; ``hunt_crossley``: the normal
+    force's damping ramps in with the depth (docs/model.md §5.8; ``phi_ref`` is ``floor.damping_depth``)."""
     _, vec3 = types(scalar)
+    penalty = penalty_func(scalar, hunt_crossley)
 
     @wp.func(inline=True)
     def floor_force(
-        depth: scalar, vel: vec3, k_floor: scalar, c_floor: scalar, mu: scalar, dt: scalar, inv_mass: scalar
+        depth: scalar, vel: vec3, k_floor: scalar, c_floor: scalar, phi_ref: scalar, mu: scalar, dt: scalar,
+        inv_mass: scalar
     ):
         """Penalty floor along +Y, never pulling; optional Coulomb friction that at most stops the slide."""
         f = vec3(scalar(0.0))
         if depth > scalar(0.0):
-            normal = wp.max(k_floor * depth - c_floor * vel[1], scalar(0.0))
+            normal = penalty(k_floor, c_floor, depth, vel[1], phi_ref)
             f = vec3(scalar(0.0), normal, scalar(0.0))
             if wp.static(friction):
                 slide = vec3(vel[0], scalar(0.0), vel[2])
@@ -42,16 +46,18 @@ def point_kernel(features, *, watchdog: bool, update: PointUpdate = PointUpdate.
     """The point update of a feature set (floor folded in): one thread per (world, point); ``update`` says what it
     integrates (``PointUpdate``), ``snapshot`` as in :func:`_point_kernel`."""
     return _point_kernel(features.scalar, features.floor, features.friction, watchdog, _MODES[PointUpdate(update)],
-                         snapshot)
+                         snapshot, features.hunt_crossley)
 
 
 def sphere_kernel(features, *, watchdog: bool, records: bool, snapshot: bool = False):
     """The sphere update of a feature set: one thread per (world, sphere); ``records``: write the history."""
-    return _sphere_kernel(features.scalar, features.floor, features.friction, watchdog, records, snapshot)
+    return _sphere_kernel(features.scalar, features.floor, features.friction, watchdog, records, snapshot,
+                          features.hunt_crossley)
 
 
 @functools.cache
-def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0, snapshot: bool = False):
+def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int = 0, snapshot: bool = False,
+                  hunt_crossley: bool = False):
     """Point update. mode 0: velocity and position; 1: velocity only; 2: position only (end-of-step edges).
 
     ``snapshot``: failures are recorded with the step count as the step began (``Watchdog.step_now``), for a
@@ -62,7 +68,7 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
     R = roles(scalar)
     param_row, world_of, bad_vec = h.param_row, h.world_of, h.bad_vec
     record_failure = h.record_failure_now if snapshot else h.record_failure
-    floor_force = floor_func(scalar, friction)
+    floor_force = floor_func(scalar, friction, hunt_crossley)
 
     @wp.func(inline=True)
     def advance_point(w: int, i: int, f: vec3, rest: R.Rest, params: R.Params, obj: R.ObjectState,
@@ -79,6 +85,7 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
         floor_y = scalar(0.0)
         k_floor = scalar(0.0)
         c_floor = scalar(0.0)
+        floor_depth = scalar(0.0)
         mu = scalar(0.0)
         g = vec3(scalar(0.0))
         if wp.static(mode != 2):
@@ -89,13 +96,15 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
                 floor_y = world.floor_y
                 k_floor = world.k_floor
                 c_floor = world.c_floor
+                if wp.static(hunt_crossley):
+                    floor_depth = world.floor_damping_depth
                 mu = world.mu_floor
         if wp.static(guarded):
             if watchdog.fail_step[w] != NO_FAILURE:
                 return False  # a failed world is frozen where it failed; the others go on
         if wp.static(mode != 2):
             if wp.static(floor):
-                f = f + floor_force(floor_y - x[1], v, k_floor, c_floor, mu, dt, inv_m)
+                f = f + floor_force(floor_y - x[1], v, k_floor, c_floor, floor_depth, mu, dt, inv_m)
             v = v + dt * (f * inv_m + g)
             obj.particle_qd[w, i] = v
         if wp.static(mode != 1):
@@ -134,14 +143,14 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
 
 
 @functools.cache
-def sphere_motion_func(scalar, floor: bool, friction: bool):
+def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool = False):
     """The motion of a rigid sphere without rotation (the dropped sphere, the haptic proxy): its contact force
     (``sphere_f``, cleared here for the next step), the floor, the virtual coupling to its target and gravity."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
     world_of, sphere_of = h.world_of, h.sphere_of
-    floor_force = floor_func(scalar, friction)
+    floor_force = floor_func(scalar, friction, hunt_crossley)
 
     @wp.func(inline=True)
     def sphere_motion(w: int, s: int, params: R.Params, bodies: R.Bodies, dt: scalar):
@@ -154,7 +163,7 @@ def sphere_motion_func(scalar, floor: bool, friction: bool):
         f = bodies.sphere_f[w, s]
         if wp.static(floor):
             f = f + floor_force(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor,
-                                world.mu_floor, dt, inv_m)
+                                world.floor_damping_depth, world.mu_floor, dt, inv_m)
         f = (f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x)
              - sp.c_coupling * (v - bodies.sphere_target_qd[w, s]))
         bodies.sphere_f[w, s] = vec3(scalar(0.0))
@@ -180,7 +189,8 @@ def record_func(scalar):
 
 
 @functools.cache
-def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False):
+def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False,
+                   hunt_crossley: bool = False):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose.
 
@@ -192,7 +202,7 @@ def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records:
     R = roles(scalar)
     bad_vec = h.bad_vec
     record_failure = h.record_failure_now if snapshot else h.record_failure
-    sphere_motion = sphere_motion_func(scalar, floor, friction)
+    sphere_motion = sphere_motion_func(scalar, floor, friction, hunt_crossley)
     record_state = record_func(scalar)
 
     @wp.func(inline=True)

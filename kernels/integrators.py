@@ -22,16 +22,17 @@ from .roles import roles
 
 
 @functools.cache
-def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool):
+def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
+                hunt_crossley: bool = False):
     """The per-element stage updates of points, edges and spheres, as ``@wp.func``."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
     param_row, world_of, bad_vec, record_failure = h.param_row, h.world_of, h.bad_vec, h.record_failure
-    floor_force = floor_func(scalar, friction)
+    floor_force = floor_func(scalar, friction, hunt_crossley)
     # the spheres' floor without friction here (the semi-implicit step gives them the scene's friction)
-    sphere_motion = sphere_motion_func(scalar, floor, False)
+    sphere_motion = sphere_motion_func(scalar, floor, False, hunt_crossley)
     record_state = record_func(scalar)
 
     @wp.func
@@ -70,7 +71,8 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
         inv_m = rest.particle_inv_mass[param_row(rest.particle_inv_mass, w), i]
         f = obj.particle_f[w, i]
         if wp.static(floor):
-            f = f + floor_force(world.floor_y - x[1], v, world.k_floor, world.c_floor, world.mu_floor, dt, inv_m)
+            f = f + floor_force(world.floor_y - x[1], v, world.k_floor, world.c_floor,
+                                    world.floor_damping_depth, world.mu_floor, dt, inv_m)
         obj.particle_f[w, i] = vec3(scalar(0.0))
         xn, vn = combine(x, v, v, f * inv_m + world.gravity, b_i, alpha_next, dt, rk.particle_q0, rk.particle_qd0,
                          rk.acc_q, rk.acc_qd, w, i)
@@ -120,12 +122,12 @@ def rk_stage_kernel(features, *, watchdog: bool, first: bool, last: bool, record
     """The Runge-Kutta stage update of a feature set (see :func:`_rk_stage_kernel`)."""
     f = features
     return _rk_stage_kernel(f.scalar, f.floor, f.friction, watchdog, first, last, records, serial, f.edges,
-                            f.spheres > 0)
+                            f.spheres > 0, f.hunt_crossley)
 
 
 @functools.cache
 def _rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
-                     serial: bool, edges: bool, spheres: bool):
+                     serial: bool, edges: bool, spheres: bool, hunt_crossley: bool = False):
     """One stage update of every point, edge and sphere.
 
     ``serial``: one thread per world, launch dim (W,). Otherwise one thread per (world, item) over
@@ -134,7 +136,8 @@ def _rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first:
     """
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     R = roles(scalar)
-    point_stage, edge_stage, sphere_stage = stage_funcs(scalar, floor, friction, watchdog, first, last, records)
+    point_stage, edge_stage, sphere_stage = stage_funcs(scalar, floor, friction, watchdog, first, last, records,
+                                                        hunt_crossley)
 
     @wp.kernel(module="unique", enable_backward=False)
     def rk_stage(rest: R.Rest, params: R.Params, obj: R.ObjectState, bodies: R.Bodies, record: R.Record,

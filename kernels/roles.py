@@ -16,7 +16,8 @@ import warp as wp
 
 # the fields of WorldParams and SphereParams, in order (host code fills them by name)
 WORLD_PARAM_NAMES = ("kv", "cv", "cd", "k_area", "k_volume", "floor_y", "k_floor", "c_floor", "mu_floor",
-                     "k_contact", "c_contact", "height_scale", "normal_on", "gravity")
+                     "floor_damping_depth", "k_contact", "c_contact", "contact_damping_depth", "height_scale",
+                     "normal_on", "gravity")
 SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
 
 
@@ -44,8 +45,10 @@ def roles(scalar) -> SimpleNamespace:
         k_floor: scalar  # [N/m]
         c_floor: scalar  # [N s/m]
         mu_floor: scalar  # Coulomb friction of the floor [-]
+        floor_damping_depth: scalar  # phi_ref of the floor's Hunt-Crossley damping [m] (docs/model.md §5.8)
         k_contact: scalar  # sphere-object penalty [N/m]
         c_contact: scalar  # [N s/m]
+        contact_damping_depth: scalar  # phi_ref of the sphere/pointer contact's Hunt-Crossley damping [m]
         height_scale: scalar  # h_max of the height map [m] (0: no height map)
         normal_on: scalar  # 1 where the normal map tilts the contact normal
         gravity: vec3  # [m/s^2]

@@ -768,10 +768,10 @@ SCENE_DEFAULTS = {
                  "voigt_damping": "paper", "paper_force_clamp": False, "shape_forces": "unit"},
     "floor": {"enabled": True, "y": -2.0, "stiffness": 1.0e5, "damping": 1.0e2, "friction": 0.0,
               "damping_depth": DAMPING_DEPTH_FLOOR},
-    # feature_test, textured_contact, contact_damping (sphere, pointer and floor) and damping_depth: options
-    # of docs/contact.md, reference-only keys until the simulator's scene schema has them.
+    # feature_test, textured_contact, damping_model (sphere, pointer and floor) and damping_depth: options
+    # of docs/contact.md; the simulator's scene schema has the same keys (warp_rheo/scene.py).
     "contact": {"stiffness": 1.0e4, "damping": 10.0, "feature_test": "pseudo_normal",
-                "textured_contact": "face_region", "contact_damping": "linear",
+                "textured_contact": "face_region", "damping_model": "linear",
                 "damping_depth": DAMPING_DEPTH_CONTACT},
     "sphere": {"enabled": True, "radius": 0.5, "mass": 1.0, "position": [-1.7, 2.5, 0.0],
                "velocity": [0.0, 0.0, 0.0]},
@@ -872,7 +872,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     us = np.asarray(sph["velocity"], dtype=np.float64).copy()
     ms, radius = float(sph["mass"]), float(sph["radius"])
     mu = float(flo["friction"])
-    damping_model = con["contact_damping"]
+    damping_model = con["damping_model"]
     history = np.full((steps + 1, 6), np.nan)
     if sphere_on:
         history[0] = np.concatenate([ps, us])

@@ -631,7 +631,7 @@ def test_hunt_crossley_paper_run_lands_and_bounces():
     """The paper scene (no texture) with Hunt-Crossley on the sphere and the floor: stable, and the sphere
     lands on the object and is thrown back up as with the linear law."""
     hist = ref.simulate(PAPER_SCENE, {"texture.enabled": False, "simulation.steps": 700,
-                                      "contact.contact_damping": "hunt_crossley"})["sphere"]
+                                      "contact.damping_model": "hunt_crossley"})["sphere"]
     assert np.all(np.isfinite(hist)) and hist[:, 4].min() < -4.0 and hist[-1, 4] > 0.5
 
 

@@ -94,12 +94,17 @@ def test_area_and_volume_forces_match_reference(device, mode, precision, tol):
         assert np.abs(np.cross(x, fv).sum(0)).max() < 1e-6 * np.abs(fv).max() * (1 if precision == "float64" else 1e3)
 
 
+@pytest.mark.parametrize("damping_model", ["linear", "hunt_crossley"])
+@pytest.mark.parametrize("integrator", ["euler", "forward_euler"])
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_one_step_with_floor_matches_reference(device, precision):
-    """Integrator and floor: one full step of a lattice partly below the floor, with gravity."""
+def test_one_step_with_floor_matches_reference(device, precision, integrator, damping_model):
+    """Integrator and floor: one full step of a lattice partly below the floor, with gravity; the semi-implicit
+    Euler step and the Runge-Kutta path's stage update (the one-stage tableau: explicit Euler), each with both
+    contact damping laws (docs/model.md §5.8; the floor's reference depth 3 cm: some points deeper, some not)."""
     sc = tiny_scene(precision, simulation={"gravity": [0.0, -9.8, 0.0], "steps": 5},
-                    floor={"enabled": True, "y": -0.48})
-    sim = wr.Simulator(sc, device=device)
+                    floor={"enabled": True, "y": -0.48, "damping_depth": 0.03},
+                    contact={"damping_model": damping_model})
+    sim = wr.Simulator(sc, device=device, integrator=integrator)
     x, v, a = deformed_state(sim, seed=2)
     assign(sim, x, v, a)
     sim.step(1)
@@ -109,10 +114,14 @@ def test_one_step_with_floor_matches_reference(device, precision):
     f, da = ref.edge_forces(x, v, a, lat.edges, rest, 1000.0, 0.8, 100000.0)
     f += ref.area_forces(x, lat.tris, ref.tri_areas(lat.points, lat.tris), 100.0)
     f += ref.volume_forces(x, lat.tets, ref.tet_volumes(lat.points, lat.tets), 100.0)
-    f[:, 1] += ref.floor_force(x[:, 1], v[:, 1], -0.48, 1e5, 1e2)
-    assert (x[:, 1] < -0.48).any()
+    f_floor = ref.floor_force(x[:, 1], v[:, 1], -0.48, 1e5, 1e2, damping_model, 0.03)
+    f[:, 1] += f_floor
+    depth = -0.48 - x[:, 1]
+    assert (depth > 0.03).any() and ((depth > 0) & (depth < 0.03)).any()
+    if damping_model == "hunt_crossley":  # the test can fail: the two laws differ on these points
+        assert np.abs(f_floor - ref.floor_force(x[:, 1], v[:, 1], -0.48, 1e5, 1e2)).max() > 1.0
     v1 = v + sc.dt * (f / m[:, None] + np.array([0.0, -9.8, 0.0]))
-    x1 = x + sc.dt * v1
+    x1 = x + sc.dt * (v1 if integrator == "euler" else v)
     tol = 1e-12 if precision == "float64" else 1e-5
     np.testing.assert_allclose(sim.velocities(), v1, atol=tol * 100)
     np.testing.assert_allclose(sim.points(), x1, atol=tol)
@@ -129,9 +138,10 @@ CONTACT_CASES = {
 }
 
 
+@pytest.mark.parametrize("damping_model", ["linear", "hunt_crossley"])
 @pytest.mark.parametrize("case", sorted(CONTACT_CASES))
 @pytest.mark.parametrize("textured", [False, True])
-def test_sphere_contact_matches_reference(device, case, textured, tmp_path):
+def test_sphere_contact_matches_reference(device, case, textured, damping_model, tmp_path):
     h, n = ref.paper_slope_images(64, 0.3, 1.0)
     tmp = tmp_path
     save_png(tmp / "h.png", h)
@@ -139,7 +149,8 @@ def test_sphere_contact_matches_reference(device, case, textured, tmp_path):
     sc = tiny_scene("float64", object={"points_per_side": [3, 3, 4]},
                     sphere={"enabled": True, "radius": 0.5, "position": CONTACT_CASES[case]},
                     texture={"enabled": textured, "faces": ["+y", "+x"], "height_map": str(tmp / "h.png"),
-                             "normal_map": str(tmp / "n.png"), "height_scale": 0.05})
+                             "normal_map": str(tmp / "n.png"), "height_scale": 0.05},
+                    contact={"damping_model": damping_model, "damping_depth": 0.02})
     sim = wr.Simulator(sc, device=device, path="scatter")
     rng = np.random.default_rng(3)
     flat = case == "shared_diagonal"  # on a flat face the two triangles' contact points coincide
@@ -154,7 +165,8 @@ def test_sphere_contact_matches_reference(device, case, textured, tmp_path):
     tex_mask = sim.model.tri_textured.numpy().astype(bool)
     r_lat = {"tris": lat.tris.astype(np.int64), "tri_uv": lat.tri_uv}
     fp_ref, fs_ref, contacts = ref.sphere_contact(x, v, r_lat, np.array(CONTACT_CASES[case]), u, 0.5, 1e4, 10.0,
-                                                  tex_mask, h, n, 0.05 if textured else 0.0)
+                                                  tex_mask, h, n, 0.05 if textured else 0.0,
+                                                  contact_damping=damping_model, damping_depth=0.02)
     assert contacts, "the case must produce a contact"
     np.testing.assert_allclose(fs[0], fs_ref, atol=1e-9 * max(1.0, np.abs(fs_ref).max()))
     np.testing.assert_allclose(fp, fp_ref, atol=1e-9 * max(1.0, np.abs(fs_ref).max()))
@@ -178,6 +190,21 @@ def test_paper_trajectory_float64_matches_reference(textured):
     np.testing.assert_allclose(sim.points(), r["points"], atol=1e-10)
 
 
+@pytest.mark.parametrize("textured", [False, True])
+def test_paper_trajectory_hunt_crossley_matches_reference(textured):
+    """contact.damping_model = "hunt_crossley" on the sphere and the floor, through the sphere's landing (about
+    0.5 s: 650 steps), Warp float64 vs the reference; the test can fail: the linear run differs by centimetres."""
+    over = {"texture.enabled": textured, "simulation.precision": "float64", "simulation.steps": 650,
+            "contact.damping_model": "hunt_crossley"}
+    r = ref.simulate(PAPER_SCENE, over)
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, over), device="cpu")
+    res = sim.run(650)
+    np.testing.assert_allclose(res.sphere_q[:, 0, 0], r["sphere"][:, :3], atol=1e-10)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-10)
+    linear = wr.Simulator(wr.load_scene(PAPER_SCENE, {**over, "contact.damping_model": "linear"}), device="cpu")
+    assert np.abs(linear.run(650).sphere_q[:, 0, 0] - r["sphere"][:, :3]).max() > 1e-2
+
+
 def test_floor_friction_matches_reference():
     """Coulomb floor friction (option mu_floor) on the object and the sphere, against the reference."""
     over = {"texture.enabled": False, "simulation.precision": "float64", "simulation.steps": 700,
@@ -191,6 +218,8 @@ def test_floor_friction_matches_reference():
 
 @pytest.mark.parametrize("over", [{"material.voigt_damping": "axial"}, {"simulation.edge_state_update": "end_of_step"},
                                   {"simulation.substeps": 2}, {"material.shape_forces": "gradient"},
+                                  {"contact.damping_model": "hunt_crossley", "floor.friction": 0.4,
+                                   "sphere.velocity": [1.0, 0.0, 0.5], "simulation.steps": 650},
                                   {"object.mass_distribution": "volume", "simulation.dt": 2.5e-4,
                                    "simulation.steps": 800}])
 def test_options_match_reference(over):

@@ -25,8 +25,8 @@ STRUCTURAL_KEYS = (
     "simulation.dt", "simulation.steps", "simulation.precision", "simulation.substeps",
     "simulation.edge_state_update", "simulation.integrator", "object.points_per_side", "object.mass_distribution",
     "material.voigt_damping", "material.paper_force_clamp", "material.shape_forces", "floor.enabled",
-    "sphere.enabled", "pointer.enabled", "contact.feature_test", "texture.faces", "texture.height_map",
-    "texture.normal_map",
+    "sphere.enabled", "pointer.enabled", "contact.feature_test", "contact.damping_model", "texture.faces",
+    "texture.height_map", "texture.normal_map",
 )
 
 
@@ -204,7 +204,8 @@ def _world_param_row(s: Scene) -> dict:
     return {
         "kv": m.kv, "cv": m.cv, "cd": m.cd, "k_area": m.k_area, "k_volume": m.k_volume,
         "floor_y": fl.y, "k_floor": fl.stiffness, "c_floor": fl.damping, "mu_floor": fl.friction,
-        "k_contact": c.stiffness, "c_contact": c.damping,
+        "floor_damping_depth": fl.damping_depth, "k_contact": c.stiffness, "c_contact": c.damping,
+        "contact_damping_depth": c.damping_depth,
         "height_scale": tex.height_scale if (tex.enabled and tex.use_height) else 0.0,
         "normal_on": 1.0 if (tex.enabled and tex.use_normal) else 0.0,
         "gravity": tuple(s.simulation.gravity),
@@ -314,6 +315,7 @@ def features_of(scenes: list[Scene]) -> Features:
         end_of_step_edges=s.simulation.edge_state_update == "end_of_step",
         substeps=s.simulation.substeps,
         feature_test=s.contact.feature_test,
+        damping_model=s.contact.damping_model,
     )
 
 

@@ -69,12 +69,18 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "stiffness": Field("float", 1.0e5, "nonneg", doc="k_floor [N/m]"),
         "damping": Field("float", 1.0e2, "nonneg", doc="c_floor [N s/m]"),
         "friction": Field("float", 0.0, "nonneg", doc="Coulomb mu_floor"),
+        "damping_depth": Field("float", 1.0e-3, "positive",
+                               doc="[m] phi_ref of contact.damping_model = \"hunt_crossley\" (docs/model.md §5.8)"),
     },
     "contact": {
         "stiffness": Field("float", 1.0e4, "nonneg", doc="k_contact [N/m]"),
         "damping": Field("float", 10.0, "nonneg", doc="c_contact [N s/m]"),
         "feature_test": Field("str", "pseudo_normal", choices=("pseudo_normal", "every_face"),
                               doc="outer-side test of edge and vertex contacts (docs/model.md §5.6)"),
+        "damping_model": Field("str", "linear", choices=("linear", "hunt_crossley"),
+                               doc="penalty damping of the sphere, pointer and floor contacts (docs/model.md §5.8)"),
+        "damping_depth": Field("float", 0.01, "positive",
+                               doc="[m] phi_ref of the sphere/pointer contact under hunt_crossley"),
     },
     "sphere": {
         "enabled": Field("bool", True),
