@@ -356,3 +356,32 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     edge_contacts.element = edge_contacts_element
     vertex_contacts.element = vertex_contacts_element
     return edge_contacts, vertex_contacts
+
+
+def contact_probe_kernel(features):
+    """A test and diagnostic kernel: thread k runs the element function of contact feature k (faces, then
+    surface edges, then surface points) of world 0 against sphere k (give it one copy of the sphere per
+    feature, ``counts.faces + counts.sedges + counts.sverts`` of them), so ``sphere_f[0, k]`` is that feature's
+    contact force alone: the contacts of one sphere one by one, from the step's own functions."""
+    return _contact_probe_kernel(features)
+
+
+@functools.cache
+def _contact_probe_kernel(features):
+    R = roles(features.scalar)
+    face_el = face_contact_kernel(features, watchdog=False).element
+    ek, vk = feature_contact_kernels(features, watchdog=False)
+    edge_el, vert_el = ek.element, vk.element
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def contact_probe(counts: R.Counts, elements: R.Elements, surface: R.Surface, params: R.Params,
+                      obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
+        k = wp.tid()
+        if k < counts.faces:
+            face_el(0, k, k, elements, surface, params, obj, bodies, watchdog)
+        elif k < counts.faces + counts.sedges:
+            edge_el(0, k, k - counts.faces, elements, surface, params, obj, bodies, watchdog)
+        else:
+            vert_el(0, k, k - counts.faces - counts.sedges, elements, surface, params, obj, bodies, watchdog)
+
+    return contact_probe

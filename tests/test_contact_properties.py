@@ -14,8 +14,10 @@ point-triangle distance gives the nearest surface point q*.
 - Continuity: along paths over edges, corners, diagonals and creases (with and without texture) the
   force changes by at most a constant times the path step, except where the texture itself jumps.
 
-Everything runs on the float64 reference now. The same checks run on the Warp kernels once an adapter
-is registered in ``ADAPTERS`` (see :func:`warp_contact`) and ``CONTACT_IMPL=warp`` is set.
+Every check that takes the ``impl`` fixture runs on the float64 reference and on the Warp kernels (float64,
+:func:`warp_contact`) on each test device (tests/conftest.py DEVICES: the CPU, and cuda:0 where present);
+``CONTACT_IMPL=reference`` (or ``warp``, ``warp:cpu``) keeps one. A rule the kernels do not have skips its
+Warp run, naming the rule.
 ``tools/contact_rules.py`` runs the random checks over many more states and counts the failures of each rule.
 """
 
@@ -29,8 +31,10 @@ import pytest
 
 try:
     from . import reference as ref
+    from .conftest import DEVICES
 except ImportError:  # tests/ is not a package: pytest puts it on sys.path
     import reference as ref
+    from conftest import DEVICES
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_SCENE = ROOT / "scenes" / "paper_sphere_drop.toml"
@@ -63,27 +67,186 @@ def reference_contact(x, lattice, p, radius, *, textured=None, textures=None, h_
     return f_s, cs
 
 
-def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0.0, **options):
-    """Adapter hook for the Warp kernels (the lead fills it in after porting the rules).
+class UnsupportedOption(NotImplementedError):
+    """An option the implementation under test does not have (its tests skip, naming it)."""
 
-    It must return what :func:`reference_contact` returns for the same arguments: build a one-world scene
-    with ``lattice["dims"]`` points per side and spacing 1, assign the points ``x`` (the reference's point
-    order is MODEL.md's, the simulator's too) and zero velocities, put one sphere of ``radius`` at ``p``
-    at rest, run only the contact kernels (tests/test_kernels_reference.py: ``kernel_forces``) and return
-    the sphere's force and, where the kernels can report it, the list of contacts (kinds). Options that the
-    kernels do not have must raise, never be ignored. The triangle order of the simulator may differ from
-    the reference's: map ``textured`` by the triangles' point sets, and note that mirrored states
-    (``lattice["mirrored"]``) wind every triangle the other way round.
+
+WARP_OPTIONS = {"feature_test", "use_height", "use_normal", "contact_damping", "textured_contact"}
+
+
+def _texture_files(textures):
+    """PNG files of (height, normal) (either None) in a folder of this test session, by content."""
+    import hashlib
+    import tempfile
+
+    from warp_rheo.textures import save_png
+
+    folder = Path(_texture_files.__dict__.setdefault("folder", tempfile.mkdtemp(prefix="contact_props_")))
+    out = []
+    for img in textures:
+        if img is None:
+            out.append(None)
+            continue
+        img = np.ascontiguousarray(img, dtype=np.uint8)
+        path = folder / f"{hashlib.sha1(img.tobytes() + str(img.shape).encode()).hexdigest()}.png"
+        if not path.exists():
+            save_png(path, img)
+        out.append(str(path))
+    return out
+
+
+_WARP_SIMS: dict = {}
+
+
+def _warp_simulator(dims, device, height_file, normal_file, use_height, use_normal, feature_test, damping_model):
+    """A one-world float64 simulator of ``dims`` points a side (spacing 1), one sphere, no floor, no gravity,
+    and the per-feature probe kernel of its contact kernels; cached by what fixes the kernels and images."""
+    key = (tuple(dims), device, height_file, normal_file, use_height, use_normal, feature_test, damping_model)
+    if key in _WARP_SIMS:
+        return _WARP_SIMS[key]
+    import warp_rheo as wr
+    from warp_rheo.scene import scene_from_dict
+
+    use_height = use_height and height_file is not None
+    use_normal = use_normal and normal_file is not None
+    textured = use_height or use_normal
+    tables = {
+        "simulation": {"precision": "float64", "gravity": [0.0, 0.0, 0.0]},
+        "object": {"points_per_side": list(dims), "spacing": SPACING, "center": [0.0, 0.0, 0.0]},
+        "floor": {"enabled": False},
+        "sphere": {"enabled": True, "radius": 0.3, "position": [0.0, 10.0, 0.0]},
+        "contact": {"stiffness": K_CONTACT, "damping": C_CONTACT, "feature_test": feature_test,
+                    "damping_model": damping_model},
+        "texture": {"enabled": textured, "faces": ["+x", "-x", "+y", "-y", "+z", "-z"],
+                    "height_map": height_file, "normal_map": normal_file, "height_scale": 0.1,
+                    "use_height": use_height, "use_normal": use_normal},
+    }
+    sim = wr.Simulator(scene_from_dict(tables), device=device, path="scatter", use_graph=False, watchdog=False)
+    from warp_rheo.kernels.contact import contact_probe_kernel
+
+    sim.probe = contact_probe_kernel(sim.model.features)
+    sim.tri_keys = {tuple(sorted(t)): i for i, t in enumerate(sim.model.lattice.tris.tolist())}
+    _WARP_SIMS[key] = sim
+    return sim
+
+
+def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0.0, device="cpu", **options):
+    """What :func:`reference_contact` returns, from the Warp contact kernels (float64, ``device``).
+
+    A one-world simulator with ``lattice["dims"]`` points a side takes the points ``x`` and one sphere of
+    ``radius`` at ``p``, everything at rest; its scatter path's contact launches give the sphere force. The
+    contact list comes from a probe launch that runs each contact feature's element function against its own
+    copy of the sphere (so a force per feature: kind, normal, phi = |F| / k at rest), and its forces must sum
+    to the launches'. The simulator's triangles are matched to the reference's by their point sets (the
+    orders differ); a mirrored state is reflected (x -> -x) so the simulator's winding is outward, and the
+    force reflected back. Options the kernels do not have raise :class:`UnsupportedOption`.
     """
-    raise NotImplementedError("no Warp adapter yet: set CONTACT_IMPL=reference or fill in warp_contact")
+    import warp as wp
+    from warp_rheo.kernels.roles import fill, roles
+
+    unknown = set(options) - WARP_OPTIONS
+    if unknown:
+        raise TypeError(f"warp_contact: unknown options {sorted(unknown)}")
+    if options.get("textured_contact", "face_region") != "face_region":
+        raise UnsupportedOption(f"the Warp kernels have no textured_contact={options['textured_contact']!r}")
+    height, normal = textures if textures is not None else (None, None)
+    has_tex = textured is not None and np.any(textured)
+    height_file, normal_file = _texture_files((height, normal)) if has_tex else (None, None)
+    use_height, use_normal = options.get("use_height", True), options.get("use_normal", True)
+    sim = _warp_simulator(lattice["dims"], device, height_file, normal_file, use_height, use_normal,
+                          options.get("feature_test", "pseudo_normal"), options.get("contact_damping", "linear"))
+    m, st = sim.model, sim.state
+    flip = np.array([-1.0, 1.0, 1.0]) if lattice["mirrored"] else np.ones(3)
+    xs = np.asarray(x, float) * flip
+    ps = np.asarray(p, float) * flip
+    # the textured triangles, in the simulator's order
+    F = len(m.lattice.tris)
+    tex_sim = np.zeros(F, np.int32)
+    if has_tex:
+        for t, on in zip(lattice["tris"].tolist(), np.asarray(textured, bool)):
+            tex_sim[sim.tri_keys[tuple(sorted(t))]] = int(on)
+    m.tri_textured.assign(tex_sim)
+    R = roles(m.scalar)
+    world = m.world_params_np.copy()
+    world["height_scale"] = h_max if (m.features.textured and use_height and height is not None) else 0.0
+    world_arr = wp.array(world, dtype=R.WorldParams, device=m.device)
+    sphere_row = m.sphere_params_np.reshape(-1, m.sphere_params_np.shape[-1])[:1].copy()
+    sphere_row[0, 0] = radius
+
+    def sphere_params(count):
+        rows = np.zeros(count, dtype=R.SphereParams.numpy_dtype())
+        for j, name in enumerate(("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")):
+            rows[name] = sphere_row[0, j]
+        return wp.array(rows, dtype=R.SphereParams, device=m.device)
+
+    # the scatter path's contact launches
+    m.params = fill(R.Params, world=world_arr, sphere=sphere_params(1))
+    st.particle_q.assign(xs[None])
+    st.particle_qd.zero_()
+    st.particle_f.zero_()
+    st.sphere_q.assign(ps[None, None])
+    st.sphere_qd.zero_()
+    st.sphere_f.zero_()
+    names = {"face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"}
+    for ln in sim.launches():
+        if ln.name in names:
+            ln(sim.device)
+    f_sphere = st.sphere_f.numpy()[0, 0].astype(np.float64)
+    # the probe: one sphere copy per contact feature
+    SE, SV = m.sedge.shape[0], m.svert.shape[0]
+    K = F + SE + SV
+    vec3 = wp.types.vector(3, wp.float64)
+
+    def zeros(n):
+        return wp.zeros((1, n), dtype=vec3, device=m.device)
+
+    bodies = fill(R.Bodies, sphere_q=wp.array(np.broadcast_to(ps, (1, K, 3)).copy(), dtype=vec3, device=m.device),
+                  sphere_qd=zeros(K), sphere_f=zeros(K), sphere_target_q=zeros(K), sphere_target_qd=zeros(K),
+                  sphere_depth_max=wp.zeros((1, K), dtype=wp.float64, device=m.device))
+    st.particle_f.zero_()
+    env = sim.environment()
+    counts = fill(R.Counts, edges=0, tris=0, tets=0, faces=F, sedges=SE, sverts=SV)
+    params = fill(R.Params, world=world_arr, sphere=sphere_params(K))
+    wp.launch(sim.probe, dim=K, inputs=[counts, m.elements, m.surface, params, st.obj, bodies, env["watchdog"]],
+              device=m.device)
+    per = bodies.sphere_f.numpy()[0].astype(np.float64)
+    np.testing.assert_allclose(per.sum(0), f_sphere, atol=1e-9 * max(1.0, np.abs(f_sphere).max()))
+    contacts = []
+    for k in np.flatnonzero(np.linalg.norm(per, axis=1) > 0.0):
+        mag = float(np.linalg.norm(per[k]))
+        kind = "face" if k < F else ("edge" if k < F + SE else "vertex")
+        contacts.append({"kind": kind, "textured": bool(kind == "face" and tex_sim[k] and m.features.textured),
+                         "normal": per[k] / mag * flip, "phi": mag / K_CONTACT, "force": per[k] * flip})
+    return f_sphere * flip, contacts
 
 
 ADAPTERS = {"reference": reference_contact, "warp": warp_contact}
+# the implementations the property tests run on: the reference and the Warp kernels on every test device
+# (tests/conftest.py DEVICES); CONTACT_IMPL=reference, warp or warp:<device> keeps only those
+IMPLS = ["reference"] + [f"warp:{d}" for d in DEVICES]
+if os.environ.get("CONTACT_IMPL"):
+    IMPLS = [i for i in IMPLS if i == os.environ["CONTACT_IMPL"] or i.split(":")[0] == os.environ["CONTACT_IMPL"]]
+_IMPL = {"name": "reference"}
+
+
+@pytest.fixture(params=IMPLS)
+def impl(request):
+    """The contact implementation a test runs on (``contact_force`` calls it)."""
+    _IMPL["name"] = request.param
+    yield request.param
+    _IMPL["name"] = "reference"
 
 
 def contact_force(*args, **kwargs):
-    """The contact of the implementation under test: ``CONTACT_IMPL`` (default ``reference``)."""
-    return ADAPTERS[os.environ.get("CONTACT_IMPL", "reference")](*args, **kwargs)
+    """The contact of the implementation under test (the ``impl`` fixture; default the reference). An option it
+    does not have skips the test, naming the option."""
+    name, _, device = _IMPL["name"].partition(":")
+    if name == "reference":
+        return reference_contact(*args, **kwargs)
+    try:
+        return ADAPTERS[name](*args, device=device or "cpu", **kwargs)
+    except UnsupportedOption as e:
+        pytest.skip(str(e))
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,7 +466,7 @@ def run_random(seed, states, per_state, **options):
     return tot
 
 
-def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards():
+def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards(impl):
     """Outside: never lost, never pushed in. Inside, the only inward pushes left come from a face or a
     feature that is a local, not the global, closest point of a centre inside the object, seen through a
     concave fold sharper than 90 degrees (contact normal . (q* - p) < 0): tools/contact_rules.py, 5000
@@ -315,10 +478,37 @@ def test_pseudo_normal_never_loses_a_force_nor_pushes_inwards():
     assert tot["pushed_in_inside"] <= tot["inside"] // 1000, tot
 
 
-def test_every_face_rule_loses_forces_on_acute_edges():
+def test_every_face_rule_loses_forces_on_acute_edges(impl):
     """The earlier rule drops real contacts on deformed objects (the test can fail: same placements)."""
     tot = run_random(16, RANDOM_STATES, 12, feature_test="every_face")
     assert tot["lost"] > 0, tot
+
+
+@pytest.mark.parametrize("textured", [False, True])
+@pytest.mark.parametrize("feature_test", ["pseudo_normal", "every_face"])
+def test_warp_kernels_match_the_reference_on_random_states(impl, feature_test, textured):
+    """The adapter's own check: the Warp kernels (float64) give the reference's force and contacts, contact by
+    contact, on random states (mirrored ones too), textured with a varying height and normal map or not."""
+    if impl == "reference":
+        pytest.skip("compares an implementation with the reference")
+    rng = np.random.default_rng(5)
+    height, normal = ref.paper_slope_images(32, 0.3, 1.0)
+    checked = mirrored = 0
+    for _ in range(25):
+        x, lat = random_state(rng)
+        radius = rng.uniform(0.1, 0.5) * SPACING
+        kw = {}
+        if textured:
+            kw = dict(textured=rng.random(len(lat["tris"])) < 0.6, textures=(height, normal), h_max=0.5 * radius)
+        for p in sample_centres(rng, x, lat, 8, radius):
+            f_ref, cs_ref = reference_contact(x, lat, p, radius, feature_test=feature_test, **kw)
+            f, cs = contact_force(x, lat, p, radius, feature_test=feature_test, **kw)
+            np.testing.assert_allclose(f, f_ref, atol=1e-9 * K_CONTACT * radius)
+            assert sorted(c["kind"] for c in cs) == sorted(c["kind"] for c in cs_ref)
+            np.testing.assert_allclose(sorted(c["phi"] for c in cs), sorted(c["phi"] for c in cs_ref), atol=1e-12)
+            checked += bool(cs_ref)
+            mirrored += bool(cs_ref) and lat["mirrored"]
+    assert checked > 60 and mirrored > 20, (checked, mirrored)
 
 
 def uniform_height(value=0):
@@ -358,13 +548,13 @@ def run_random_textured(seed, states, per_state, **options):
     return tot
 
 
-def test_nearest_textured_contact_on_random_states():
+def test_nearest_textured_contact_on_random_states(impl):
     tot = run_random_textured(7, 60, 12, textured_contact="nearest")
     assert tot["outside_overlapping_lowered"] > 200 and tot["behind"] > 150, tot
     assert tot["lost"] == 0 and tot["pushed_in"] == 0 and tot["no_textured"] == 0, tot
 
 
-def test_face_region_textured_contact_has_gaps_and_inward_pushes():
+def test_face_region_textured_contact_has_gaps_and_inward_pushes(impl):
     """The MODEL.md default on the same placements: centres behind a concave crease get no contact, and a
     face contact from behind an acute textured edge pushes an outside centre inwards."""
     tot = run_random_textured(7, 60, 12, textured_contact="face_region")
@@ -377,7 +567,7 @@ def test_face_region_textured_contact_has_gaps_and_inward_pushes():
 
 
 @pytest.mark.parametrize("textured_contact", ["face_region", "nearest"])
-def test_flat_face_exactly_one_contact(textured_contact):
+def test_flat_face_exactly_one_contact(impl, textured_contact):
     """Affine states keep every box face flat: a centre over a face whose surroundings within r are that
     face alone meets exactly one triangle, in front of it (textured or not) and, textured, behind it."""
     rng = np.random.default_rng(11)
@@ -479,7 +669,7 @@ ACUTE_SIDE = np.array([1.0, -0.5, 0.0]) / np.hypot(1.0, 0.5)
 
 
 @pytest.mark.parametrize("feature_test", ["pseudo_normal", "every_face"])
-def test_continuous_around_an_acute_edge_and_corner(feature_test):
+def test_continuous_around_an_acute_edge_and_corner(impl, feature_test):
     x, lat = box_state(shear=0.5)
     rho = 0.6 * RADIUS
     edge_path = arc_around(np.array([1.5, 1.0, 0.3]), ACUTE_TOP, ACUTE_SIDE, rho)
@@ -502,7 +692,7 @@ def test_continuous_around_an_acute_edge_and_corner(feature_test):
 
 
 @pytest.mark.parametrize("textured", [False, True])
-def test_continuous_across_the_top_face_diagonals_and_vertices(textured):
+def test_continuous_across_the_top_face_diagonals_and_vertices(impl, textured):
     """Over the flat top face through its shared diagonals and the vertex where six triangles meet, with
     and without the paper_slope texture (height and normal map, both continuous bilinear lookups)."""
     x, lat = box_state()
@@ -528,7 +718,7 @@ CONCAVE_OPEN = ("docs/contact.md, open: in front of a concave crease both faces 
                          + [pytest.param(-0.3, tex, marks=pytest.mark.xfail(strict=True, reason=CONCAVE_OPEN))
                             for tex in (False, True)],
                          ids=["ridge", "ridge-textured", "valley", "valley-textured"])
-def test_continuous_over_creases_in_front(bump, textured):
+def test_continuous_over_creases_in_front(impl, bump, textured):
     """Across a convex (ridge) and a concave (valley) crease of the top face, centres 0.6 r in front of the
     (lowered) surface.
     Textured (uniform height: the texture itself is continuous), the face_region rule steps by k delta where
@@ -548,7 +738,7 @@ def test_continuous_over_creases_in_front(bump, textured):
         assert step > 0.5 * K_CONTACT * delta  # the step k delta between lowered faces and the unlowered edge
 
 
-def test_continuous_behind_a_concave_crease_the_wedge():
+def test_continuous_behind_a_concave_crease_the_wedge(impl):
     """MODEL.md section 5 item 6: a centre behind two textured faces that meet in a valley projects outside
     both. face_region: no contact there, the force drops to zero and back; nearest: one continuous contact."""
     bump = -0.3
@@ -566,7 +756,7 @@ def test_continuous_behind_a_concave_crease_the_wedge():
 
 
 @pytest.mark.parametrize("textured_contact", ["face_region", "nearest"])
-def test_continuous_from_in_front_to_behind_a_textured_face(textured_contact):
+def test_continuous_from_in_front_to_behind_a_textured_face(impl, textured_contact):
     x, lat = box_state()
     height, _ = ref.paper_slope_images(64, H_MAX, 2.0)
     ys = np.linspace(1.0 + 0.1, 1.0 - 0.1, PATH_STEPS)  # delta is about 0.17 there
@@ -580,7 +770,7 @@ def test_continuous_from_in_front_to_behind_a_textured_face(textured_contact):
 @pytest.mark.xfail(strict=True, reason="docs/contact.md, open: behind a ridge both lowered planes count (the same "
                    "under face_region and nearest), and the second switches on with phi > 0 where the centre's "
                    "projection enters its triangle")
-def test_continuous_behind_a_convex_crease():
+def test_continuous_behind_a_convex_crease(impl):
     bump = 0.3
     x, lat = box_state(bump=bump)
     xs = np.linspace(-0.6, 0.6, PATH_STEPS)
