@@ -35,6 +35,9 @@ FAIL_NAMES = {
     FAIL_SPHERE: "sphere",
 }
 NO_FAILURE = 2**31 - 1  # fail_step value of a world that is fine
+# the nearest-triangle pass's reset values (textured_contact = "nearest"): no triangle yet
+NEAREST_NONE_D2 = 1.0e30  # [m^2], above any squared distance a float32 holds near the object
+NEAREST_NONE_TRI = 2**31 - 1
 
 
 

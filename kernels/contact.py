@@ -7,10 +7,11 @@ atomically into the points with the contact's weights; the sphere's share into `
 """
 
 import functools
+from types import SimpleNamespace
 
 import warp as wp
 
-from .common import FAIL_CONTACT, helpers, penalty_func, types
+from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, types
 from .roles import roles
 
 
@@ -50,7 +51,32 @@ def contact_funcs(scalar, textured: bool, bary_tol: float):
         ok = inside and dist + delta > scalar(0.0)
         return ok, c, b, n, uv, delta
 
-    return face_candidate
+    @wp.func(inline=True)
+    def mapped_normal(normal_map: wp.array2d(dtype=vec3), uv: vec2, x0: vec3, x1: vec3, x2: vec3, uv0: vec2,
+                      uv1: vec2, uv2: vec2, n: vec3):
+        """The normal-mapped contact normal at uv in triangle (x0, x1, x2)'s tangent frame (MODEL.md §5 step 4),
+        orthonormalised against the unit normal n (n where the map's texel is (128, 128, 128))."""
+        nc = n
+        rgb = sample_bilinear(normal_map, uv)
+        nt = (rgb - vec3(scalar(128.0))) / scalar(127.0)
+        if wp.length(nt) > scalar(0.0):
+            nt = wp.normalize(nt)
+            edge_p = x1 - x0
+            edge_q = x2 - x0
+            s1 = uv1[0] - uv0[0]
+            t1 = uv1[1] - uv0[1]
+            s2 = uv2[0] - uv0[0]
+            t2 = uv2[1] - uv0[1]
+            inv_det = scalar(1.0) / (s1 * t2 - s2 * t1)
+            tangent = (t2 * edge_p - t1 * edge_q) * inv_det
+            bitangent_raw = (-s2 * edge_p + s1 * edge_q) * inv_det
+            tangent = wp.normalize(tangent - wp.dot(tangent, n) * n)
+            nxt = wp.cross(n, tangent)
+            bitangent = wp.sign(wp.dot(nxt, bitangent_raw)) * nxt
+            nc = wp.normalize(nt[0] * tangent + nt[1] * bitangent + nt[2] * n)
+        return nc
+
+    return SimpleNamespace(face_candidate=face_candidate, mapped_normal=mapped_normal)
 
 
 def contact_tolerances(scalar) -> tuple[float, float]:
@@ -63,27 +89,30 @@ def face_contact_kernel(features, *, watchdog: bool):
     """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
     bary_tol, coincide_tol = contact_tolerances(features.scalar)
     return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog,
-                                features.hunt_crossley)
+                                features.hunt_crossley, features.nearest)
 
 
 def feature_contact_kernels(features, *, watchdog: bool):
     """The edge- and vertex-contact kernels of a feature set: one thread per (world, sphere, feature)."""
     return _feature_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
-                                    features.feature_test == "pseudo_normal", features.hunt_crossley)
+                                    features.feature_test == "pseudo_normal", features.hunt_crossley,
+                                    features.nearest)
 
 
 @functools.cache
 def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool,
-                         hunt_crossley: bool = False):
+                         hunt_crossley: bool = False, nearest: bool = False):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in, ``hunt_crossley``
-    the damping ramp of docs/model.md §5.8."""
+    the damping ramp of docs/model.md §5.8, ``nearest`` the inside gate of textured_contact = "nearest"
+    (docs/model.md §5.7: a textured face contact from behind its plane needs the centre inside)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
     world_of, sphere_of = h.world_of, h.sphere_of
-    sample_bilinear, bad_vec, record_failure = h.sample_bilinear, h.bad_vec, h.record_failure
-    face_candidate = contact_funcs(scalar, textured, bary_tol)
+    bad_vec, record_failure = h.bad_vec, h.record_failure
+    tex = contact_funcs(scalar, textured, bary_tol)
+    face_candidate, mapped_normal = tex.face_candidate, tex.mapped_normal
     penalty = penalty_func(scalar, hunt_crossley)
 
     @wp.func(inline=True)
@@ -146,27 +175,15 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
             )
             if ok_o and wp.length(c_o - c) <= scalar(coincide_tol):
                 return
+        if wp.static(nearest):
+            # from behind a textured plane only where the centre is inside the object (docs/model.md §5.7)
+            if tex_on and dist_quick < scalar(0.0) and bodies.sphere_inside[w, s] == 0:
+                return
         c_low = c - delta * n
         nc = n
         if wp.static(textured):
             if tex_on and world.normal_on > scalar(0.0):
-                rgb = sample_bilinear(surface.normal_map, uv)
-                nt = (rgb - vec3(scalar(128.0))) / scalar(127.0)
-                if wp.length(nt) > scalar(0.0):
-                    nt = wp.normalize(nt)
-                    edge_p = x1 - x0
-                    edge_q = x2 - x0
-                    s1 = uv1[0] - uv0[0]
-                    t1 = uv1[1] - uv0[1]
-                    s2 = uv2[0] - uv0[0]
-                    t2 = uv2[1] - uv0[1]
-                    inv_det = scalar(1.0) / (s1 * t2 - s2 * t1)
-                    tangent = (t2 * edge_p - t1 * edge_q) * inv_det
-                    bitangent_raw = (-s2 * edge_p + s1 * edge_q) * inv_det
-                    tangent = wp.normalize(tangent - wp.dot(tangent, n) * n)
-                    nxt = wp.cross(n, tangent)
-                    bitangent = wp.sign(wp.dot(nxt, bitangent_raw)) * nxt
-                    nc = wp.normalize(nt[0] * tangent + nt[1] * bitangent + nt[2] * n)
+                nc = mapped_normal(surface.normal_map, uv, x0, x1, x2, uv0, uv1, uv2, n)
         phi = radius - wp.dot(p - c_low, nc)
         if phi <= scalar(0.0):
             return
@@ -194,10 +211,12 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
 
 @functools.cache
 def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool,
-                             hunt_crossley: bool = False):
-    """Edge and vertex contacts (untextured), each computed once per feature. ``pseudo_normal``: the outer-side
-    test by the feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the
-    ``every_face`` rule (the centre on the outer side of every triangle around the feature)."""
+                             hunt_crossley: bool = False, nearest: bool = False):
+    """Edge and vertex contacts, each computed once per feature. ``pseudo_normal``: the outer-side test by the
+    feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the ``every_face`` rule (the
+    centre on the outer side of every triangle around the feature). ``nearest``: a textured feature (every
+    triangle around it textured) gives the textured feature contact of docs/model.md §5.7 instead, on either
+    side of the surface (docs/contact.md §2 rule 4)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     vec2, vec3 = types(scalar)
     h = helpers(scalar)
@@ -205,7 +224,10 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     world_of, sphere_of = h.world_of, h.sphere_of
     plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
     bad_vec, record_failure, unit, triangle = h.bad_vec, h.record_failure, h.unit, h.triangle
+    sample_bilinear = h.sample_bilinear
     penalty = penalty_func(scalar, hunt_crossley)
+    mapped_normal = contact_funcs(scalar, True, bary_tol).mapped_normal
+    pseudo_always = pseudo_normal or nearest  # a textured feature needs its pseudo-normal under either test
 
     @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
@@ -230,6 +252,16 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
 
     @wp.func(inline=True)
+    def corner_uv(tri: int, v: int, elements: R.Elements, surface: R.Surface):
+        """The texture coordinates of point v in triangle tri."""
+        uv = surface.tri_uv[tri, 0]
+        if elements.tri_indices[tri, 1] == v:
+            uv = surface.tri_uv[tri, 1]
+        if elements.tri_indices[tri, 2] == v:
+            uv = surface.tri_uv[tri, 2]
+        return uv
+
+    @wp.func(inline=True)
     def apply_contact(w: int, s: int, p: vec3, q: vec3, vq: vec3, radius: scalar, world: R.WorldParams,
                       bodies: R.Bodies):
         """The untextured contact of sphere s with the feature point q (velocity vq): its force on the sphere."""
@@ -246,6 +278,42 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         return force
 
     @wp.func(inline=True)
+    def apply_textured(w: int, s: int, p: vec3, q: vec3, vq: vec3, pseudo: vec3, tri_f: int, uv: vec2,
+                       radius: scalar, world: R.WorldParams, elements: R.Elements, surface: R.Surface,
+                       obj: R.ObjectState, bodies: R.Bodies):
+        """The textured feature contact (docs/model.md §5.7, docs/contact.md §2 rule 4) of sphere s with the
+        feature point q (velocity vq, pseudo-normal ``pseudo``, texture coordinates uv in its lowest-index
+        triangle tri_f), in front of the surface or behind it: its force on the sphere."""
+        gap = p - q
+        d = wp.length(gap)
+        base = wp.normalize(pseudo)  # the outward normal of the surface at q as seen from p
+        signed = scalar(0.0)
+        if d > scalar(0.0):
+            sign = scalar(1.0)
+            if wp.dot(gap, pseudo) < scalar(0.0):
+                sign = scalar(-1.0)
+            base = (sign / d) * gap
+            signed = sign * d
+        delta = scalar(0.0)
+        if world.height_scale > scalar(0.0):
+            delta = world.height_scale * (scalar(255.0) - sample_bilinear(surface.height_map, uv)) / scalar(255.0)
+        force = vec3(scalar(0.0))
+        # in front of the lowered surface; behind the un-lowered one only where the centre is inside the object
+        if signed + delta > scalar(0.0) and (signed >= scalar(0.0) or bodies.sphere_inside[w, s] != 0):
+            nc = base
+            if world.normal_on > scalar(0.0):
+                x0, x1, x2 = triangle(elements, obj, w, tri_f)
+                nc = mapped_normal(surface.normal_map, uv, x0, x1, x2, surface.tri_uv[tri_f, 0],
+                                   surface.tri_uv[tri_f, 1], surface.tri_uv[tri_f, 2], base)
+            phi = radius - wp.dot(p - (q - delta * base), nc)
+            if phi > scalar(0.0):
+                vn = wp.dot(bodies.sphere_qd[w, s] - vq, nc)
+                force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * nc
+                wp.atomic_add(bodies.sphere_f, w, s, force)
+                wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
+        return force
+
+    @wp.func(inline=True)
     def edge_contacts_element(w: int, s: int, e: int, elements: R.Elements, surface: R.Surface, params: R.Params,
                               obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
         """Sphere s against surface edge e: a contact where both triangles' closest points lie inside the edge."""
@@ -256,36 +324,52 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         j = surface.sedge[e, 1]
         xi = obj.particle_q[w, i]
         xj = obj.particle_q[w, j]
+        tex_feature = False
+        reach = radius  # how far from the edge a contact can be: r, or 2 r + h_max for a textured edge
+        if wp.static(nearest):
+            tex_feature = (surface.tri_textured[surface.sedge_tris[e, 0]] != 0
+                           and surface.tri_textured[surface.sedge_tris[e, 1]] != 0)
+            if tex_feature:
+                reach = scalar(2.0) * radius + world_of(params, w).height_scale
         seg = xj - xi
         seg_sq = wp.dot(seg, seg)
         di = p - xi
-        if wp.dot(di, di) > scalar(2.0) * (radius * radius + seg_sq):
-            return  # |p - q| < r with q on the segment needs |p - xi| < r + |seg|
+        if wp.dot(di, di) > scalar(2.0) * (reach * reach + seg_sq):
+            return  # |p - q| < reach with q on the segment needs |p - xi| < reach + |seg|
         t_seg = wp.dot(di, seg) / seg_sq
         if t_seg <= scalar(0.0) or t_seg >= scalar(1.0):
             return
         q = xi + t_seg * seg
-        if wp.length(p - q) >= radius:
+        if wp.length(p - q) >= reach:
             return
         pseudo = vec3(scalar(0.0))  # n_A + n_B, the edge's angle-weighted pseudo-normal (up to a factor pi)
         for side in range(2):
             tri = surface.sedge_tris[e, side]
             x0, x1, x2 = triangle(elements, obj, w, tri)
             n = wp.cross(x1 - x0, x2 - x0)
-            if wp.static(pseudo_normal):
+            if wp.static(pseudo_always):
                 pseudo = pseudo + unit(n)
-            elif wp.dot(p - q, n) < scalar(0.0):  # every_face: (p - q) . n >= 0 for every triangle
-                return
+            if wp.static(not pseudo_normal):  # every_face: (p - q) . n >= 0 for every triangle
+                if not tex_feature and wp.dot(p - q, n) < scalar(0.0):
+                    return
             if counts_as_face(p, x0, x1, x2):
                 return
             b, region = closest_point_region(p, x0, x1, x2)
             if not edge_region_of(tri, elements.tri_indices, i, j, region):
                 return
-        if wp.static(pseudo_normal):
-            if wp.dot(p - q, pseudo) <= scalar(0.0):
-                return  # inside by the pseudo-normal: a concave edge never pushes the sphere in
         vq = obj.particle_qd[w, i] * (scalar(1.0) - t_seg) + obj.particle_qd[w, j] * t_seg
-        force = apply_contact(w, s, p, q, vq, radius, world_of(params, w), bodies)
+        force = vec3(scalar(0.0))
+        if tex_feature:
+            tri_f = surface.sedge_tris[e, 0]  # the lower index
+            uv = (scalar(1.0) - t_seg) * corner_uv(tri_f, i, elements, surface) + t_seg * corner_uv(
+                tri_f, j, elements, surface)
+            force = apply_textured(w, s, p, q, vq, pseudo, tri_f, uv, radius, world_of(params, w), elements,
+                                   surface, obj, bodies)
+        else:
+            if wp.static(pseudo_normal):
+                if wp.dot(p - q, pseudo) <= scalar(0.0):
+                    return  # inside by the pseudo-normal: a concave edge never pushes the sphere in
+            force = apply_contact(w, s, p, q, vq, radius, world_of(params, w), bodies)
         if wp.static(guarded):
             if bad_vec(force, watchdog.force_limit):
                 record_failure(watchdog, w, FAIL_CONTACT)
@@ -308,7 +392,17 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         v = surface.svert[k]
         xv = obj.particle_q[w, v]
         dv = p - xv
-        if wp.dot(dv, dv) >= radius * radius:
+        tex_feature = False
+        reach = radius
+        if wp.static(nearest):
+            untextured = int(0)  # noqa: UP018 (a Warp loop variable needs its type)
+            for m in range(surface.svert_offsets[k], surface.svert_offsets[k + 1]):
+                if surface.tri_textured[surface.svert_tris[m]] == 0:
+                    untextured += 1
+            tex_feature = untextured == 0
+            if tex_feature:
+                reach = scalar(2.0) * radius + world_of(params, w).height_scale
+        if wp.dot(dv, dv) >= reach * reach:
             return
         pseudo = vec3(scalar(0.0))  # sum of alpha_k n_k, the vertex's angle-weighted pseudo-normal
         for m in range(surface.svert_offsets[k], surface.svert_offsets[k + 1]):
@@ -328,20 +422,28 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
                 expected = 3
                 e_a = x0 - x2
                 e_b = x1 - x2
-            if wp.static(pseudo_normal):
+            if wp.static(pseudo_always):
                 cos_angle = wp.dot(unit(e_a), unit(e_b))
                 pseudo = pseudo + wp.acos(wp.clamp(cos_angle, scalar(-1.0), scalar(1.0))) * unit(n)
-            elif wp.dot(p - xv, n) < scalar(0.0):  # every_face: (p - q) . n >= 0 for every triangle
-                return
+            if wp.static(not pseudo_normal):  # every_face: (p - q) . n >= 0 for every triangle
+                if not tex_feature and wp.dot(p - xv, n) < scalar(0.0):
+                    return
             if counts_as_face(p, x0, x1, x2):
                 return
             bary, region = closest_point_region(p, x0, x1, x2)
             if region != expected:
                 return
-        if wp.static(pseudo_normal):
-            if wp.dot(p - xv, pseudo) <= scalar(0.0):
-                return  # inside by the pseudo-normal
-        force = apply_contact(w, s, p, xv, obj.particle_qd[w, v], radius, world_of(params, w), bodies)
+        force = vec3(scalar(0.0))
+        if tex_feature:
+            tri_f = surface.svert_tris[surface.svert_offsets[k]]  # the lowest index (each ring is sorted)
+            force = apply_textured(w, s, p, xv, obj.particle_qd[w, v], pseudo, tri_f,
+                                   corner_uv(tri_f, v, elements, surface), radius, world_of(params, w), elements,
+                                   surface, obj, bodies)
+        else:
+            if wp.static(pseudo_normal):
+                if wp.dot(p - xv, pseudo) <= scalar(0.0):
+                    return  # inside by the pseudo-normal
+            force = apply_contact(w, s, p, xv, obj.particle_qd[w, v], radius, world_of(params, w), bodies)
         if wp.static(guarded):
             if bad_vec(force, watchdog.force_limit):
                 record_failure(watchdog, w, FAIL_CONTACT)
@@ -356,6 +458,92 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     edge_contacts.element = edge_contacts_element
     vertex_contacts.element = vertex_contacts_element
     return edge_contacts, vertex_contacts
+
+
+def nearest_kernels(features):
+    """The nearest-triangle pass of ``textured_contact = "nearest"`` (docs/model.md §5.7, docs/contact.md §2
+    rule 1), launched before the contacts: ``nearest_distance`` and ``nearest_triangle`` (a thread per (world,
+    sphere, surface triangle): the least squared distance from the centre to a triangle, then the lowest
+    triangle index that has it, by atomic minima), ``nearest_inside`` (a thread per (world, sphere): inside by
+    that triangle's closest feature's pseudo-normal, and the minima reset for the next pass)."""
+    return _nearest_kernels(features.scalar, contact_tolerances(features.scalar)[0])
+
+
+@functools.cache
+def _nearest_kernels(scalar, bary_tol: float):
+    vec2, vec3 = types(scalar)
+    h = helpers(scalar)
+    R = roles(scalar)
+    plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
+    unit, triangle = h.unit, h.triangle
+    # squared distances within this relative tolerance of the least count as ties (the lowest index wins): the
+    # two passes compute the same value, the tolerance only guards against a compiler contracting them apart
+    tie = 1e-6 if scalar == wp.float32 else 1e-12
+
+    @wp.func(inline=True)
+    def closest(w: int, s: int, t: int, elements: R.Elements, obj: R.ObjectState, bodies: R.Bodies):
+        x0, x1, x2 = triangle(elements, obj, w, t)
+        b, region = closest_point_region(bodies.sphere_q[w, s], x0, x1, x2)
+        return b[0] * x0 + b[1] * x1 + b[2] * x2
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def nearest_distance(elements: R.Elements, obj: R.ObjectState, bodies: R.Bodies):
+        w, s, t = wp.tid()
+        g = bodies.sphere_q[w, s] - closest(w, s, t, elements, obj, bodies)
+        wp.atomic_min(bodies.sphere_nearest_d2, w, s, wp.dot(g, g))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def nearest_triangle(elements: R.Elements, obj: R.ObjectState, bodies: R.Bodies):
+        w, s, t = wp.tid()
+        g = bodies.sphere_q[w, s] - closest(w, s, t, elements, obj, bodies)
+        least = bodies.sphere_nearest_d2[w, s]
+        if wp.dot(g, g) <= least + scalar(tie) * least:
+            wp.atomic_min(bodies.sphere_nearest_tri, w, s, t)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def nearest_inside(elements: R.Elements, surface: R.Surface, obj: R.ObjectState, bodies: R.Bodies):
+        w, s = wp.tid()
+        t = bodies.sphere_nearest_tri[w, s]
+        bodies.sphere_nearest_d2[w, s] = scalar(NEAREST_NONE_D2)
+        bodies.sphere_nearest_tri[w, s] = NEAREST_NONE_TRI
+        inside = 0
+        if t != NEAREST_NONE_TRI:
+            p = bodies.sphere_q[w, s]
+            x0, x1, x2 = triangle(elements, obj, w, t)
+            b, region = closest_point_region(p, x0, x1, x2)
+            q = b[0] * x0 + b[1] * x1 + b[2] * x2
+            axis = wp.cross(x1 - x0, x2 - x0)  # the face's normal where its face region contains the plane point
+            bp = plane_barycentric(p, x0, x1, x2)
+            tol = scalar(-bary_tol)
+            if not (bp[0] >= tol and bp[1] >= tol and bp[2] >= tol):
+                if region >= 4:  # an edge: n_A + n_B
+                    e = surface.tri_sedge[t, region - 4]
+                    a0, a1, a2 = triangle(elements, obj, w, surface.sedge_tris[e, 0])
+                    c0, c1, c2 = triangle(elements, obj, w, surface.sedge_tris[e, 1])
+                    axis = unit(wp.cross(a1 - a0, a2 - a0)) + unit(wp.cross(c1 - c0, c2 - c0))
+                elif region >= 1:  # a vertex: sum of alpha_k n_k
+                    v = elements.tri_indices[t, region - 1]
+                    sv = surface.point_svert[v]
+                    axis = vec3(scalar(0.0))
+                    for m in range(surface.svert_offsets[sv], surface.svert_offsets[sv + 1]):
+                        tri = surface.svert_tris[m]
+                        y0, y1, y2 = triangle(elements, obj, w, tri)
+                        e_a = y1 - y0
+                        e_b = y2 - y0
+                        if elements.tri_indices[tri, 1] == v:
+                            e_a = y2 - y1
+                            e_b = y0 - y1
+                        if elements.tri_indices[tri, 2] == v:
+                            e_a = y0 - y2
+                            e_b = y1 - y2
+                        cos_angle = wp.dot(unit(e_a), unit(e_b))
+                        angle = wp.acos(wp.clamp(cos_angle, scalar(-1.0), scalar(1.0)))
+                        axis = axis + angle * unit(wp.cross(y1 - y0, y2 - y0))
+            if wp.dot(p - q, axis) < scalar(0.0):
+                inside = 1
+        bodies.sphere_inside[w, s] = inside
+
+    return nearest_distance, nearest_triangle, nearest_inside
 
 
 def contact_probe_kernel(features):

@@ -10,9 +10,10 @@ from enum import Enum
 
 import warp as wp
 
-__all__ = ["Features", "PointUpdate", "FEATURE_TESTS", "DAMPING_MODELS"]
+__all__ = ["Features", "PointUpdate", "FEATURE_TESTS", "DAMPING_MODELS", "TEXTURED_CONTACTS"]
 
 FEATURE_TESTS = ("pseudo_normal", "every_face")  # contact.feature_test (docs/model.md §5.6); the first is the default
+TEXTURED_CONTACTS = ("face_region", "nearest")  # contact.textured_contact (docs/model.md §5.7)
 DAMPING_MODELS = ("linear", "hunt_crossley")  # contact.damping_model (docs/model.md §5.8); the first is the default
 
 
@@ -43,14 +44,24 @@ class Features:
     substeps: int = 1
     feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
     damping_model: str = DAMPING_MODELS[0]  # penalty damping of the sphere, pointer and floor contacts
+    textured_contact: str = TEXTURED_CONTACTS[0]  # the textured contact rule (docs/model.md §5.7)
 
     def __post_init__(self):
         if self.scalar not in (wp.float32, wp.float64):
             raise ValueError(f"Features.scalar must be wp.float32 or wp.float64, got {self.scalar!r}")
         if self.feature_test not in FEATURE_TESTS:
             raise ValueError(f"feature_test must be one of {', '.join(FEATURE_TESTS)}, got {self.feature_test!r}")
+        if self.textured_contact not in TEXTURED_CONTACTS:
+            raise ValueError(f"textured_contact must be one of {', '.join(TEXTURED_CONTACTS)}, "
+                             f"got {self.textured_contact!r}")
         if self.damping_model not in DAMPING_MODELS:
             raise ValueError(f"damping_model must be one of {', '.join(DAMPING_MODELS)}, got {self.damping_model!r}")
+
+    @property
+    def nearest(self) -> bool:
+        """The ``nearest`` textured contact is in force: a sphere meets a texture and the scene asks for it (the
+        step then launches the nearest-triangle pass before the contacts)."""
+        return self.textured and self.textured_contact == "nearest"
 
     @property
     def hunt_crossley(self) -> bool:

@@ -98,10 +98,12 @@ def roles(scalar) -> SimpleNamespace:
         tri_nbr_offsets: wp.array(dtype=wp.int32)  # [F + 1] CSR of lower-index triangles sharing a vertex
         tri_nbr: wp.array(dtype=wp.int32)
         sedge: wp.array2d(dtype=wp.int32)  # [SE, 2] surface edges
-        sedge_tris: wp.array2d(dtype=wp.int32)  # [SE, 2] the two triangles sharing each
+        sedge_tris: wp.array2d(dtype=wp.int32)  # [SE, 2] the two triangles sharing each (lower index first)
+        tri_sedge: wp.array2d(dtype=wp.int32)  # [F, 3] surface edge of each triangle side (v_k, v_k+1)
         svert: wp.array(dtype=wp.int32)  # [SV] surface points
         svert_offsets: wp.array(dtype=wp.int32)  # [SV + 1] CSR of the triangles around each
-        svert_tris: wp.array(dtype=wp.int32)
+        svert_tris: wp.array(dtype=wp.int32)  # (increasing triangle index within each point)
+        point_svert: wp.array(dtype=wp.int32)  # [N] surface-point index of each point, -1 inside
         height_map: wp.array2d(dtype=scalar)  # [H, W] raw 0..255
         normal_map: wp.array2d(dtype=vec3)  # [H, W] raw RGB 0..255
 
@@ -124,6 +126,10 @@ def roles(scalar) -> SimpleNamespace:
         sphere_target_q: wp.array2d(dtype=vec3)  # coupling target (the device pose) [m]
         sphere_target_qd: wp.array2d(dtype=vec3)  # [m/s]
         sphere_depth_max: wp.array2d(dtype=scalar)  # deepest contact penetration so far [m]
+        # the nearest-triangle pass of textured_contact = "nearest" (docs/model.md §5.7), reset after each use
+        sphere_nearest_d2: wp.array2d(dtype=scalar)  # least |p - q_t|^2 over the surface triangles [m^2]
+        sphere_nearest_tri: wp.array2d(dtype=wp.int32)  # the lowest triangle index that has it
+        sphere_inside: wp.array2d(dtype=wp.int32)  # 1: the centre is inside the object (by that triangle)
 
     @wp.struct
     class Watchdog:

@@ -98,10 +98,12 @@ def _texture_files(textures):
 _WARP_SIMS: dict = {}
 
 
-def _warp_simulator(dims, device, height_file, normal_file, use_height, use_normal, feature_test, damping_model):
+def _warp_simulator(dims, device, height_file, normal_file, use_height, use_normal, feature_test, damping_model,
+                    textured_contact):
     """A one-world float64 simulator of ``dims`` points a side (spacing 1), one sphere, no floor, no gravity,
     and the per-feature probe kernel of its contact kernels; cached by what fixes the kernels and images."""
-    key = (tuple(dims), device, height_file, normal_file, use_height, use_normal, feature_test, damping_model)
+    key = (tuple(dims), device, height_file, normal_file, use_height, use_normal, feature_test, damping_model,
+           textured_contact)
     if key in _WARP_SIMS:
         return _WARP_SIMS[key]
     import warp_rheo as wr
@@ -116,7 +118,7 @@ def _warp_simulator(dims, device, height_file, normal_file, use_height, use_norm
         "floor": {"enabled": False},
         "sphere": {"enabled": True, "radius": 0.3, "position": [0.0, 10.0, 0.0]},
         "contact": {"stiffness": K_CONTACT, "damping": C_CONTACT, "feature_test": feature_test,
-                    "damping_model": damping_model},
+                    "damping_model": damping_model, "textured_contact": textured_contact},
         "texture": {"enabled": textured, "faces": ["+x", "-x", "+y", "-y", "+z", "-z"],
                     "height_map": height_file, "normal_map": normal_file, "height_scale": 0.1,
                     "use_height": use_height, "use_normal": use_normal},
@@ -147,14 +149,13 @@ def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0
     unknown = set(options) - WARP_OPTIONS
     if unknown:
         raise TypeError(f"warp_contact: unknown options {sorted(unknown)}")
-    if options.get("textured_contact", "face_region") != "face_region":
-        raise UnsupportedOption(f"the Warp kernels have no textured_contact={options['textured_contact']!r}")
     height, normal = textures if textures is not None else (None, None)
     has_tex = textured is not None and np.any(textured)
     height_file, normal_file = _texture_files((height, normal)) if has_tex else (None, None)
     use_height, use_normal = options.get("use_height", True), options.get("use_normal", True)
     sim = _warp_simulator(lattice["dims"], device, height_file, normal_file, use_height, use_normal,
-                          options.get("feature_test", "pseudo_normal"), options.get("contact_damping", "linear"))
+                          options.get("feature_test", "pseudo_normal"), options.get("contact_damping", "linear"),
+                          options.get("textured_contact", "face_region"))
     m, st = sim.model, sim.state
     flip = np.array([-1.0, 1.0, 1.0]) if lattice["mirrored"] else np.ones(3)
     xs = np.asarray(x, float) * flip
@@ -187,7 +188,8 @@ def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0
     st.sphere_q.assign(ps[None, None])
     st.sphere_qd.zero_()
     st.sphere_f.zero_()
-    names = {"face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"}
+    names = {"nearest_distance", "nearest_triangle", "nearest_inside", "face_contacts", "face_contacts_textured",
+             "edge_contacts", "vertex_contacts"}
     for ln in sim.launches():
         if ln.name in names:
             ln(sim.device)
@@ -202,7 +204,10 @@ def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0
 
     bodies = fill(R.Bodies, sphere_q=wp.array(np.broadcast_to(ps, (1, K, 3)).copy(), dtype=vec3, device=m.device),
                   sphere_qd=zeros(K), sphere_f=zeros(K), sphere_target_q=zeros(K), sphere_target_qd=zeros(K),
-                  sphere_depth_max=wp.zeros((1, K), dtype=wp.float64, device=m.device))
+                  sphere_depth_max=wp.zeros((1, K), dtype=wp.float64, device=m.device),
+                  sphere_nearest_d2=wp.zeros((1, K), dtype=wp.float64, device=m.device),
+                  sphere_nearest_tri=wp.zeros((1, K), dtype=wp.int32, device=m.device),
+                  sphere_inside=wp.full((1, K), int(st.sphere_inside.numpy()[0, 0]), dtype=wp.int32, device=m.device))
     st.particle_f.zero_()
     env = sim.environment()
     counts = fill(R.Counts, edges=0, tris=0, tets=0, faces=F, sedges=SE, sverts=SV)
@@ -211,11 +216,16 @@ def warp_contact(x, lattice, p, radius, *, textured=None, textures=None, h_max=0
               device=m.device)
     per = bodies.sphere_f.numpy()[0].astype(np.float64)
     np.testing.assert_allclose(per.sum(0), f_sphere, atol=1e-9 * max(1.0, np.abs(f_sphere).max()))
+    # textured features (every triangle around textured) under nearest
+    tex_edge = tex_sim[m.sedge_tris.numpy()].all(1)
+    offsets, ring = m.svert_offsets.numpy(), m.svert_tris.numpy()
+    tex_vert = np.array([tex_sim[ring[offsets[k]:offsets[k + 1]]].all() for k in range(SV)], bool)
+    tex_feat = np.concatenate([tex_sim.astype(bool), tex_edge & m.features.nearest, tex_vert & m.features.nearest])
     contacts = []
     for k in np.flatnonzero(np.linalg.norm(per, axis=1) > 0.0):
         mag = float(np.linalg.norm(per[k]))
         kind = "face" if k < F else ("edge" if k < F + SE else "vertex")
-        contacts.append({"kind": kind, "textured": bool(kind == "face" and tex_sim[k] and m.features.textured),
+        contacts.append({"kind": kind, "textured": bool(tex_feat[k] and m.features.textured),
                          "normal": per[k] / mag * flip, "phi": mag / K_CONTACT, "force": per[k] * flip})
     return f_sphere * flip, contacts
 
@@ -484,31 +494,43 @@ def test_every_face_rule_loses_forces_on_acute_edges(impl):
     assert tot["lost"] > 0, tot
 
 
-@pytest.mark.parametrize("textured", [False, True])
+@pytest.mark.parametrize("textured", [None, "face_region", "nearest"])
 @pytest.mark.parametrize("feature_test", ["pseudo_normal", "every_face"])
 def test_warp_kernels_match_the_reference_on_random_states(impl, feature_test, textured):
     """The adapter's own check: the Warp kernels (float64) give the reference's force and contacts, contact by
-    contact, on random states (mirrored ones too), textured with a varying height and normal map or not."""
+    contact, on random states (mirrored ones too), untextured or textured under either rule. face_region: a
+    varying height and normal map on random triangles. nearest: a varying height map on one box face (a
+    textured feature contact reads the texture of its lowest-index triangle, and the two implementations number
+    the triangles differently: within one box face the texture coordinates of a point agree, and without a
+    normal map no triangle's frame enters)."""
     if impl == "reference":
         pytest.skip("compares an implementation with the reference")
     rng = np.random.default_rng(5)
     height, normal = ref.paper_slope_images(32, 0.3, 1.0)
-    checked = mirrored = 0
+    checked = mirrored = tex_features = 0
     for _ in range(25):
         x, lat = random_state(rng)
         radius = rng.uniform(0.1, 0.5) * SPACING
         kw = {}
-        if textured:
+        if textured == "face_region":
             kw = dict(textured=rng.random(len(lat["tris"])) < 0.6, textures=(height, normal), h_max=0.5 * radius)
+        elif textured == "nearest":
+            face = lat["tri_face"][rng.integers(len(lat["tris"]))]
+            kw = dict(textured=lat["tri_face"] == face, textures=(height, None), h_max=0.6 * radius,
+                      textured_contact="nearest")
         for p in sample_centres(rng, x, lat, 8, radius):
             f_ref, cs_ref = reference_contact(x, lat, p, radius, feature_test=feature_test, **kw)
             f, cs = contact_force(x, lat, p, radius, feature_test=feature_test, **kw)
             np.testing.assert_allclose(f, f_ref, atol=1e-9 * K_CONTACT * radius)
             assert sorted(c["kind"] for c in cs) == sorted(c["kind"] for c in cs_ref)
             np.testing.assert_allclose(sorted(c["phi"] for c in cs), sorted(c["phi"] for c in cs_ref), atol=1e-12)
+            assert sorted(c["textured"] for c in cs) == sorted(c["textured"] for c in cs_ref)
             checked += bool(cs_ref)
             mirrored += bool(cs_ref) and lat["mirrored"]
+            tex_features += any(c["textured"] and c["kind"] != "face" for c in cs_ref)
     assert checked > 60 and mirrored > 20, (checked, mirrored)
+    if textured == "nearest":
+        assert tex_features > 0, tex_features  # textured feature contacts were compared
 
 
 def uniform_height(value=0):

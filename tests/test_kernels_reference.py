@@ -159,7 +159,8 @@ def test_sphere_contact_matches_reference(device, case, textured, damping_model,
     assign(sim, x, v, sim.voigt_fraction())
     u = np.array([0.1, -1.0, 0.05])
     sim.state.sphere_qd.assign(u[None, None])
-    names = {"face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"}
+    names = {"nearest_distance", "nearest_triangle", "nearest_inside", "face_contacts", "face_contacts_textured",
+             "edge_contacts", "vertex_contacts"}
     fp, fs = kernel_forces(sim, names)
     lat = sim.model.lattice
     tex_mask = sim.model.tri_textured.numpy().astype(bool)
@@ -188,6 +189,21 @@ def test_paper_trajectory_float64_matches_reference(textured):
     res = sim.run(400)
     np.testing.assert_allclose(res.sphere_q[:, 0, 0], r["sphere"][:, :3], atol=1e-10)
     np.testing.assert_allclose(sim.points(), r["points"], atol=1e-10)
+
+
+@pytest.mark.parametrize("textured", [True, False])
+def test_paper_trajectory_textured_contact_rules_match_reference(textured):
+    """The paper run (1000 steps) under either textured_contact rule is the reference's (MODEL.md's face_region
+    rule): the sphere meets face contacts only, none from behind a textured plane outside the object
+    (docs/contact.md); without texture the nearest pass is not launched at all."""
+    base = {"simulation.precision": "float64", "simulation.steps": 1000, "texture.enabled": textured}
+    r = ref.simulate(PAPER_SCENE, base)
+    for rule in ("face_region", "nearest"):
+        sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {**base, "contact.textured_contact": rule}), device="cpu")
+        res = sim.run(1000)
+        np.testing.assert_allclose(res.sphere_q[:, 0, 0], r["sphere"][:, :3], atol=1e-10)
+        np.testing.assert_allclose(sim.points(), r["points"], atol=1e-10)
+        assert ("nearest_inside" in {ln.name for ln in sim.launches()}) == (rule == "nearest" and textured)
 
 
 @pytest.mark.parametrize("textured", [False, True])

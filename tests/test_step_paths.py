@@ -9,7 +9,8 @@ from warp_rheo.paper import PAPER_SCENE
 CASES = [{}, {"texture.enabled": False}, {"material.voigt_damping": "axial", "material.paper_force_clamp": True},
          {"material.shape_forces": "gradient", "floor.friction": 0.3}, {"simulation.substeps": 3},
          {"material.k_area": 0.0, "sphere.enabled": False}, {"pointer.enabled": True},
-         {"contact.damping_model": "hunt_crossley", "pointer.enabled": True, "floor.friction": 0.3}]
+         {"contact.damping_model": "hunt_crossley", "pointer.enabled": True, "floor.friction": 0.3},
+         {"contact.textured_contact": "nearest", "pointer.enabled": True}]
 
 
 @pytest.mark.parametrize("over", CASES)

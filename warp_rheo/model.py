@@ -13,7 +13,7 @@ import numpy as np
 
 from ._warp import wp
 from .builder import Lattice, build_lattice, surface_adjacency
-from .kernels.common import NO_FAILURE, types
+from .kernels.common import NEAREST_NONE_D2, NEAREST_NONE_TRI, NO_FAILURE, types
 from .kernels.features import Features
 from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
 from .scene import Scene, SceneError
@@ -25,7 +25,8 @@ STRUCTURAL_KEYS = (
     "simulation.dt", "simulation.steps", "simulation.precision", "simulation.substeps",
     "simulation.edge_state_update", "simulation.integrator", "object.points_per_side", "object.mass_distribution",
     "material.voigt_damping", "material.paper_force_clamp", "material.shape_forces", "floor.enabled",
-    "sphere.enabled", "pointer.enabled", "contact.feature_test", "contact.damping_model", "texture.faces",
+    "sphere.enabled", "pointer.enabled", "contact.feature_test", "contact.damping_model",
+    "contact.textured_contact", "texture.faces",
     "texture.height_map", "texture.normal_map",
 )
 
@@ -66,6 +67,8 @@ class Model:
     svert: wp.array  # [SV] int32 surface points
     svert_offsets: wp.array  # [SV + 1] int32 CSR of the triangles around each
     svert_tris: wp.array
+    tri_sedge: wp.array  # [F, 3] int32 the surface edge of each triangle side (v_k, v_k+1)
+    point_svert: wp.array  # [N] int32 the surface-point index of each point (-1 inside)
     height_map: wp.array  # [H, W] raw 0..255 (1 x 1 white where there is none)
     normal_map: wp.array  # [H, W] vec3 raw RGB 0..255
     # constants by name (kernels/roles.py WorldParams, SphereParams)
@@ -87,7 +90,8 @@ class Model:
         self.surface = fill(R.Surface, tri_uv=self.tri_uv, tri_textured=self.tri_textured,
                             tri_nbr_offsets=self.tri_nbr_offsets, tri_nbr=self.tri_nbr, sedge=self.sedge,
                             sedge_tris=self.sedge_tris, svert=self.svert, svert_offsets=self.svert_offsets,
-                            svert_tris=self.svert_tris, height_map=self.height_map, normal_map=self.normal_map)
+                            svert_tris=self.svert_tris, tri_sedge=self.tri_sedge, point_svert=self.point_svert,
+                            height_map=self.height_map, normal_map=self.normal_map)
         self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params)
         self._lattice_rest = None
 
@@ -173,6 +177,9 @@ class State:
     sphere_target_q: wp.array  # [W, S] coupling target (haptic device pose) [m]
     sphere_target_qd: wp.array  # [W, S] [m/s]
     sphere_depth_max: wp.array  # [W, S] deepest contact penetration phi so far [m]
+    sphere_nearest_d2: wp.array  # [W, S] the nearest-triangle pass (textured_contact = "nearest"): least |p - q|^2
+    sphere_nearest_tri: wp.array  # [W, S] int32 its lowest triangle index
+    sphere_inside: wp.array  # [W, S] int32 1 where the centre is inside the object
     world_step: wp.array  # [W] steps completed
     step_now: wp.array  # [W] the step count as the current step began (written by the fused force launch)
     fail_step: wp.array  # [W] index of the step in which the world failed (NO_FAILURE if fine)
@@ -184,7 +191,8 @@ class State:
                         particle_f=self.particle_f, edge_voigt_fraction=self.edge_voigt_fraction)
         self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
                            sphere_target_q=self.sphere_target_q, sphere_target_qd=self.sphere_target_qd,
-                           sphere_depth_max=self.sphere_depth_max)
+                           sphere_depth_max=self.sphere_depth_max, sphere_nearest_d2=self.sphere_nearest_d2,
+                           sphere_nearest_tri=self.sphere_nearest_tri, sphere_inside=self.sphere_inside)
 
     def numpy(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k).numpy() for k in self.__dataclass_fields__}
@@ -295,6 +303,26 @@ def _rest_state(lat: Lattice, rows: list[tuple], unit: np.ndarray, mass_distribu
     return out
 
 
+def _feature_maps(lat: Lattice, surf: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(tri_sedge [F, 3], point_svert [N]): the surface edge of each triangle side (v_k, v_k+1) and the
+    surface-point index of each point (-1 inside), for the nearest-triangle pass (docs/model.md §5.7)."""
+    n = lat.point_count
+    tris = lat.tris.astype(np.int64)
+    sedge = surf["sedge"].astype(np.int64)
+    keys = sedge[:, 0] * n + sedge[:, 1]
+    order = np.argsort(keys)
+    tri_sedge = np.empty(tris.shape, np.int32)
+    for k in range(3):
+        a, b = tris[:, k], tris[:, (k + 1) % 3]
+        side = np.minimum(a, b) * n + np.maximum(a, b)
+        tri_sedge[:, k] = order[np.searchsorted(keys[order], side)]
+    assert np.all(keys[tri_sedge] == np.sort(np.stack([tris, np.roll(tris, -1, 1)], -1), -1)[..., 0] * n
+                  + np.sort(np.stack([tris, np.roll(tris, -1, 1)], -1), -1)[..., 1])
+    point_svert = np.full(n, -1, np.int32)
+    point_svert[surf["svert"]] = np.arange(len(surf["svert"]), dtype=np.int32)
+    return tri_sedge, point_svert
+
+
 def features_of(scenes: list[Scene]) -> Features:
     s = scenes[0]
     precision = {"float32": wp.float32, "float64": wp.float64}[s.simulation.precision]
@@ -316,6 +344,7 @@ def features_of(scenes: list[Scene]) -> Features:
         substeps=s.simulation.substeps,
         feature_test=s.contact.feature_test,
         damping_model=s.contact.damping_model,
+        textured_contact=s.contact.textured_contact,
     )
 
 
@@ -363,6 +392,9 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     put("world_params", wparams, R.WorldParams)
     for k in ("sedge", "sedge_tris", "svert", "svert_offsets", "svert_tris", "tri_nbr_offsets", "tri_nbr"):
         put(k, surf[k], wp.int32)
+    tri_sedge, point_svert = _feature_maps(lat, surf)
+    put("tri_sedge", tri_sedge, wp.int32)
+    put("point_svert", point_svert, wp.int32)
     faces = set(s0.texture.faces) if feat.textured else set()
     from .builder import FACE_NAMES
 
@@ -406,6 +438,9 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         sphere_target_q=wp.array(sq.astype(np_scalar), dtype=vec3, device=device),
         sphere_target_qd=wp.zeros((W, S), dtype=vec3, device=device),
         sphere_depth_max=wp.zeros((W, S), dtype=scalar, device=device),
+        sphere_nearest_d2=wp.full((W, S), NEAREST_NONE_D2, dtype=scalar, device=device),
+        sphere_nearest_tri=wp.full((W, S), NEAREST_NONE_TRI, dtype=wp.int32, device=device),
+        sphere_inside=wp.zeros((W, S), dtype=wp.int32, device=device),
         world_step=wp.zeros(W, dtype=wp.int32, device=device),
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),

@@ -91,6 +91,19 @@ class StepPath:
         return out + self.end_launches(env)
 
     # ---- shared pieces -----------------------------------------------------------------------------------
+    def nearest_launches(self, env) -> list[Launch]:
+        """The nearest-triangle pass of ``textured_contact = "nearest"`` (docs/model.md §5.7), before the
+        contacts: nothing where the scene does not take that rule."""
+        f, m = self.features, self.model
+        if not (f.spheres and f.nearest):
+            return []
+        from .kernels.contact import nearest_kernels
+
+        kd, kt, ki = nearest_kernels(f)
+        W, S, F = m.worlds, f.spheres, len(m.lattice.tris)
+        return [launch("nearest_distance", kd, (W, S, F), env), launch("nearest_triangle", kt, (W, S, F), env),
+                launch("nearest_inside", ki, (W, S), env)]
+
     def advance_counter(self, env) -> Launch:
         from .kernels.integrate import advance_world_step
 
@@ -121,6 +134,7 @@ class ScatterPath(StepPath):
         if f.volume:
             out.append(launch("volume_forces", volume_kernel(f, watchdog=wd), (W, len(m.lattice.tets)), env))
         if S:
+            out += self.nearest_launches(env)
             name = "face_contacts_textured" if f.textured else "face_contacts"
             out.append(launch(name, face_contact_kernel(f, watchdog=wd), (W, S, len(m.lattice.tris)), env))
             ek, vk = feature_contact_kernels(f, watchdog=wd)
@@ -201,6 +215,7 @@ class FusedPath(StepPath):
         # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set the
         # registers (and halve the resident warps) of every element thread
         split = not self.serial and n_el and S and W * N >= sim.SPLIT_MIN_POINTS
+        out += self.nearest_launches(env)
         for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
             k = forces_kernel(f, watchdog=sim.watchdog, serial=self.serial, elements=el, contacts=ct)
             cn = counts if el else (0, 0, 0)

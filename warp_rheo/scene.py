@@ -77,6 +77,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "damping": Field("float", 10.0, "nonneg", doc="c_contact [N s/m]"),
         "feature_test": Field("str", "pseudo_normal", choices=("pseudo_normal", "every_face"),
                               doc="outer-side test of edge and vertex contacts (docs/model.md §5.6)"),
+        "textured_contact": Field("str", "face_region", choices=("face_region", "nearest"),
+                                  doc="textured contact rule (docs/model.md §5.7, docs/contact.md §2)"),
         "damping_model": Field("str", "linear", choices=("linear", "hunt_crossley"),
                                doc="penalty damping of the sphere, pointer and floor contacts (docs/model.md §5.8)"),
         "damping_depth": Field("float", 0.01, "positive",
