@@ -138,10 +138,11 @@ CONTACT_CASES = {
 }
 
 
-@pytest.mark.parametrize("damping_model", ["linear", "hunt_crossley"])
+@pytest.mark.parametrize("damping_model,textured_contact", [("linear", "face_region"), ("hunt_crossley", "face_region"),
+                                                             ("linear", "nearest")])
 @pytest.mark.parametrize("case", sorted(CONTACT_CASES))
 @pytest.mark.parametrize("textured", [False, True])
-def test_sphere_contact_matches_reference(device, case, textured, damping_model, tmp_path):
+def test_sphere_contact_matches_reference(device, case, textured, damping_model, textured_contact, tmp_path):
     h, n = ref.paper_slope_images(64, 0.3, 1.0)
     tmp = tmp_path
     save_png(tmp / "h.png", h)
@@ -150,7 +151,8 @@ def test_sphere_contact_matches_reference(device, case, textured, damping_model,
                     sphere={"enabled": True, "radius": 0.5, "position": CONTACT_CASES[case]},
                     texture={"enabled": textured, "faces": ["+y", "+x"], "height_map": str(tmp / "h.png"),
                              "normal_map": str(tmp / "n.png"), "height_scale": 0.05},
-                    contact={"damping_model": damping_model, "damping_depth": 0.02})
+                    contact={"damping_model": damping_model, "damping_depth": 0.02,
+                             "textured_contact": textured_contact})
     sim = wr.Simulator(sc, device=device, path="scatter")
     rng = np.random.default_rng(3)
     flat = case == "shared_diagonal"  # on a flat face the two triangles' contact points coincide
@@ -167,7 +169,8 @@ def test_sphere_contact_matches_reference(device, case, textured, damping_model,
     r_lat = {"tris": lat.tris.astype(np.int64), "tri_uv": lat.tri_uv}
     fp_ref, fs_ref, contacts = ref.sphere_contact(x, v, r_lat, np.array(CONTACT_CASES[case]), u, 0.5, 1e4, 10.0,
                                                   tex_mask, h, n, 0.05 if textured else 0.0,
-                                                  contact_damping=damping_model, damping_depth=0.02)
+                                                  contact_damping=damping_model, damping_depth=0.02,
+                                                  textured_contact=textured_contact)
     assert contacts, "the case must produce a contact"
     np.testing.assert_allclose(fs[0], fs_ref, atol=1e-9 * max(1.0, np.abs(fs_ref).max()))
     np.testing.assert_allclose(fp, fp_ref, atol=1e-9 * max(1.0, np.abs(fs_ref).max()))
