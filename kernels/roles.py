@@ -16,7 +16,8 @@ import warp as wp
 
 # the fields of WorldParams and SphereParams, in order (host code fills them by name)
 WORLD_PARAM_NAMES = ("kv", "cv", "cd", "k_area", "k_volume", "floor_y", "k_floor", "c_floor", "mu_floor",
-                     "k_contact", "c_contact", "height_scale", "normal_on", "gravity")
+                     "floor_damping_depth", "k_contact", "c_contact", "contact_damping_depth", "height_scale",
+                     "normal_on", "gravity")
 SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
 
 
@@ -44,8 +45,10 @@ def roles(scalar) -> SimpleNamespace:
         k_floor: scalar  # [N/m]
         c_floor: scalar  # [N s/m]
         mu_floor: scalar  # Coulomb friction of the floor [-]
+        floor_damping_depth: scalar  # phi_ref of the floor's Hunt-Crossley damping [m] (docs/model.md §5.8)
         k_contact: scalar  # sphere-object penalty [N/m]
         c_contact: scalar  # [N s/m]
+        contact_damping_depth: scalar  # phi_ref of the sphere/pointer contact's Hunt-Crossley damping [m]
         height_scale: scalar  # h_max of the height map [m] (0: no height map)
         normal_on: scalar  # 1 where the normal map tilts the contact normal
         gravity: vec3  # [m/s^2]
@@ -95,10 +98,12 @@ def roles(scalar) -> SimpleNamespace:
         tri_nbr_offsets: wp.array(dtype=wp.int32)  # [F + 1] CSR of lower-index triangles sharing a vertex
         tri_nbr: wp.array(dtype=wp.int32)
         sedge: wp.array2d(dtype=wp.int32)  # [SE, 2] surface edges
-        sedge_tris: wp.array2d(dtype=wp.int32)  # [SE, 2] the two triangles sharing each
+        sedge_tris: wp.array2d(dtype=wp.int32)  # [SE, 2] the two triangles sharing each (lower index first)
+        tri_sedge: wp.array2d(dtype=wp.int32)  # [F, 3] surface edge of each triangle side (v_k, v_k+1)
         svert: wp.array(dtype=wp.int32)  # [SV] surface points
         svert_offsets: wp.array(dtype=wp.int32)  # [SV + 1] CSR of the triangles around each
-        svert_tris: wp.array(dtype=wp.int32)
+        svert_tris: wp.array(dtype=wp.int32)  # (increasing triangle index within each point)
+        point_svert: wp.array(dtype=wp.int32)  # [N] surface-point index of each point, -1 inside
         height_map: wp.array2d(dtype=scalar)  # [H, W] raw 0..255
         normal_map: wp.array2d(dtype=vec3)  # [H, W] raw RGB 0..255
 
@@ -121,6 +126,10 @@ def roles(scalar) -> SimpleNamespace:
         sphere_target_q: wp.array2d(dtype=vec3)  # coupling target (the device pose) [m]
         sphere_target_qd: wp.array2d(dtype=vec3)  # [m/s]
         sphere_depth_max: wp.array2d(dtype=scalar)  # deepest contact penetration so far [m]
+        # the nearest-triangle pass of textured_contact = "nearest" (docs/model.md §5.7), reset after each use
+        sphere_nearest_d2: wp.array2d(dtype=scalar)  # least |p - q_t|^2 over the surface triangles [m^2]
+        sphere_nearest_tri: wp.array2d(dtype=wp.int32)  # the lowest triangle index that has it
+        sphere_inside: wp.array2d(dtype=wp.int32)  # 1: the centre is inside the object (by that triangle)
 
     @wp.struct
     class Watchdog:
