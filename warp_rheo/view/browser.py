@@ -45,6 +45,8 @@ class HeadlessChromium:
             port = self._devtools_port(timeout)
             self.ws = self._connect(port, timeout)
             self.call("Page.enable")
+            self.call("Emulation.setDeviceMetricsOverride", width=int(size[0]), height=int(size[1]),
+                      deviceScaleFactor=1, mobile=False)
             self.call("Page.navigate", url=url)
         except BaseException:
             self.close()

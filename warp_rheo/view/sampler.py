@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..analysis import edge_plastic_elongation, point_plastic_deformation
+from ..analysis import edge_plastic_elongation
 from ..usd_io import COLOR_SCALE_FLOOR
 
 __all__ = ["Frame", "StateSampler", "LiveRun", "SurfaceInfo", "contact_force", "heat_colors", "TUNABLE"]
@@ -135,6 +135,7 @@ class StateSampler:
         self.generation = 0
         self.frames = 0  # frames made
         self.copies = 0  # copies the solver made
+        self.cpu_seconds = 0.0  # CPU time of the sampling thread (frames and, through on_frame, the drawing)
         self.latest: Frame | None = None
         self._want = threading.Event()
         self._taken = threading.Event()
@@ -177,7 +178,10 @@ class StateSampler:
             scene = m.scenes[self.world]
             lat = m.lattice
             self._scene = scene
-            self._edges = lat.edges
+            self._edges = lat.edges.astype(np.int64)
+            n = lat.point_count
+            count = np.bincount(self._edges[:, 0], minlength=n) + np.bincount(self._edges[:, 1], minlength=n)
+            self._inv_count = 1.0 / np.maximum(count, 1.0)
             self._rest = (lat.points - lat.points.mean(0)) / lat.spacing * scene.object.spacing + np.asarray(
                 scene.object.center)
             self._a0 = float(scene.material.a0)
@@ -211,7 +215,9 @@ class StateSampler:
         q = raw["particle_q"][w].astype(np.float64)
         e = edge_plastic_elongation(q, raw["edge_voigt_fraction"][w].astype(np.float64), self._edges, self._rest,
                                     self._a0)
-        plastic = point_plastic_deformation(e, self._edges, len(q))
+        mag = np.abs(e)
+        plastic = (np.bincount(self._edges[:, 0], mag, len(q)) + np.bincount(self._edges[:, 1], mag, len(q))) \
+            * self._inv_count  # analysis.point_plastic_deformation, by bincount
         step = int(min(raw["world_step"][w], raw["fail_step"][w]))
         fr = Frame(step=step, time=step * self._dt, points=q.astype(np.float32), plastic=plastic,
                    generation=generation)
@@ -251,12 +257,17 @@ class StateSampler:
 
     def _loop(self) -> None:
         period = 1.0 / self.rate
+        last = None
         while not self._stop.is_set():
             t0 = time.perf_counter()
             if self.active():
+                c0 = time.thread_time()
                 fr = self.sample(timeout=period)
-                if fr is not None and self.on_frame is not None:
+                # a paused run: the same state again is not drawn again
+                if fr is not None and self.on_frame is not None and (fr.step, fr.generation) != last:
+                    last = (fr.step, fr.generation)
                     self.on_frame(fr)
+                self.cpu_seconds += time.thread_time() - c0
             self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
 
     def stop(self) -> None:

@@ -53,12 +53,18 @@ class ViewServer:
         self.frames_drawn = 0
         self._lock = threading.Lock()
         self._meshes: dict[int, object] = {}
-        self._counts: dict[int, int] = {}
+        self._counts: dict[int, tuple] = {}
+        self._shown: dict[int, bool] = {}
         self._history: list[tuple[float, float, float]] = []
         self._plot_time = 0.0
+        self._status_time = 0.0
         self._generation = None
         self._info = None
         self.server.scene.set_up_direction("+y")
+        self.server.gui.configure_theme(show_share_button=False)
+        panel = getattr(self.server.gui, "main_panel", None)
+        if panel is not None and hasattr(panel, "dock_right"):
+            panel.dock_right()  # a sidebar: the 3-D view keeps the rest of the window
         self._build_gui()
         self._setup_scene(self._current_info())
         if live is not None:
@@ -113,24 +119,30 @@ class ViewServer:
         sc = self.server.scene
         for b in range(BINS):
             sel = tris[bins == b] if b < len(palette) else tris[:0]
-            name = f"/object/bin{b}"
             handle = self._meshes.get(b)
-            key = (len(sel), palette[b] if b < len(palette) else None)
             if len(sel) == 0:
+                if handle is not None and self._shown.get(b):
+                    handle.visible = self._shown[b] = False  # viser's property sets cost ~0.1 ms: only changes
+                continue
+            # a bin's mesh has room for ``cap`` triangles, the unused ones collapsed onto one point: a frame only
+            # re-sends vertices; the mesh is made again (~2 ms in viser) only when its count outgrows the room, or
+            # falls below an eighth of a large one
+            cap, color = self._counts.get(b, (0, None))
+            if handle is None or color != palette[b] or len(sel) > cap or (cap > 256 and 8 * len(sel) < cap):
                 if handle is not None:
                     handle.remove()
-                    self._meshes.pop(b)
-                    self._counts.pop(b, None)
-                continue
-            verts = points[sel.reshape(-1)].astype(np.float32)
-            if handle is not None and self._counts.get(b) == key:
-                handle.vertices = verts
-                continue
-            if handle is not None:
-                handle.remove()
-            self._meshes[b] = sc.add_mesh_simple(name, verts, np.arange(len(verts)).reshape(-1, 3),
-                                                 color=palette[b], flat_shading=True, side="double")
-            self._counts[b] = key
+                cap = min(len(tris), max(32, 1 << int(np.ceil(np.log2(len(sel) * 1.5)))))
+                handle = self._meshes[b] = sc.add_mesh_simple(
+                    f"/object/bin{b}", np.zeros((3 * cap, 3), np.float32), np.arange(3 * cap).reshape(-1, 3),
+                    color=palette[b], flat_shading=True, side="double")
+                self._counts[b] = (cap, palette[b])
+                self._shown[b] = True
+            verts = np.empty((3 * cap, 3), np.float32)
+            verts[:3 * len(sel)] = points[sel.reshape(-1)]
+            verts[3 * len(sel):] = points[sel[0, 0]]
+            handle.vertices = verts
+            if not self._shown.get(b):
+                handle.visible = self._shown[b] = True
 
     def show(self, frame: Frame, scale: float) -> None:
         """Draw a frame (``scale``: the residual deformation drawn fully red [m])."""
@@ -156,7 +168,7 @@ class ViewServer:
                     f = frame.force.get(name)
                     arrow = self._arrows.get(name)
                     if f is None or not self.show_force.value or not np.isfinite(f).all():
-                        if arrow is not None:
+                        if arrow is not None and arrow.visible:
                             arrow.visible = False
                         continue
                     p = np.array([[frame.spheres[name], frame.spheres[name] + f * fscale]], np.float32)
@@ -167,10 +179,19 @@ class ViewServer:
                             head_length=0.4 * r)
                     else:
                         arrow.points = p
-                        arrow.visible = True
+                        if not arrow.visible:
+                            arrow.visible = True
             self.frames_drawn += 1
             self._status(frame)
             self._plot(frame)
+
+    def redraw(self) -> None:
+        """Draw the last frame again (a colour change while paused)."""
+        if self.live is not None:
+            if self.live.sampler.latest is not None:
+                self.show(self.live.sampler.latest, self.live.sampler.color_scale)
+        elif hasattr(self, "time_slider"):
+            self.show_index(int(self.time_slider.value))
 
     def on_frame(self, frame: Frame) -> None:
         """The live run's sampler hands a frame (in the sampler's thread)."""
@@ -187,6 +208,7 @@ class ViewServer:
         with gui.add_folder("View"):
             self.color = gui.add_dropdown("colour", ("deformation", "texture", "plain"), initial_value="deformation",
                                           hint="residual (plastic) deformation, the height map, or none")
+            self.color.on_update(lambda _: self.redraw())
             self.show_force = gui.add_checkbox("force arrow", True)
             info = self._current_info()
             body = next(iter(info.spheres), None)
@@ -270,6 +292,10 @@ class ViewServer:
         self.show(rp.frame(k), rp.color_scale)
 
     def _status(self, frame: Frame) -> None:
+        now = time.perf_counter()
+        if self.live is not None and now - self._status_time < 0.1:  # at 10 Hz: a property set costs ~0.1 ms
+            return
+        self._status_time = now
         lines = [f"**step** {frame.step}  **t** {frame.time:.3f} s"]
         if self.live is not None:
             live = self.live

@@ -1,0 +1,123 @@
+"""What the live view costs the solver: steps/s of ``Simulator.run`` with and without the viewer attached.
+
+The paper scene (``scenes/paper_sphere_drop.toml``) run in chunks (the view looks at its requests between chunks),
+each configuration alternated with the others ``--repeats`` times, the median kept:
+
+- ``bare``: ``sim.run(steps, chunk=C)``, no callback;
+- ``idle``: the sampler's callback attached, nobody watching (a closed browser): one flag test a chunk;
+- ``sampler``: the sampler's thread asking for a frame at ``--rate`` Hz (copy, residual deformation, force);
+- ``viewer``: the same plus the viser page drawing every frame (``ViewServer(always=True)``: the meshes, spheres,
+  arrow, plot and status are built and queued as for a browser), no browser;
+- ``browser`` (with ``--browser``): ``viewer`` with a headless chromium connected and rendering (SwiftShader: on a
+  machine with few cores the browser's rendering competes with the solver for them).
+
+``slowdown %`` is 100 (1 - steps/s / bare steps/s); the target is within 5 %. ``view cpu %``: the CPU time of the
+sampling thread (frames and drawing) per wall second of the run, the share of a core the view takes (viser's own
+event-loop thread, which sends the messages, is not counted). Where the machine has no core to spare for it, this
+is what the solver loses; with one, only the moments the two threads want Python's GIL together. Prints a table
+and writes JSON with the machine it ran on (default ``tools/results/bench_view.json``)::
+
+    python tools/bench_view.py --steps 4000 --repeats 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from warp_rheo import load_scene  # noqa: E402
+from warp_rheo.io import machine_info, write_json  # noqa: E402
+
+PAPER = ROOT / "scenes" / "paper_sphere_drop.toml"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", default=str(PAPER))
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--chunk", type=int, default=10)
+    p.add_argument("--rate", type=float, default=60.0, help="[Hz] frames the view asks for")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--browser", action="store_true", help="also with a headless chromium on the page")
+    p.add_argument("--out", default=str(ROOT / "tools" / "results" / "bench_view.json"))
+    a = p.parse_args(argv)
+
+    from warp_rheo.view.sampler import LiveRun
+    from warp_rheo.view.server import ViewServer
+
+    scene = load_scene(a.scene)
+    live = LiveRun(scene, device=a.device, chunk=a.chunk, rate=a.rate)
+    sim, sampler = live.sim, live.sampler
+    view = ViewServer(live=live, port=0, always=False)
+    browser = None
+    modes = ["bare", "idle", "sampler", "viewer"] + (["browser"] if a.browser else [])
+    sim.run(a.steps, chunk=a.chunk)  # compile and capture
+    rates: dict[str, list[float]] = {m: [] for m in modes}
+    frames: dict[str, list[int]] = {m: [] for m in modes}
+    cpu: dict[str, list[float]] = {m: [] for m in modes}
+    try:
+        for _ in range(a.repeats):
+            for mode in modes:
+                sim.reset()
+                view.always = mode == "viewer"
+                drawn0 = view.frames_drawn
+                made0 = sampler.frames
+                cpu0 = sampler.cpu_seconds
+                if mode == "browser" and browser is None:
+                    from warp_rheo.view.browser import HeadlessChromium
+
+                    browser = HeadlessChromium(view.url(), size=(800, 600))
+                    while view.frames_drawn == drawn0:
+                        time.sleep(0.05)
+                if mode == "sampler":
+                    sampler.on_frame = None
+                    sampler.active = lambda: True
+                elif mode in ("viewer", "browser"):
+                    sampler.on_frame = view.on_frame
+                    sampler.active = view.watching
+                if mode in ("sampler", "viewer", "browser"):
+                    sampler.start()
+                    time.sleep(0.2)
+                cb = None if mode == "bare" else sampler.on_chunk
+                t0 = time.perf_counter()
+                res = sim.run(a.steps, chunk=a.chunk, callback=cb)
+                wall = time.perf_counter() - t0
+                sampler.stop()
+                rates[mode].append(a.steps / wall)
+                cpu[mode].append(100 * (sampler.cpu_seconds - cpu0) / wall)
+                frames[mode].append((view.frames_drawn - drawn0) if mode in ("viewer", "browser")
+                                    else sampler.frames - made0)
+                assert res.finite
+    finally:
+        if browser is not None:
+            browser.close()
+        view.stop()
+    base = statistics.median(rates["bare"])
+    rows = []
+    for mode in modes:
+        r = statistics.median(rates[mode])
+        wall = a.steps / r
+        rows.append({"mode": mode, "steps_per_second": r, "all": rates[mode], "slowdown_percent": 100 * (1 - r / base),
+                     "frames_per_second": statistics.median(frames[mode]) / wall,
+                     "view_cpu_percent": statistics.median(cpu[mode])})
+    print(f"{Path(a.scene).name} on {a.device}: {a.steps} steps in chunks of {a.chunk}, view at {a.rate:g} Hz, "
+          f"median of {a.repeats}")
+    print(f"{'mode':>8} {'steps/s':>9} {'slowdown %':>11} {'frames/s':>9} {'view cpu %':>11}")
+    for r in rows:
+        print(f"{r['mode']:>8} {r['steps_per_second']:9.0f} {r['slowdown_percent']:11.1f} "
+              f"{r['frames_per_second']:9.1f} {r['view_cpu_percent']:11.1f}")
+    write_json(a.out, {"scene": Path(a.scene).name, "device": a.device, "steps": a.steps, "chunk": a.chunk,
+                       "rate_hz": a.rate, "repeats": a.repeats, "results": rows, "machine": machine_info(sim.device)})
+    print(f"-> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
