@@ -11,7 +11,8 @@ each configuration alternated with the others ``--repeats`` times, the median ke
 - ``browser`` (with ``--browser``): ``viewer`` with a headless chromium connected and rendering (SwiftShader: on a
   machine with few cores the browser's rendering competes with the solver for them).
 
-``slowdown %`` is 100 (1 - steps/s / bare steps/s); the target is within 5 %. ``view cpu %``: the CPU time of the
+``slowdown %`` is the median over the rounds of 100 (1 - steps/s / the same round's bare steps/s) (paired, so
+that the drift of a shared machine cancels); the target is within 5 %. ``view cpu %``: the CPU time of the
 sampling thread (frames and drawing) per wall second of the run, the share of a core the view takes (viser's own
 event-loop thread, which sends the messages, is not counted). Where the machine has no core to spare for it, this
 is what the solver loses; with one, only the moments the two threads want Python's GIL together. Prints a table
@@ -99,12 +100,14 @@ def main(argv=None) -> int:
         if browser is not None:
             browser.close()
         view.stop()
-    base = statistics.median(rates["bare"])
     rows = []
     for mode in modes:
         r = statistics.median(rates[mode])
         wall = a.steps / r
-        rows.append({"mode": mode, "steps_per_second": r, "all": rates[mode], "slowdown_percent": 100 * (1 - r / base),
+        # paired: each round's run against the same round's bare run (the machine's drift cancels), median
+        paired = [100 * (1 - x / b) for x, b in zip(rates[mode], rates["bare"])]
+        rows.append({"mode": mode, "steps_per_second": r, "all": rates[mode],
+                     "slowdown_percent": statistics.median(paired), "slowdown_percent_rounds": paired,
                      "frames_per_second": statistics.median(frames[mode]) / wall,
                      "view_cpu_percent": statistics.median(cpu[mode])})
     print(f"{Path(a.scene).name} on {a.device}: {a.steps} steps in chunks of {a.chunk}, view at {a.rate:g} Hz, "

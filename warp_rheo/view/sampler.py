@@ -158,7 +158,7 @@ class StateSampler:
             self._want.clear()
             for name in _FIELDS:
                 wp.copy(self._host[name], getattr(sim.state, name))
-            self._event = wp.record_event() if sim.device.is_cuda else None
+            self._event = sim.device.stream.record_event() if sim.device.is_cuda else None
             self.copies += 1
         self._taken.set()
 

@@ -103,7 +103,8 @@ class ViewServer:
         self._arrows = {}
         c = np.asarray(info.scene.object.center, np.float64)
         size = info.spacing * max(info.scene.object.points_per_side)
-        self.server.initial_camera.position = tuple(c + np.array([0.6, 0.9, 1.6]) * size * 1.6)
+        self._arrow_max = 2.0 * size
+        self.server.initial_camera.position = tuple(c + np.array([0.6, 0.8, 1.6]) * size * 1.1)
         self.server.initial_camera.look_at = tuple(c + np.array([0.0, 0.2, 0.0]) * size)
 
     def _draw_surface(self, points: np.ndarray, values: np.ndarray | None, colors: np.ndarray | None,
@@ -171,7 +172,11 @@ class ViewServer:
                         if arrow is not None and arrow.visible:
                             arrow.visible = False
                         continue
-                    p = np.array([[frame.spheres[name], frame.spheres[name] + f * fscale]], np.float32)
+                    d = f * fscale  # drawn at most twice the object's size long (an impact is ~40 weights)
+                    n = float(np.linalg.norm(d))
+                    if n > self._arrow_max:
+                        d *= self._arrow_max / n
+                    p = np.array([[frame.spheres[name], frame.spheres[name] + d]], np.float32)
                     if arrow is None:
                         r = self._info.spheres[name]
                         self._arrows[name] = self.server.scene.add_arrows(
