@@ -339,6 +339,35 @@ def test_cli_bad_input_is_one_line(argv, message):
     assert message in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize("kind", ["scene", "stage"])
+def test_cli_serves_the_page(kind, stage, capsys):
+    """`warp-rheo view SCENE|STAGE --port 0`: prints the URL, serves the page, stops cleanly."""
+    _viser()
+    import re
+    import urllib.request
+
+    argv = ["view", "paper_sphere_drop", "--play", "--device", "cpu"] if kind == "scene" else ["view", str(stage)]
+    args = _parser().parse_args([*argv, "--port", "0"])
+    args.stop_event = threading.Event()
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("code", args.func(args)))
+    t.start()
+    try:
+        url = None
+        end = time.monotonic() + 30
+        while url is None and time.monotonic() < end and t.is_alive():
+            m = re.search(r"warp-rheo view: (http://\S+)", capsys.readouterr().out)
+            url = m.group(1) if m else None
+            time.sleep(0.1)
+        assert url, "no URL printed"
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.status == 200 and b"<html" in r.read().lower()
+    finally:
+        args.stop_event.set()
+        t.join(timeout=30)
+    assert result.get("code") == 0
+
+
 def test_cli_main_has_view_when_registered(capsys):
     """Once warp_rheo.cli registers the module: without viser, exit 2 and the install line."""
     from warp_rheo import cli

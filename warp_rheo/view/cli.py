@@ -83,7 +83,7 @@ def cmd_view(args) -> int:
             live.play()
         live.start()
     try:
-        serve_forever(view)
+        serve_forever(view, stop=getattr(args, "stop_event", None))  # a test's threading.Event
     finally:
         if live is not None:
             live.stop()

@@ -340,14 +340,15 @@ class ViewServer:
         self.server.stop()
 
 
-def serve_forever(view: ViewServer, out=None) -> None:
-    """Block until Ctrl-C; ``out``: where the URL line goes."""
+def serve_forever(view: ViewServer, out=None, stop: threading.Event | None = None) -> None:
+    """Block until Ctrl-C (or ``stop`` is set); ``out``: where the URL line goes."""
     import sys
 
     print(f"warp-rheo view: {view.url()}  (over SSH: ssh -L {view.port}:localhost:{view.port} HOST; Ctrl-C stops)",
           file=out or sys.stdout, flush=True)
+    stop = stop or threading.Event()
     try:
-        while True:
-            time.sleep(1.0)
+        while not stop.wait(0.2):
+            pass
     except KeyboardInterrupt:
         pass
