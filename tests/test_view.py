@@ -96,6 +96,18 @@ def test_sampler_thread_rate_and_activity():
     assert sampler._thread is None
     with pytest.raises(ValueError, match="rate"):
         StateSampler(sim, rate=0.0)
+    with pytest.raises(ValueError, match="cpu_budget"):
+        StateSampler(sim, cpu_budget=1.5)
+
+
+def test_sampler_cpu_budget_lowers_the_rate():
+    sim = wr.Simulator(_scene(), device="cpu")
+    free = StateSampler(sim, rate=60.0)
+    assert free.period(0.010) == pytest.approx(1 / 60)
+    capped = StateSampler(sim, rate=60.0, cpu_budget=0.05)
+    assert capped.period(0.0) == pytest.approx(1 / 60)  # nothing measured yet
+    assert capped.period(0.0005) == pytest.approx(1 / 60)  # 0.5 ms a frame: 3 % of a core at 60 Hz, within
+    assert capped.period(0.002) == pytest.approx(0.04)  # 2 ms a frame: 25 Hz keeps it at 5 %
 
 
 def test_contact_force_closed_forms():

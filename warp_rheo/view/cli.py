@@ -37,6 +37,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="address to listen on (127.0.0.1: this machine only; use SSH port forwarding)")
     v.add_argument("--port", type=int, default=8080, help="port of the page (0: any free one)")
     v.add_argument("--rate", type=float, default=30.0, help="[Hz] frames the page samples from the run")
+    v.add_argument("--cpu-budget", type=float, metavar="PERCENT",
+                   help="keep the view's thread within this share of a core, lowering its rate (default: no limit)")
     v.add_argument("--chunk", type=int, default=10, help="steps between two looks at the page's requests")
     v.add_argument("--play", action="store_true", help="start playing at once")
     v.set_defaults(func=cmd_view)
@@ -58,6 +60,8 @@ def cmd_view(args) -> int:
         raise CliError(f"--port must be 0..65535, got {args.port}")
     if not args.rate > 0 or args.rate > 240:
         raise CliError(f"--rate must be in (0, 240] Hz, got {args.rate}")
+    if args.cpu_budget is not None and not 0 < args.cpu_budget <= 100:
+        raise CliError(f"--cpu-budget must be a percentage in (0, 100], got {args.cpu_budget}")
     if args.chunk < 1:
         raise CliError(f"--chunk must be >= 1, got {args.chunk}")
     path = Path(args.scene)
@@ -75,7 +79,8 @@ def cmd_view(args) -> int:
 
         scene = load_scene_args(args)
         try:
-            live = LiveRun(scene, device=get_device(args.device), path=args.path, chunk=args.chunk, rate=args.rate)
+            live = LiveRun(scene, device=get_device(args.device), path=args.path, chunk=args.chunk, rate=args.rate,
+                           cpu_budget=None if args.cpu_budget is None else args.cpu_budget / 100.0)
         except ValueError as e:
             raise CliError(f"--path {args.path}: {e}") from None
         view = _serve(lambda: ViewServer(live=live, host=args.host, port=args.port))

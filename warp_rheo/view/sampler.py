@@ -121,13 +121,19 @@ class StateSampler:
 
     The solver calls :meth:`on_chunk` (``sim.run(steps, callback=sampler.on_chunk)``); the view calls
     :meth:`sample` (blocking its own thread until the solver's next chunk, at most ``timeout`` s) or runs
-    :meth:`start` to sample at ``rate`` Hz in a thread of its own, each frame going to ``on_frame``.
+    :meth:`start` to sample at ``rate`` Hz in a thread of its own, each frame going to ``on_frame``. With
+    ``cpu_budget`` (a fraction of a core) the thread lowers its rate so that its CPU time, drawing included, stays
+    within it.
     ``active()`` (default: always) says whether anyone is watching; while it is false nothing is asked or copied.
     """
 
-    def __init__(self, sim, world: int = 0, rate: float = 30.0, on_frame=None, active=None):
+    def __init__(self, sim, world: int = 0, rate: float = 30.0, on_frame=None, active=None,
+                 cpu_budget: float | None = None):
         if not rate > 0:
             raise ValueError(f"rate must be > 0 Hz, got {rate!r}")
+        if cpu_budget is not None and not 0 < cpu_budget <= 1:
+            raise ValueError(f"cpu_budget must be a fraction of a core in (0, 1], got {cpu_budget!r}")
+        self.cpu_budget = cpu_budget  # the share of a core the thread may take: it lowers its rate to stay within
         self.world = world
         self.rate = float(rate)
         self.on_frame = on_frame
@@ -255,10 +261,19 @@ class StateSampler:
         self._thread.start()
         return self
 
-    def _loop(self) -> None:
+    def period(self, cost: float = 0.0) -> float:
+        """Seconds between two frames: ``1 / rate``, or longer where a frame's CPU time ``cost`` [s] would take more
+        than ``cpu_budget`` of a core at that rate."""
         period = 1.0 / self.rate
+        if self.cpu_budget is not None and cost > 0:
+            period = max(period, cost / self.cpu_budget)
+        return period
+
+    def _loop(self) -> None:
         last = None
+        cost = 0.0  # CPU seconds a frame, smoothed
         while not self._stop.is_set():
+            period = self.period(cost)
             t0 = time.perf_counter()
             if self.active():
                 c0 = time.thread_time()
@@ -267,7 +282,10 @@ class StateSampler:
                 if fr is not None and self.on_frame is not None and (fr.step, fr.generation) != last:
                     last = (fr.step, fr.generation)
                     self.on_frame(fr)
-                self.cpu_seconds += time.thread_time() - c0
+                spent = time.thread_time() - c0
+                self.cpu_seconds += spent
+                if fr is not None:
+                    cost = spent if cost == 0 else 0.8 * cost + 0.2 * spent
             self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
 
     def stop(self) -> None:
@@ -287,7 +305,7 @@ class LiveRun:
     """
 
     def __init__(self, scene, device=None, path: str = "auto", chunk: int = 10, rate: float = 30.0,
-                 active=None, on_frame=None):
+                 active=None, on_frame=None, cpu_budget: float | None = None):
         from ..sim import Simulator
 
         self.device = device
@@ -295,7 +313,7 @@ class LiveRun:
         self.chunk = max(1, int(chunk))
         self.scene = scene
         self.sim = Simulator(scene, device=device, path=path)
-        self.sampler = StateSampler(self.sim, rate=rate, on_frame=on_frame, active=active)
+        self.sampler = StateSampler(self.sim, rate=rate, on_frame=on_frame, active=active, cpu_budget=cpu_budget)
         self.playing = False
         self.speed = 1.0
         self.messages: list[str] = []
