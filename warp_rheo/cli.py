@@ -156,10 +156,16 @@ def _haptics():
     return cli
 
 
-SUBCOMMANDS = (("check", _stability), ("sweep", _sweeps), ("haptic", _haptics))
+def _view():
+    from .view import cli
+
+    return cli
+
+
+SUBCOMMANDS = (("check", _stability), ("sweep", _sweeps), ("haptic", _haptics), ("view", _view))
 
 # third-party packages that only an extra installs: top-level module name -> extra of pyproject.toml
-OPTIONAL_PACKAGES = {"distributed": "cluster", "dask": "cluster"}
+OPTIONAL_PACKAGES = {"distributed": "cluster", "dask": "cluster", "viser": "view"}
 
 
 def register_subcommand(subparsers, name: str, importer) -> None:
