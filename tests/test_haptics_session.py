@@ -233,3 +233,28 @@ def test_cli_falcon_without_a_backend_says_what_to_install(tmp_path):
         pytest.skip("a Falcon backend is installed")
     r = _cli(str(SCENE), "--device-backend", "falcon", "--out", str(tmp_path / "o"), "--solver", "mock")
     assert r.returncode == 2 and "forcedimension-core" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_press_slide_over_the_dimple_never_drops_or_spikes_with_the_nearest_rule():
+    """issue 16: the 0.1 m proxy pressed into the dimple and slid across a crease of the height-mapped surface.
+    Under MODEL.md's face-region rule it meets the wedge behind the crease: the raw coupling force drops and spikes
+    (tens of N within a 1 ms tick); under textured_contact = "nearest" (haptic_poke's setting) it changes by at most
+    a few N a tick. tools/haptic_crease.py draws both (docs/haptic_crease.png)."""
+    pytest.importorskip("warp")
+    from warp_rheo.haptics.session import solver_factory
+
+    jumps, lows = {}, {}
+    for rule in ("face_region", "nearest"):
+        scene = load_scene(SCENE, {"contact.textured_contact": rule})
+        script = _press_slide(scene)
+        res = run_session(scene, device_spec("sim", script=script), script.duration, clock="lockstep",
+                          make_solver=solver_factory("cpu"), warmup=False, workspace=make_workspace(scene, 2.0))
+        t = res.trace[:, C("t")]
+        raw = np.linalg.norm(res.trace[:, [C("raw_fx"), C("raw_fy"), C("raw_fz")]], axis=1)
+        phases = {p[0]: p[1] for p in reversed(script.phases)}
+        pressed = (t > phases["hold"]) & (t < phases["release"] - 0.2)  # pressed in, holding and sliding
+        lows[rule] = raw[pressed].min()
+        jumps[rule] = np.abs(np.diff(raw))[pressed[1:]].max()
+    assert lows["nearest"] > 10.0 and jumps["nearest"] < 5.0, (lows, jumps)  # no dropout, no spike
+    # the test sees the crease the old rule drops: the force falls to about nothing and spikes back
+    assert lows["face_region"] < 0.1 * lows["nearest"] and jumps["face_region"] > 4 * jumps["nearest"], (lows, jumps)
