@@ -307,3 +307,16 @@ def test_a_failed_world_is_frozen_voigt_fractions_included(path):
     for k in ("particle_q", "particle_qd", "edge_voigt_fraction", "sphere_q", "sphere_qd"):
         np.testing.assert_array_equal(after[k][1], frozen[k][1], err_msg=k)
     assert not np.array_equal(after["particle_q"][0], frozen["particle_q"][0])  # the healthy world went on
+
+
+def test_initial_state_names_every_state_array():
+    """reset() rebuilds every State array: a field added to State must be given its initial value there too."""
+    from dataclasses import fields
+
+    from warp_rheo.model import initial_state
+
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {"pointer.enabled": True}), device="cpu")
+    start = initial_state(sim.model)
+    assert set(start) == {f.name for f in fields(sim.state)}
+    for k, v in sim.save_state().items():
+        np.testing.assert_array_equal(start[k], v, err_msg=k)

@@ -371,6 +371,9 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
             "edge_voigt_fraction": a0.astype(np_scalar), "sphere_q": sq.astype(np_scalar),
             "sphere_qd": sqd.astype(np_scalar), "sphere_f": zeros(W, S, 3), "sphere_target_q": sq.astype(np_scalar),
             "sphere_target_qd": zeros(W, S, 3), "sphere_depth_max": zeros(W, S),
+            "sphere_nearest_d2": np.full((W, S), NEAREST_NONE_D2, np_scalar),
+            "sphere_nearest_tri": np.full((W, S), NEAREST_NONE_TRI, np.int32),
+            "sphere_inside": np.zeros((W, S), np.int32),
             "world_step": np.zeros(W, np.int32), "step_now": np.zeros(W, np.int32),
             "fail_step": np.full(W, NO_FAILURE, np.int32), "fail_kind": np.zeros(W, np.int32)}
 
