@@ -79,6 +79,12 @@ def forces_kernel(features, *, watchdog: bool, serial: bool, elements: bool = Tr
     snapshot_step = helpers(scalar).snapshot_step
     one_element = element_dispatch(features, watchdog)
     one_contact = contact_dispatch(features, watchdog)
+    edge_el = edge_kernel(features, watchdog=watchdog).element
+    area_el = area_kernel(features, watchdog=watchdog).element
+    vol_el = volume_kernel(features, watchdog=watchdog).element
+    face_el = face_contact_kernel(features, watchdog=watchdog).element
+    sedge_kernel, svert_kernel = feature_contact_kernels(features, watchdog=watchdog)
+    sedge_el, svert_el = sedge_kernel.element, svert_kernel.element
     with_elements, with_contacts = elements, contacts
 
     @wp.func(inline=True)
@@ -103,13 +109,24 @@ def forces_kernel(features, *, watchdog: bool, serial: bool, elements: bool = Tr
                     obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog, dt: scalar):
         """Also takes the step snapshot (``watchdog.step_now``), which ``update_step`` reads."""
         if wp.static(serial):
+            # one thread a world (the CPU): a loop per kind, in the parallel layout's item order (the same sums)
             w = wp.tid()
             snapshot_step(w, watchdog)
-            n = counts.edges + counts.tris + counts.tets
+            if wp.static(with_elements):
+                for e in range(counts.edges):
+                    edge_el(w, e, elements, rest, params, obj, watchdog, dt)
+                for t in range(counts.tris):
+                    area_el(w, t, elements, rest, params, obj, watchdog)
+                for t in range(counts.tets):
+                    vol_el(w, t, elements, rest, params, obj, watchdog)
             if wp.static(with_contacts):
-                n += bodies.sphere_q.shape[1] * (counts.faces + counts.sedges + counts.sverts)
-            for k in range(n):
-                one_item(w, k, counts, elements, rest, surface, params, obj, bodies, watchdog, dt)
+                for s in range(bodies.sphere_q.shape[1]):
+                    for t in range(counts.faces):
+                        face_el(w, s, t, elements, surface, params, obj, bodies, watchdog)
+                    for e in range(counts.sedges):
+                        sedge_el(w, s, e, elements, surface, params, obj, bodies, watchdog)
+                    for v in range(counts.sverts):
+                        svert_el(w, s, v, elements, surface, params, obj, bodies, watchdog)
         else:
             w, k = wp.tid()
             if k == 0:
