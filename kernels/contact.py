@@ -16,6 +16,27 @@ from .roles import roles
 
 
 @functools.cache
+def push_func(scalar, hunt_crossley: bool):
+    """``push_sphere(w, s, phi, v_feature, n, world, bodies)``: the penalty force (docs/model.md §5.5, §5.8) of a
+    contact of penetration ``phi`` along the unit normal ``n`` with a feature point moving at ``v_feature``, added to
+    sphere s and recorded as its deepest penetration; returns the force (its reaction goes to the feature's points)."""
+    _, vec3 = types(scalar)
+    R = roles(scalar)
+    penalty = penalty_func(scalar, hunt_crossley)
+
+    @wp.func(inline=True)
+    def push_sphere(w: int, s: int, phi: scalar, v_feature: vec3, n: vec3, world: R.WorldParams,
+                    bodies: R.Bodies):
+        vn = wp.dot(bodies.sphere_qd[w, s] - v_feature, n)
+        force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * n
+        wp.atomic_add(bodies.sphere_f, w, s, force)
+        wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
+        return force
+
+    return push_sphere
+
+
+@functools.cache
 def contact_funcs(scalar, textured: bool, bary_tol: float):
     """Shared pieces of the face contact: the candidate test and the texture-lowered contact point."""
     vec2, vec3 = types(scalar)
@@ -113,7 +134,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     bad_vec, record_failure = h.bad_vec, h.record_failure
     tex = contact_funcs(scalar, textured, bary_tol)
     face_candidate, mapped_normal = tex.face_candidate, tex.mapped_normal
-    penalty = penalty_func(scalar, hunt_crossley)
+    push_sphere = push_func(scalar, hunt_crossley)
 
     @wp.func(inline=True)
     def face_contacts_element(w: int, s: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
@@ -187,14 +208,11 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         phi = radius - wp.dot(p - c_low, nc)
         if phi <= scalar(0.0):
             return
-        wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
         vc = obj.particle_qd[w, i0] * b[0] + obj.particle_qd[w, i1] * b[1] + obj.particle_qd[w, i2] * b[2]
-        vn = wp.dot(bodies.sphere_qd[w, s] - vc, nc)
-        force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * nc
+        force = push_sphere(w, s, phi, vc, nc, world, bodies)
         if wp.static(guarded):
             if bad_vec(force, watchdog.force_limit):
                 record_failure(watchdog, w, FAIL_CONTACT)
-        wp.atomic_add(bodies.sphere_f, w, s, force)
         wp.atomic_sub(obj.particle_f, w, i0, force * b[0])
         wp.atomic_sub(obj.particle_f, w, i1, force * b[1])
         wp.atomic_sub(obj.particle_f, w, i2, force * b[2])
@@ -225,7 +243,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
     bad_vec, record_failure, unit, triangle = h.bad_vec, h.record_failure, h.unit, h.triangle
     sample_bilinear = h.sample_bilinear
-    penalty = penalty_func(scalar, hunt_crossley)
+    push_sphere = push_func(scalar, hunt_crossley)
     mapped_normal = contact_funcs(scalar, True, bary_tol).mapped_normal
     pseudo_always = pseudo_normal or nearest  # a textured feature needs its pseudo-normal under either test
 
@@ -270,11 +288,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         phi = radius - dist
         force = vec3(scalar(0.0))
         if phi > scalar(0.0) and dist > scalar(0.0):
-            normal = gap / dist
-            vn = wp.dot(bodies.sphere_qd[w, s] - vq, normal)
-            force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * normal
-            wp.atomic_add(bodies.sphere_f, w, s, force)
-            wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
+            force = push_sphere(w, s, phi, vq, gap / dist, world, bodies)
         return force
 
     @wp.func(inline=True)
@@ -307,10 +321,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
                                    surface.tri_uv[tri_f, 1], surface.tri_uv[tri_f, 2], base)
             phi = radius - wp.dot(p - (q - delta * base), nc)
             if phi > scalar(0.0):
-                vn = wp.dot(bodies.sphere_qd[w, s] - vq, nc)
-                force = penalty(world.k_contact, world.c_contact, phi, vn, world.contact_damping_depth) * nc
-                wp.atomic_add(bodies.sphere_f, w, s, force)
-                wp.atomic_max(bodies.sphere_depth_max, w, s, phi)
+                force = push_sphere(w, s, phi, vq, nc, world, bodies)
         return force
 
     @wp.func(inline=True)

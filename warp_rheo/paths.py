@@ -345,9 +345,3 @@ class RungeKuttaPath(StepPath):
 
 
 PATHS = {"scatter": ScatterPath, "fused": FusedPath, "lattice": LatticePath}
-
-
-def lattice_applies(model) -> str | None:
-    """Why the lattice path does not apply to ``model``, or None."""
-    return model.lattice_rest_table()[1]
-
