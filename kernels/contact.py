@@ -37,6 +37,130 @@ def push_func(scalar, hunt_crossley: bool):
 
 
 @functools.cache
+def capsule_funcs(scalar, nudge: float):
+    """The deepest point of a capsule's axis segment ``[a, b]`` for each kind of contact feature (docs/model.md
+    §5.11): a capsule is the union of spheres of its radius centred on the segment, and against one feature the
+    sphere that counts is the one centred at the segment point these return. A segment of length 0 (a sphere)
+    returns its centre, so the sphere's contact is the special case."""
+    _, vec3 = types(scalar)
+    zero = scalar(0.0)
+    one = scalar(1.0)
+
+    @wp.func(inline=True)
+    def on_segment(a: vec3, b: vec3, s: scalar):
+        return a + s * (b - a)
+
+    @wp.func(inline=True)
+    def closest_to_point(a: vec3, b: vec3, x: vec3):
+        """The point of [a, b] closest to x (a vertex contact)."""
+        d = b - a
+        dd = wp.dot(d, d)
+        s = zero
+        if dd > zero:
+            s = wp.clamp(wp.dot(x - a, d) / dd, zero, one)
+        return on_segment(a, b, s)
+
+    @wp.func(inline=True)
+    def closest_to_segment(a: vec3, b: vec3, c: vec3, e: vec3):
+        """The point of [a, b] closest to the segment [c, e] (an edge contact; on parallel segments the one
+        nearest a)."""
+        d1 = b - a
+        d2 = e - c
+        r = a - c
+        aa = wp.dot(d1, d1)
+        ee = wp.dot(d2, d2)
+        f = wp.dot(d2, r)
+        s = zero
+        if aa > zero:
+            cc = wp.dot(d1, r)
+            if ee <= zero:
+                s = wp.clamp(-cc / aa, zero, one)
+            else:
+                bb = wp.dot(d1, d2)
+                denom = aa * ee - bb * bb
+                if denom > zero:
+                    s = wp.clamp((bb * f - cc * ee) / denom, zero, one)
+                t = (bb * s + f) / ee
+                if t < zero:
+                    s = wp.clamp(-cc / aa, zero, one)
+                elif t > one:
+                    s = wp.clamp((bb - cc) / aa, zero, one)
+        return on_segment(a, b, s)
+
+    @wp.func(inline=True)
+    def clip_over_face(a: vec3, b: vec3, x0: vec3, x1: vec3, x2: vec3):
+        """(ok, p, q): the part [p, q] of segment [a, b] that projects into triangle (x0, x1, x2), clipped to its
+        prism (the three half-spaces (x - x_i) . (n x (x_j - x_i)) >= 0); ok False where no point does."""
+        n = wp.cross(x1 - x0, x2 - x0)
+        lo = zero
+        hi = one
+        empty = False
+        for k in range(3):
+            xi = x0
+            xj = x1
+            if k == 1:
+                xi = x1
+                xj = x2
+            if k == 2:
+                xi = x2
+                xj = x0
+            m = wp.cross(n, xj - xi)  # points into the triangle (the winding is counter-clockwise about n)
+            fa = wp.dot(a - xi, m)
+            fb = wp.dot(b - xi, m)
+            if fa < zero and fb < zero:
+                empty = True
+            elif fa < zero:
+                lo = wp.max(lo, fa / (fa - fb))
+            elif fb < zero:
+                hi = wp.min(hi, fa / (fa - fb))
+        return not empty and lo <= hi, on_segment(a, b, lo), on_segment(a, b, hi)
+
+    @wp.func(inline=True)
+    def deepest_over_face(a: vec3, b: vec3, x0: vec3, x1: vec3, x2: vec3):
+        """The point of [a, b] over triangle (x0, x1, x2) (projecting inside it) nearest its plane on the outer
+        side (an untextured face contact): of the clipped segment the end nearer the plane; where it crosses the
+        plane, the crossing point moved ``nudge`` out. Where no point projects inside the triangle, a (whose face
+        test then fails)."""
+        ok, p, q = clip_over_face(a, b, x0, x1, x2)
+        if not ok:
+            return a
+        n = wp.cross(x1 - x0, x2 - x0)
+        dp = wp.dot(p - x0, n)
+        dq = wp.dot(q - x0, n)
+        if dq < dp:
+            t = p
+            p = q
+            q = t
+            d = dp
+            dp = dq
+            dq = d
+        if dp <= zero and dq > zero:  # the axis crosses the plane: the crossing, just outside
+            p = p + (dp / (dp - dq)) * (q - p) + scalar(nudge) * wp.normalize(n)
+        return p
+
+    return SimpleNamespace(closest_to_point=closest_to_point, closest_to_segment=closest_to_segment,
+                           clip_over_face=clip_over_face, deepest_over_face=deepest_over_face)
+
+
+def capsule_ends_func(scalar):
+    """``capsule_ends(sp, p)``: the ends of the axis of sphere-or-capsule ``sp`` (SphereParams) centred at p."""
+    return _capsule_ends_func(scalar)
+
+
+@functools.cache
+def _capsule_ends_func(scalar):
+    _, vec3 = types(scalar)
+    R = roles(scalar)
+
+    @wp.func(inline=True)
+    def capsule_ends(sp: R.SphereParams, p: vec3):
+        half = vec3(sp.half_x, sp.half_y, sp.half_z)
+        return p - half, p + half
+
+    return capsule_ends
+
+
+@functools.cache
 def contact_funcs(scalar, textured: bool, bary_tol: float):
     """Shared pieces of the face contact: the candidate test and the texture-lowered contact point."""
     vec2, vec3 = types(scalar)
@@ -110,19 +234,19 @@ def face_contact_kernel(features, *, watchdog: bool):
     """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
     bary_tol, coincide_tol = contact_tolerances(features.scalar)
     return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog,
-                                features.hunt_crossley, features.nearest)
+                                features.hunt_crossley, features.nearest, features.capsules)
 
 
 def feature_contact_kernels(features, *, watchdog: bool):
     """The edge- and vertex-contact kernels of a feature set: one thread per (world, sphere, feature)."""
     return _feature_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
                                     features.feature_test == "pseudo_normal", features.hunt_crossley,
-                                    features.nearest)
+                                    features.nearest, features.capsules)
 
 
 @functools.cache
 def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool,
-                         hunt_crossley: bool = False, nearest: bool = False):
+                         hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in, ``hunt_crossley``
     the damping ramp of docs/model.md §5.8, ``nearest`` the inside gate of textured_contact = "nearest"
     (docs/model.md §5.7: a textured face contact from behind its plane needs the centre inside)."""
@@ -135,6 +259,43 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     tex = contact_funcs(scalar, textured, bary_tol)
     face_candidate, mapped_normal = tex.face_candidate, tex.mapped_normal
     push_sphere = push_func(scalar, hunt_crossley)
+    capsule = capsule_funcs(scalar, coincide_tol)
+    deepest_over_face, clip_over_face = capsule.deepest_over_face, capsule.clip_over_face
+    capsule_ends = capsule_ends_func(scalar)
+
+    @wp.func(inline=True)
+    def textured_phi(p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, radius: scalar,
+                     world: R.WorldParams, surface: R.Surface):
+        """The penetration of the textured face contact of a sphere centred at p (very negative: none)."""
+        ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, True, world.height_scale,
+                                                surface.height_map)
+        phi = scalar(-1.0e30)
+        if ok:
+            nc = n
+            if world.normal_on > scalar(0.0):
+                nc = mapped_normal(surface.normal_map, uv, x0, x1, x2, uv0, uv1, uv2, n)
+            phi = radius - wp.dot(p - (c - delta * n), nc)
+        return phi
+
+    @wp.func(inline=True)
+    def capsule_face_point(a: vec3, b: vec3, t: int, x0: vec3, x1: vec3, x2: vec3, tex_on: bool, radius: scalar,
+                           world: R.WorldParams, surface: R.Surface):
+        """The centre of the capsule's sphere that counts against face t (docs/model.md §5.11): untextured, the
+        clipped segment's point nearest the plane; textured, the clipped end of the larger penetration."""
+        p = a
+        if wp.static(textured) and tex_on:
+            ok, pa, pb = clip_over_face(a, b, x0, x1, x2)
+            if ok:
+                p = pa
+                uv0 = surface.tri_uv[t, 0]
+                uv1 = surface.tri_uv[t, 1]
+                uv2 = surface.tri_uv[t, 2]
+                if (textured_phi(pb, x0, x1, x2, uv0, uv1, uv2, radius, world, surface)
+                        > textured_phi(pa, x0, x1, x2, uv0, uv1, uv2, radius, world, surface)):
+                    p = pb
+        else:
+            p = deepest_over_face(a, b, x0, x1, x2)
+        return p
 
     @wp.func(inline=True)
     def face_contacts_element(w: int, s: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
@@ -142,7 +303,8 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         """Sphere s of world w against surface triangle t (docs/model.md §5): a face contact, textured where the
         face carries the texture; its force to the sphere, the reaction to the triangle's points by weight."""
         sphere_count = bodies.sphere_q.shape[1]
-        radius = sphere_of(params, sphere_count, w, s).radius
+        sp = sphere_of(params, sphere_count, w, s)
+        radius = sp.radius
         p = bodies.sphere_q[w, s]
         i0 = elements.tri_indices[t, 0]
         i1 = elements.tri_indices[t, 1]
@@ -153,6 +315,11 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         world = world_of(params, w)
         height_scale = world.height_scale
         tex_on = surface.tri_textured[t] != 0
+        end_a = p
+        end_b = p
+        if wp.static(capsules):  # the capsule's sphere that counts against this face (docs/model.md §5.11)
+            end_a, end_b = capsule_ends(sp, p)
+            p = capsule_face_point(end_a, end_b, t, x0, x1, x2, tex_on, radius, world, surface)
         reach = scalar(0.0)
         if wp.static(textured):
             if tex_on:
@@ -182,11 +349,18 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         # a contact point shared with a lower-index triangle (flat face, centre over a shared edge) is one contact
         for k in range(surface.tri_nbr_offsets[t], surface.tri_nbr_offsets[t + 1]):
             o = surface.tri_nbr[k]
+            y0 = obj.particle_q[w, elements.tri_indices[o, 0]]
+            y1 = obj.particle_q[w, elements.tri_indices[o, 1]]
+            y2 = obj.particle_q[w, elements.tri_indices[o, 2]]
+            p_o = p
+            if wp.static(capsules):
+                p_o = capsule_face_point(end_a, end_b, o, y0, y1, y2, surface.tri_textured[o] != 0, radius, world,
+                                         surface)
             ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(
-                p,
-                obj.particle_q[w, elements.tri_indices[o, 0]],
-                obj.particle_q[w, elements.tri_indices[o, 1]],
-                obj.particle_q[w, elements.tri_indices[o, 2]],
+                p_o,
+                y0,
+                y1,
+                y2,
                 surface.tri_uv[o, 0],
                 surface.tri_uv[o, 1],
                 surface.tri_uv[o, 2],
@@ -229,7 +403,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
 
 @functools.cache
 def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool,
-                             hunt_crossley: bool = False, nearest: bool = False):
+                             hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False):
     """Edge and vertex contacts, each computed once per feature. ``pseudo_normal``: the outer-side test by the
     feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the ``every_face`` rule (the
     centre on the outer side of every triangle around the feature). ``nearest``: a textured feature (every
@@ -246,6 +420,9 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     push_sphere = push_func(scalar, hunt_crossley)
     mapped_normal = contact_funcs(scalar, True, bary_tol).mapped_normal
     pseudo_always = pseudo_normal or nearest  # a textured feature needs its pseudo-normal under either test
+    capsule = capsule_funcs(scalar, 0.0)
+    closest_to_point, closest_to_segment = capsule.closest_to_point, capsule.closest_to_segment
+    capsule_ends = capsule_ends_func(scalar)
 
     @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
@@ -329,12 +506,16 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
                               obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
         """Sphere s against surface edge e: a contact where both triangles' closest points lie inside the edge."""
         sphere_count = bodies.sphere_q.shape[1]
-        radius = sphere_of(params, sphere_count, w, s).radius
+        sp = sphere_of(params, sphere_count, w, s)
+        radius = sp.radius
         p = bodies.sphere_q[w, s]
         i = surface.sedge[e, 0]
         j = surface.sedge[e, 1]
         xi = obj.particle_q[w, i]
         xj = obj.particle_q[w, j]
+        if wp.static(capsules):  # the capsule's sphere nearest this edge (docs/model.md §5.11)
+            end_a, end_b = capsule_ends(sp, p)
+            p = closest_to_segment(end_a, end_b, xi, xj)
         tex_feature = False
         reach = radius  # how far from the edge a contact can be: r, or 2 r + h_max for a textured edge
         if wp.static(nearest):
@@ -398,10 +579,14 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
                                 params: R.Params, obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
         """Sphere s against surface point k: a contact where every triangle around it has it as closest point."""
         sphere_count = bodies.sphere_q.shape[1]
-        radius = sphere_of(params, sphere_count, w, s).radius
+        sp = sphere_of(params, sphere_count, w, s)
+        radius = sp.radius
         p = bodies.sphere_q[w, s]
         v = surface.svert[k]
         xv = obj.particle_q[w, v]
+        if wp.static(capsules):  # the capsule's sphere nearest this point (docs/model.md §5.11)
+            end_a, end_b = capsule_ends(sp, p)
+            p = closest_to_point(end_a, end_b, xv)
         dv = p - xv
         tex_feature = False
         reach = radius

@@ -36,6 +36,8 @@ class Features:
     floor: bool = True
     friction: bool = False  # Coulomb friction on the floor
     spheres: int = 0  # rigid spheres a world (the dropped sphere, the haptic proxy)
+    capsules: bool = False  # a sphere is a capsule (a segment swept by its radius): the contacts find its
+    #                         deepest point per feature (docs/model.md §5.11); off, a sphere scene compiles none of it
     textured: bool = False  # a sphere meets a height or normal map
     axial: bool = False  # voigt_damping = "axial"
     force_clamp: bool = False  # paper_force_clamp

@@ -52,7 +52,7 @@ def point_kernel(features, *, watchdog: bool, update: PointUpdate = PointUpdate.
 def sphere_kernel(features, *, watchdog: bool, records: bool, snapshot: bool = False):
     """The sphere update of a feature set: one thread per (world, sphere); ``records``: write the history."""
     return _sphere_kernel(features.scalar, features.floor, features.friction, watchdog, records, snapshot,
-                          features.hunt_crossley)
+                          features.hunt_crossley, features.capsules)
 
 
 @functools.cache
@@ -143,9 +143,10 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
 
 
 @functools.cache
-def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool = False):
+def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool = False, capsules: bool = False):
     """The motion of a rigid sphere without rotation (the dropped sphere, the haptic proxy): its contact force
-    (``sphere_f``, cleared here for the next step), the floor, the virtual coupling to its target and gravity."""
+    (``sphere_f``, cleared here for the next step), the floor, the virtual coupling to its target and gravity.
+    ``capsules``: a sphere may be a capsule, whose lowest point lies |half_y| below its centre's sphere."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
@@ -162,7 +163,10 @@ def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool 
         inv_m = sp.inv_mass
         f = bodies.sphere_f[w, s]
         if wp.static(floor):
-            f = f + floor_force(world.floor_y - (x[1] - sp.radius), v, world.k_floor, world.c_floor,
+            lowest = x[1] - sp.radius
+            if wp.static(capsules):
+                lowest = lowest - wp.abs(sp.half_y)
+            f = f + floor_force(world.floor_y - lowest, v, world.k_floor, world.c_floor,
                                 world.floor_damping_depth, world.mu_floor, dt, inv_m)
         f = (f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x)
              - sp.c_coupling * (v - bodies.sphere_target_qd[w, s]))
@@ -190,7 +194,7 @@ def record_func(scalar):
 
 @functools.cache
 def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False,
-                   hunt_crossley: bool = False):
+                   hunt_crossley: bool = False, capsules: bool = False):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose.
 
@@ -202,7 +206,7 @@ def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records:
     R = roles(scalar)
     bad_vec = h.bad_vec
     record_failure = h.record_failure_now if snapshot else h.record_failure
-    sphere_motion = sphere_motion_func(scalar, floor, friction, hunt_crossley)
+    sphere_motion = sphere_motion_func(scalar, floor, friction, hunt_crossley, capsules)
     record_state = record_func(scalar)
 
     @wp.func(inline=True)

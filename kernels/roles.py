@@ -18,7 +18,7 @@ import warp as wp
 WORLD_PARAM_NAMES = ("kv", "cv", "cd", "k_area", "k_volume", "floor_y", "k_floor", "c_floor", "mu_floor",
                      "floor_damping_depth", "k_contact", "c_contact", "contact_damping_depth", "height_scale",
                      "normal_on", "gravity")
-SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling")
+SPHERE_PARAM_NAMES = ("radius", "inv_mass", "gravity_on", "k_coupling", "c_coupling", "half_x", "half_y", "half_z")
 
 
 @functools.cache
@@ -62,6 +62,11 @@ def roles(scalar) -> SimpleNamespace:
         gravity_on: scalar  # 1: gravity acts on it (the proxy hangs on its coupling instead)
         k_coupling: scalar  # virtual coupling to its target [N/m]
         c_coupling: scalar  # [N s/m]
+        # a capsule's half axis [m]: its segment runs from centre - half to centre + half (0 0 0: a sphere);
+        # three scalars, not a vec3, so that host code fills the struct from one row of numbers
+        half_x: scalar
+        half_y: scalar
+        half_z: scalar
 
     @wp.struct
     class Params:

@@ -755,6 +755,201 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     return f_points, f_sphere, contacts
 
 
+def segment_closest_to_point(a, b, x):
+    """The point of segment [a, b] nearest x."""
+    d = b - a
+    dd = float(d @ d)
+    s = min(max(float((x - a) @ d) / dd, 0.0), 1.0) if dd > 0.0 else 0.0
+    return a + s * d
+
+
+def segment_closest_to_segment(a, b, c, e):
+    """The point of segment [a, b] nearest segment [c, e] (Ericson 5.1.9; parallel segments: from the end a)."""
+    d1, d2, r = b - a, e - c, a - c
+    aa, ee, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    if aa <= 0.0:
+        return a.copy()
+    cc = float(d1 @ r)
+    if ee <= 0.0:
+        return a + min(max(-cc / aa, 0.0), 1.0) * d1
+    bb = float(d1 @ d2)
+    denom = aa * ee - bb * bb
+    s = min(max((bb * f - cc * ee) / denom, 0.0), 1.0) if denom > 0.0 else 0.0
+    t = (bb * s + f) / ee
+    if t < 0.0:
+        s = min(max(-cc / aa, 0.0), 1.0)
+    elif t > 1.0:
+        s = min(max((bb - cc) / aa, 0.0), 1.0)
+    return a + s * d1
+
+
+def segment_clip_over_face(a, b, p0, p1, p2):
+    """The part [p, q] of segment [a, b] that projects into triangle (p0, p1, p2), or None."""
+    n = np.cross(p1 - p0, p2 - p0)
+    lo, hi = 0.0, 1.0
+    for xi, xj in ((p0, p1), (p1, p2), (p2, p0)):
+        m = np.cross(n, xj - xi)
+        fa, fb = float((a - xi) @ m), float((b - xi) @ m)
+        if fa < 0.0 and fb < 0.0:
+            return None
+        if fa < 0.0:
+            lo = max(lo, fa / (fa - fb))
+        elif fb < 0.0:
+            hi = min(hi, fa / (fa - fb))
+    return None if lo > hi else (a + lo * (b - a), a + hi * (b - a))
+
+
+def segment_deepest_over_face(a, b, p0, p1, p2, nudge):
+    """The point of [a, b] that projects into triangle (p0, p1, p2) nearest its plane on the outer side: of the
+    clipped segment the end nearer the plane, or where it crosses the plane the crossing moved ``nudge`` out along
+    the normal; a where no point projects inside."""
+    clipped = segment_clip_over_face(a, b, p0, p1, p2)
+    if clipped is None:
+        return a.copy()
+    n = np.cross(p1 - p0, p2 - p0)
+    depth = [float((q - p0) @ n) for q in clipped]
+    k = 1 if depth[1] < depth[0] else 0
+    p, dp, q, dq = clipped[k], depth[k], clipped[1 - k], depth[1 - k]
+    if dp <= 0.0 < dq:
+        p = p + (dp / (dp - dq)) * (q - p) + nudge * n / np.linalg.norm(n)
+    return p
+
+
+def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_textured, height_img=None,
+                    normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
+                    feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT):
+    """A capsule (the segment [a, b] swept by ``radius``, translating at velocity u) vs. the object: docs/model.md
+    §5.11, written from its text. Against each feature (a face, a surface edge, a surface point) the capsule acts
+    as the sphere of its radius centred at the segment's point that counts for that feature (the deepest over a
+    face, the nearest to an edge or a point), with that sphere's face, edge and vertex rules of MODEL.md §5
+    (``textured_contact = "face_region"``). A segment of length 0 is :func:`sphere_contact`.
+
+    Returns (f_points (N, 3), f_capsule (3,), contacts) as :func:`sphere_contact`; each contact also has
+    ``centre``, the sphere centre used.
+    """
+    if feature_test not in FEATURE_TESTS:
+        raise ValueError(f"unknown feature_test {feature_test!r} (expected one of {FEATURE_TESTS})")
+    x, v = np.asarray(x, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    a, b, u = (np.asarray(z, dtype=np.float64) for z in (a, b, u))
+    tris = np.asarray(lattice["tris"])
+    tri_uv = np.asarray(lattice["tri_uv"])
+    topo = lattice.get("topology") or surface_topology(tris)
+    tri_textured = np.asarray(tri_textured, dtype=bool)
+    use_h = use_height and height_img is not None
+    use_n = use_normal and normal_img is not None
+    f_points, f_caps, contacts = np.zeros_like(x), np.zeros(3), []
+
+    def apply(kind, tri, normal, phi, pts, weights, v_feature, textured, centre):
+        vn = float((u - v_feature) @ normal)
+        fs = float(penalty_magnitude(k_contact, c_contact, phi, vn, contact_damping, damping_depth)) * normal
+        np.add.at(f_points, pts, -np.outer(weights, fs))
+        f_caps[:] += fs
+        contacts.append({"kind": kind, "textured": bool(textured), "tri": int(tri), "normal": normal,
+                         "phi": float(phi), "points": np.asarray(pts), "weights": np.asarray(weights),
+                         "force": fs, "centre": centre})
+
+    def contact_normal(f, n, uv):
+        if not (use_n and tri_textured[f]):
+            return n
+        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        tangent, bitangent = tangent_frame(*x[tris[f]], tri_uv[f], n)
+        nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n
+        return nc / np.linalg.norm(nc)
+
+    def face_phi(f, geometry):
+        p, n, _, c, _, ok, uv, delta = geometry
+        return radius - float((p - (c - delta * n)) @ contact_normal(f, n, uv)) if ok else -1e30
+
+    def face_geometry(f, p=None):
+        p0, p1, p2 = x[tris[f]]
+        if p is None and tri_textured[f] and (use_h or use_n):
+            # textured: of the clipped segment's two ends, the one of the larger penetration
+            clipped = segment_clip_over_face(a, b, p0, p1, p2)
+            if clipped is None:
+                p = a
+            else:
+                phis = [face_phi(f, face_geometry(f, q)) for q in clipped]
+                p = clipped[1] if phis[1] > phis[0] else clipped[0]
+        elif p is None:
+            p = segment_deepest_over_face(a, b, p0, p1, p2, coincide_tol)
+        n = np.cross(p1 - p0, p2 - p0)
+        n = n / np.linalg.norm(n)
+        dist = float((p - p0) @ n)
+        c = p - dist * n
+        bary = _plane_barycentric(p, p0[None], p1[None], p2[None])[0]
+        inside = bool(np.all(bary >= -BARY_TOL))
+        uv = bary @ tri_uv[f]
+        delta = 0.0
+        if use_h and inside and tri_textured[f]:
+            delta = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0
+        return p, n, dist, c, bary, inside and dist + delta > 0.0, uv, delta
+
+    # pruning only: a feature within the radius of the segment has a corner within the radius plus the longest
+    # triangle side of it
+    d_seg = b - a
+    s_pt = np.clip(((x - a) @ d_seg) / max(float(d_seg @ d_seg), 1e-300), 0.0, 1.0)
+    d_pt = np.linalg.norm(x - (a + s_pt[:, None] * d_seg), axis=1)
+    sides = np.linalg.norm(x[tris] - x[np.roll(tris, 1, axis=1)], axis=2)
+    reach = radius + float(sides.max())
+    near = d_pt < reach
+    faces = {f: face_geometry(f) for f in np.flatnonzero(near[tris].any(axis=1))}
+    candidates = [f for f in sorted(faces) if faces[f][5]]
+    for rank, f in enumerate(candidates):
+        p, n, dist, c, bary, _, uv, delta = faces[f]
+        if any(np.linalg.norm(faces[g][3] - c) <= coincide_tol for g in candidates[:rank]):
+            continue
+        nc = contact_normal(f, n, uv)
+        phi = radius - float((p - (c - delta * n)) @ nc)
+        if phi > 0.0:
+            apply("face", f, nc, phi, tris[f], bary, bary @ v[tris[f]], tri_textured[f] and (use_h or use_n), p)
+
+    def reports(p, f, feature):
+        """Triangle f's closest point to p lies on ``feature`` (and p's plane point is not inside f)."""
+        p0, p1, p2 = x[tris[f]]
+        if np.all(_plane_barycentric(p, p0[None], p1[None], p2[None])[0] >= -BARY_TOL):
+            return False
+        _, _, region = closest_points_triangles(p, p0[None], p1[None], p2[None])
+        reg = int(region[0])
+        if feature[0] == "vertex":
+            return 1 <= reg <= 3 and int(tris[f, reg - 1]) == feature[1]
+        if reg < 4:
+            return False
+        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
+        return (min(i, j), max(i, j)) == feature[1]
+
+    features = [("edge", e) for e in sorted(topo["edge_tris"])] + [("vertex", i) for i in sorted(topo["vertex_tris"])]
+    for feature in features:
+        kind, ident = feature
+        if not near[list(ident) if kind == "edge" else ident].any():
+            continue
+        around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
+        if kind == "edge":
+            i, j = ident
+            p = segment_closest_to_segment(a, b, x[i], x[j])
+            seg = x[j] - x[i]
+            t = float((p - x[i]) @ seg) / float(seg @ seg)
+            if not 0.0 < t < 1.0:
+                continue
+            q, pts, weights = x[i] + t * seg, np.array([i, j]), np.array([1.0 - t, t])
+        else:
+            p = segment_closest_to_point(a, b, x[ident])
+            q, pts, weights = x[ident], np.array([ident]), np.array([1.0])
+        gap = p - q
+        dist_q = float(np.linalg.norm(gap))
+        if dist_q >= radius or dist_q == 0.0:
+            continue
+        if not all(reports(p, f, feature) for f in around):
+            continue
+        if feature_test == "pseudo_normal":
+            if float(gap @ pseudo_normal(x, tris, around, feature)) <= 0.0:
+                continue
+        elif any(float(gap @ np.cross(*(x[tris[f, 1:]] - x[tris[f, 0]]))) < 0.0 for f in around):
+            continue
+        apply(kind, min(around), gap / dist_q, radius - dist_q, pts, weights, weights @ v[pts], False, p)
+
+    return f_points, f_caps, contacts
+
+
 # --------------------------------------------------------------------------------------------
 # section 6: scenes and integration
 # --------------------------------------------------------------------------------------------
@@ -774,7 +969,7 @@ SCENE_DEFAULTS = {
                 "textured_contact": "face_region", "damping_model": "linear",
                 "damping_depth": DAMPING_DEPTH_CONTACT},
     "sphere": {"enabled": True, "radius": 0.5, "mass": 1.0, "position": [-1.7, 2.5, 0.0],
-               "velocity": [0.0, 0.0, 0.0]},
+               "velocity": [0.0, 0.0, 0.0], "shape": "sphere", "half_length": 0.0, "axis": [1.0, 0.0, 0.0]},
     "texture": {"enabled": True, "faces": ["+y"], "height_map": "../textures/paper_slope_height.png",
                 "normal_map": "../textures/paper_slope_normal.png", "height_scale": 0.3, "use_height": True,
                 "use_normal": True},
@@ -871,6 +1066,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     ps = np.asarray(sph["position"], dtype=np.float64).copy()
     us = np.asarray(sph["velocity"], dtype=np.float64).copy()
     ms, radius = float(sph["mass"]), float(sph["radius"])
+    capsule = sph["shape"] == "capsule"
+    half = (float(sph["half_length"]) * np.asarray(sph["axis"], dtype=np.float64)
+            / np.linalg.norm(sph["axis"])) if capsule else np.zeros(3)
     mu = float(flo["friction"])
     damping_model = con["damping_model"]
     history = np.full((steps + 1, 6), np.nan)
@@ -890,17 +1088,24 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                 f[:, 1] += fn
                 if mu > 0.0:
                     f += floor_friction(vel, fn, mu, m, h)
-            if sphere_on:
+            if sphere_on and capsule:
+                fp, fsph, _ = capsule_contact(x, vel, lat, ps - half, ps + half, us, radius, con["stiffness"],
+                                              con["damping"], textured, height_img, normal_img,
+                                              float(tex["height_scale"]), bool(tex["use_height"]),
+                                              bool(tex["use_normal"]), feature_test=con["feature_test"],
+                                              contact_damping=damping_model, damping_depth=con["damping_depth"])
+            elif sphere_on:
                 fp, fsph, _ = sphere_contact(x, vel, lat, ps, us, radius, con["stiffness"], con["damping"],
                                              textured, height_img, normal_img, float(tex["height_scale"]),
                                              bool(tex["use_height"]), bool(tex["use_normal"]),
                                              feature_test=con["feature_test"],
                                              textured_contact=con["textured_contact"],
                                              contact_damping=damping_model, damping_depth=con["damping_depth"])
+            if sphere_on:
                 f += fp
                 fs += fsph
                 if flo["enabled"]:
-                    fn_s = floor_force(ps[1] - radius, us[1], flo["y"], flo["stiffness"], flo["damping"],
+                    fn_s = floor_force(ps[1] - radius - abs(half[1]), us[1], flo["y"], flo["stiffness"], flo["damping"],
                                        damping_model, flo["damping_depth"])
                     fs[1] += fn_s
                     if mu > 0.0:

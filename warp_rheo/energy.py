@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from .kernels.roles import SPHERE_PARAM_NAMES
+
 __all__ = ["EnergyMonitor", "ENERGY_MARGIN"]
 
 ENERGY_MARGIN = 0.5  # the energy may exceed its initial value by this fraction before a run is stopped
@@ -61,7 +63,7 @@ class EnergyMonitor:
         self.g = np.asarray(scene.simulation.gravity, dtype=np.float64)
         self.sphere_names = list(m.sphere_names)
         self.sphere_params = (m.sphere_params_np[self.world % m.sphere_params_np.shape[0]]
-                              if self.sphere_names else np.zeros((0, 5)))
+                              if self.sphere_names else np.zeros((0, len(SPHERE_PARAM_NAMES))))
         x = sim.points(self.world)
         heights = [-(x @ self.g)]
         if self.sphere_names:
@@ -122,7 +124,7 @@ class EnergyMonitor:
                 out["kinetic"] += 0.5 * ms * float(sqd[k] @ sqd[k])
                 out["gravity"] += grav_on * ms * (-float(sq[k] @ self.g) - self.gravity_ref)
                 if fl.enabled:
-                    out["floor"] += 0.5 * fl.stiffness * max(fl.y - (sq[k, 1] - r), 0.0) ** 2
+                    out["floor"] += 0.5 * fl.stiffness * max(fl.y - (sq[k, 1] - r - abs(p[6])), 0.0) ** 2
                 if k_couple > 0:
                     d = sq[k] - target[k]
                     out["coupling"] += 0.5 * k_couple * float(d @ d)

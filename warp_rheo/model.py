@@ -25,8 +25,8 @@ STRUCTURAL_KEYS = (
     "simulation.dt", "simulation.steps", "simulation.precision", "simulation.substeps",
     "simulation.edge_state_update", "simulation.integrator", "object.points_per_side", "object.mass_distribution",
     "material.voigt_damping", "material.paper_force_clamp", "material.shape_forces", "floor.enabled",
-    "sphere.enabled", "pointer.enabled", "contact.feature_test", "contact.damping_model",
-    "contact.textured_contact", "texture.faces",
+    "sphere.enabled", "pointer.enabled", "sphere.shape", "pointer.shape", "contact.feature_test",
+    "contact.damping_model", "contact.textured_contact", "texture.faces",
     "texture.height_map", "texture.normal_map",
 )
 
@@ -75,7 +75,7 @@ class Model:
     world_params: wp.array  # [W or 1] WorldParams
     sphere_params: wp.array  # [(W or 1) * S] SphereParams (one placeholder row where S = 0)
     world_params_np: np.ndarray  # the same on the host, a structured array [W or 1]
-    sphere_params_np: np.ndarray  # [W or 1, S, 5] float64, columns SPHERE_PARAM_NAMES
+    sphere_params_np: np.ndarray  # [W or 1, S, 8] float64, columns SPHERE_PARAM_NAMES
     geometry_rows: list[tuple]  # [G] (spacing [m], centre [m], mass [kg], a0) of each rest-state row
 
     def __post_init__(self):
@@ -220,16 +220,25 @@ def _world_param_row(s: Scene) -> dict:
     }
 
 
+def half_axis(body) -> np.ndarray:
+    """A capsule's half axis [m] (``half_length`` along the unit ``axis``); zeros for a sphere (docs/model.md §5.11)."""
+    if body.shape != "capsule":
+        return np.zeros(3)
+    axis = np.asarray(body.axis, dtype=np.float64)
+    return body.half_length * axis / np.linalg.norm(axis)
+
+
 def _sphere_rows(s: Scene) -> tuple[list[np.ndarray], list[tuple], list[tuple], list[str]]:
     rows, q, qd, names = [], [], [], []
     if s.sphere.enabled:
-        rows.append(np.array([s.sphere.radius, 1.0 / s.sphere.mass, 1.0, 0.0, 0.0]))
+        rows.append(np.array([s.sphere.radius, 1.0 / s.sphere.mass, 1.0, 0.0, 0.0, *half_axis(s.sphere)]))
         q.append(s.sphere.position)
         qd.append(s.sphere.velocity)
         names.append("sphere")
     if s.pointer.enabled:
         p = s.pointer
-        rows.append(np.array([p.radius, 1.0 / p.mass, 0.0, p.coupling_stiffness, p.coupling_damping]))
+        rows.append(np.array([p.radius, 1.0 / p.mass, 0.0, p.coupling_stiffness, p.coupling_damping,
+                              *half_axis(p)]))
         q.append(p.position)
         qd.append((0.0, 0.0, 0.0))
         names.append("pointer")
@@ -336,6 +345,8 @@ def features_of(scenes: list[Scene]) -> Features:
         floor=s.floor.enabled,
         friction=s.floor.enabled and any_(lambda x: x.floor.friction > 0),
         spheres=spheres,
+        capsules=any_(lambda x: (x.sphere.enabled and x.sphere.shape == "capsule")
+                      or (x.pointer.enabled and x.pointer.shape == "capsule")),
         textured=spheres > 0 and any_(lambda x: x.texture.enabled and (x.texture.use_height or x.texture.use_normal)),
         axial=s.material.voigt_damping == "axial",
         force_clamp=s.material.paper_force_clamp,

@@ -90,6 +90,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "mass": Field("float", 1.0, "positive", doc="[kg]"),
         "position": Field("vec3", (-1.7, 2.5, 0.0), doc="[m]"),
         "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s]"),
+        "shape": Field("str", "sphere", choices=("sphere", "capsule"),
+                       doc="the dropped body: a sphere, or a capsule (docs/model.md §5.11)"),
+        "half_length": Field("float", 0.0, "nonneg", doc="[m] a capsule's half axis length (radius excluded)"),
+        "axis": Field("vec3", (1.0, 0.0, 0.0), doc="a capsule's axis direction (fixed: the body translates)"),
     },
     "pointer": {
         "enabled": Field("bool", False),
@@ -99,6 +103,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "coupling_stiffness": Field("float", 2000.0, "nonneg", doc="k_vc [N/m]"),
         "coupling_damping": Field("float", 5.0, "nonneg", doc="c_vc [N s/m]"),
         "max_force": Field("float", 9.0, "positive", doc="[N] device limit"),
+        "shape": Field("str", "sphere", choices=("sphere", "capsule"),
+                       doc="the proxy: a sphere, or a capsule (a probe or a finger, docs/model.md §5.11)"),
+        "half_length": Field("float", 0.0, "nonneg", doc="[m] a capsule proxy's half axis length"),
+        "axis": Field("vec3", (0.0, 1.0, 0.0), doc="a capsule proxy's axis direction (fixed)"),
     },
     "texture": {
         "enabled": Field("bool", False),
@@ -290,6 +298,18 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
                 raise SceneError(f"texture.{key}: file not found: {p}")
         if not tex["faces"]:
             raise SceneError("texture.faces: an enabled texture needs at least one face")
+    for body in ("sphere", "pointer"):
+        b = v[body]
+        if b["shape"] == "capsule":
+            if not b["half_length"] > 0:
+                raise SceneError(f"{body}.half_length: a capsule needs a half length > 0, got {b['half_length']!r}")
+            if math.hypot(*b["axis"]) == 0:
+                raise SceneError(f"{body}.axis: a capsule's axis must not be the zero vector")
+            if b["enabled"] and v["contact"]["textured_contact"] == "nearest":
+                raise SceneError(f"{body}.shape: contact.textured_contact = \"nearest\" supports spheres only "
+                                 "(its inside test needs one centre); use \"face_region\" with a capsule")
+        elif b["half_length"] != 0:
+            raise SceneError(f"{body}.half_length: only a capsule has one (set {body}.shape = \"capsule\")")
     if v["material"]["kv"] == 0 and v["material"]["cv"] == 0:
         raise SceneError("material.kv, material.cv: an edge needs kv > 0 or cv > 0")
 

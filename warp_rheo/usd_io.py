@@ -7,7 +7,7 @@ A stage written by ``warp-rheo run SCENE --usd FILE --usd-every K`` holds::
     /World/Object/Surface          Mesh: the surface triangles (topology once), points and extent every K steps,
                                    ``st`` (faceVarying), and per-point primvars (see below)
     /World/Object/Volume           TetMesh on the same points (invisible by default: it hides the surface)
-    /World/Sphere, /World/Pointer  Sphere with a time-sampled ``xformOp:translate``
+    /World/Sphere, /World/Pointer  Sphere (or Capsule) with a time-sampled ``xformOp:translate``
     /World/Floor                   Mesh quad at ``floor.y``
     /World/Looks/*                 UsdPreviewSurface materials: the textured faces read the normal map (``normal``)
                                    and the height map (``displacement``), copied next to the stage
@@ -923,17 +923,32 @@ def _author_materials(stage, scene: Scene, tex: dict[str, str | None], sphere_na
 
 
 def _author_spheres(stage, names: list[str], scene: Scene, looks: dict) -> list:
-    """The sphere and the pointer, each a Sphere with an ``xformOp:translate``; returns those attributes."""
-    from pxr import UsdGeom, UsdShade, Vt
+    """The sphere and the pointer, each a Sphere (or a Capsule along its axis: a Y capsule and a fixed
+    ``xformOp:orient``) with a time-sampled ``xformOp:translate``; returns those attributes."""
+    from pxr import Gf, UsdGeom, UsdShade, Vt
 
     out = []
     for name in names:
-        sphere = UsdGeom.Sphere.Define(stage, f"{WORLD}/{name.capitalize()}")
-        r = float(getattr(scene, name).radius)
-        sphere.CreateRadiusAttr(r)
-        sphere.CreateExtentAttr(Vt.Vec3fArray([(-r, -r, -r), (r, r, r)]))
-        UsdShade.MaterialBindingAPI.Apply(sphere.GetPrim()).Bind(looks[name])
-        out.append(sphere.AddTranslateOp().GetAttr())
+        body = getattr(scene, name)
+        r = float(body.radius)
+        path = f"{WORLD}/{name.capitalize()}"
+        if body.shape == "capsule":
+            half = float(body.half_length)
+            prim = UsdGeom.Capsule.Define(stage, path)
+            prim.CreateAxisAttr(UsdGeom.Tokens.y)
+            prim.CreateHeightAttr(2.0 * half)
+            prim.CreateRadiusAttr(r)
+            prim.CreateExtentAttr(Vt.Vec3fArray([(-r, -r - half, -r), (r, r + half, r)]))
+            translate = prim.AddTranslateOp().GetAttr()
+            axis = Gf.Vec3d(*body.axis).GetNormalized()
+            prim.AddOrientOp().Set(Gf.Quatf(Gf.Rotation(Gf.Vec3d(0, 1, 0), axis).GetQuat()))
+        else:
+            prim = UsdGeom.Sphere.Define(stage, path)
+            prim.CreateRadiusAttr(r)
+            prim.CreateExtentAttr(Vt.Vec3fArray([(-r, -r, -r), (r, r, r)]))
+            translate = prim.AddTranslateOp().GetAttr()
+        UsdShade.MaterialBindingAPI.Apply(prim.GetPrim()).Bind(looks[name])
+        out.append(translate)
     return out
 
 
