@@ -16,7 +16,7 @@ import numpy as np
 from ..log import get_logger
 from .mesh import MeshError, SourceMesh
 
-__all__ = ["Voxels", "voxelize", "grid_for", "largest_component", "make_manifold", "block_is_manifold",
+__all__ = ["Voxels", "voxelize", "inside_cells", "grid_for", "largest_component", "make_manifold", "block_is_manifold",
            "estimate_cell_bytes", "BAD_BLOCK", "BLOCK_FILL"]
 
 _log = get_logger(__name__)
@@ -278,6 +278,28 @@ def largest_component(mask: np.ndarray) -> tuple[np.ndarray, int]:
 
 # ---------------------------------------------------------------- voxelize
 
+def inside_cells(mesh: SourceMesh, spacing: float, counts, origin, center, device: str = "cpu",
+                 accuracy: float = 2.0) -> np.ndarray:
+    """[cz, cy, cx] bool: the cells of the grid (``counts`` = (cx, cy, cz) cubes of side ``spacing`` from
+    ``origin``) whose centre has generalised winding number >= 0.5 (Warp's fast winding number, one thread per
+    cell; the mesh is shifted by ``center`` so float32 keeps its precision far from the origin)."""
+    from .._warp import wp
+    from ._kernels import cells_inside
+
+    cx, cy, cz = (int(c) for c in counts)
+    n_cells = cx * cy * cz
+    rel = (mesh.vertices - center).astype(np.float32)
+    diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    with wp.ScopedDevice(device):
+        wmesh = wp.Mesh(points=wp.array(rel, dtype=wp.vec3), indices=wp.array(mesh.faces.astype(np.int32).ravel(),
+                        dtype=wp.int32), support_winding_number=True)
+        out = wp.zeros(n_cells, dtype=wp.uint8)
+        o = (np.asarray(origin) - center).astype(np.float32)
+        wp.launch(cells_inside, dim=n_cells, inputs=[wmesh.id, wp.vec3(*o), float(spacing), cx, cy, 4.0 * diag + 1.0,
+                                                     float(accuracy)], outputs=[out])
+        return out.numpy().astype(bool).reshape(cz, cy, cx)
+
+
 def voxelize(mesh: SourceMesh, spacing: float | None = None, cells: int | None = None, device: str = "cpu",
              accuracy: float = 2.0, available: dict | None = None) -> Voxels:
     """Voxelise a closed mesh into cubes of side h.
@@ -293,9 +315,6 @@ def voxelize(mesh: SourceMesh, spacing: float | None = None, cells: int | None =
     Raises:
         MeshError: fewer than 2 cells across an axis, no cell inside, or a lattice that would not fit in memory.
     """
-    from .._warp import wp
-    from ._kernels import cells_inside
-
     label = mesh.label
     h, (cx, cy, cz), origin, center = grid_for(mesh, spacing, cells)
     n_cells = cx * cy * cz
@@ -303,17 +322,7 @@ def voxelize(mesh: SourceMesh, spacing: float | None = None, cells: int | None =
     if n_cells >= 2**31:
         raise MeshError(f"{label}: a grid of {n_cells:,} cells is more than one launch can index; use a coarser "
                         "resolution")
-    # the mesh relative to the grid centre, so float32 keeps its precision far from the origin
-    rel = (mesh.vertices - center).astype(np.float32)
-    diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
-    with wp.ScopedDevice(device):
-        wmesh = wp.Mesh(points=wp.array(rel, dtype=wp.vec3), indices=wp.array(mesh.faces.astype(np.int32).ravel(),
-                        dtype=wp.int32), support_winding_number=True)
-        out = wp.zeros(n_cells, dtype=wp.uint8)
-        o = (origin - center).astype(np.float32)
-        wp.launch(cells_inside, dim=n_cells, inputs=[wmesh.id, wp.vec3(*o), float(h), cx, cy, 4.0 * diag + 1.0,
-                                                     float(accuracy)], outputs=[out])
-        inside = out.numpy().astype(bool).reshape(cz, cy, cx)
+    inside = inside_cells(mesh, h, (cx, cy, cz), origin, center, device=device, accuracy=accuracy)
     if not inside.any():
         raise MeshError(f"{label}: no cell centre lies inside the mesh at spacing {h:.4g} m; use a finer resolution")
     mask, filled, removed = inside, 0, 0
