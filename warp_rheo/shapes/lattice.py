@@ -279,8 +279,10 @@ def build_mesh_lattice(mesh: SourceMesh, spacing: float | None = None, cells: in
 
 
 def _relax(lat: MeshLattice, sv: np.ndarray, disp: np.ndarray, h: float, min_vol: float, strict: bool, label: str):
-    """Points + alpha * disp with alpha in [0, 1] per surface point: 1 where every tet stays negative and
-    |V| > min_vol h^3, halved (10 times, then 0) for the points of the tets that fail."""
+    """Points + alpha * disp with alpha in [0, 1] per surface point: 1 where every tet stays negative with
+    |V| > min_vol h^3; in each round, of every failing tet the point moving farthest has its move halved (20 rounds),
+    then every moving point of a tet still failing goes back to the voxel surface (alpha = 0 is the voxel lattice,
+    valid)."""
     tets = lat.tets
     base = lat.points
     limit = -min_vol * h**3  # tets keep the builder's negative sign
@@ -296,6 +298,7 @@ def _relax(lat: MeshLattice, sv: np.ndarray, disp: np.ndarray, h: float, min_vol
     pos_of[sv] = np.arange(len(sv))
     first_bad = None
     round_ = 0
+    dnorm = np.linalg.norm(disp, axis=1)
     while True:
         a = np.zeros(len(base))
         a[sv] = alpha
@@ -309,13 +312,21 @@ def _relax(lat: MeshLattice, sv: np.ndarray, disp: np.ndarray, h: float, min_vol
             if strict:
                 raise MeshError(f"{label}: snapping the surface onto the mesh would invert or flatten {first_bad} tets "
                                 f"(|V| <= {min_vol:g} h^3); use a finer resolution or snap = false")
-        pts = np.unique(tt[bad].ravel())
-        pts = pos_of[pts[surf[pts]]]
-        pts = pts[alpha[pts] > 0]
+        if round_ < 20:
+            # the moving point of each failing tet that moves farthest goes half way back
+            bt = tt[bad]
+            pos = pos_of[bt]  # [B, 4], -1 for interior points
+            step = np.where(pos >= 0, alpha[np.maximum(pos, 0)] * dnorm[np.maximum(pos, 0)], 0.0)
+            pick = pos[np.arange(len(bt)), np.argmax(step, 1)]
+            pts = np.unique(pick[step.max(1) > 0])
+        else:
+            pts = np.unique(pos_of[tt[bad].ravel()])
+            pts = pts[(pts >= 0)]
+            pts = pts[alpha[pts] > 0]
         if len(pts) == 0:  # pragma: no cover - alpha = 0 restores the voxel lattice, whose tets are all valid
             raise MeshError(f"{label}: snapping left {int(bad.sum())} inverted tets")
-        # halve the move of every point of a failing tet, 10 times; then put them back on the voxel surface
-        alpha[pts] = alpha[pts] * 0.5 if round_ < 10 else 0.0
+        # halve those moves, 20 rounds; after that put every point of a failing tet back on the voxel surface
+        alpha[pts] = alpha[pts] * 0.5 if round_ < 20 else 0.0
         round_ += 1
     full_moves = disp.any(1)
     return new, {"relaxed": int((full_moves & (alpha < 1.0)).sum()), "kept": int((full_moves & (alpha == 0)).sum()),
