@@ -357,7 +357,8 @@ def test_uv_from_source_mesh():
 # ---------------------------------------------------------------- files and bad input
 
 def _write_obj(path, v, f):
-    lines = [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    lines = [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in v]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
     path.write_text("\n".join(lines) + "\n")
     return path
 

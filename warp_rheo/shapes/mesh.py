@@ -114,7 +114,7 @@ def mesh_from_arrays(vertices, faces, uv=None, name: str = "mesh", path: str = "
         _fail(label, f"a triangle refers to a vertex outside 0..{len(v) - 1}")
     if not np.all(np.isfinite(v)):
         bad = int((~np.isfinite(v)).any(1).sum())
-        _fail(label, f"{bad} vertices are NaN or infinite")
+        _fail(label, f"{bad} vertices are NaN or infinite" if bad > 1 else "a vertex is NaN or infinite")
     used = np.unique(f)
     v_used = v[used]
     if uv is not None and not np.all(np.isfinite(uv)):
