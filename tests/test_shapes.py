@@ -146,6 +146,21 @@ def test_random_masks_give_closed_manifold_surfaces():
         _check_lattice_against_tets(lat)
 
 
+def test_no_cell_inside_is_refused():
+    outer = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    inner = trimesh.creation.icosphere(subdivisions=3, radius=0.95)
+    v = np.concatenate([outer.vertices, inner.vertices])
+    f = np.concatenate([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])  # a hollow shell 0.05 m thick
+    shell = mesh_from_arrays(v, f, name="shell")
+    assert shell.volume == pytest.approx(4 / 3 * math.pi * (1 - 0.95**3), rel=0.02)
+    with pytest.raises(MeshError, match="shell: no cell centre lies inside the mesh"):
+        voxelize(shell, cells=4)
+    vox = voxelize(shell, cells=40)  # fine enough: a hollow ball, its cavity a second closed surface
+    lat = lattice_from_mask(vox.mask, vox.spacing, vox.origin)
+    adj = surface_adjacency(lat)
+    assert len(adj["svert"]) - len(adj["sedge"]) + len(lat.tris) == 4  # two spheres
+
+
 def test_largest_component_is_face_connected():
     m = np.zeros((4, 4, 8), bool)
     m[1:3, 1:3, 0:3] = True  # 12 cells
@@ -268,6 +283,15 @@ def test_example_objects_closed_outward_genus(name, snap):
             assert np.all(pad[ijk[:, 2], ijk[:, 1], ijk[:, 0]] == want)
     else:
         assert lat.snap["moved"] > 0
+        # the snapped surface faces the way the source does: every triangle's normal against the source face's
+        # normal at its centroid's closest point
+        from warp_rheo.shapes.lattice import closest_points
+
+        _, f, _ = closest_points(m, P[T].mean(1))
+        src = np.cross(m.vertices[m.faces[f, 1]] - m.vertices[m.faces[f, 0]],
+                       m.vertices[m.faces[f, 2]] - m.vertices[m.faces[f, 0]])
+        n = np.cross(P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]])
+        assert np.all(np.einsum("ij,ij->i", n, src) > 0)
     assert np.all(np.isfinite(lat.tri_uv)) and lat.tri_uv.min() >= -1e-9 and lat.tri_uv.max() <= 1 + 1e-9
 
 
@@ -372,6 +396,22 @@ def test_file_formats_round_trip(tmp_path):
         m = load_mesh(p)
         assert len(m.faces) == 12 and len(m.vertices) == 8
         assert m.volume == pytest.approx(6.0) and np.allclose(m.bounds, ref.bounds)
+
+
+def test_glb_scene_is_concatenated_with_transforms(tmp_path):
+    a = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    b = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    scene = trimesh.Scene()
+    scene.add_geometry(a, node_name="a", transform=trimesh.transformations.translation_matrix([-2.0, 0, 0]))
+    scene.add_geometry(b, node_name="b", transform=trimesh.transformations.translation_matrix([2.0, 0, 0]))
+    p = tmp_path / "two.glb"
+    scene.export(p)
+    m = load_mesh(p)
+    assert len(m.faces) == len(a.faces) + len(b.faces)
+    assert m.bounds[0][0] == pytest.approx(-2.5) and m.bounds[1][0] == pytest.approx(2.5)
+    assert m.volume == pytest.approx(a.volume + b.volume)
+    vox = voxelize(m, spacing=0.25)
+    assert vox.removed > 0 and vox.volume == pytest.approx(1.0)  # the larger piece, the box, is kept
 
 
 def test_inward_mesh_is_turned_outward(tmp_path):
