@@ -529,6 +529,13 @@ def test_bad_resolutions(tmp_path):
         voxelize(m, cells=8, available={"host": 1000})
     with pytest.raises(MeshError, match=r"cube\.obj: .*lattice of 512 active cells.* more than the"):
         voxelize(m, cells=8, available={"host": 60_000})
+    from warp_rheo.shapes.voxel import _check_memory, estimate_cell_bytes
+
+    with pytest.raises(MeshError, match=r"cube\.obj: a lattice of 512 active cells .* of memory on cuda:0, more than"):
+        _check_memory("cube.obj", 512, 512, 0.125, "cuda:0", {"host": 10**12, "device": 1000})
+    host_cpu, dev_cpu = estimate_cell_bytes("cpu")
+    host_gpu, dev_gpu = estimate_cell_bytes("cuda:0")
+    assert dev_cpu == 0 and host_cpu > host_gpu > 0 and dev_gpu > 0
     with pytest.raises(MeshError, match=r"cube\.obj: give either a spacing or a number of cells"):
         voxelize(m)
     with pytest.raises(MeshError, match=r"cube\.obj: spacing = -1"):

@@ -86,12 +86,13 @@ def grid_for(mesh: SourceMesh, spacing: float | None = None, cells: int | None =
 
 # ---------------------------------------------------------------- memory
 
-_CELL_BYTES: dict[str, float] = {}
+_CELL_BYTES: dict[str, tuple[float, float]] = {}
 
 
-def estimate_cell_bytes(device: str = "cpu") -> float:
-    """Bytes of host memory (plus device memory on the CPU) a simulated lattice needs per cell, from
-    ``warp_rheo.memory.estimate_bytes`` of two box scenes (the slope, so fixed costs drop out)."""
+def estimate_cell_bytes(device: str = "cpu") -> tuple[float, float]:
+    """(host, device) bytes a simulated lattice needs per cell, the slope of ``warp_rheo.memory.estimate_bytes``
+    between two box scenes (so fixed costs drop out). On the CPU the Warp arrays are host memory: (host + device,
+    0)."""
     key = "cuda" if str(device).startswith("cuda") else "cpu"
     if key not in _CELL_BYTES:
         from ..memory import estimate_bytes
@@ -100,9 +101,10 @@ def estimate_cell_bytes(device: str = "cpu") -> float:
         est = []
         for n in (17, 33):
             s = scene_from_dict({"object": {"points_per_side": [n, n, n]}})
-            e = estimate_bytes(s, steps=1, device="cpu" if key == "cpu" else None)
-            est.append(e["host"] + (e["device"] if key == "cpu" else 0))
-        _CELL_BYTES[key] = (est[1] - est[0]) / (32**3 - 16**3)
+            e = estimate_bytes(s, steps=1, device="cpu" if key == "cpu" else "cuda")
+            est.append((e["host"] + e["device"], 0) if key == "cpu" else (e["host"], e["device"]))
+        cells = 32**3 - 16**3
+        _CELL_BYTES[key] = ((est[1][0] - est[0][0]) / cells, (est[1][1] - est[0][1]) / cells)
     return _CELL_BYTES[key]
 
 
@@ -110,18 +112,29 @@ _GRID_BYTES = 1 + 1 + 1 + 8 + 8  # per grid cell: mask, padded mask, block code,
 
 
 def _check_memory(label: str, n_cells: int, active: int | None, h: float, device: str, available: dict | None):
+    """Refuse a grid (active None) or a lattice of ``active`` cells that needs more memory than is available."""
     from ..memory import HEADROOM, available_bytes, format_bytes
 
-    avail = available_bytes(None) if available is None else available
+    if available is None:
+        try:
+            avail = available_bytes(device if str(device).startswith("cuda") and active is not None else None)
+        except Exception:  # a device that cannot be asked: check the host only
+            avail = available_bytes(None)
+    else:
+        avail = available
+    host_cell, dev_cell = estimate_cell_bytes(device) if active is not None else (0.0, 0.0)
+    what = (f"a grid of {n_cells:,} cells" if active is None
+            else f"a lattice of {active:,} active cells (grid of {n_cells:,})")
+    need = _GRID_BYTES * n_cells + host_cell * (active or 0)
     host = avail.get("host")
-    if host is None:
-        return
-    need = _GRID_BYTES * n_cells + (0 if active is None else estimate_cell_bytes(device) * active)
-    if need > HEADROOM * host:
-        what = (f"a grid of {n_cells:,} cells" if active is None
-                else f"a lattice of {active:,} active cells (grid of {n_cells:,})")
+    if host is not None and need > HEADROOM * host:
         raise MeshError(f"{label}: {what} at spacing {h:.4g} m needs about {format_bytes(need)} of memory, more "
                         f"than the {format_bytes(host)} available; use a coarser resolution")
+    dev = avail.get("device")
+    need_dev = dev_cell * (active or 0)
+    if dev is not None and need_dev > HEADROOM * dev:
+        raise MeshError(f"{label}: {what} at spacing {h:.4g} m needs about {format_bytes(need_dev)} of memory on "
+                        f"{device}, more than its {format_bytes(dev)} free; use a coarser resolution")
 
 
 # ---------------------------------------------------------------- the 2x2x2 block rule
