@@ -263,6 +263,8 @@ def build_mesh_lattice(mesh: SourceMesh, spacing: float | None = None, cells: in
         new, stats = _relax(lat, sv, disp, h, min_tet_volume, strict=(snap == "strict"), label=mesh.label)
         stats.update(points=int(len(sv)), moved=int(moving.sum()), max_distance=float(dist.max(initial=0.0)),
                      mean_distance=float(dist.mean()) if len(dist) else 0.0)
+        for k in ("max_distance", "mean_distance", "max_residual", "mean_residual"):
+            stats[k] /= h  # in units of h
         lat.points = new
         lat.snap = stats
         if stats["relaxed"]:
@@ -329,5 +331,11 @@ def _relax(lat: MeshLattice, sv: np.ndarray, disp: np.ndarray, h: float, min_vol
         alpha[pts] = alpha[pts] * 0.5 if round_ < 20 else 0.0
         round_ += 1
     full_moves = disp.any(1)
+    residual = (1.0 - alpha) * dnorm  # how far each surface point stays from the mesh
+    e = lat.edges
     return new, {"relaxed": int((full_moves & (alpha < 1.0)).sum()), "kept": int((full_moves & (alpha == 0)).sum()),
-                 "bad_tets_unrelaxed": first_bad or 0}
+                 "bad_tets_unrelaxed": first_bad or 0,
+                 "max_residual": float(residual.max(initial=0.0)), "mean_residual": float(residual.mean()) if len(
+                     residual) else 0.0,
+                 "min_tet_volume": float(-tet_signed_volumes(new, tets).max() / h**3),
+                 "min_edge": float(np.linalg.norm(new[e[:, 1]] - new[e[:, 0]], axis=1).min() / h)}
