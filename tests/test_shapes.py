@@ -473,6 +473,44 @@ def test_usd_mesh_prim(tmp_path):
     assert lat.tri_uv.min() >= 0 and lat.tri_uv.max() <= 1
 
 
+def test_usd_polygons_fanned_with_vertex_uv_and_left_handed(tmp_path, caplog):
+    import logging
+
+    from pxr import Sdf, Usd, UsdGeom
+
+    caplog.set_level(logging.INFO, logger="warp_rheo")
+
+    k = 5  # a pentagonal prism: two pentagons and five quads
+    ang = 2 * math.pi * np.arange(k) / k
+    ring = np.stack([np.cos(ang), np.sin(ang)], 1)
+    pts = [(x, y, 0.0) for x, y in ring] + [(x, y, 1.0) for x, y in ring]
+    polys = [list(range(k))[::-1], list(range(k, 2 * k))]
+    polys += [[i, (i + 1) % k, k + (i + 1) % k, k + i] for i in range(k)]
+    for left in (False, True):
+        path = tmp_path / f"prism{int(left)}.usda"
+        stage = Usd.Stage.CreateNew(str(path))
+        mesh = UsdGeom.Mesh.Define(stage, "/Prism")
+        mesh.CreatePointsAttr(pts)
+        mesh.CreateFaceVertexCountsAttr([len(q) for q in polys])
+        wound = [q[::-1] for q in polys] if left else polys  # left-handed: the same faces listed clockwise
+        mesh.CreateFaceVertexIndicesAttr([i for q in wound for i in q])
+        if left:
+            mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+        st = UsdGeom.PrimvarsAPI(mesh.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                               UsdGeom.Tokens.vertex)
+        st.Set([(0.5 + 0.5 * p[0], p[2]) for p in pts])
+        stage.GetRootLayer().Save()
+        caplog.clear()
+        m = load_mesh(path)
+        assert "wound inward" not in caplog.text  # the orientation attribute was read, not guessed
+        assert len(m.faces) == 2 * (k - 2) + 2 * k
+        area = 0.5 * k * math.sin(2 * math.pi / k)
+        assert m.volume == pytest.approx(area)
+        # the uv of every corner is the primvar of its vertex
+        corner = m.vertices[m.faces]
+        assert np.allclose(m.uv, np.stack([0.5 + 0.5 * corner[..., 0], corner[..., 2]], -1), atol=1e-6)
+
+
 def _box_parts():
     b = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     return np.asarray(b.vertices), np.asarray(b.faces)
