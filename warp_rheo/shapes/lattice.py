@@ -122,23 +122,25 @@ def _masked_lattice(mask: np.ndarray, h: float, offset: np.ndarray, extra: dict)
     nx, ny, nz = dims
     stride = (1, nx, nx * ny)
     n = (nx, ny, nz)
+    it = np.int32 if nx * ny * nz < 2**31 else np.int64  # grid point indices (int32 halves the memory traffic)
     # ---- tets of the active cells, in grid point indices
-    z, y, x = np.nonzero(mask)
+    z, y, x = (a.astype(it) for a in np.nonzero(mask))
     base = (z * ny + y) * nx + x
     odd = ((x ^ y ^ z) & 1).astype(bool)
-    off = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in _CORNERS], dtype=np.int64)
-    tets = base[:, None, None] + np.where(odd[:, None, None], off[np.array(_ODD_SPLIT)], off[np.array(_EVEN_SPLIT)])
+    off = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in _CORNERS], dtype=it)
+    tets = np.where(odd[:, None, None], off[np.array(_ODD_SPLIT)], off[np.array(_EVEN_SPLIT)])
+    tets += base[:, None, None]
     tets = tets.reshape(-1, 4)
     used = np.zeros(nx * ny * nz, dtype=bool)
     used[tets.ravel()] = True
     grid_index = np.flatnonzero(used)
-    remap = np.full(nx * ny * nz, -1, dtype=np.int64)
-    remap[grid_index] = np.arange(len(grid_index))
+    remap = np.full(nx * ny * nz, -1, dtype=np.int32)  # compacted indices: int32 like the Lattice's arrays
+    remap[grid_index] = np.arange(len(grid_index), dtype=np.int32)
     points = _grid_points(grid_index, dims, h, offset)
     p = np.pad(mask, 1)  # p[z + 1, y + 1, x + 1] = cell (x, y, z); outside the grid inactive
 
     def flat(zz, yy, xx):
-        return (zz * ny + yy) * nx + xx
+        return (zz.astype(it) * ny + yy.astype(it)) * nx + xx.astype(it)
 
     # ---- axis edges: an edge is kept when any of the (up to) 4 cells around it is active
     edge_parts = []
@@ -197,8 +199,7 @@ def _masked_lattice(mask: np.ndarray, h: float, offset: np.ndarray, extra: dict)
     tri_face = np.concatenate(face_parts)
     tets = remap[tets]
     tri_uv = _uv(points, tri_face // 2, tris)
-    return MeshLattice(dims, h, points, edges.astype(np.int32), tets.astype(np.int32), tris.astype(np.int32), tri_face,
-                       tri_uv, grid_index=grid_index, **extra)
+    return MeshLattice(dims, h, points, edges, tets, tris, tri_face, tri_uv, grid_index=grid_index, **extra)
 
 
 def closest_points(mesh: SourceMesh, points: np.ndarray, device: str = "cpu"):
