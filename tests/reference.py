@@ -958,7 +958,10 @@ SCENE_DEFAULTS = {
     "simulation": {"dt": 1e-3, "steps": 1000, "precision": "float32", "gravity": [0.0, -9.8, 0.0],
                    "substeps": 1, "edge_state_update": "start_of_step"},
     "object": {"points_per_side": [6, 6, 6], "spacing": 0.6, "center": [-1.0, 0.0, 0.0], "mass": 100.0,
-               "mass_distribution": "equal"},
+               "mass_distribution": "equal",
+               # a mesh object (issue 18): the reference takes its lattice from simulate(lattice=...)
+               "mesh": None, "prim": "", "translate": [0.0, 0.0, 0.0], "rotate": [0.0, 0.0, 0.0],
+               "scale": [1.0, 1.0, 1.0], "cells": 0, "snap_surface": True},
     "material": {"kv": 1000.0, "cv": 0.8, "cd": 100000.0, "a0": 0.5, "k_area": 100.0, "k_volume": 100.0,
                  "voigt_damping": "paper", "paper_force_clamp": False, "shape_forces": "unit"},
     "floor": {"enabled": True, "y": -2.0, "stiffness": 1.0e5, "damping": 1.0e2, "friction": 0.0,
@@ -1006,7 +1009,7 @@ def _load_textures(scene, scene_path):
     return height, cv2.cvtColor(normal, cv2.COLOR_BGR2RGB)
 
 
-def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_step=None):
+def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_step=None, lattice=None):
     """Run a scene in float64 with the semi-implicit Euler of MODEL.md section 6.
 
     Every force is evaluated from the start-of-step state; then v += dt (f / m + g), x += dt v for
@@ -1021,6 +1024,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
         textures: optional (height uint8 (H, W), normal uint8 (H, W, 3) RGB) used instead of the files.
         on_step: optional observer called after every step as on_step(step, state) with state a dict of
             ``points``, ``velocities``, ``voigt_fraction``, ``sphere`` (6,) and ``masses``; it must not modify them.
+        lattice: the object's lattice instead of the box of ``object.points_per_side`` (a mesh object, issue 18):
+            a dict of ``points`` (N, 3) rest positions, ``edges``, ``tets`` (MODEL.md's vertex order), ``tris``
+            (outward), ``tri_face`` (F,) labels "+y" ..., ``tri_uv`` (F, 3, 2); required with ``object.mesh``.
 
     Returns:
         dict: ``sphere`` (steps + 1, 6) [x y z vx vy vz] (NaN when the sphere is disabled),
@@ -1039,7 +1045,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
         raise ValueError(f"unknown edge_state_update {sim['edge_state_update']!r}")
     end_of_step = sim["edge_state_update"] == "end_of_step"
 
-    lat = build_lattice(*obj["points_per_side"], obj["spacing"], obj["center"])
+    if lattice is None and obj["mesh"]:
+        raise ValueError("a mesh object: pass its lattice (simulate(..., lattice=...))")
+    lat = build_lattice(*obj["points_per_side"], obj["spacing"], obj["center"]) if lattice is None else lattice
     edges, tets, tris = lat["edges"], lat["tets"], lat["tris"]
     x = lat["points"].copy()
     vel = np.zeros_like(x)

@@ -34,7 +34,7 @@ def plastic_deformation(sim, world: int = 0) -> dict[str, np.ndarray | float]:
     m = sim.model
     scene = m.scenes[world]
     lat = m.lattice
-    rest = (lat.points - lat.points.mean(0)) / lat.spacing * scene.object.spacing + np.asarray(scene.object.center)
+    rest = m.rest_points(world)
     e = edge_plastic_elongation(sim.points(world), sim.voigt_fraction(world), lat.edges, rest, scene.material.a0)
     p = point_plastic_deformation(e, lat.edges, lat.point_count)
     return {"edge": e, "point": p, "max": float(np.abs(e).max()) if len(e) else 0.0}

@@ -7,6 +7,7 @@ between worlds and [1, ...] (broadcast) when every world shares them. A single r
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,8 @@ STRUCTURAL_KEYS = (
     "simulation.edge_state_update", "simulation.integrator", "object.points_per_side", "object.mass_distribution",
     "material.voigt_damping", "material.paper_force_clamp", "material.shape_forces", "floor.enabled",
     "sphere.enabled", "pointer.enabled", "sphere.shape", "pointer.shape", "contact.feature_test",
-    "contact.damping_model", "contact.textured_contact", "texture.faces",
+    "contact.damping_model", "contact.textured_contact", "texture.faces", "object.mesh", "object.prim",
+    "object.translate", "object.rotate", "object.scale", "object.cells", "object.snap_surface",
     "texture.height_map", "texture.normal_map",
 )
 
@@ -99,6 +101,10 @@ class Model:
     def scene(self) -> Scene:
         return self.scenes[0]
 
+    def rest_points(self, world: int = 0) -> np.ndarray:
+        """World ``world``'s rest positions [N, 3] float64 [m] (the lattice at its spacing and centre)."""
+        return _world_points(self.lattice, *_geometry_key(self.scenes[world], self.lattice)[:2])
+
     @property
     def counts(self) -> dict[str, int]:
         return self.lattice.counts
@@ -122,6 +128,9 @@ class Model:
 
         if min(self.lattice.dims) < 2:
             return None, "the lattice has fewer than 2 points along an axis"
+        mask = getattr(self.lattice, "cell_mask", None)
+        if mask is not None and not mask.all():
+            return None, "the object is not a box (a mesh object's cells: docs/shapes.md)"
         rows = np.array([cell_rest_constants(spacing, a0) for spacing, _, _, a0 in self.geometry_rows])
         assert rows.shape[1] == REST_COUNT
         dev = self._lattice_rest_deviation(rows)
@@ -272,7 +281,7 @@ def _load_images(tex, scalar):
     return height.astype(np.float64), normal.astype(np.float64)
 
 
-def _rest_state(lat: Lattice, rows: list[tuple], unit: np.ndarray, mass_distribution: str, scalar, device) -> dict:
+def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar, device) -> dict:
     """Topology uploads and the rest state of each geometry row (spacing, centre, mass, a0), computed on device."""
     from .kernels.rest import rest_kernels
 
@@ -282,7 +291,7 @@ def _rest_state(lat: Lattice, rows: list[tuple], unit: np.ndarray, mass_distribu
     E, F, T = len(lat.edges), len(lat.tris), len(lat.tets)
     pts = np.empty((G, N, 3), dtype=np_scalar)
     for g, (spacing, center, _, _) in enumerate(rows):
-        pts[g] = unit * spacing + np.asarray(center)
+        pts[g] = _world_points(lat, spacing, center)
     out = {
         "edge_indices": wp.array(lat.edges, dtype=wp.int32, device=device),
         "tri_indices": wp.array(lat.tris, dtype=wp.int32, device=device),
@@ -332,6 +341,45 @@ def _feature_maps(lat: Lattice, surf: dict) -> tuple[np.ndarray, np.ndarray]:
     return tri_sedge, point_svert
 
 
+def object_lattice(scene: Scene, device=None) -> Lattice:
+    """The lattice of a scene's object: the box of ``object.points_per_side``, or ``object.mesh`` voxelised
+    (``warp_rheo.shapes``, docs/shapes.md) on ``device`` after its transform."""
+    o = scene.object
+    if o.mesh is None:
+        return build_lattice(o.points_per_side, o.spacing, o.center)
+    dev = "cpu" if device is None else str(wp.get_device(device))
+    stat = o.mesh.stat()
+    return _mesh_lattice(str(o.mesh), stat.st_mtime_ns, stat.st_size, o.prim, tuple(o.scale), tuple(o.rotate),
+                         tuple(o.translate), o.cells, o.spacing, o.snap_surface, dev)
+
+
+@functools.lru_cache(maxsize=4)
+def _mesh_lattice(path, mtime, size, prim, scale, rotate, translate, cells, spacing, snap, device) -> Lattice:
+    """A mesh object's lattice, built once per file version and settings (the model, the stability estimate and
+    the USD writer ask for the same one)."""
+    from .shapes import build_mesh_lattice, load_mesh
+
+    mesh = load_mesh(path, prim=prim or None).transformed(scale=scale, rotate=rotate, translate=translate)
+    return build_mesh_lattice(mesh, spacing=None if cells else spacing, cells=cells or None, snap=snap,
+                              device=device)
+
+
+def _geometry_key(x: Scene, lat: Lattice) -> tuple:
+    """(spacing [m], centre [m], mass [kg], a0) of a world's rest state: a box scales and moves with
+    ``object.spacing`` and ``object.center``; a mesh object's lattice is where it was built (every world shares it)."""
+    if x.object.mesh is not None:
+        return (lat.spacing, None, x.object.mass, x.material.a0)
+    return (x.object.spacing, x.object.center, x.object.mass, x.material.a0)
+
+
+def _world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
+    """The points of a geometry row: the box's unit lattice scaled and centred, or a mesh lattice's own."""
+    if center is None:
+        return lat.points
+    unit = (lat.points - lat.points.mean(0)) / lat.spacing
+    return unit * spacing + np.asarray(center)
+
+
 def features_of(scenes: list[Scene]) -> Features:
     s = scenes[0]
     precision = {"float32": wp.float32, "float64": wp.float64}[s.simulation.precision]
@@ -361,10 +409,9 @@ def features_of(scenes: list[Scene]) -> Features:
 
 def _initial_values(scenes: list[Scene], lat: Lattice):
     """The worlds' start: points [W, N, 3], Voigt fractions [W, E], sphere centres and velocities [W, S, 3]."""
-    unit = (lat.points - lat.points.mean(0)) / lat.spacing
     sph = [_sphere_rows(x) for x in scenes]
     W, S = len(scenes), len(sph[0][3])
-    q0 = np.stack([unit * x.object.spacing + np.asarray(x.object.center) for x in scenes])
+    q0 = np.stack([_world_points(lat, *_geometry_key(x, lat)[:2]) for x in scenes])
     a0 = np.repeat(np.array([x.material.a0 for x in scenes])[:, None], len(lat.edges), axis=1)
     sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
     sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
@@ -398,24 +445,25 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     device = wp.get_device(device)
     from .memory import check_memory
 
-    # before anything is allocated: a lattice that cannot fit is one line with the bytes it needs
+    # before anything is allocated: a lattice that cannot fit is one line with the bytes it needs (a mesh object's
+    # voxeliser checks its own lattice, warp_rheo.shapes)
     geometry = {(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes}
-    check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1)
+    if scenes[0].object.mesh is None:
+        check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1)
     feat = features_of(scenes)
     scalar = feat.scalar
     vec2, vec3 = types(scalar)
     np_scalar = np.float64 if scalar == wp.float64 else np.float32
     W = len(scenes)
     s0 = scenes[0]
-    lat = build_lattice(s0.object.points_per_side, s0.object.spacing, s0.object.center)
+    lat = object_lattice(s0, device)
     surf = surface_adjacency(lat)
 
-    # per-world geometry: the lattice only scales and translates with spacing and centre; the rest state of
+    # per-world geometry: a box lattice only scales and translates with spacing and centre; the rest state of
     # each distinct geometry is computed on the device (one row, broadcast, when every world shares it)
-    unit = (lat.points - lat.points.mean(0)) / lat.spacing
-    geom_keys = [(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes]
+    geom_keys = [_geometry_key(x, lat) for x in scenes]
     rows = [geom_keys[0]] if len(set(geom_keys)) == 1 else geom_keys
-    rest = _rest_state(lat, rows, unit, s0.object.mass_distribution, scalar, device)
+    rest = _rest_state(lat, rows, s0.object.mass_distribution, scalar, device)
 
     arr = {}
 

@@ -25,7 +25,7 @@ class SceneError(UserError):
 
 @dataclass(frozen=True)
 class Field:
-    kind: str  # float | int | bool | str | vec3 | int3 | path | faces
+    kind: str  # float | int | bool | str | text | vec3 | int3 | scale | path | faces
     default: Any
     check: str = ""  # "" | "positive" | "nonneg" | "fraction"
     choices: tuple = ()
@@ -51,6 +51,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "center": Field("vec3", (-1.0, 0.0, 0.0), doc="[m] bounding-box centre"),
         "mass": Field("float", 100.0, "positive", doc="[kg] total"),
         "mass_distribution": Field("str", "equal", choices=("equal", "volume")),
+        "mesh": Field("path", None, doc="a closed triangle mesh (OBJ, STL, PLY, GLB, USD) voxelised into the lattice "
+                      "(docs/shapes.md); none: the box of points_per_side"),
+        "prim": Field("text", "", doc="the UsdGeom.Mesh prim of a USD object.mesh (empty: its first Mesh)"),
+        "translate": Field("vec3", (0.0, 0.0, 0.0), doc="[m] a mesh's translation (after scale and rotate)"),
+        "rotate": Field("vec3", (0.0, 0.0, 0.0), doc="[deg] a mesh's rotation about X, then Y, then Z"),
+        "scale": Field("scale", (1.0, 1.0, 1.0), doc="a mesh's scale: a number or one per axis (> 0)"),
+        "cells": Field("int", 0, "nonneg", doc="a mesh's cells along its longest axis (0: from object.spacing)"),
+        "snap_surface": Field("bool", True, doc="move a mesh object's surface points onto the mesh before the rest "
+                              "state (docs/shapes.md)"),
     },
     "material": {
         "kv": Field("float", 1000.0, "nonneg", doc="Voigt spring K_v [N/m]"),
@@ -242,6 +251,19 @@ def _check_field(where: str, f: Field, value: Any, base: Path | None) -> Any:
         if f.kind == "int3" and min(v) < 2:
             raise SceneError(f"{where}: a lattice needs at least 2 points per side, got {list(v)}")
         return v
+    if f.kind == "text":
+        if not isinstance(value, str):
+            raise SceneError(f"{where}: expected a string, got {value!r}")
+        return value
+    if f.kind == "scale":
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            value = [value] * 3
+        if not isinstance(value, list | tuple) or len(value) != 3:
+            raise SceneError(f"{where}: expected a number or a list of 3 numbers, got {value!r}")
+        v = tuple(_number(f"{where}[{i}]", x, False) for i, x in enumerate(value))
+        if min(v) <= 0:
+            raise SceneError(f"{where}: must be positive, got {list(v)}")
+        return v
     if f.kind == "faces":
         if isinstance(value, str):
             value = [value]
@@ -282,6 +304,19 @@ def _validate(raw: dict, path: Path | None) -> Scene:
     if "texture" in raw and "enabled" not in raw["texture"]:
         values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"])
     _cross_checks(values)
+    # keys of the other kind of object, set away from their defaults (a full table, as USD stages record it, is fine)
+    o = values["object"]
+    changed = [k for k in o if o[k] != SCHEMA["object"][k].default]
+    if o["mesh"] is not None:
+        box_only = [k for k in ("points_per_side", "center") if k in changed]
+        if box_only:
+            raise SceneError(f"object.{box_only[0]}: a box key, not used with object.mesh (place a mesh with "
+                             "object.translate, size it with object.scale, resolve it with object.spacing or "
+                             "object.cells)")
+    else:
+        mesh_only = [k for k in ("prim", "translate", "rotate", "scale", "cells", "snap_surface") if k in changed]
+        if mesh_only:
+            raise SceneError(f"object.{mesh_only[0]}: a mesh key, used only with object.mesh")
     return Scene(values, path, raw)
 
 
@@ -298,6 +333,9 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
                 raise SceneError(f"texture.{key}: file not found: {p}")
         if not tex["faces"]:
             raise SceneError("texture.faces: an enabled texture needs at least one face")
+    mesh = v["object"]["mesh"]
+    if mesh is not None and not mesh.is_file():
+        raise SceneError(f"object.mesh: file not found: {mesh}")
     for body in ("sphere", "pointer"):
         b = v[body]
         if b["shape"] == "capsule":

@@ -180,6 +180,15 @@ def _shape_vectors(grad: np.ndarray, gradient: bool) -> np.ndarray:
     return u - (u.sum(1, keepdims=True) - u) / (grad.shape[1] - 1)
 
 
+def object_points(scene: Scene) -> int:
+    """The object's point count: the box's, or a mesh object's lattice's."""
+    if scene.object.mesh is None:
+        return math.prod(int(d) for d in scene.object.points_per_side)
+    from .model import object_lattice
+
+    return object_lattice(scene).point_count
+
+
 class _Linearised:
     """Stiffness ``K`` and damping ``C`` of the lattice linearised about its rest state, as products with
     [N, 3] arrays (NumPy scatter-adds), and as dense matrices for small lattices."""
@@ -188,14 +197,20 @@ class _Linearised:
         from .builder import build_lattice, point_masses, surface_adjacency
 
         o, mat = scene.object, scene.material
-        full = tuple(int(d) for d in o.points_per_side)
-        dims = full if dims is None else tuple(int(d) for d in dims)
-        lat = build_lattice(dims, o.spacing, o.center)
+        if o.mesh is not None:  # a mesh object: its own lattice, whole (docs/shapes.md)
+            from .model import object_lattice
+
+            lat = object_lattice(scene)
+            share = 1.0
+        else:
+            full = tuple(int(d) for d in o.points_per_side)
+            dims = full if dims is None else tuple(int(d) for d in dims)
+            lat = build_lattice(dims, o.spacing, o.center)
+            # a sub-lattice carries the full lattice's point masses: equal shares of M, or M by lumped tet volume
+            cells = math.prod(d - 1 for d in dims) / math.prod(d - 1 for d in full)
+            share = lat.point_count / math.prod(full) if o.mass_distribution == "equal" else cells
         self.lattice = lat
         self.n = lat.point_count
-        # a sub-lattice carries the full lattice's point masses: equal shares of M, or M by lumped tet volume
-        cells = math.prod(d - 1 for d in dims) / math.prod(d - 1 for d in full)
-        share = lat.point_count / math.prod(full) if o.mass_distribution == "equal" else cells
         self.mass = point_masses(lat, o.mass * share, o.mass_distribution)
         x = lat.points
         self.edges = lat.edges.astype(np.int64)
@@ -378,13 +393,13 @@ def estimate_dt(scene: Scene, method: str = "auto", integrator: str = "euler") -
         return f"{OSCILLATION_MARGIN:g} x linear limit {lim:.3g} s" + (" (RK4)" if rk4 else "")
 
     mat, fl, c, sim = scene.material, scene.floor, scene.contact, scene.simulation
-    n_points = math.prod(int(d) for d in scene.object.points_per_side)
+    n_points = object_points(scene)
     if method == "modal" and n_points > MODAL_LIMIT_POINTS:
         raise StabilityError(f"--method modal: a dense eigen-solve of {n_points:,} points needs about "
                              f"{(3 * n_points) ** 2 * 8 * 3 / 1e9:.3g} GB; use --method auto or bound (at most "
                              f"{MODAL_LIMIT_POINTS:,} points for modal)")
     modal = (method == "modal" or (method == "auto" and n_points <= MODAL_MAX_POINTS))
-    big = n_points > POWER_MAX_POINTS and not modal
+    big = n_points > POWER_MAX_POINTS and not modal and scene.object.mesh is None
     # a large lattice: the Gershgorin bound on the sub-lattice that holds all its local configurations
     lin = _Linearised(scene, representative_dims(scene.object.points_per_side) if big else None)
     m_min = float(lin.mass.min())

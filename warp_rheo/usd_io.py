@@ -215,10 +215,8 @@ def _usable_cores() -> int:
 
 
 def _rest_points(sim, world: int) -> np.ndarray:
-    # the lattice scaled and moved to the world's spacing and centre, as analysis.plastic_deformation does
-    lat = sim.model.lattice
-    scene = sim.model.scenes[world]
-    return (lat.points - lat.points.mean(0)) / lat.spacing * scene.object.spacing + np.asarray(scene.object.center)
+    # the lattice at the world's spacing and centre, as analysis.plastic_deformation takes it
+    return sim.model.rest_points(world)
 
 
 def _stage_spec(sim, path: Path, every: int, world: int, split: bool) -> dict:
@@ -746,6 +744,8 @@ def _author_scene(prim, scene: Scene, tex: dict[str, str | None]) -> None:
              "bool": (Sdf.ValueTypeNames.Bool, bool), "str": (Sdf.ValueTypeNames.Token, str),
              "vec3": (Sdf.ValueTypeNames.Double3, lambda v: Gf.Vec3d(*v)),
              "int3": (Sdf.ValueTypeNames.Int3, lambda v: Gf.Vec3i(*v)),
+             "scale": (Sdf.ValueTypeNames.Double3, lambda v: Gf.Vec3d(*v)),
+             "text": (Sdf.ValueTypeNames.String, str),
              "faces": (Sdf.ValueTypeNames.TokenArray, lambda v: Vt.TokenArray(list(v))),
              "path": (Sdf.ValueTypeNames.Asset, Sdf.AssetPath)}
     tables = scene.to_dict()

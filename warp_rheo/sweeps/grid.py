@@ -109,7 +109,7 @@ def _coerce(key: str, value: Any, where: str) -> Any:
         value = float(value)
     if kind in ("float", "int") and (isinstance(value, bool) or not isinstance(value, int | float)):
         raise SweepError(f"{where}: {key} expects a number, got {value!r}")
-    if kind in ("vec3", "int3") and isinstance(value, tuple | np.ndarray):
+    if kind in ("vec3", "int3", "scale") and isinstance(value, tuple | np.ndarray):
         value = list(np.asarray(value).tolist())
     return value
 

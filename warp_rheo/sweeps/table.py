@@ -21,7 +21,7 @@ def _param_columns(grid: Grid, scenes: list[Scene]) -> list[tuple[str, str, Any]
         section, k = key.split(".")
         kind = SCHEMA[section][k].kind
         vals = [s.get(key) for s in scenes]
-        if kind in ("vec3", "int3"):
+        if kind in ("vec3", "int3", "scale"):
             arr = np.array(vals, dtype=np.float64 if kind == "vec3" else np.int64).reshape(len(vals), 3)
             for i, axis in enumerate("xyz"):
                 cols.append((f"{key}.{axis}", "f8" if kind == "vec3" else "i8", arr[:, i]))
