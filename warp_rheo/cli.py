@@ -24,6 +24,7 @@ from .cli_common import (
 )
 from .errors import UserError
 from .scene import load_scene
+from .view.cli import add_view_arguments, attached_view
 
 __all__ = ["main", "build_parser", "EXIT_BAD_INPUT", "EXIT_FAILED_RUN", "CliError"]
 
@@ -56,9 +57,10 @@ def cmd_run(args) -> int:
         return 0
     from .runner import failure_line, run_exit_code, run_scene
 
-    out = run_scene(scene, args.out, device=get_device(args.device), progress=not args.quiet,
-                    usd_path=args.usd, usd_every=args.usd_every, path=args.path, force=args.force,
-                    inputs=[scene_path])
+    with attached_view(args, scene) as view:
+        out = run_scene(scene, args.out, device=get_device(args.device), progress=not args.quiet,
+                        usd_path=args.usd, usd_every=args.usd_every, path=args.path, force=args.force,
+                        inputs=[scene_path], callback=view.on_chunk if view else None)
     s = out.summary
     rate = f"{s['steps_per_second']:.0f} steps/s" if s["steps_per_second"] else "no steps"
     print(f"{s['steps']} steps of {s['dt']:g} s on {s['device']}: {s['wall_seconds']:.3f} s ({rate}) -> {args.out}")
@@ -72,8 +74,9 @@ def cmd_paper(args) -> int:
     from .paper import failure_line, paper_scene_path, run_paper
 
     scene = load_scene(args.scene or paper_scene_path(), parse_overrides(args.set))
-    rep = run_paper(args.out, device=get_device(args.device), scene=scene, progress=not args.quiet, usd=args.usd,
-                    usd_every=args.usd_every, force=args.force)
+    with attached_view(args, scene) as view:
+        rep = run_paper(args.out, device=get_device(args.device), scene=scene, progress=not args.quiet, usd=args.usd,
+                        usd_every=args.usd_every, force=args.force, callback=view.on_chunk if view else None)
     line = failure_line(rep, args.out)
     if line:
         print(f"error: {line}", file=sys.stderr)
@@ -110,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "together, else fused; see warp_rheo.sim.auto_path)")
     r.add_argument("--force", action="store_true", help="run even if dt exceeds the stable estimate")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_view_arguments(r)
     r.set_defaults(func=cmd_run)
 
     pp = sub.add_parser("paper", help="the paper's experiment with and without texture, and its figure",
@@ -126,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "paper_notexture.EXT, USD stages of the two runs, into --out")
     pp.add_argument("--usd-every", type=int, default=10, help="time-sample every K steps")
     pp.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_view_arguments(pp)
     pp.set_defaults(func=cmd_paper)
 
     for name, importer in SUBCOMMANDS:

@@ -22,7 +22,7 @@ PAPER_SCENE = paper_scene_path()
 
 
 def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, progress: bool = True,
-              usd: str | None = None, usd_every: int = 10, force: bool = False, notify=None) -> dict:
+              usd: str | None = None, usd_every: int = 10, force: bool = False, notify=None, callback=None) -> dict:
     """Run the experiment twice and write sphere_texture.csv, sphere_notexture.csv and paper_xy.png.
 
     ``usd``: also a USD stage of each run, ``paper_texture.<usd>`` and ``paper_notexture.<usd>`` ("usda",
@@ -34,7 +34,8 @@ def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, prog
     that fails (the watchdog, the energy check) ends the experiment: its rows up to the failure are written,
     ``paper_summary.json`` names it, and no figure is drawn (:func:`failure_line` gives the one line). An
     interrupt writes what was computed and ``paper_summary.json`` with ``"interrupted": true``, then raises
-    :class:`~warp_rheo.interrupts.RunInterrupted`.
+    :class:`~warp_rheo.interrupts.RunInterrupted`. ``callback(sim, done)``: after every chunk of both runs
+    (``--view``).
     """
     from .interrupts import RunInterrupted
     from .outputs import OutputFolder
@@ -69,7 +70,7 @@ def run_paper(out_dir: str | Path, device=None, scene: Scene | None = None, prog
                 try:
                     r = run_scene(s, out, device=device, progress=progress, csv_name=f"sphere_{label}.csv",
                                   summary_name=f"summary_{label}.json", usd_path=stage, usd_every=usd_every,
-                                  force=force, clean=False, notify=notify)
+                                  force=force, clean=False, notify=notify, callback=callback)
                 except RunInterrupted as e:
                     report["interrupted"] = True
                     report["interrupt_signal"] = e.signal_name

@@ -134,7 +134,7 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
               progress: bool = False, csv_name: str = "sphere.csv", summary_name: str = "summary.json",
               usd_path: str | Path | None = None, usd_every: int = 10, path: str = "auto",
               force: bool | None = None, energy_check: bool = True, clean: bool = True,
-              notify=_stderr, inputs=()) -> RunOutput:
+              notify=_stderr, inputs=(), callback=None) -> RunOutput:
     """Run ``steps`` (default ``simulation.steps``) of one scene; write the sphere CSV and summary JSON.
 
     Args:
@@ -145,6 +145,7 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
         clean: remove an earlier run's result files from ``out_dir`` first (``paper`` cleans once for both runs).
         notify: called with each one-line notice (stale files removed, interrupted); default: stderr.
         inputs: files the run reads (its scene), never removed by the cleaning.
+        callback: ``callback(sim, done)`` after every chunk (``Simulator.run``'s; the live view's ``--view``).
 
     Returns the RunResult of the whole run, the summary dict and the Simulator (for its final state). Raises
     :class:`~warp_rheo.interrupts.RunInterrupted` after writing the results so far if SIGINT or SIGTERM came.
@@ -160,7 +161,7 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
     with Interrupts() as irq:
         if folder is None:
             return _run(scene, None, None, device, steps, progress, csv_name, summary_name, usd_path, usd_every,
-                        path, checks, energy_check, notify, irq)
+                        path, checks, energy_check, notify, irq, callback)
         with folder:
             if clean:
                 keep = [scene.path] if getattr(scene, "path", None) else []
@@ -169,11 +170,11 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
                     names = ", ".join(p.name for p in removed[:6]) + (", ..." if len(removed) > 6 else "")
                     notify(f"note: removed {len(removed)} file(s) of an earlier run from {folder.path} ({names})")
             return _run(scene, folder.path, folder, device, steps, progress, csv_name, summary_name, usd_path,
-                        usd_every, path, checks, energy_check, notify, irq)
+                        usd_every, path, checks, energy_check, notify, irq, callback)
 
 
 def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, usd_path, usd_every, path, checks,
-         energy_check, notify, irq) -> RunOutput:
+         energy_check, notify, irq, callback=None) -> RunOutput:
     from .interrupts import RunInterrupted
     from .outputs import CsvStream
     from .sim import RunResult, create_simulator
@@ -229,7 +230,7 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
                         energy_fail = (offset + d, msg)
 
             t0 = time.perf_counter()
-            res = sim.run(n, chunk=chunk, on_chunk=on_chunk)
+            res = sim.run(n, chunk=chunk, on_chunk=on_chunk, callback=callback)
             seconds = time.perf_counter() - t0
             rows.add(res.time, res.sphere_q, res.sphere_qd, first_row=False)
             done += int(res.steps_done[0])

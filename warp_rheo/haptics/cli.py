@@ -28,6 +28,7 @@ __all__ = ["register", "main"]
 
 from ..cli_common import EXIT_BAD_INPUT, CliError, get_device, parse_overrides
 from ..cli_common import EXIT_FAILED_RUN as EXIT_FAILED
+from ..view.cli import add_view_arguments, attached_view
 
 
 class _Bad(Exception):
@@ -80,6 +81,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     h.add_argument("--device", default="cpu", help="Warp device of the solver (default cpu)")
     h.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key")
     h.add_argument("--quiet", action="store_true")
+    add_view_arguments(h)
     h.set_defaults(func=main)
     return h
 
@@ -193,10 +195,21 @@ def _spec(args, scene, script, scale):
 def main(args) -> int:
     """Run ``warp-rheo haptic``; returns the exit code."""
     try:
-        scene, script, scale, duration, safety, compare, out = _prepare(args)
-    except _Bad as e:
+        prepared = _prepare(args)
+        if args.view and args.solver == "mock":
+            raise _Bad("--view shows the Warp solver's state: use it with --solver warp")
+        view_block = attached_view(args, prepared[0])
+        view = view_block.__enter__()
+    except (_Bad, CliError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    try:
+        return _main(args, *prepared, view=view)
+    finally:
+        view_block.__exit__(None, None, None)
+
+
+def _main(args, scene, script, scale, duration, safety, compare, out, view=None) -> int:
     import json
 
     from .bridge import TRACE_COLUMNS, BridgeError
@@ -209,6 +222,8 @@ def main(args) -> int:
         make_solver = MockSolver
     else:
         make_solver = solver_factory(args.device)
+        if view is not None:  # the page sees each solver's state between its steps
+            make_solver = (lambda make: lambda sc: view.watch(make(sc)))(make_solver)
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
 
     def on_ready(report):

@@ -7,15 +7,54 @@ it and the command says in one line what to install (exit 2).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
+import sys
+import threading
 from pathlib import Path
 
 from ..cli_common import CliError, get_device, load_scene_args
 
-__all__ = ["register", "cmd_view", "INSTALL_HINT"]
+__all__ = ["register", "cmd_view", "INSTALL_HINT", "VIEW_INSTALL_HINT", "add_view_arguments", "attached_view"]
 
 INSTALL_HINT = ("'warp-rheo view' needs the optional package 'viser', which is not installed "
                 "(pip install 'warp-rheo[view]')")
+VIEW_INSTALL_HINT = "--view needs the optional package 'viser', which is not installed (pip install 'warp-rheo[view]')"
+
+
+def add_view_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--view``, ``--host``, ``--port`` of ``run``, ``paper`` and ``haptic``: the run shown live in the browser."""
+    g = parser.add_argument_group("live view (needs warp-rheo[view]; docs/view.md)")
+    g.add_argument("--view", action="store_true",
+                   help="also show the run live in the browser (a viewer process of its own; the run and its outputs "
+                        "are unchanged); the URL is printed on stderr")
+    g.add_argument("--host", default="127.0.0.1",
+                   help="--view: address to listen on (127.0.0.1: this machine only; use SSH port forwarding)")
+    g.add_argument("--port", type=int, default=8080, help="--view: port of the page (0: any free one)")
+
+
+@contextlib.contextmanager
+def attached_view(args, scene, rate: float = 30.0):
+    """The viewer's process for ``--view`` (None without it): ``view.on_chunk`` is the run's callback. A missing
+    viser, a bad or busy port: :class:`CliError` (one line) before the run starts. The viewer ends with the block."""
+    if not getattr(args, "view", False):
+        yield None
+        return
+    if not _viser_found():
+        raise CliError(VIEW_INSTALL_HINT)
+    _check_port(args.port)
+    from .process import ViewerError, ViewProcess
+
+    try:
+        view = ViewProcess(scene, host=args.host, port=args.port, rate=rate, interactive=False)
+    except ViewerError as e:
+        raise CliError(f"--view: {e}") from None
+    print(f"warp-rheo view: {view.url}  (over SSH: ssh -L {view.port}:localhost:{view.port} HOST)",
+          file=sys.stderr, flush=True)
+    try:
+        yield view
+    finally:
+        view.stop()
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -37,61 +76,76 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="address to listen on (127.0.0.1: this machine only; use SSH port forwarding)")
     v.add_argument("--port", type=int, default=8080, help="port of the page (0: any free one)")
     v.add_argument("--rate", type=float, default=30.0, help="[Hz] frames the page samples from the run")
-    v.add_argument("--cpu-budget", type=float, metavar="PERCENT",
-                   help="keep the view's thread within this share of a core, lowering its rate (default: no limit)")
     v.add_argument("--chunk", type=int, default=10, help="steps between two looks at the page's requests")
     v.add_argument("--play", action="store_true", help="start playing at once")
     v.set_defaults(func=cmd_view)
     return v
 
 
-def _check_viser() -> None:
+def _viser_found() -> bool:
     try:
-        found = importlib.util.find_spec("viser") is not None
+        return importlib.util.find_spec("viser") is not None
     except (ImportError, ValueError):
-        found = False
-    if not found:
+        return False
+
+
+def _check_viser() -> None:
+    if not _viser_found():
         raise CliError(INSTALL_HINT)
+
+
+def _check_port(port: int) -> None:
+    if not 0 <= port <= 65535:
+        raise CliError(f"--port must be 0..65535, got {port}")
 
 
 def cmd_view(args) -> int:
     _check_viser()
-    if not 0 <= args.port <= 65535:
-        raise CliError(f"--port must be 0..65535, got {args.port}")
+    _check_port(args.port)
     if not args.rate > 0 or args.rate > 240:
         raise CliError(f"--rate must be in (0, 240] Hz, got {args.rate}")
-    if args.cpu_budget is not None and not 0 < args.cpu_budget <= 100:
-        raise CliError(f"--cpu-budget must be a percentage in (0, 100], got {args.cpu_budget}")
     if args.chunk < 1:
         raise CliError(f"--chunk must be >= 1, got {args.chunk}")
     path = Path(args.scene)
-    from .server import ViewServer, serve_forever
-
+    stop = getattr(args, "stop_event", None) or threading.Event()  # a test's threading.Event
     if path.suffix.lower() in (".usd", ".usda", ".usdc"):
         if args.set or args.dt is not None:
             raise CliError("--set and --dt apply to a scene, not to a replayed stage")
         from .replay import StageReplay
+        from .server import ViewServer, serve_forever
 
         view = _serve(lambda: ViewServer(replay=StageReplay(path), host=args.host, port=args.port))
-        live = None
-    else:
-        from .sampler import LiveRun
-
-        scene = load_scene_args(args)
         try:
-            live = LiveRun(scene, device=get_device(args.device), path=args.path, chunk=args.chunk, rate=args.rate,
-                           cpu_budget=None if args.cpu_budget is None else args.cpu_budget / 100.0)
-        except ValueError as e:
-            raise CliError(f"--path {args.path}: {e}") from None
-        view = _serve(lambda: ViewServer(live=live, host=args.host, port=args.port))
+            serve_forever(view, stop=stop)
+        finally:
+            view.stop()
+        return 0
+    from .process import ViewerError, ViewProcess
+    from .sampler import LiveRun
+
+    scene = load_scene_args(args)
+    try:
+        live = LiveRun(scene, device=get_device(args.device), path=args.path, chunk=args.chunk, rate=args.rate)
+    except ValueError as e:
+        raise CliError(f"--path {args.path}: {e}") from None
+    try:
+        view = ViewProcess(live.scene, host=args.host, port=args.port, rate=args.rate, interactive=True)
+    except ViewerError as e:
+        raise CliError(str(e)) from None
+    try:
+        live.attach(view)
         if args.play:
             live.play()
         live.start()
-    try:
-        serve_forever(view, stop=getattr(args, "stop_event", None))  # a test's threading.Event
+        print(f"warp-rheo view: {view.url}  (over SSH: ssh -L {view.port}:localhost:{view.port} HOST; Ctrl-C stops)",
+              flush=True)
+        try:
+            while not stop.wait(0.2) and view.alive():
+                pass
+        except KeyboardInterrupt:
+            pass
     finally:
-        if live is not None:
-            live.stop()
+        live.stop()
         view.stop()
     return 0
 

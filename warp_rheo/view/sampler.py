@@ -30,11 +30,12 @@ import numpy as np
 from ..analysis import edge_plastic_elongation
 from ..usd_io import COLOR_SCALE_FLOOR
 
-__all__ = ["Frame", "StateSampler", "LiveRun", "SurfaceInfo", "contact_force", "heat_colors", "TUNABLE"]
+__all__ = ["Frame", "FrameGeometry", "StateSampler", "LiveRun", "SurfaceInfo", "contact_force", "coupling_force",
+           "make_frame", "heat_colors", "TUNABLE", "FIELDS"]
 
 # the parameters the page has sliders for; none is structural (model.STRUCTURAL_KEYS), so a rebuild keeps the state
 TUNABLE = ("material.kv", "material.cv", "material.cd", "material.k_area", "material.k_volume")
-_FIELDS = ("particle_q", "edge_voigt_fraction", "sphere_q", "sphere_qd", "sphere_target_q", "sphere_target_qd",
+FIELDS = _FIELDS = ("particle_q", "edge_voigt_fraction", "sphere_q", "sphere_qd", "sphere_target_q", "sphere_target_qd",
            "world_step", "fail_step", "fail_kind")
 
 # the ramp of the USD stages' displayColor (usd_io: light grey, no residual deformation, to red at the scale)
@@ -61,6 +62,7 @@ class Frame:
     force: dict[str, np.ndarray] = field(default_factory=dict)  # name -> contact force on it [3] [N] (see module)
     targets: dict[str, np.ndarray] = field(default_factory=dict)  # name -> coupling target [3] [m]
     target_velocities: dict[str, np.ndarray] = field(default_factory=dict)  # name -> [3] [m/s]
+    coupling: dict[str, np.ndarray] = field(default_factory=dict)  # pointer: the virtual coupling's force [3] [N]
     generation: int = 0  # which simulator (a rebuild starts a new one)
     failed: str | None = None  # the watchdog's failure, if the world failed
 
@@ -84,6 +86,14 @@ def contact_force(prev: Frame, cur: Frame, name: str, scene) -> np.ndarray | Non
                     for fr in (prev, cur)]
         f = f - np.mean(coupling, axis=0)
     return f
+
+
+def coupling_force(fr: Frame, name: str, scene) -> np.ndarray:
+    """The virtual coupling's force on the pointer [N]: ``k_vc (x_t - x) + c_vc (v_t - v)``; the device feels its
+    opposite (docs/haptics.md)."""
+    body = getattr(scene, name)
+    k, c = float(body.coupling_stiffness), float(body.coupling_damping)
+    return k * (fr.targets[name] - fr.spheres[name]) + c * (fr.target_velocities[name] - fr.velocities[name])
 
 
 class SurfaceInfo:
@@ -114,6 +124,68 @@ class SurfaceInfo:
     def of_simulator(cls, sim) -> SurfaceInfo:
         lat = sim.model.lattice
         return cls(sim.model.scene, lat.tris, lat.tri_uv, lat.tri_face)
+
+
+class FrameGeometry:
+    """What turns a raw copy of the state arrays into a :class:`Frame` (no Warp: it travels to the viewer's
+    process): the lattice's edges and rest points, the spheres' names, ``dt``, the scene (masses, coupling)."""
+
+    def __init__(self, scene, edges, rest, a0: float, names, dt: float, world: int = 0, fail_names=None,
+                 no_failure: int = 2**31 - 1):
+        self.scene = scene
+        self.world = int(world)
+        self.edges = np.asarray(edges, np.int64)
+        self.rest = np.asarray(rest, np.float64)
+        n = len(self.rest)
+        count = np.bincount(self.edges[:, 0], minlength=n) + np.bincount(self.edges[:, 1], minlength=n)
+        self.inv_count = 1.0 / np.maximum(count, 1.0)
+        self.a0 = float(a0)
+        self.names = list(names)
+        self.dt = float(dt)
+        self.fail_names = dict(fail_names or {})
+        self.no_failure = int(no_failure)
+        self.scale_floor = COLOR_SCALE_FLOOR * float(scene.object.spacing)
+
+    @classmethod
+    def of_simulator(cls, sim, world: int = 0) -> FrameGeometry:
+        from ..kernels.common import FAIL_NAMES, NO_FAILURE
+
+        m = sim.model
+        scene = m.scenes[world]
+        lat = m.lattice
+        rest = (lat.points - lat.points.mean(0)) / lat.spacing * scene.object.spacing + np.asarray(scene.object.center)
+        return cls(scene, lat.edges, rest, scene.material.a0, m.sphere_names, m.dt, world, FAIL_NAMES, NO_FAILURE)
+
+
+def make_frame(raw: dict, g: FrameGeometry, generation: int, prev: Frame | None) -> Frame:
+    """A :class:`Frame` of world ``g.world`` of the raw state arrays ``raw`` (``_FIELDS``); ``prev``: the frame
+    before it (the contact force is the change of momentum between the two)."""
+    w = g.world
+    q = raw["particle_q"][w].astype(np.float64)
+    e = edge_plastic_elongation(q, raw["edge_voigt_fraction"][w].astype(np.float64), g.edges, g.rest, g.a0)
+    mag = np.abs(e)
+    plastic = (np.bincount(g.edges[:, 0], mag, len(q)) + np.bincount(g.edges[:, 1], mag, len(q))) \
+        * g.inv_count  # analysis.point_plastic_deformation, by bincount
+    step = int(min(raw["world_step"][w], raw["fail_step"][w]))
+    fr = Frame(step=step, time=step * g.dt, points=q.astype(np.float32), plastic=plastic, generation=generation)
+    for k, name in enumerate(g.names):
+        fr.spheres[name] = raw["sphere_q"][w, k].astype(np.float64)
+        fr.velocities[name] = raw["sphere_qd"][w, k].astype(np.float64)
+        fr.targets[name] = raw["sphere_target_q"][w, k].astype(np.float64)
+        fr.target_velocities[name] = raw["sphere_target_qd"][w, k].astype(np.float64)
+    if int(raw["fail_step"][w]) != g.no_failure:
+        kind = g.fail_names.get(int(raw["fail_kind"][w]), "unknown")
+        fr.failed = f"the watchdog stopped the world at step {step + 1} ({kind})"
+    scene = g.scene
+    for name in g.names:
+        f = contact_force(prev, fr, name, scene)
+        if f is not None:
+            fr.force[name] = f
+        elif prev is not None and name in prev.force and prev.generation == generation:
+            fr.force[name] = prev.force[name]  # no step between the two frames: the last value stands
+        if name == "pointer":
+            fr.coupling[name] = coupling_force(fr, name, scene)
+    return fr
 
 
 class StateSampler:
@@ -180,20 +252,8 @@ class StateSampler:
             self._host = {name: wp.empty(getattr(sim.state, name).shape, dtype=getattr(sim.state, name).dtype,
                                          device="cpu", pinned=pinned) for name in _FIELDS}
             self._event = None
-            m = sim.model
-            scene = m.scenes[self.world]
-            lat = m.lattice
-            self._scene = scene
-            self._edges = lat.edges.astype(np.int64)
-            n = lat.point_count
-            count = np.bincount(self._edges[:, 0], minlength=n) + np.bincount(self._edges[:, 1], minlength=n)
-            self._inv_count = 1.0 / np.maximum(count, 1.0)
-            self._rest = (lat.points - lat.points.mean(0)) / lat.spacing * scene.object.spacing + np.asarray(
-                scene.object.center)
-            self._a0 = float(scene.material.a0)
-            self._names = list(m.sphere_names)
-            self._dt = float(m.dt)
-            self._scale_floor = COLOR_SCALE_FLOOR * float(scene.object.spacing)
+            self._geometry = FrameGeometry.of_simulator(sim, self.world)
+            self._scene = self._geometry.scene
 
     def sample(self, timeout: float = 1.0) -> Frame | None:
         """Ask the solver for a copy and make a frame of it; None if no chunk ended within ``timeout`` s."""
@@ -217,37 +277,15 @@ class StateSampler:
         return self._frame(raw, self.generation, self._scene)
 
     def _frame(self, raw: dict, generation: int, scene) -> Frame:
-        w = self.world
-        q = raw["particle_q"][w].astype(np.float64)
-        e = edge_plastic_elongation(q, raw["edge_voigt_fraction"][w].astype(np.float64), self._edges, self._rest,
-                                    self._a0)
-        mag = np.abs(e)
-        plastic = (np.bincount(self._edges[:, 0], mag, len(q)) + np.bincount(self._edges[:, 1], mag, len(q))) \
-            * self._inv_count  # analysis.point_plastic_deformation, by bincount
-        step = int(min(raw["world_step"][w], raw["fail_step"][w]))
-        fr = Frame(step=step, time=step * self._dt, points=q.astype(np.float32), plastic=plastic,
-                   generation=generation)
-        for k, name in enumerate(self._names):
-            fr.spheres[name] = raw["sphere_q"][w, k].astype(np.float64)
-            fr.velocities[name] = raw["sphere_qd"][w, k].astype(np.float64)
-            fr.targets[name] = raw["sphere_target_q"][w, k].astype(np.float64)
-            fr.target_velocities[name] = raw["sphere_target_qd"][w, k].astype(np.float64)
-        from ..kernels.common import FAIL_NAMES, NO_FAILURE
-
-        if int(raw["fail_step"][w]) != NO_FAILURE:
-            kind = FAIL_NAMES.get(int(raw["fail_kind"][w]), "unknown")
-            fr.failed = f"the watchdog stopped the world at step {step + 1} ({kind})"
-        prev = self.latest
-        for name in self._names:
-            f = contact_force(prev, fr, name, scene)
-            if f is not None:
-                fr.force[name] = f
-            elif prev is not None and name in prev.force and prev.generation == generation:
-                fr.force[name] = prev.force[name]  # no step between the two frames: the last value stands
-        self._scale_max = max(self._scale_max, float(plastic.max()) if plastic.size else 0.0)
+        fr = make_frame(raw, self._geometry, generation, self.latest)
+        self._scale_max = max(self._scale_max, float(fr.plastic.max()) if fr.plastic.size else 0.0)
         self.latest = fr
         self.frames += 1
         return fr
+
+    @property
+    def _scale_floor(self) -> float:
+        return self._geometry.scale_floor
 
     @property
     def color_scale(self) -> float:
@@ -327,6 +365,37 @@ class LiveRun:
         self._thread = None
         self._clock = None  # (wall, sim time) where the pace was last set
         self.steps_per_second = 0.0
+
+    interactive = True  # the page has the run's controls
+
+    def surface_info(self) -> SurfaceInfo:
+        return SurfaceInfo.of_simulator(self.sim)
+
+    def attach(self, view) -> None:
+        """Show the run in a viewer's process (:class:`~.process.ViewProcess`) instead of the in-process sampler:
+        the run's thread hands it the state between chunks and runs the page's commands."""
+        self.sampler.stop()
+        view.on_command = self.command
+        view.status = lambda: (self.playing, self.steps_per_second, self.messages)
+        view.bind(self.sim)
+        self.sampler = view
+
+    def command(self, name: str, *args) -> None:
+        """A command of the page: play, pause, step N, reset, speed X, set {key: value}."""
+        if name == "play":
+            self.play()
+        elif name == "pause":
+            self.pause()
+        elif name == "step":
+            self.step(*args)
+        elif name == "reset":
+            self.reset()
+        elif name == "speed":
+            self.set_speed(*args)
+        elif name == "set":
+            self.set_overrides(*args)
+        else:
+            self.messages.append(f"unknown command {name!r}")
 
     # ---- the page's side -------------------------------------------------------------------------------
     def play(self) -> None:

@@ -32,6 +32,9 @@ BINS = 8
 PLOT_SAMPLES = 600  # points of the force / height plot
 PLAIN = (90, 170, 235)
 SPHERE_COLORS = {"sphere": (220, 60, 40), "pointer": (40, 160, 70)}
+FORCE_COLOR = (250, 190, 0)  # the contact force
+COUPLING_COLOR = (30, 200, 230)  # the virtual coupling's force on the pointer (the device feels its opposite)
+TARGET_COLOR = (150, 60, 200)  # the device pose: the coupling's target
 
 
 class ViewServer:
@@ -82,7 +85,7 @@ class ViewServer:
 
     def _current_info(self) -> SurfaceInfo:
         if self.live is not None:
-            return SurfaceInfo.of_simulator(self.live.sim)
+            return self.live.surface_info()
         return self.replay.info
 
     # ---- the scene -------------------------------------------------------------------------------------
@@ -101,6 +104,13 @@ class ViewServer:
         self._spheres = {n: sc.add_icosphere(f"/{n}", radius=r, color=SPHERE_COLORS[n], subdivisions=3)
                          for n, r in info.spheres.items()}
         self._arrows = {}
+        self._target = self._tether = None
+        if "pointer" in info.spheres:  # the haptic device's pose (the coupling's target) and the tether to it
+            r = info.spheres["pointer"]
+            self._target = sc.add_icosphere("/device_target", radius=0.5 * r, color=TARGET_COLOR, subdivisions=2,
+                                            wireframe=True)
+            self._tether = sc.add_line_segments("/device_tether", np.zeros((1, 2, 3), np.float32), TARGET_COLOR,
+                                                thickness=0.05 * r)
         c = np.asarray(info.scene.object.center, np.float64)
         size = info.spacing * max(info.scene.object.points_per_side)
         self._arrow_max = 2.0 * size
@@ -166,29 +176,38 @@ class ViewServer:
                     if name not in frame.spheres:
                         continue
                     handle.position = tuple(frame.spheres[name])
-                    f = frame.force.get(name)
-                    arrow = self._arrows.get(name)
-                    if f is None or not self.show_force.value or not np.isfinite(f).all():
-                        if arrow is not None and arrow.visible:
-                            arrow.visible = False
-                        continue
-                    d = f * fscale  # drawn at most twice the object's size long (an impact is ~40 weights)
-                    n = float(np.linalg.norm(d))
-                    if n > self._arrow_max:
-                        d *= self._arrow_max / n
-                    p = np.array([[frame.spheres[name], frame.spheres[name] + d]], np.float32)
-                    if arrow is None:
-                        r = self._info.spheres[name]
-                        self._arrows[name] = self.server.scene.add_arrows(
-                            f"/force/{name}", p, (250, 190, 0), shaft_radius=0.08 * r, head_radius=0.2 * r,
-                            head_length=0.4 * r)
-                    else:
-                        arrow.points = p
-                        if not arrow.visible:
-                            arrow.visible = True
+                    self._arrow(name, frame.spheres[name], frame.force.get(name), fscale, FORCE_COLOR)
+                    if name == "pointer" and self._target is not None and name in frame.targets:
+                        t = frame.targets[name]
+                        self._target.position = tuple(t)
+                        self._tether.points = np.array([[frame.spheres[name], t]], np.float32)
+                        self._arrow("coupling", frame.spheres[name], frame.coupling.get(name), fscale,
+                                    COUPLING_COLOR, radius=self._info.spheres[name] * 0.8)
             self.frames_drawn += 1
             self._status(frame)
             self._plot(frame)
+
+    def _arrow(self, key: str, origin, f, fscale: float, color, radius: float | None = None) -> None:
+        """The arrow ``key`` of force ``f`` [N] from ``origin``: at most twice the object's size long (an impact is
+        ~40 weights); hidden where there is no force or the arrows are off."""
+        arrow = self._arrows.get(key)
+        if f is None or not self.show_force.value or not np.isfinite(f).all():
+            if arrow is not None and arrow.visible:
+                arrow.visible = False
+            return
+        d = f * fscale
+        n = float(np.linalg.norm(d))
+        if n > self._arrow_max:
+            d *= self._arrow_max / n
+        p = np.array([[origin, origin + d]], np.float32)
+        if arrow is None:
+            r = radius or self._info.spheres.get(key, self._info.spacing)
+            self._arrows[key] = self.server.scene.add_arrows(
+                f"/force/{key}", p, color, shaft_radius=0.08 * r, head_radius=0.2 * r, head_length=0.4 * r)
+        else:
+            arrow.points = p
+            if not arrow.visible:
+                arrow.visible = True
 
     def redraw(self) -> None:
         """Draw the last frame again (a colour change while paused)."""
@@ -203,7 +222,7 @@ class ViewServer:
         live = self.live
         if frame.generation != self._generation:
             self._generation = frame.generation
-            self._info = SurfaceInfo.of_simulator(live.sim)  # a rebuild: texture on/off changes the colours
+            self._info = live.surface_info()  # a rebuild: texture on/off changes the colours
         self.show(frame, live.sampler.color_scale)
 
     # ---- the panel -------------------------------------------------------------------------------------
@@ -232,7 +251,8 @@ class ViewServer:
                   viser.uplot.Axis(scale="h", side=1, label="m")),
             title="contact force and sphere height", aspect=1.6)
         if self.live is not None:
-            self._build_live_gui()
+            if getattr(self.live, "interactive", True):
+                self._build_live_gui()
         else:
             self._build_replay_gui()
 
@@ -302,7 +322,15 @@ class ViewServer:
             return
         self._status_time = now
         lines = [f"**step** {frame.step}  **t** {frame.time:.3f} s"]
-        if self.live is not None:
+        if self.live is not None and not getattr(self.live, "interactive", True):  # --view of a run: watching
+            last = getattr(self, "_rate_mark", None)
+            if last is not None and frame.generation == last[2] and now > last[0]:
+                self._sps = (frame.step - last[1]) / (now - last[0])
+            self._rate_mark = (now, frame.step, frame.generation)
+            lines[0] += f"  running  {getattr(self, '_sps', 0.0):,.0f} steps/s"
+            for m in self.live.messages[-3:]:
+                lines.append(f"- {m}")
+        elif self.live is not None:
             live = self.live
             lines[0] += f"  {'playing' if live.playing else 'paused'}  {live.steps_per_second:,.0f} steps/s"
             for m in live.messages[-3:]:
