@@ -396,3 +396,165 @@ def test_cli_main_has_view_when_registered(capsys):
         else:
             sys.modules["viser"] = saved
     assert code == 2 and "warp-rheo[view]" in capsys.readouterr().err
+
+
+# ---- the viewer's process (docs/view.md: the solver never waits for the view) ----------------------------------
+
+def test_frame_block_round_trip_is_exact():
+    """A frame written by the solver's side is read back bit for bit (float64 points), once; a torn one never."""
+    from warp_rheo.view.shm import SEQ, FrameBlock
+
+    rng = np.random.default_rng(7)
+    fields = {"particle_q": ((1, 216, 3), np.float64), "world_step": ((1,), np.int32),
+              "sphere_q": ((1, 2, 3), np.float32)}
+    block = FrameBlock(fields)
+    reader = FrameBlock(**block.spec())  # as the viewer's process attaches to it
+    try:
+        assert reader.read() is None  # nothing written yet
+        q = rng.standard_normal((1, 216, 3)) * 1e3  # full float64 mantissas
+        q[0, 0] = [np.pi, -1e-300, 1e300]
+        s = rng.standard_normal((1, 2, 3)).astype(np.float32)
+        seq = block.write({"particle_q": q, "world_step": np.array([123], np.int32), "sphere_q": s}, generation=4)
+        got = reader.read()
+        assert got is not None and got[0] == seq and got[1] == 4
+        raw = got[2]
+        assert raw["particle_q"].dtype == np.float64 and raw["sphere_q"].dtype == np.float32
+        np.testing.assert_array_equal(raw["particle_q"], q)
+        assert raw["particle_q"].tobytes() == q.tobytes()
+        np.testing.assert_array_equal(raw["sphere_q"], s)
+        assert int(raw["world_step"][0]) == 123
+        assert reader.read() is None  # the same frame is not handed twice
+        assert reader.read(only_new=False)[0] == seq
+        block.ints[SEQ] += 1  # a write under way (odd): never read as a frame
+        assert reader.read(only_new=False, tries=3) is None
+        block.ints[SEQ] += 1
+        raw["particle_q"][:] = 0.0  # the reader's copy is its own
+        np.testing.assert_array_equal(reader.read()[2]["particle_q"], q)
+    finally:
+        reader.close()
+        block.close()
+
+
+def _view_process(scene, **kw):
+    _viser()
+    from warp_rheo.view.process import ViewProcess
+
+    return ViewProcess(scene, port=0, **kw)
+
+
+def _wait(cond, timeout=60.0):
+    end = time.monotonic() + timeout
+    while not cond() and time.monotonic() < end:
+        time.sleep(0.05)
+    return cond()
+
+
+def test_view_process_slider_reaches_the_simulator_and_frames_cross():
+    """The page's slider in the viewer's process rebuilds the solver's simulator; the frames the solver writes are
+    the page's; with no browser nothing is copied; stop() ends the process and removes its shared memory."""
+    from multiprocessing import shared_memory
+
+    live = LiveRun(_scene(), device="cpu", chunk=10)
+    view = _view_process(live.scene, interactive=True)
+    try:
+        live.attach(view)
+        live.start()
+        live.play()
+        time.sleep(0.5)
+        assert view.copies == 0  # no browser: nothing copied
+        view.set_control("sliders", 500.0, key="material.kv")  # as a browser's slider does, in the viewer's process
+        assert _wait(lambda: live.sim.model.scene.material.kv == 500.0), "the slider did not reach the simulator"
+        assert float(live.sim.model.world_params_np["kv"][0]) == 500.0 and live.rebuilds == 1
+        view.set_control("play", True)  # the play / pause button: pauses the playing run
+        assert _wait(lambda: not live.playing)
+        view.always = True  # draw as if a browser were connected
+        live.play()
+        assert _wait(lambda: view.copies >= 3 and int(view.block.ints[6]) >= 3), "no frames written"
+        names = [view.block.name, view.control.name]
+    finally:
+        live.stop()
+        view.stop()
+    assert not view.proc.is_alive() and view.proc.exitcode == 0
+    for name in names:
+        with pytest.raises(FileNotFoundError):
+            shared_memory.SharedMemory(name=name)
+
+
+def test_viewer_process_dies_with_its_parent(tmp_path):
+    """SIGKILL the solver's process: its viewer's process notices (parent pid) and exits."""
+    _viser()
+    import os
+    import signal
+    import subprocess
+
+    code = ("import sys, time\n"
+            "import warp_rheo as wr\n"
+            "from warp_rheo.view.process import ViewProcess\n"
+            "if __name__ == '__main__':\n"
+            "    v = ViewProcess(wr.load_scene('paper_sphere_drop'), port=0)\n"
+            "    print(v.proc.pid, flush=True)\n"
+            "    time.sleep(120)\n")
+    script = tmp_path / "parent.py"
+    script.write_text(code)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        os.kill(child, 0)  # alive
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+
+        def gone():
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                return True
+            try:  # a zombie of init's counts as gone
+                return open(f"/proc/{child}/stat").read().split()[2] == "Z"
+            except OSError:
+                return True
+
+        assert _wait(gone, 20), "the viewer's process outlived its parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
+def test_view_flags_parse_on_run_paper_haptic():
+    from warp_rheo import cli
+
+    p = cli.build_parser()
+    a = p.parse_args(["run", "paper_sphere_drop", "--view", "--port", "0", "--host", "0.0.0.0"])
+    assert (a.view, a.port, a.host) == (True, 0, "0.0.0.0")
+    a = p.parse_args(["paper", "--view"])
+    assert (a.view, a.port, a.host) == (True, 8080, "127.0.0.1")
+    a = p.parse_args(["haptic", "scenes/haptic_poke.toml", "--view", "--port", "9001"])
+    assert (a.view, a.port) == (True, 9001)
+    a = p.parse_args(["run", "paper_sphere_drop"])
+    assert a.view is False
+
+
+@pytest.mark.parametrize("argv", [["run", "paper_sphere_drop", "--steps", "10"], ["paper"],
+                                  ["haptic", "haptic_poke", "--duration", "0.1"]])
+def test_view_flag_without_viser_is_one_line(argv, capsys, tmp_path, monkeypatch):
+    from warp_rheo import cli
+
+    monkeypatch.setitem(sys.modules, "viser", None)  # as if not installed
+    code = cli.main([*argv, "--out", str(tmp_path / "out"), "--view"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert err.count("\n") == 0 and "--view" in err and "pip install 'warp-rheo[view]'" in err
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_run_with_view_writes_the_same_outputs(tmp_path, capsys):
+    """`warp-rheo run --view`: the URL on stderr, the same sphere.csv as without, exit 0."""
+    _viser()
+    from warp_rheo import cli
+
+    base = ["run", "paper_sphere_drop", "--steps", "300", "--device", "cpu", "--quiet"]
+    assert cli.main([*base, "--out", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
+    assert cli.main([*base, "--out", str(tmp_path / "b"), "--view", "--port", "0"]) == 0
+    io = capsys.readouterr()
+    assert "warp-rheo view: http://" in io.err and "warp-rheo view" not in io.out
+    assert (tmp_path / "a" / "sphere.csv").read_bytes() == (tmp_path / "b" / "sphere.csv").read_bytes()

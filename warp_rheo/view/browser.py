@@ -96,8 +96,8 @@ class HeadlessChromium:
     def evaluate(self, expression: str):
         return self.call("Runtime.evaluate", expression=expression, returnByValue=True).get("result", {}).get("value")
 
-    def screenshot(self, path: str | Path | None = None) -> bytes:
-        png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+    def screenshot(self, path: str | Path | None = None, timeout: float = 60.0) -> bytes:
+        png = base64.b64decode(self.call("Page.captureScreenshot", timeout=timeout, format="png")["data"])
         if path is not None:
             Path(path).write_bytes(png)
         return png

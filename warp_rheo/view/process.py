@@ -227,6 +227,11 @@ class ViewProcess:
                 self._info.put(("messages", list(messages[self._messages_sent:])))
                 self._messages_sent = len(messages)
 
+    def set_control(self, name: str, value, key: str | None = None) -> None:
+        """Set one of the page's controls in the viewer's process as a browser does (its callbacks run there):
+        ``set_control("sliders", 500.0, key="material.kv")``, ``set_control("play", True)`` (tests)."""
+        self._info.put(("gui", name, key, value))
+
     # for LiveRun, which also calls these of its sampler
     def start(self):
         return self
@@ -400,6 +405,10 @@ def viewer_main(cfg: dict, commands, info, events) -> None:
                     live.scene = scene
                 elif msg[0] == "messages":
                     live.messages.extend(msg[1])
+                elif msg[0] == "gui":  # a test's stand-in for a browser: set a control as the page does
+                    _, control_name, key, value = msg
+                    handle = getattr(view, control_name)
+                    (handle[key] if key is not None else handle).value = value
             clients = len(view.server.get_clients())
             control.ints[S.CLIENTS] = clients
             if block is not None and (clients or control.ints[S.ALWAYS]):

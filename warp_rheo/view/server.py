@@ -107,15 +107,23 @@ class ViewServer:
         self._target = self._tether = None
         if "pointer" in info.spheres:  # the haptic device's pose (the coupling's target) and the tether to it
             r = info.spheres["pointer"]
-            self._target = sc.add_icosphere("/device_target", radius=0.5 * r, color=TARGET_COLOR, subdivisions=2,
-                                            wireframe=True)
+            self._target = sc.add_icosphere("/device_target", radius=r, color=TARGET_COLOR, subdivisions=2,
+                                            opacity=0.6)
             self._tether = sc.add_line_segments("/device_tether", np.zeros((1, 2, 3), np.float32), TARGET_COLOR,
-                                                thickness=0.05 * r)
+                                                thickness=0.25 * r)
         c = np.asarray(info.scene.object.center, np.float64)
         size = info.spacing * max(info.scene.object.points_per_side)
         self._arrow_max = 2.0 * size
-        self.server.initial_camera.position = tuple(c + np.array([0.6, 0.8, 1.6]) * size * 1.1)
-        self.server.initial_camera.look_at = tuple(c + np.array([0.0, 0.2, 0.0]) * size)
+        # a haptic pointer: the object see-through (the pointer presses into the height-mapped surface, below the
+        # drawn lattice), the camera on the pointer
+        self._opacity = 0.55 if "pointer" in info.spheres else None
+        if "pointer" in info.spheres:
+            p = np.asarray(info.scene.pointer.position, np.float64)
+            self.server.initial_camera.position = tuple(p + np.array([0.5, 0.55, 1.1]) * size * 0.9)
+            self.server.initial_camera.look_at = tuple(p + np.array([0.0, -0.15, 0.0]) * size)
+        else:
+            self.server.initial_camera.position = tuple(c + np.array([0.6, 0.8, 1.6]) * size * 1.1)
+            self.server.initial_camera.look_at = tuple(c + np.array([0.0, 0.2, 0.0]) * size)
 
     def _draw_surface(self, points: np.ndarray, values: np.ndarray | None, colors: np.ndarray | None,
                       mode: str) -> None:
@@ -145,7 +153,7 @@ class ViewServer:
                 cap = min(len(tris), max(32, 1 << int(np.ceil(np.log2(len(sel) * 1.5)))))
                 handle = self._meshes[b] = sc.add_mesh_simple(
                     f"/object/bin{b}", np.zeros((3 * cap, 3), np.float32), np.arange(3 * cap).reshape(-1, 3),
-                    color=palette[b], flat_shading=True, side="double")
+                    color=palette[b], flat_shading=True, side="double", opacity=self._opacity)
                 self._counts[b] = (cap, palette[b])
                 self._shown[b] = True
             verts = np.empty((3 * cap, 3), np.float32)
@@ -182,7 +190,7 @@ class ViewServer:
                         self._target.position = tuple(t)
                         self._tether.points = np.array([[frame.spheres[name], t]], np.float32)
                         self._arrow("coupling", frame.spheres[name], frame.coupling.get(name), fscale,
-                                    COUPLING_COLOR, radius=self._info.spheres[name] * 0.8)
+                                    COUPLING_COLOR, radius=0.8 * self._arrow_radius(name))
             self.frames_drawn += 1
             self._status(frame)
             self._plot(frame)
@@ -201,13 +209,17 @@ class ViewServer:
             d *= self._arrow_max / n
         p = np.array([[origin, origin + d]], np.float32)
         if arrow is None:
-            r = radius or self._info.spheres.get(key, self._info.spacing)
+            r = radius or self._arrow_radius(key)
             self._arrows[key] = self.server.scene.add_arrows(
                 f"/force/{key}", p, color, shaft_radius=0.08 * r, head_radius=0.2 * r, head_length=0.4 * r)
         else:
             arrow.points = p
             if not arrow.visible:
                 arrow.visible = True
+
+    def _arrow_radius(self, name: str) -> float:
+        """[m] the scale of an arrow's thickness: its sphere's radius, at least 1/8 of the object's size."""
+        return max(self._info.spheres.get(name, 0.0), self._arrow_max / 16.0)
 
     def redraw(self) -> None:
         """Draw the last frame again (a colour change while paused)."""
@@ -238,7 +250,11 @@ class ViewServer:
             body = next(iter(info.spheres), None)
             weight = (float(getattr(info.scene, body).mass) * 9.8) if body else 1.0
             r = info.spheres.get(body, info.spacing)
-            self.force_scale = gui.add_number("arrow m/N", round(2.0 * r / weight, 4), step=1e-4,
+            scale = 2.0 * r / weight  # the sphere's weight: its diameter
+            if "pointer" in info.spheres:  # ten times the device's largest force: the object's size
+                size = info.spacing * max(info.scene.object.points_per_side)
+                scale = size / (10.0 * float(info.scene.pointer.max_force))
+            self.force_scale = gui.add_number("arrow m/N", float(f"{scale:.4g}"), step=1e-4,
                                               hint="arrow length per newton of contact force")
         self.plot = gui.add_uplot(
             data=(np.zeros(2), np.zeros(2), np.zeros(2)),
@@ -249,7 +265,7 @@ class ViewServer:
                     "h": viser.uplot.Scale(auto=True)},
             axes=(viser.uplot.Axis(), viser.uplot.Axis(scale="f", label="N"),
                   viser.uplot.Axis(scale="h", side=1, label="m")),
-            title="contact force and sphere height", aspect=1.6)
+            title=f"contact force and {body or 'sphere'} height", aspect=1.6)
         if self.live is not None:
             if getattr(self.live, "interactive", True):
                 self._build_live_gui()
