@@ -16,7 +16,9 @@ callback copies the state into shared memory at the view's rate, only while a br
 ``slowdown %`` is the median over the rounds of 100 (1 - steps/s / the same round's bare steps/s) (paired, so the
 drift of a shared machine cancels); ``best`` and ``best %`` the fastest run of each mode and its slowdown against
 the fastest bare run (the runs least disturbed by other work); the target is within 5 %. ``viewer cpu %``: the
-viewer's process's CPU time per wall second of the run; ``frames/s``: frames the solver wrote into the block.
+viewer's process's CPU time per wall second of the run; ``frames/s``: frames the solver wrote into the block;
+``solver cpu us/step``: the solver's process's CPU time a step (median, and best), which the other work on a
+shared machine does not inflate the way it does the wall time: what the view adds to the solver's own work.
 Prints a table and writes JSON with the machine it ran on (default ``tools/results/bench_view.json``)::
 
     python tools/bench_view.py --steps 4000 --repeats 5 --rate 30
@@ -71,7 +73,8 @@ def main(argv=None) -> int:
     modes = ["bare", "idle", "draw"] + (["browser"] if a.browser and find_chromium() else [])
     sim.run(a.steps, chunk=a.chunk)  # compile and capture
     view.on_chunk(sim)  # bind
-    rows: dict[str, dict[str, list]] = {m: {"rate": [], "frames": [], "cpu": [], "copies": []} for m in modes}
+    keys = ("rate", "frames", "cpu", "copies", "solver_cpu")
+    rows: dict[str, dict[str, list]] = {m: {k: [] for k in keys} for m in modes}
     try:
         for _ in range(a.repeats):
             for mode in modes:
@@ -92,9 +95,10 @@ def main(argv=None) -> int:
                 copies0 = view.copies
                 cpu0 = _cpu_seconds(view.proc.pid)
                 cb = None if mode == "bare" else view.on_chunk
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = sim.run(a.steps, chunk=a.chunk, callback=cb)
                 wall = time.perf_counter() - t0
+                rows[mode]["solver_cpu"].append(1e6 * (time.process_time() - c0) / a.steps)
                 r = rows[mode]
                 r["rate"].append(a.steps / wall)
                 r["cpu"].append(100 * (_cpu_seconds(view.proc.pid) - cpu0) / wall)
@@ -114,15 +118,18 @@ def main(argv=None) -> int:
                     "slowdown_percent": statistics.median(paired), "slowdown_percent_rounds": paired,
                     "slowdown_percent_best": 100 * (1 - max(r["rate"]) / max(rows["bare"]["rate"])),
                     "frames_per_second": statistics.median(r["frames"]), "copies": r["copies"],
-                    "viewer_cpu_percent": statistics.median(r["cpu"])})
+                    "viewer_cpu_percent": statistics.median(r["cpu"]),
+                    "solver_cpu_us_per_step": statistics.median(r["solver_cpu"]),
+                    "solver_cpu_us_per_step_best": min(r["solver_cpu"])})
     print(f"{Path(a.scene).name} on {a.device}: {a.steps} steps in chunks of {a.chunk}, view at {a.rate:g} Hz, "
           f"{a.repeats} interleaved rounds, viewer in its own process (nice 10)")
     print(f"{'mode':>8} {'steps/s':>9} {'slowdown %':>11} {'best':>7} {'best %':>7} {'frames/s':>9} "
-          f"{'viewer cpu %':>13}")
+          f"{'viewer cpu %':>13} {'solver cpu us/step':>19} {'(best)':>7}")
     for r in out:
         print(f"{r['mode']:>8} {r['steps_per_second']:9.0f} {r['slowdown_percent']:11.1f} "
               f"{r['best_steps_per_second']:7.0f} {r['slowdown_percent_best']:7.1f} "
-              f"{r['frames_per_second']:9.1f} {r['viewer_cpu_percent']:13.1f}")
+              f"{r['frames_per_second']:9.1f} {r['viewer_cpu_percent']:13.1f} {r['solver_cpu_us_per_step']:19.1f} "
+              f"{r['solver_cpu_us_per_step_best']:7.1f}")
     write_json(a.out, {"scene": Path(a.scene).name, "device": a.device, "steps": a.steps, "chunk": a.chunk,
                        "rate_hz": a.rate, "repeats": a.repeats, "design": "viewer process (spawn, nice 10), "
                        "shared-memory frames", "results": out, "machine": machine_info(sim.device)})

@@ -11,8 +11,9 @@ viser has no per-vertex colours for a plain mesh, so the surface is drawn as ``B
 ramp, each holding the triangles whose mean value falls in its bin (flat shaded; the vertices are re-sent each
 frame, ~36 bytes a triangle: 11 kB a frame for the paper's 6 x 6 x 6 object).
 
-The page renders in a thread of its own (:meth:`ViewServer.on_frame`, called by the sampler's thread); with no
-browser connected nothing is sampled, copied or sent.
+In ``warp-rheo view SCENE`` and ``--view`` the page lives in the viewer's process (:mod:`.process`), which hands
+it the frames it reads from shared memory (:meth:`ViewServer.on_frame`); in one process (``ViewServer(live=LiveRun)``,
+the tests) the sampler's thread does. With no browser connected nothing is sampled, copied or sent.
 """
 
 from __future__ import annotations
