@@ -480,6 +480,40 @@ def test_view_process_slider_reaches_the_simulator_and_frames_cross():
             shared_memory.SharedMemory(name=name)
 
 
+def test_view_process_page_draws_the_object_and_it_moves(tmp_path):
+    """The same screenshot check as above, with the page in the viewer's process and the frames through shared
+    memory: `warp-rheo view SCENE`'s path."""
+    _viser()
+    from warp_rheo.view import shm as S
+    from warp_rheo.view.browser import HeadlessChromium, find_chromium
+
+    if find_chromium() is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    live = LiveRun(_scene(), device="cpu")
+    view = _view_process(live.scene, interactive=True, rate=15.0)
+    try:
+        live.attach(view)
+        view.set_control("color", "plain")
+        live.start()
+        with HeadlessChromium(view.url, size=(640, 480)) as browser:
+            assert _wait(lambda: view.control.ints[S.CLIENTS] and view.copies), "no browser connected to the page"
+            time.sleep(3.0)
+            a = _png(browser.screenshot(tmp_path / "a.png"))
+            live.step(450)  # the sphere falls 0.99 m
+            assert _wait(lambda: int(live.sim.completed_steps()[0]) >= 450)
+            copies = view.copies
+            assert _wait(lambda: view.copies > copies + 3)
+            time.sleep(1.5)
+            b = _png(browser.screenshot(tmp_path / "b.png"))
+    finally:
+        live.stop()
+        view.stop()
+    assert _blue(a).sum() > 2000, "the object is not drawn"
+    assert _red(a).sum() > 200 and _red(b).sum() > 200, "the sphere is not drawn"
+    ya, yb = (np.nonzero(_red(x))[0].mean() for x in (a, b))
+    assert yb > ya + 10, f"the sphere did not move down the picture ({ya:.1f} -> {yb:.1f} px)"
+
+
 def test_viewer_process_dies_with_its_parent(tmp_path):
     """SIGKILL the solver's process: its viewer's process notices (parent pid) and exits."""
     _viser()

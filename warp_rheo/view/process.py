@@ -93,6 +93,7 @@ class ViewProcess:
         self._pending = None  # a GPU copy in flight: (event, host buffers)
         self._messages_sent = 0
         self._old_blocks: list = []
+        self.gone = False  # the viewer's process ended by itself: the run goes on without it
         ctx = mp.get_context("spawn")
         self._commands = ctx.Queue()  # viewer -> solver
         self._info = ctx.Queue()  # solver -> viewer: bindings, messages
@@ -139,6 +140,8 @@ class ViewProcess:
     def watching(self) -> bool:
         """A browser is connected (or ``always``)."""
         c = self.control.ints
+        if c is None:  # stopped
+            return False
         return bool(c[S.CLIENTS] or c[S.ALWAYS])
 
     def bind(self, sim) -> None:
@@ -180,9 +183,14 @@ class ViewProcess:
         if self._pending is not None:
             self._finish_copy()
         now = time.perf_counter()
-        if now < self._next:
+        if now < self._next or self.gone:
             return
         self._next = now + self.period
+        if not self.proc.is_alive():
+            self.gone = True
+            print(f"warning: the viewer's process ended ({self.proc.exitcode}); the run goes on without the page",
+                  file=sys.stderr, flush=True)
+            return
         self._poll()
         if sim is not self.sim:
             self.bind(sim)
@@ -240,7 +248,10 @@ class ViewProcess:
         return self.proc.is_alive()
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Ask the viewer's process to end, wait for it (kill it after ``timeout`` s), remove the blocks."""
+        """Ask the viewer's process to end, wait for it (kill it after ``timeout`` s), remove the blocks. Call it
+        from the solver's thread, or once the solver no longer calls :meth:`on_chunk`."""
+        self.gone = True  # on_chunk does nothing from now on
+        self._pending = None
         if self.proc.is_alive():
             self.control.ints[S.STOP] = 1
             self.proc.join(timeout)

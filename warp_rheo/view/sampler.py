@@ -521,9 +521,9 @@ class LiveRun:
         return self
 
     def stop(self) -> None:
-        self.sampler.stop()
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
             self._thread = None
+        self.sampler.stop()  # after the run's thread: it may be handing the sampler a frame
