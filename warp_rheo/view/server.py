@@ -11,8 +11,9 @@ viser has no per-vertex colours for a plain mesh, so the surface is drawn as ``B
 ramp, each holding the triangles whose mean value falls in its bin (flat shaded; the vertices are re-sent each
 frame, ~36 bytes a triangle: 11 kB a frame for the paper's 6 x 6 x 6 object).
 
-The page renders in a thread of its own (:meth:`ViewServer.on_frame`, called by the sampler's thread); with no
-browser connected nothing is sampled, copied or sent.
+In ``warp-rheo view SCENE`` and ``--view`` the page lives in the viewer's process (:mod:`.process`), which hands
+it the frames it reads from shared memory (:meth:`ViewServer.on_frame`); in one process (``ViewServer(live=LiveRun)``,
+the tests) the sampler's thread does. With no browser connected nothing is sampled, copied or sent.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ BINS = 8
 PLOT_SAMPLES = 600  # points of the force / height plot
 PLAIN = (90, 170, 235)
 SPHERE_COLORS = {"sphere": (220, 60, 40), "pointer": (40, 160, 70)}
+FORCE_COLOR = (250, 190, 0)  # the contact force
+COUPLING_COLOR = (30, 200, 230)  # the virtual coupling's force on the pointer (the device feels its opposite)
+TARGET_COLOR = (150, 60, 200)  # the device pose: the coupling's target
 
 
 class ViewServer:
@@ -82,7 +86,7 @@ class ViewServer:
 
     def _current_info(self) -> SurfaceInfo:
         if self.live is not None:
-            return SurfaceInfo.of_simulator(self.live.sim)
+            return self.live.surface_info()
         return self.replay.info
 
     # ---- the scene -------------------------------------------------------------------------------------
@@ -101,11 +105,26 @@ class ViewServer:
         self._spheres = {n: sc.add_icosphere(f"/{n}", radius=r, color=SPHERE_COLORS[n], subdivisions=3)
                          for n, r in info.spheres.items()}
         self._arrows = {}
+        self._target = self._tether = None
+        if "pointer" in info.spheres:  # the haptic device's pose (the coupling's target) and the tether to it
+            r = info.spheres["pointer"]
+            self._target = sc.add_icosphere("/device_target", radius=r, color=TARGET_COLOR, subdivisions=2,
+                                            opacity=0.6)
+            self._tether = sc.add_line_segments("/device_tether", np.zeros((1, 2, 3), np.float32), TARGET_COLOR,
+                                                thickness=0.25 * r)
         c = np.asarray(info.scene.object.center, np.float64)
         size = info.spacing * max(info.scene.object.points_per_side)
         self._arrow_max = 2.0 * size
-        self.server.initial_camera.position = tuple(c + np.array([0.6, 0.8, 1.6]) * size * 1.1)
-        self.server.initial_camera.look_at = tuple(c + np.array([0.0, 0.2, 0.0]) * size)
+        # a haptic pointer: the object see-through (the pointer presses into the height-mapped surface, below the
+        # drawn lattice), the camera on the pointer
+        self._opacity = 0.55 if "pointer" in info.spheres else None
+        if "pointer" in info.spheres:
+            p = np.asarray(info.scene.pointer.position, np.float64)
+            self.server.initial_camera.position = tuple(p + np.array([0.5, 0.55, 1.1]) * size * 0.9)
+            self.server.initial_camera.look_at = tuple(p + np.array([0.0, -0.15, 0.0]) * size)
+        else:
+            self.server.initial_camera.position = tuple(c + np.array([0.6, 0.8, 1.6]) * size * 1.1)
+            self.server.initial_camera.look_at = tuple(c + np.array([0.0, 0.2, 0.0]) * size)
 
     def _draw_surface(self, points: np.ndarray, values: np.ndarray | None, colors: np.ndarray | None,
                       mode: str) -> None:
@@ -135,7 +154,7 @@ class ViewServer:
                 cap = min(len(tris), max(32, 1 << int(np.ceil(np.log2(len(sel) * 1.5)))))
                 handle = self._meshes[b] = sc.add_mesh_simple(
                     f"/object/bin{b}", np.zeros((3 * cap, 3), np.float32), np.arange(3 * cap).reshape(-1, 3),
-                    color=palette[b], flat_shading=True, side="double")
+                    color=palette[b], flat_shading=True, side="double", opacity=self._opacity)
                 self._counts[b] = (cap, palette[b])
                 self._shown[b] = True
             verts = np.empty((3 * cap, 3), np.float32)
@@ -166,29 +185,42 @@ class ViewServer:
                     if name not in frame.spheres:
                         continue
                     handle.position = tuple(frame.spheres[name])
-                    f = frame.force.get(name)
-                    arrow = self._arrows.get(name)
-                    if f is None or not self.show_force.value or not np.isfinite(f).all():
-                        if arrow is not None and arrow.visible:
-                            arrow.visible = False
-                        continue
-                    d = f * fscale  # drawn at most twice the object's size long (an impact is ~40 weights)
-                    n = float(np.linalg.norm(d))
-                    if n > self._arrow_max:
-                        d *= self._arrow_max / n
-                    p = np.array([[frame.spheres[name], frame.spheres[name] + d]], np.float32)
-                    if arrow is None:
-                        r = self._info.spheres[name]
-                        self._arrows[name] = self.server.scene.add_arrows(
-                            f"/force/{name}", p, (250, 190, 0), shaft_radius=0.08 * r, head_radius=0.2 * r,
-                            head_length=0.4 * r)
-                    else:
-                        arrow.points = p
-                        if not arrow.visible:
-                            arrow.visible = True
+                    self._arrow(name, frame.spheres[name], frame.force.get(name), fscale, FORCE_COLOR)
+                    if name == "pointer" and self._target is not None and name in frame.targets:
+                        t = frame.targets[name]
+                        self._target.position = tuple(t)
+                        self._tether.points = np.array([[frame.spheres[name], t]], np.float32)
+                        self._arrow("coupling", frame.spheres[name], frame.coupling.get(name), fscale,
+                                    COUPLING_COLOR, radius=0.8 * self._arrow_radius(name))
             self.frames_drawn += 1
             self._status(frame)
             self._plot(frame)
+
+    def _arrow(self, key: str, origin, f, fscale: float, color, radius: float | None = None) -> None:
+        """The arrow ``key`` of force ``f`` [N] from ``origin``: at most twice the object's size long (an impact is
+        ~40 weights); hidden where there is no force or the arrows are off."""
+        arrow = self._arrows.get(key)
+        if f is None or not self.show_force.value or not np.isfinite(f).all():
+            if arrow is not None and arrow.visible:
+                arrow.visible = False
+            return
+        d = f * fscale
+        n = float(np.linalg.norm(d))
+        if n > self._arrow_max:
+            d *= self._arrow_max / n
+        p = np.array([[origin, origin + d]], np.float32)
+        if arrow is None:
+            r = radius or self._arrow_radius(key)
+            self._arrows[key] = self.server.scene.add_arrows(
+                f"/force/{key}", p, color, shaft_radius=0.08 * r, head_radius=0.2 * r, head_length=0.4 * r)
+        else:
+            arrow.points = p
+            if not arrow.visible:
+                arrow.visible = True
+
+    def _arrow_radius(self, name: str) -> float:
+        """[m] the scale of an arrow's thickness: its sphere's radius, at least 1/8 of the object's size."""
+        return max(self._info.spheres.get(name, 0.0), self._arrow_max / 16.0)
 
     def redraw(self) -> None:
         """Draw the last frame again (a colour change while paused)."""
@@ -203,7 +235,7 @@ class ViewServer:
         live = self.live
         if frame.generation != self._generation:
             self._generation = frame.generation
-            self._info = SurfaceInfo.of_simulator(live.sim)  # a rebuild: texture on/off changes the colours
+            self._info = live.surface_info()  # a rebuild: texture on/off changes the colours
         self.show(frame, live.sampler.color_scale)
 
     # ---- the panel -------------------------------------------------------------------------------------
@@ -219,7 +251,11 @@ class ViewServer:
             body = next(iter(info.spheres), None)
             weight = (float(getattr(info.scene, body).mass) * 9.8) if body else 1.0
             r = info.spheres.get(body, info.spacing)
-            self.force_scale = gui.add_number("arrow m/N", round(2.0 * r / weight, 4), step=1e-4,
+            scale = 2.0 * r / weight  # the sphere's weight: its diameter
+            if "pointer" in info.spheres:  # ten times the device's largest force: the object's size
+                size = info.spacing * max(info.scene.object.points_per_side)
+                scale = size / (10.0 * float(info.scene.pointer.max_force))
+            self.force_scale = gui.add_number("arrow m/N", float(f"{scale:.4g}"), step=1e-4,
                                               hint="arrow length per newton of contact force")
         self.plot = gui.add_uplot(
             data=(np.zeros(2), np.zeros(2), np.zeros(2)),
@@ -230,9 +266,10 @@ class ViewServer:
                     "h": viser.uplot.Scale(auto=True)},
             axes=(viser.uplot.Axis(), viser.uplot.Axis(scale="f", label="N"),
                   viser.uplot.Axis(scale="h", side=1, label="m")),
-            title="contact force and sphere height", aspect=1.6)
+            title=f"contact force and {body or 'sphere'} height", aspect=1.6)
         if self.live is not None:
-            self._build_live_gui()
+            if getattr(self.live, "interactive", True):
+                self._build_live_gui()
         else:
             self._build_replay_gui()
 
@@ -302,7 +339,15 @@ class ViewServer:
             return
         self._status_time = now
         lines = [f"**step** {frame.step}  **t** {frame.time:.3f} s"]
-        if self.live is not None:
+        if self.live is not None and not getattr(self.live, "interactive", True):  # --view of a run: watching
+            last = getattr(self, "_rate_mark", None)
+            if last is not None and frame.generation == last[2] and now > last[0]:
+                self._sps = (frame.step - last[1]) / (now - last[0])
+            self._rate_mark = (now, frame.step, frame.generation)
+            lines[0] += f"  running  {getattr(self, '_sps', 0.0):,.0f} steps/s"
+            for m in self.live.messages[-3:]:
+                lines.append(f"- {m}")
+        elif self.live is not None:
             live = self.live
             lines[0] += f"  {'playing' if live.playing else 'paused'}  {live.steps_per_second:,.0f} steps/s"
             for m in live.messages[-3:]:
