@@ -666,12 +666,62 @@ def nearest_kernels(features):
 
 
 @functools.cache
-def _nearest_kernels(scalar, bary_tol: float):
-    vec2, vec3 = types(scalar)
+def closest_feature_func(scalar, bary_tol: float):
+    """``closest_feature(p, t, w, elements, surface, obj)``: (q, b, axis) of surface triangle t in world w: its
+    closest point q to p, q's weights b, and the outward axis of q's feature, by which p is inside where
+    (p - q) . axis < 0: the face's normal where its face region contains p's plane point, else the edge's n_A + n_B
+    or the point's angle-weighted pseudo-normal (docs/model.md §5.6, §5.7)."""
+    _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
     plane_barycentric, closest_point_region = h.plane_barycentric, h.closest_point_region
     unit, triangle = h.unit, h.triangle
+
+    @wp.func(inline=True)
+    def closest_feature(p: vec3, t: int, w: int, elements: R.Elements, surface: R.Surface, obj: R.ObjectState):
+        x0, x1, x2 = triangle(elements, obj, w, t)
+        b, region = closest_point_region(p, x0, x1, x2)
+        q = b[0] * x0 + b[1] * x1 + b[2] * x2
+        axis = wp.cross(x1 - x0, x2 - x0)  # the face's normal where its face region contains the plane point
+        bp = plane_barycentric(p, x0, x1, x2)
+        tol = scalar(-bary_tol)
+        if not (bp[0] >= tol and bp[1] >= tol and bp[2] >= tol):
+            if region >= 4:  # an edge: n_A + n_B
+                e = surface.tri_sedge[t, region - 4]
+                a0, a1, a2 = triangle(elements, obj, w, surface.sedge_tris[e, 0])
+                c0, c1, c2 = triangle(elements, obj, w, surface.sedge_tris[e, 1])
+                axis = unit(wp.cross(a1 - a0, a2 - a0)) + unit(wp.cross(c1 - c0, c2 - c0))
+            elif region >= 1:  # a vertex: sum of alpha_k n_k
+                v = elements.tri_indices[t, region - 1]
+                sv = surface.point_svert[v]
+                axis = vec3(scalar(0.0))
+                for m in range(surface.svert_offsets[sv], surface.svert_offsets[sv + 1]):
+                    tri = surface.svert_tris[m]
+                    y0, y1, y2 = triangle(elements, obj, w, tri)
+                    e_a = y1 - y0
+                    e_b = y2 - y0
+                    if elements.tri_indices[tri, 1] == v:
+                        e_a = y2 - y1
+                        e_b = y0 - y1
+                    if elements.tri_indices[tri, 2] == v:
+                        e_a = y0 - y2
+                        e_b = y1 - y2
+                    cos_angle = wp.dot(unit(e_a), unit(e_b))
+                    angle = wp.acos(wp.clamp(cos_angle, scalar(-1.0), scalar(1.0)))
+                    axis = axis + angle * unit(wp.cross(y1 - y0, y2 - y0))
+        return q, b, axis
+
+    return closest_feature
+
+
+@functools.cache
+def _nearest_kernels(scalar, bary_tol: float):
+    vec2, vec3 = types(scalar)
+    h = helpers(scalar)
+    R = roles(scalar)
+    closest_point_region = h.closest_point_region
+    triangle = h.triangle
+    closest_feature = closest_feature_func(scalar, bary_tol)
     # squared distances within this relative tolerance of the least count as ties (the lowest index wins): the
     # two passes compute the same value, the tolerance only guards against a compiler contracting them apart
     tie = 1e-6 if scalar == wp.float32 else 1e-12
@@ -705,36 +755,7 @@ def _nearest_kernels(scalar, bary_tol: float):
         inside = 0
         if t != NEAREST_NONE_TRI:
             p = bodies.sphere_q[w, s]
-            x0, x1, x2 = triangle(elements, obj, w, t)
-            b, region = closest_point_region(p, x0, x1, x2)
-            q = b[0] * x0 + b[1] * x1 + b[2] * x2
-            axis = wp.cross(x1 - x0, x2 - x0)  # the face's normal where its face region contains the plane point
-            bp = plane_barycentric(p, x0, x1, x2)
-            tol = scalar(-bary_tol)
-            if not (bp[0] >= tol and bp[1] >= tol and bp[2] >= tol):
-                if region >= 4:  # an edge: n_A + n_B
-                    e = surface.tri_sedge[t, region - 4]
-                    a0, a1, a2 = triangle(elements, obj, w, surface.sedge_tris[e, 0])
-                    c0, c1, c2 = triangle(elements, obj, w, surface.sedge_tris[e, 1])
-                    axis = unit(wp.cross(a1 - a0, a2 - a0)) + unit(wp.cross(c1 - c0, c2 - c0))
-                elif region >= 1:  # a vertex: sum of alpha_k n_k
-                    v = elements.tri_indices[t, region - 1]
-                    sv = surface.point_svert[v]
-                    axis = vec3(scalar(0.0))
-                    for m in range(surface.svert_offsets[sv], surface.svert_offsets[sv + 1]):
-                        tri = surface.svert_tris[m]
-                        y0, y1, y2 = triangle(elements, obj, w, tri)
-                        e_a = y1 - y0
-                        e_b = y2 - y0
-                        if elements.tri_indices[tri, 1] == v:
-                            e_a = y2 - y1
-                            e_b = y0 - y1
-                        if elements.tri_indices[tri, 2] == v:
-                            e_a = y0 - y2
-                            e_b = y1 - y2
-                        cos_angle = wp.dot(unit(e_a), unit(e_b))
-                        angle = wp.acos(wp.clamp(cos_angle, scalar(-1.0), scalar(1.0)))
-                        axis = axis + angle * unit(wp.cross(y1 - y0, y2 - y0))
+            q, b, axis = closest_feature(p, t, w, elements, surface, obj)
             if wp.dot(p - q, axis) < scalar(0.0):
                 inside = 1
         bodies.sphere_inside[w, s] = inside

@@ -109,6 +109,8 @@ def roles(scalar) -> SimpleNamespace:
         svert_offsets: wp.array(dtype=wp.int32)  # [SV + 1] CSR of the triangles around each
         svert_tris: wp.array(dtype=wp.int32)  # (increasing triangle index within each point)
         point_svert: wp.array(dtype=wp.int32)  # [N] surface-point index of each point, -1 inside
+        tri_object: wp.array(dtype=wp.int32)  # [F] the object of each triangle (several objects; else [1])
+        svert_object: wp.array(dtype=wp.int32)  # [SV] the object of each surface point (else [1])
         height_map: wp.array2d(dtype=scalar)  # [H, W] raw 0..255
         normal_map: wp.array2d(dtype=vec3)  # [H, W] raw RGB 0..255
 
@@ -135,6 +137,13 @@ def roles(scalar) -> SimpleNamespace:
         sphere_nearest_d2: wp.array2d(dtype=scalar)  # least |p - q_t|^2 over the surface triangles [m^2]
         sphere_nearest_tri: wp.array2d(dtype=wp.int32)  # the lowest triangle index that has it
         sphere_inside: wp.array2d(dtype=wp.int32)  # 1: the centre is inside the object (by that triangle)
+
+    @wp.struct
+    class Proximity:
+        """The object-object contact's nearest-triangle pass (several objects; else [W, 1]), reset after each use."""
+
+        svert_nearest_d2: wp.array2d(dtype=scalar)  # [W, SV] least |x - q_t|^2 over the other objects' triangles
+        svert_nearest_tri: wp.array2d(dtype=wp.int32)  # [W, SV] the lowest triangle index that has it
 
     @wp.struct
     class Watchdog:
@@ -197,7 +206,8 @@ def roles(scalar) -> SimpleNamespace:
         acc_sqd: wp.array2d(dtype=vec3)
 
     return SimpleNamespace(WorldParams=WorldParams, SphereParams=SphereParams, Params=Params, Elements=Elements,
-                           Rest=Rest, Surface=Surface, ObjectState=ObjectState, Bodies=Bodies, Watchdog=Watchdog,
+                           Rest=Rest, Surface=Surface, ObjectState=ObjectState, Bodies=Bodies, Proximity=Proximity,
+                           Watchdog=Watchdog,
                            Record=Record, Counts=Counts, Grid=Grid, RkState=RkState)
 
 

@@ -950,6 +950,53 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     return f_points, f_caps, contacts
 
 
+def object_contact(x, v, lattice, k_contact, c_contact, contact_damping="linear",
+                   damping_depth=DAMPING_DEPTH_CONTACT):
+    """Object-object contact of several objects (docs/model.md §5.12), written from its text: every surface point
+    of one object, against the surface triangles of the others not farther from it than sqrt(8) times their
+    longest side from their first corner: the nearest (lowest index within a relative 1e-12 of the least squared
+    distance); inside where (p - q) . N < 0 with N the face normal (p's plane point inside the face) or the
+    closest feature's pseudo-normal; then the penalty of depth |q - p| along (q - p) / |q - p| on the point and its
+    reaction on the triangle's points by q's weights.
+
+    ``lattice`` needs ``tris`` and ``tri_object`` (F,), ``point_object`` (N,). Returns the forces (N, 3)."""
+    tris = np.asarray(lattice["tris"])
+    tri_object, point_object = np.asarray(lattice["tri_object"]), np.asarray(lattice["point_object"])
+    topo = lattice.get("topology") or surface_topology(tris)
+    f = np.zeros_like(x)
+    p0, p1, p2 = (x[tris[:, k]] for k in range(3))
+    reach2 = 8.0 * np.maximum(_dot(p1 - p0, p1 - p0), _dot(p2 - p0, p2 - p0))
+    for i in sorted(topo["vertex_tris"]):
+        p = x[i]
+        cand = np.flatnonzero((tri_object != point_object[i]) & (_dot(p - p0, p - p0) <= reach2))
+        if not len(cand):
+            continue
+        q_all, w_all, region = closest_points_triangles(p, p0[cand], p1[cand], p2[cand])
+        d2 = _dot(p - q_all, p - q_all)
+        j = int(np.flatnonzero(d2 <= d2.min() * (1.0 + 1e-12))[0])
+        t, q, w, reg = int(cand[j]), q_all[j], w_all[j], int(region[j])
+        if np.all(_plane_barycentric(p, p0[t:t + 1], p1[t:t + 1], p2[t:t + 1])[0] >= -BARY_TOL):
+            axis = np.cross(p1[t] - p0[t], p2[t] - p0[t])
+        elif reg >= 4:
+            a, b = (int(tris[t, k]) for k in _REGION_EDGES[reg])
+            edge = (min(a, b), max(a, b))
+            axis = pseudo_normal(x, tris, topo["edge_tris"][edge], ("edge", edge))
+        else:
+            vert = int(tris[t, reg - 1])
+            axis = pseudo_normal(x, tris, topo["vertex_tris"][vert], ("vertex", vert))
+        if float((p - q) @ axis) >= 0.0:
+            continue
+        depth = float(np.linalg.norm(q - p))
+        if depth == 0.0:
+            continue
+        n = (q - p) / depth
+        vn = float((v[i] - w @ v[tris[t]]) @ n)
+        fs = float(penalty_magnitude(k_contact, c_contact, depth, vn, contact_damping, damping_depth)) * n
+        f[i] += fs
+        np.add.at(f, tris[t], -np.outer(w, fs))
+    return f
+
+
 # --------------------------------------------------------------------------------------------
 # section 6: scenes and integration
 # --------------------------------------------------------------------------------------------
@@ -987,7 +1034,8 @@ def load_scene(scene_path, overrides=None):
     with open(scene_path, "rb") as fh:
         data = tomllib.load(fh)
     scene = {sec: dict(vals) for sec, vals in SCENE_DEFAULTS.items()}
-    items = [(f"{sec}.{key}", val) for sec, vals in data.items() for key, val in vals.items()]
+    # several objects ([[objects]]): their lattice and masses come from simulate(lattice=...)
+    items = [(f"{sec}.{key}", val) for sec, vals in data.items() if sec != "objects" for key, val in vals.items()]
     items += list((overrides or {}).items())
     for dotted, val in items:
         sec, key = dotted.split(".", 1)
@@ -1027,6 +1075,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
         lattice: the object's lattice instead of the box of ``object.points_per_side`` (a mesh object, issue 18):
             a dict of ``points`` (N, 3) rest positions, ``edges``, ``tets`` (MODEL.md's vertex order), ``tris``
             (outward), ``tri_face`` (F,) labels "+y" ..., ``tri_uv`` (F, 3, 2); required with ``object.mesh``.
+            Several objects (``[[objects]]``) add ``object_points`` (O + 1,) point offsets, ``object_masses``
+            [(mass, distribution)] per object, ``tri_object`` (F,) and ``point_object`` (N,): the object-object
+            contact of :func:`object_contact` then acts.
 
     Returns:
         dict: ``sphere`` (steps + 1, 6) [x y z vx vy vz] (NaN when the sphere is disabled),
@@ -1051,7 +1102,12 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     edges, tets, tris = lat["edges"], lat["tets"], lat["tris"]
     x = lat["points"].copy()
     vel = np.zeros_like(x)
-    m = point_masses(x, tets, obj["mass"], obj["mass_distribution"])
+    if "object_points" in lat:  # several objects: each its own mass and distribution
+        m = np.concatenate([point_masses(x[a:b], tets[np.all((tets >= a) & (tets < b), axis=1)] - a, mass, dist)
+                            for (a, b), (mass, dist) in zip(zip(lat["object_points"][:-1], lat["object_points"][1:]),
+                                                            lat["object_masses"])])
+    else:
+        m = point_masses(x, tets, obj["mass"], obj["mass_distribution"])
     kv, cv, cd = float(mat["kv"]), float(mat["cv"]), float(mat["cd"])
     a = np.full(len(edges), float(mat["a0"]))
     rest_len = a * _norm(x[edges[:, 1]] - x[edges[:, 0]])
@@ -1089,6 +1145,8 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                 mat["paper_force_clamp"])
             f += area_forces(x, tris, rest_area, mat["k_area"], mode, rest_g0=g0_area)
             f += volume_forces(x, tets, rest_vol, mat["k_volume"], mode, rest_g0=g0_vol)
+            if "tri_object" in lat:
+                f += object_contact(x, vel, lat, con["stiffness"], con["damping"], damping_model, con["damping_depth"])
             fs = np.zeros(3)
             if flo["enabled"]:
                 fn = floor_force(x[:, 1], vel[:, 1], flo["y"], flo["stiffness"], flo["damping"], damping_model,

@@ -71,6 +71,8 @@ class Model:
     svert_tris: wp.array
     tri_sedge: wp.array  # [F, 3] int32 the surface edge of each triangle side (v_k, v_k+1)
     point_svert: wp.array  # [N] int32 the surface-point index of each point (-1 inside)
+    tri_object: wp.array  # [F] int32 the object of each surface triangle (several [[objects]]; else [1] zeros)
+    svert_object: wp.array  # [SV] int32 the object of each surface point (else [1] zeros)
     height_map: wp.array  # [H, W] raw 0..255 (1 x 1 white where there is none)
     normal_map: wp.array  # [H, W] vec3 raw RGB 0..255
     # constants by name (kernels/roles.py WorldParams, SphereParams)
@@ -93,6 +95,7 @@ class Model:
                             tri_nbr_offsets=self.tri_nbr_offsets, tri_nbr=self.tri_nbr, sedge=self.sedge,
                             sedge_tris=self.sedge_tris, svert=self.svert, svert_offsets=self.svert_offsets,
                             svert_tris=self.svert_tris, tri_sedge=self.tri_sedge, point_svert=self.point_svert,
+                            tri_object=self.tri_object, svert_object=self.svert_object,
                             height_map=self.height_map, normal_map=self.normal_map)
         self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params)
         self._lattice_rest = None
@@ -128,6 +131,8 @@ class Model:
 
         if min(self.lattice.dims) < 2:
             return None, "the lattice has fewer than 2 points along an axis"
+        if getattr(self.lattice, "point_object", None) is not None:
+            return None, "the scene has several objects ([[objects]])"
         mask = getattr(self.lattice, "cell_mask", None)
         if mask is not None and not mask.all():
             return None, "the object is not a box (a mesh object's cells: docs/shapes.md)"
@@ -189,6 +194,8 @@ class State:
     sphere_nearest_d2: wp.array  # [W, S] the nearest-triangle pass (textured_contact = "nearest"): least |p - q|^2
     sphere_nearest_tri: wp.array  # [W, S] int32 its lowest triangle index
     sphere_inside: wp.array  # [W, S] int32 1 where the centre is inside the object
+    svert_nearest_d2: wp.array  # [W, SV or 1] the object-object contact's nearest-triangle pass: least |x - q|^2
+    svert_nearest_tri: wp.array  # [W, SV or 1] int32 its lowest triangle index
     world_step: wp.array  # [W] steps completed
     step_now: wp.array  # [W] the step count as the current step began (written by the fused force launch)
     fail_step: wp.array  # [W] index of the step in which the world failed (NO_FAILURE if fine)
@@ -198,6 +205,8 @@ class State:
         R = roles(self.particle_f.dtype._wp_scalar_type_)
         self.obj = fill(R.ObjectState, particle_q=self.particle_q, particle_qd=self.particle_qd,
                         particle_f=self.particle_f, edge_voigt_fraction=self.edge_voigt_fraction)
+        self.proximity = fill(R.Proximity, svert_nearest_d2=self.svert_nearest_d2,
+                              svert_nearest_tri=self.svert_nearest_tri)
         self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
                            sphere_target_q=self.sphere_target_q, sphere_target_qd=self.sphere_target_qd,
                            sphere_depth_max=self.sphere_depth_max, sphere_nearest_d2=self.sphere_nearest_d2,
@@ -210,6 +219,8 @@ class State:
 def _structure_check(scenes: list[Scene]) -> None:
     first = scenes[0]
     for s in scenes[1:]:
+        if [o.as_dict() for o in s.objects] != [o.as_dict() for o in first.objects]:
+            raise SceneError("objects: every world of one batch must share its [[objects]]")
         for key in STRUCTURAL_KEYS:
             if s.get(key) != first.get(key):
                 raise SceneError(f"{key}: every world of one batch must share it "
@@ -304,19 +315,28 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
     }
     points = wp.array(pts, dtype=vec3, device=device)
     a0 = wp.array(np.array([r[3] for r in rows]), dtype=scalar, device=device)
-    masses = wp.array(np.array([r[2] for r in rows]), dtype=scalar, device=device)
+    masses = wp.array(np.array([r[2] if np.isscalar(r[2]) else 1.0 for r in rows]), dtype=scalar, device=device)
     lumped = wp.zeros((G, N), dtype=scalar, device=device)
     k_edge, k_tri, k_tet = rest_kernels(scalar)
     wp.launch(k_edge, (G, E), [out["edge_indices"], points, a0, out["edge_rest_voigt_length"]], device=device)
     wp.launch(k_tri, (G, F), [out["tri_indices"], points, out["tri_rest_area"], out["tri_rest_grad"]], device=device)
     wp.launch(k_tet, (G, T), [out["tet_indices"], points, masses, out["tet_rest_volume"], out["tet_rest_grad"],
                               lumped], device=device)
-    total = np.array([r[2] for r in rows])[:, None]
-    if mass_distribution == "equal":
-        inv_mass = np.broadcast_to(N / total, (G, N))
-    else:
-        vol = lumped.numpy().astype(np.float64)
-        inv_mass = vol.sum(1, keepdims=True) / (vol * total)
+    ranges = getattr(lat, "object_points", None)
+    if ranges is None:  # one object: (total mass, the scene's distribution)
+        shares = [[(r[2], mass_distribution)] for r in rows]
+        ranges = np.array([0, N])
+    else:  # several: (mass, distribution) of each
+        shares = [list(r[2]) for r in rows]
+    vol = lumped.numpy().astype(np.float64)
+    inv_mass = np.empty((G, N))
+    for g in range(G):
+        for o, (total, distribution) in enumerate(shares[g]):
+            a, b = int(ranges[o]), int(ranges[o + 1])
+            if distribution == "equal":
+                inv_mass[g, a:b] = (b - a) / total
+            else:
+                inv_mass[g, a:b] = vol[g, a:b].sum() / (vol[g, a:b] * total)
     out["particle_inv_mass"] = wp.array(np.ascontiguousarray(inv_mass, dtype=np_scalar), dtype=scalar, device=device)
     return out
 
@@ -341,10 +361,17 @@ def _feature_maps(lat: Lattice, surf: dict) -> tuple[np.ndarray, np.ndarray]:
     return tri_sedge, point_svert
 
 
-def object_lattice(scene: Scene, device=None) -> Lattice:
+def object_lattice(scene: Scene, device=None, obj=None) -> Lattice:
     """The lattice of a scene's object: the box of ``object.points_per_side``, or ``object.mesh`` voxelised
-    (``warp_rheo.shapes``, docs/shapes.md) on ``device`` after its transform."""
-    o = scene.object
+    (``warp_rheo.shapes``, docs/shapes.md) on ``device`` after its transform; with several ``[[objects]]`` their
+    lattices side by side (:func:`combine_lattices`). ``obj``: one object's table (a ``scene.objects`` entry)."""
+    if obj is None:
+        objects = scene.objects
+        if len(objects) > 1:
+            return combine_lattices([object_lattice(scene, device, o) for o in objects],
+                                    [bool(o.textured) for o in objects])
+        obj = objects[0]
+    o = obj
     if o.mesh is None:
         return build_lattice(o.points_per_side, o.spacing, o.center)
     dev = "cpu" if device is None else str(wp.get_device(device))
@@ -364,12 +391,46 @@ def _mesh_lattice(path, mtime, size, prim, scale, rotate, translate, cells, spac
                               device=device)
 
 
+@dataclass
+class Objects(Lattice):
+    """Several objects' lattices side by side (``[[objects]]``): object o owns points ``object_points[o]:
+    object_points[o + 1]`` and surface triangles ``object_tris[o]:object_tris[o + 1]``; edges and tets index the
+    union. ``tri_object`` [F] and ``svert`` ownership tell the object-object contact which is whose."""
+
+    object_points: np.ndarray | None = None  # [O + 1] int64
+    object_tris: np.ndarray | None = None  # [O + 1] int64
+    tri_object: np.ndarray | None = None  # [F] int32
+    point_object: np.ndarray | None = None  # [N] int32
+    tri_untextured: np.ndarray | None = None  # [F] bool: the object's entry says textured = false
+    parts: list | None = None  # the objects' own lattices
+
+
+def combine_lattices(parts: list[Lattice], textured: list[bool] | None = None) -> Objects:
+    """The disjoint union of several lattices (their indices offset), each object's surface closed by itself."""
+    offsets = np.cumsum([0] + [p.point_count for p in parts])
+    tri_offsets = np.cumsum([0] + [len(p.tris) for p in parts])
+    cat = lambda name, shift: np.concatenate([getattr(p, name) + (offsets[i] if shift else 0)  # noqa: E731
+                                              for i, p in enumerate(parts)])
+    textured = [True] * len(parts) if textured is None else textured
+    return Objects(dims=parts[0].dims, spacing=min(p.spacing for p in parts), points=cat("points", False),
+                   edges=cat("edges", True).astype(np.int32), tets=cat("tets", True).astype(np.int32),
+                   tris=cat("tris", True).astype(np.int32), tri_face=cat("tri_face", False),
+                   tri_uv=cat("tri_uv", False), object_points=offsets, object_tris=tri_offsets,
+                   tri_object=np.repeat(np.arange(len(parts), dtype=np.int32), np.diff(tri_offsets)),
+                   point_object=np.repeat(np.arange(len(parts), dtype=np.int32), np.diff(offsets)),
+                   tri_untextured=np.repeat(~np.asarray(textured, dtype=bool), np.diff(tri_offsets)), parts=parts)
+
+
 def _geometry_key(x: Scene, lat: Lattice) -> tuple:
     """(spacing [m], centre [m], mass [kg], a0) of a world's rest state: a box scales and moves with
     ``object.spacing`` and ``object.center``; a mesh object's lattice is where it was built (every world shares it)."""
-    if x.object.mesh is not None:
-        return (lat.spacing, None, x.object.mass, x.material.a0)
-    return (x.object.spacing, x.object.center, x.object.mass, x.material.a0)
+    objects = x.objects
+    if len(objects) > 1:
+        return (lat.spacing, None, tuple((o.mass, o.mass_distribution) for o in objects), x.material.a0)
+    o = objects[0]
+    if o.mesh is not None:
+        return (lat.spacing, None, o.mass, x.material.a0)
+    return (o.spacing, o.center, o.mass, x.material.a0)
 
 
 def _world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
@@ -393,6 +454,7 @@ def features_of(scenes: list[Scene]) -> Features:
         floor=s.floor.enabled,
         friction=s.floor.enabled and any_(lambda x: x.floor.friction > 0),
         spheres=spheres,
+        objects=len(s.objects),
         capsules=any_(lambda x: (x.sphere.enabled and x.sphere.shape == "capsule")
                       or (x.pointer.enabled and x.pointer.shape == "capsule")),
         textured=spheres > 0 and any_(lambda x: x.texture.enabled and (x.texture.use_height or x.texture.use_normal)),
@@ -418,6 +480,11 @@ def _initial_values(scenes: list[Scene], lat: Lattice):
     return q0, a0, sq, sqd
 
 
+def _proximity_count(lat: Lattice) -> int:
+    """Surface points the object-object contact tracks: all of them with several objects, else 1 (unused)."""
+    return len(surface_adjacency(lat)["svert"]) if getattr(lat, "point_object", None) is not None else 1
+
+
 def initial_state(model: Model) -> dict[str, np.ndarray]:
     """The State every world of ``model`` starts from, on the host (what :func:`build_model` uploads), in the
     shapes of ``State.numpy()``."""
@@ -432,6 +499,8 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
             "sphere_nearest_d2": np.full((W, S), NEAREST_NONE_D2, np_scalar),
             "sphere_nearest_tri": np.full((W, S), NEAREST_NONE_TRI, np.int32),
             "sphere_inside": np.zeros((W, S), np.int32),
+            "svert_nearest_d2": np.full((W, _proximity_count(model.lattice)), NEAREST_NONE_D2, np_scalar),
+            "svert_nearest_tri": np.full((W, _proximity_count(model.lattice)), NEAREST_NONE_TRI, np.int32),
             "world_step": np.zeros(W, np.int32), "step_now": np.zeros(W, np.int32),
             "fail_step": np.full(W, NO_FAILURE, np.int32), "fail_kind": np.zeros(W, np.int32)}
 
@@ -448,7 +517,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     # before anything is allocated: a lattice that cannot fit is one line with the bytes it needs (a mesh object's
     # voxeliser checks its own lattice, warp_rheo.shapes)
     geometry = {(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes}
-    if scenes[0].object.mesh is None:
+    if scenes[0].object.mesh is None and len(scenes[0].objects) == 1:
         check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1)
     feat = features_of(scenes)
     scalar = feat.scalar
@@ -463,7 +532,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     # each distinct geometry is computed on the device (one row, broadcast, when every world shares it)
     geom_keys = [_geometry_key(x, lat) for x in scenes]
     rows = [geom_keys[0]] if len(set(geom_keys)) == 1 else geom_keys
-    rest = _rest_state(lat, rows, s0.object.mass_distribution, scalar, device)
+    rest = _rest_state(lat, rows, s0.objects[0].mass_distribution, scalar, device)
 
     arr = {}
 
@@ -488,7 +557,14 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     from .builder import FACE_NAMES
 
     textured_ids = [i for i, name in enumerate(FACE_NAMES) if name in faces]
-    put("tri_textured", np.isin(lat.tri_face, textured_ids).astype(np.int32), wp.int32)
+    tri_textured = np.isin(lat.tri_face, textured_ids)
+    if getattr(lat, "tri_untextured", None) is not None:
+        tri_textured &= ~lat.tri_untextured
+    put("tri_textured", tri_textured.astype(np.int32), wp.int32)
+    # object-object contact (several [[objects]]): whose each surface triangle and point is
+    objects = getattr(lat, "point_object", None)
+    put("tri_object", lat.tri_object if objects is not None else np.zeros(1, np.int32), wp.int32)
+    put("svert_object", objects[surf["svert"]] if objects is not None else np.zeros(1, np.int32), wp.int32)
     if feat.textured:
         height, normal = _load_images(s0.texture, scalar)
     else:
@@ -527,6 +603,8 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         sphere_nearest_d2=wp.full((W, S), NEAREST_NONE_D2, dtype=scalar, device=device),
         sphere_nearest_tri=wp.full((W, S), NEAREST_NONE_TRI, dtype=wp.int32, device=device),
         sphere_inside=wp.zeros((W, S), dtype=wp.int32, device=device),
+        svert_nearest_d2=wp.full((W, _proximity_count(lat)), NEAREST_NONE_D2, dtype=scalar, device=device),
+        svert_nearest_tri=wp.full((W, _proximity_count(lat)), NEAREST_NONE_TRI, dtype=wp.int32, device=device),
         world_step=wp.zeros(W, dtype=wp.int32, device=device),
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),

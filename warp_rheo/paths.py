@@ -104,6 +104,19 @@ class StepPath:
         return [launch("nearest_distance", kd, (W, S, F), env), launch("nearest_triangle", kt, (W, S, F), env),
                 launch("nearest_inside", ki, (W, S), env)]
 
+    def object_launches(self, env) -> list[Launch]:
+        """The object-object contact of several ``[[objects]]`` (kernels/objects.py, docs/model.md §5.12), before
+        the element forces: its forces go into the points' accumulator like theirs."""
+        f, m = self.features, self.model
+        if f.objects < 2:
+            return []
+        from .kernels.objects import object_contact_kernels
+
+        kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
+        W, SV, F = m.worlds, m.svert.shape[0], len(m.lattice.tris)
+        return [launch("object_nearest_distance", kd, (W, SV, F), env),
+                launch("object_nearest_triangle", kt, (W, SV, F), env), launch("object_contacts", kc, (W, SV), env)]
+
     def advance_counter(self, env) -> Launch:
         from .kernels.integrate import advance_world_step
 
@@ -125,7 +138,7 @@ class ScatterPath(StepPath):
 
         m, f, wd = self.model, self.features, self.sim.watchdog
         W, S = m.worlds, f.spheres
-        out = []
+        out = self.object_launches(env)
         if f.edges:
             k = edge_kernel(f, watchdog=wd, update_state=not f.end_of_step_edges)
             out.append(launch("edge_forces", k, (W, len(m.lattice.edges)), env))
@@ -215,6 +228,7 @@ class FusedPath(StepPath):
         # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set the
         # registers (and halve the resident warps) of every element thread
         split = not self.serial and n_el and S and W * N >= sim.SPLIT_MIN_POINTS
+        out += self.object_launches(env)
         out += self.nearest_launches(env)
         for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
             k = forces_kernel(f, watchdog=sim.watchdog, serial=self.serial, elements=el, contacts=ct)

@@ -155,12 +155,22 @@ class Scene:
     ``path`` is the scene file (or None); relative texture paths were resolved against its folder.
     """
 
-    def __init__(self, values: dict[str, dict[str, Any]], path: Path | None, raw: dict):
+    def __init__(self, values: dict[str, dict[str, Any]], path: Path | None, raw: dict,
+                 objects: list[dict[str, Any]] | None = None):
         self._values = values
         self.path = path
         self._raw = raw  # the user's tables before defaults, kept for with_overrides()
+        self._objects = objects  # the [[objects]] entries, each a full [object] table (None: the one [object])
         for name, table in values.items():
             setattr(self, name, Section(name, table))
+
+    @property
+    def objects(self) -> list[Section]:
+        """The scene's objects (issue 18): the ``[[objects]]`` entries, each a full ``[object]`` table (its keys
+        over ``[object]``'s, plus ``textured``), or the one ``[object]``."""
+        if self._objects is None:
+            return [self.object]
+        return [Section(f"objects[{i}]", t) for i, t in enumerate(self._objects)]
 
     @property
     def dt(self) -> float:
@@ -176,19 +186,77 @@ class Scene:
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Every value, defaults filled in, paths as strings: what USD stages and summaries record."""
-        out = {}
-        for name, table in self._values.items():
-            out[name] = {k: (str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v))
-                         for k, v in table.items()}
+        def plain(table):
+            return {k: (str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v))
+                    for k, v in table.items()}
+
+        out = {name: plain(table) for name, table in self._values.items()}
+        if self._objects is not None:
+            out["objects"] = [plain(t) for t in self._objects]
         return out
 
     def flat(self) -> dict[str, Any]:
-        return {f"{s}.{k}": v for s, t in self.to_dict().items() for k, v in t.items()}
+        out = {f"{s}.{k}": v for s, t in self.to_dict().items() if s != "objects" for k, v in t.items()}
+        for i, t in enumerate(self._objects or []):
+            out.update({f"objects.{i}.{k}": v for k, v in plain_items(t)})
+        return out
 
     def with_overrides(self, overrides: dict[str, Any]) -> Scene:
         raw = copy.deepcopy(self._raw)
         _apply_overrides(raw, overrides)
         return _validate(raw, self.path)
+
+
+def plain_items(table: dict):
+    return [(k, str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v)) for k, v in table.items()]
+
+
+OBJECT_ENTRY_KEYS = ("textured",)  # keys an [[objects]] entry has beyond [object]'s
+
+
+def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] | None:
+    """The ``[[objects]]`` entries, each checked and laid over the ``[object]`` table; None without any."""
+    if "objects" not in raw:
+        return None
+    entries = raw["objects"]
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
+        raise SceneError("objects: expected an array of tables ([[objects]] ...), at least one")
+    out = []
+    for i, entry in enumerate(entries):
+        table = dict(values["object"])
+        table["textured"] = True
+        for key, value in entry.items():
+            where = f"objects[{i}].{key}"
+            if key == "textured":
+                if not isinstance(value, bool):
+                    raise SceneError(f"{where}: expected true or false, got {value!r}")
+                table[key] = value
+                continue
+            if key not in SCHEMA["object"]:
+                raise SceneError(f"unknown scene key '{where}' (keys of an [[objects]] entry: "
+                                 f"{', '.join((*SCHEMA['object'], *OBJECT_ENTRY_KEYS))})")
+            table[key] = _check_field(where, SCHEMA["object"][key], value, base)
+        _check_object(f"objects[{i}]", table, set(entry))
+        out.append(table)
+    return out
+
+
+def _check_object(name: str, o: dict, given: set) -> None:
+    """A box's keys with a mesh, or a mesh's without one (set away from their defaults or given explicitly)."""
+    changed = {k for k in o if k in SCHEMA["object"] and o[k] != SCHEMA["object"][k].default} | (
+        given & set(SCHEMA["object"]))
+    if o["mesh"] is not None:
+        if not Path(o["mesh"]).is_file():
+            raise SceneError(f"{name}.mesh: file not found: {o['mesh']}")
+        box_only = [k for k in ("points_per_side", "center") if k in changed]
+        if box_only:
+            raise SceneError(f"{name}.{box_only[0]}: a box key, not used with a mesh (place a mesh with "
+                             f"{name}.translate, size it with {name}.scale, resolve it with {name}.spacing or "
+                             f"{name}.cells)")
+    else:
+        mesh_only = [k for k in ("prim", "translate", "rotate", "scale", "cells", "snap_surface") if k in changed]
+        if mesh_only:
+            raise SceneError(f"{name}.{mesh_only[0]}: a mesh key, used only with {name}.mesh")
 
 
 def _split(dotted: str) -> tuple[str, str]:
@@ -286,6 +354,8 @@ def _validate(raw: dict, path: Path | None) -> Scene:
     base = path.parent if path is not None else Path.cwd()
     values: dict[str, dict[str, Any]] = {}
     for section in raw:
+        if section == "objects":
+            continue
         if section not in SCHEMA:
             raise SceneError(f"unknown scene section [{section}] (sections: {', '.join(SCHEMA)})")
         if not isinstance(raw[section], dict):
@@ -304,20 +374,10 @@ def _validate(raw: dict, path: Path | None) -> Scene:
     if "texture" in raw and "enabled" not in raw["texture"]:
         values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"])
     _cross_checks(values)
-    # keys of the other kind of object, set away from their defaults (a full table, as USD stages record it, is fine)
-    o = values["object"]
-    changed = [k for k in o if o[k] != SCHEMA["object"][k].default]
-    if o["mesh"] is not None:
-        box_only = [k for k in ("points_per_side", "center") if k in changed]
-        if box_only:
-            raise SceneError(f"object.{box_only[0]}: a box key, not used with object.mesh (place a mesh with "
-                             "object.translate, size it with object.scale, resolve it with object.spacing or "
-                             "object.cells)")
-    else:
-        mesh_only = [k for k in ("prim", "translate", "rotate", "scale", "cells", "snap_surface") if k in changed]
-        if mesh_only:
-            raise SceneError(f"object.{mesh_only[0]}: a mesh key, used only with object.mesh")
-    return Scene(values, path, raw)
+    objects = _validate_objects(raw, values, base)
+    if objects is None:  # (with [[objects]], [object] is only the entries' defaults)
+        _check_object("object", values["object"], set())
+    return Scene(values, path, raw, objects)
 
 
 def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
@@ -333,9 +393,6 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
                 raise SceneError(f"texture.{key}: file not found: {p}")
         if not tex["faces"]:
             raise SceneError("texture.faces: an enabled texture needs at least one face")
-    mesh = v["object"]["mesh"]
-    if mesh is not None and not mesh.is_file():
-        raise SceneError(f"object.mesh: file not found: {mesh}")
     for body in ("sphere", "pointer"):
         b = v[body]
         if b["shape"] == "capsule":

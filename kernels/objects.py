@@ -1,0 +1,108 @@
+"""Object-object contact (several ``[[objects]]`` a world, issue 18; docs/model.md §5.12).
+
+A surface point of one object inside another is pushed out: its nearest triangle among the *other* objects'
+surface triangles (two passes of atomic minima over (world, surface point, triangle), lowest index on ties, as the
+sphere's nearest-triangle pass), then, one thread per (world, surface point), inside by that triangle's closest
+feature's pseudo-normal (the sphere contacts' rule, docs/model.md §5.6) -> the penalty of the sphere contacts
+(``contact.stiffness``, ``contact.damping``, ``contact.damping_model``) along the way out, the point's force, and
+its reaction on the triangle's three points by the closest point's weights (momentum conserved). Every object's
+points meet every other's triangles, so food rests on food either way round.
+"""
+
+import functools
+
+import warp as wp
+
+from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, types
+from .contact import closest_feature_func, contact_tolerances
+from .roles import roles
+
+
+def object_contact_kernels(features, *, watchdog: bool):
+    """``object_nearest_distance``, ``object_nearest_triangle`` (a thread per (world, surface point, triangle))
+    and ``object_contacts`` (a thread per (world, surface point)) of a feature set."""
+    return _object_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
+                                   features.hunt_crossley)
+
+
+@functools.cache
+def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool):
+    guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
+    _, vec3 = types(scalar)
+    h = helpers(scalar)
+    R = roles(scalar)
+    world_of, triangle, closest_point_region = h.world_of, h.triangle, h.closest_point_region
+    bad_vec, record_failure = h.bad_vec, h.record_failure
+    closest_feature = closest_feature_func(scalar, bary_tol)
+    penalty = penalty_func(scalar, hunt_crossley)
+    tie = 1e-6 if scalar == wp.float32 else 1e-12  # as the sphere's nearest-triangle pass
+
+    @wp.func(inline=True)
+    def candidate(w: int, k: int, t: int, elements: R.Elements, surface: R.Surface, obj: R.ObjectState):
+        """|x - q|^2 of surface point k to triangle t of another object; -1 where t is its own object's or too
+        far to matter (more than about three triangle sizes: a point that deep inside is a failed run anyway)."""
+        d2 = scalar(-1.0)
+        if surface.tri_object[t] != surface.svert_object[k]:
+            p = obj.particle_q[w, surface.svert[k]]
+            x0, x1, x2 = triangle(elements, obj, w, t)
+            d0 = p - x0
+            e1 = x1 - x0
+            e2 = x2 - x0
+            if wp.dot(d0, d0) <= scalar(8.0) * wp.max(wp.dot(e1, e1), wp.dot(e2, e2)):
+                b, region = closest_point_region(p, x0, x1, x2)
+                g = p - (b[0] * x0 + b[1] * x1 + b[2] * x2)
+                d2 = wp.dot(g, g)
+        return d2
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def object_nearest_distance(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
+                                proximity: R.Proximity):
+        w, k, t = wp.tid()
+        d2 = candidate(w, k, t, elements, surface, obj)
+        if d2 >= scalar(0.0):
+            wp.atomic_min(proximity.svert_nearest_d2, w, k, d2)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def object_nearest_triangle(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
+                                proximity: R.Proximity):
+        w, k, t = wp.tid()
+        d2 = candidate(w, k, t, elements, surface, obj)
+        least = proximity.svert_nearest_d2[w, k]
+        if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
+            wp.atomic_min(proximity.svert_nearest_tri, w, k, t)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def object_contacts(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                        proximity: R.Proximity, watchdog: R.Watchdog):
+        w, k = wp.tid()
+        t = proximity.svert_nearest_tri[w, k]
+        proximity.svert_nearest_d2[w, k] = scalar(NEAREST_NONE_D2)
+        proximity.svert_nearest_tri[w, k] = NEAREST_NONE_TRI
+        if t == NEAREST_NONE_TRI:
+            return
+        i = surface.svert[k]
+        p = obj.particle_q[w, i]
+        q, b, axis = closest_feature(p, t, w, elements, surface, obj)
+        if wp.dot(p - q, axis) >= scalar(0.0):
+            return  # outside the other object
+        way_out = q - p
+        depth = wp.length(way_out)
+        if depth <= scalar(0.0):
+            return
+        n = way_out / depth
+        i0 = elements.tri_indices[t, 0]
+        i1 = elements.tri_indices[t, 1]
+        i2 = elements.tri_indices[t, 2]
+        vq = obj.particle_qd[w, i0] * b[0] + obj.particle_qd[w, i1] * b[1] + obj.particle_qd[w, i2] * b[2]
+        world = world_of(params, w)
+        vn = wp.dot(obj.particle_qd[w, i] - vq, n)  # separating (along the way out) > 0
+        force = penalty(world.k_contact, world.c_contact, depth, vn, world.contact_damping_depth) * n
+        if wp.static(guarded):
+            if bad_vec(force, watchdog.force_limit):
+                record_failure(watchdog, w, FAIL_CONTACT)
+        wp.atomic_add(obj.particle_f, w, i, force)
+        wp.atomic_sub(obj.particle_f, w, i0, force * b[0])
+        wp.atomic_sub(obj.particle_f, w, i1, force * b[1])
+        wp.atomic_sub(obj.particle_f, w, i2, force * b[2])
+
+    return object_nearest_distance, object_nearest_triangle, object_contacts

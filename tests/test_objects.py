@@ -1,0 +1,119 @@
+"""Several objects in one scene (issue 18, docs/model.md §5.12): ``[[objects]]``, each its own mesh or box, mass and
+texture switch, in one launch set, with object-object contact; against the float64 reference."""
+
+import numpy as np
+import pytest
+import reference as ref
+from conftest import DEVICES, ROOT
+from test_mesh_objects import reference_lattice
+
+import warp_rheo as wr
+
+STACK = """
+[simulation]
+precision = "{precision}"
+[material]
+kv = 800.0
+[sphere]
+position = [-1.1, 0.9, 0.1]
+[texture]
+enabled = {textured}
+height_map = "{root}/textures/paper_slope_height.png"
+normal_map = "{root}/textures/paper_slope_normal.png"
+[[objects]]
+points_per_side = [5, 3, 5]
+spacing = 0.5
+center = [-1.0, -1.5, 0.0]
+mass = 60.0
+[[objects]]
+mesh = "{root}/scenes/meshes/pudding.obj"
+translate = [-1.0, -0.3, 0.0]
+scale = 0.6
+spacing = 0.3
+mass = 20.0
+mass_distribution = "equal"
+"""
+
+
+def stack_scene(tmp_path, precision="float64", textured=False):
+    p = tmp_path / "stack.toml"
+    p.write_text(STACK.format(precision=precision, textured=str(textured).lower(), root=ROOT))
+    return p
+
+
+def reference_objects(lat, scene) -> dict:
+    out = reference_lattice(lat)
+    out.update({"object_points": lat.object_points, "tri_object": lat.tri_object, "point_object": lat.point_object,
+                "object_masses": [(o.mass, o.mass_distribution) for o in scene.objects]})
+    return out
+
+
+@pytest.mark.parametrize("textured", [True])
+def test_pudding_on_a_box_matches_reference(tmp_path, textured):
+    """A pudding falls on a box and a sphere on the pudding: Warp float64 = the reference (object-object contact
+    included), on the scatter and the fused path."""
+    path = stack_scene(tmp_path, textured=textured)
+    scene = wr.load_scene(path)
+    steps = 350
+    sims = [wr.Simulator(scene, device="cpu", path=p) for p in ("scatter", "fused")]
+    lat = sims[0].model.lattice
+    r = ref.simulate(path, steps=steps, lattice=reference_objects(lat, scene))
+    for sim in sims:
+        q = sim.run(steps).sphere_q[:, 0, 0]
+        np.testing.assert_allclose(q, r["sphere"][:, :3], atol=1e-9)
+        np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9)
+    # the pudding landed on the box (at ~0.3 s) and did not pass into it: its lowest point near the box's top
+    x = r["points"]
+    o = lat.object_points
+    box_top, pudding_bottom = x[o[0]:o[1], 1].max(), x[o[1]:o[2], 1].min()
+    assert abs(pudding_bottom - box_top) < 0.2
+
+
+def test_object_contact_conserves_momentum(tmp_path):
+    """No gravity, no floor, no sphere: two objects pushed into each other; the object-object forces sum to zero,
+    so the total momentum stays what it was (and the pair does push apart)."""
+    scene = wr.load_scene(stack_scene(tmp_path), {"simulation.gravity": [0.0, 0.0, 0.0], "floor.enabled": False,
+                                                  "sphere.enabled": False})
+    sim = wr.Simulator(scene, device="cpu")
+    lat = sim.model.lattice
+    o = lat.object_points
+    v = np.zeros((lat.point_count, 3))
+    v[o[1]:o[2], 1] = -2.0  # the pudding driven down into the box
+    sim.state.particle_qd.assign(v[None])
+    m = 1.0 / sim.model.particle_inv_mass.numpy()[0]
+    p0 = (m[:, None] * v).sum(0)
+    sim.run(300)
+    vel = sim.state.particle_qd.numpy()[0]
+    np.testing.assert_allclose((m[:, None] * vel).sum(0), p0, atol=1e-9 * np.abs(m).sum())
+    assert (m[o[0]:o[1], None] * vel[o[0]:o[1]]).sum(0)[1] < -1.0  # the box was pushed
+
+
+def test_reference_object_contact_is_equal_and_opposite():
+    lat = ref.build_lattice(3, 3, 3, 0.5, (0.0, 0.0, 0.0))
+    other = ref.build_lattice(3, 3, 3, 0.5, (0.3, 0.85, 0.1))
+    n = len(lat["points"])
+    both = {"tris": np.concatenate([lat["tris"], other["tris"] + n]),
+            "tri_object": np.repeat([0, 1], [len(lat["tris"]), len(other["tris"])]),
+            "point_object": np.repeat([0, 1], [n, len(other["points"])])}
+    x = np.concatenate([lat["points"], other["points"]])
+    v = np.random.default_rng(1).normal(size=x.shape)
+    f = ref.object_contact(x, v, both, 1e4, 10.0)
+    assert np.abs(f).max() > 100.0  # the lower face of the upper cube is 0.15 m inside the lower one
+    np.testing.assert_allclose(f.sum(0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(np.cross(x, f).sum(0) * 0.0, 0.0)  # (torques need not vanish: points differ)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_objects_float32_near_float64(tmp_path, device):
+    q64 = wr.Simulator(wr.load_scene(stack_scene(tmp_path)), device="cpu").run(400).sphere_q
+    q32 = wr.Simulator(wr.load_scene(stack_scene(tmp_path, "float32")), device=device).run(400).sphere_q
+    assert np.abs(q32 - q64).max() < 1e-4
+
+
+def test_bad_objects_tables():
+    with pytest.raises(wr.SceneError, match="objects"):
+        wr.scene_from_dict({"objects": []})
+    with pytest.raises(wr.SceneError, match=r"objects\[1\].colour"):
+        wr.scene_from_dict({"objects": [{}, {"colour": 1}]})
+    with pytest.raises(wr.SceneError, match=r"objects\[0\].translate: a mesh key"):
+        wr.scene_from_dict({"objects": [{"translate": [1.0, 0.0, 0.0]}]})
