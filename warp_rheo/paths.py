@@ -36,21 +36,36 @@ TABLEAUS = {
 AUTO_LATTICE_MIN_POINTS = 20_000
 
 
-def auto_path(fused_ok: bool, cuda: bool, points: int) -> str:
-    """The step path ``path="auto"`` takes, from measurements (tools/bench_lattice.py, tools/bench_paper.py,
-    tools/bench_sweep.py; JSON under tools/results/). The caller falls back to ``fused`` where the lattice path
-    does not apply (not a uniform box lattice).
+def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
+    """The step path ``path="auto"`` takes. The caller falls back to ``fused`` where the lattice path does not
+    apply (not a uniform box lattice).
 
     - ``scatter`` where the fused paths do not apply (``edge_state_update = "end_of_step"``);
-    - on the CPU ``lattice``: the paper scene 20.0k-20.7k vs 19.4k-20.1k steps/s (six paired runs), sweeps
-      20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise (21.2 vs 20.8 ms);
-    - on a GPU ``lattice`` from ``AUTO_LATTICE_MIN_POINTS`` points of all worlds together, ``fused`` below. On
-      one H100: 129^3 0.610 vs 2.234 ms a step, 65^3 0.122 vs 0.297, 33^3 0.033 vs 0.050, 17^3 0.023 vs 0.016,
-      6^3 0.021 vs 0.011; paper-scene sweeps 4.09 M vs 3.47 M world-steps/s at 256 worlds, 6.84 M vs 4.61 M at
-      16,384.
+    - on the CPU, given the Simulator being built (``sim``): the fastest of the paths that apply, measured on this
+      machine for this scene shape and cached (:func:`warp_rheo.autotune.choose`; ``WARP_RHEO_AUTOTUNE=0`` turns
+      it off). The rule below where nothing is measured (turned off, no ``sim``, a lattice above
+      ``autotune.MAX_POINTS`` points);
+    - the CPU's rule, ``lattice``: measured on one 2-core machine, the paper scene 20.0k-20.7k vs 19.4k-20.1k
+      steps/s (six paired runs), sweeps 20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise
+      (21.2 vs 20.8 ms); on another (an AMD EPYC, 2 cores) the paper scene's fused path is 30 % ahead, hence the
+      measurement;
+    - on a GPU (always the rule: the crossovers below hold across cards) ``lattice`` from
+      ``AUTO_LATTICE_MIN_POINTS`` points of all worlds together, ``fused`` below. On one H100: 129^3 0.610 vs
+      2.234 ms a step, 65^3 0.122 vs 0.297, 33^3 0.033 vs 0.050, 17^3 0.023 vs 0.016, 6^3 0.021 vs 0.011;
+      paper-scene sweeps 4.09 M vs 3.47 M world-steps/s at 256 worlds, 6.84 M vs 4.61 M at 16,384.
+
+    Measurements are from tools/bench_lattice.py, tools/bench_paper.py, tools/bench_sweep.py and tools/bench_cli.py
+    (JSON under tools/results/).
     """
     if not fused_ok:
         return "scatter"
+    if not cuda and sim is not None:
+        from . import autotune
+
+        candidates = ["scatter", "fused"] + (["lattice"] if sim.model.lattice_rest_table()[1] is None else [])
+        chosen = autotune.choose(sim, candidates)
+        if chosen is not None:
+            return chosen
     return "lattice" if not cuda or points >= AUTO_LATTICE_MIN_POINTS else "fused"
 
 
