@@ -128,7 +128,7 @@ class Simulator:
         rk = integrator != "euler"
         if path == "auto":
             path = "fused" if rk else auto_path(fused_ok, self.device.is_cuda,
-                                                 self.model.worlds * self.model.lattice.point_count)
+                                                 self.model.worlds * self.model.lattice.point_count, sim=self)
             if path == "lattice" and self.model.lattice_rest_table()[1]:
                 path = "fused"  # not a uniform box lattice
             if rk and not fused_ok:
