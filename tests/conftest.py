@@ -11,6 +11,10 @@ sys.path.insert(0, str(ROOT / "tests"))  # the float64 reference: `import refere
 
 PAPER_SCENE = ROOT / "scenes" / "paper_sphere_drop.toml"
 
+# path="auto" on the CPU measures the paths (warp_rheo.autotune): the suite keeps the rule, deterministic and
+# leaving the user's cache alone; tests/test_autotune.py turns it on
+os.environ.setdefault("WARP_RHEO_AUTOTUNE", "0")
+
 
 def _devices():
     import warp as wp
