@@ -106,8 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--usd-every", type=int, default=10, help="time-sample every K steps")
     r.add_argument("--explain", action="store_true", help="list the kernels one step launches, then exit")
     r.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"),
-                   help="step path (default auto: lattice on the CPU and on a GPU from 20k points, all worlds "
-                        "together, else fused; see warp_rheo.sim.auto_path)")
+                   help="step path (default auto: on the CPU the one measured fastest on this machine for this "
+                        "scene shape, cached (WARP_RHEO_AUTOTUNE=0: lattice); on a GPU lattice from 20k points, "
+                        "all worlds together, else fused; see warp_rheo.paths.auto_path)")
     r.add_argument("--force", action="store_true", help="run even if dt exceeds the stable estimate")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)

@@ -44,6 +44,7 @@ class EnergyMonitor:
         from .builder import tet_signed_volumes  # noqa: F401  (import cost paid here, not in the loop)
 
         self.sim, self.world, self.margin = sim, int(world), float(margin)
+        self._views: dict = {}  # the CPU's NumPy views of the state arrays (_row)
         m = sim.model
         self.scene = scene = m.scenes[self.world]
 
@@ -84,17 +85,27 @@ class EnergyMonitor:
         self.checks = 0
 
     # ---- energy ----------------------------------------------------------------------------------------
+    def _row(self, arr) -> np.ndarray:
+        """This world's row of a state array on the host, as float64. On the CPU the NumPy view of the array is
+        kept (Warp builds a new one each ``numpy()``, a tenth of a millisecond), renewed if the array moves."""
+        if not arr.device.is_cpu:
+            return arr.numpy()[self.world].astype(np.float64)
+        got = self._views.get(id(arr))
+        if got is None or got[0] is not arr or got[1] != arr.ptr:
+            got = self._views[id(arr)] = (arr, arr.ptr, arr.numpy())
+        return got[2][self.world].astype(np.float64)
+
     def sphere_q(self) -> np.ndarray:
-        return self.sim.state.sphere_q.numpy()[self.world].astype(np.float64)
+        return self._row(self.sim.state.sphere_q)
 
     def parts(self) -> dict:
         """The energy by part [J] and ``total``."""
-        sim, w, sc = self.sim, self.world, self.scene
-        x, v = sim.points(w), sim.velocities(w)
+        sim, sc = self.sim, self.scene
+        x, v = self._row(sim.state.particle_q), self._row(sim.state.particle_qd)
         out = {"kinetic": 0.5 * float(np.sum(self.mass[:, None] * v * v)),
                "gravity": float(np.sum(self.mass * (-(x @ self.g) - self.gravity_ref)))}
         mat = sc.material
-        a = sim.voigt_fraction(w)
+        a = self._row(sim.state.edge_voigt_fraction)
         e = self.edges
         length = np.linalg.norm(x[e[:, 1]] - x[e[:, 0]], axis=1)
         out["edges"] = 0.5 * mat.kv * float(np.sum((a * length - self.rest_length) ** 2))
@@ -114,8 +125,8 @@ class EnergyMonitor:
         if self.sphere_names:
             st = sim.state
             sq = self.sphere_q()
-            sqd = st.sphere_qd.numpy()[w].astype(np.float64)
-            target = st.sphere_target_q.numpy()[w].astype(np.float64)
+            sqd = self._row(st.sphere_qd)
+            target = self._row(st.sphere_target_q)
             for k, p in enumerate(self.sphere_params):
                 r, inv_m, grav_on, k_couple = p[0], p[1], p[2], p[3]
                 ms = 1.0 / inv_m

@@ -37,6 +37,9 @@ EXIT_OK = 0
 EXIT_FAILED_RUN = 3
 SEGMENT_SECONDS = 1.0  # shortest wall time of one Simulator.run call (segment) once the run is under way
 SEGMENT_MAX_SECONDS = 5.0  # longest: an interrupt waits at most about this long
+FIRST_CHUNK = 10  # steps a graph of the first segment (a CPU graph's capture costs ~0.8 ms a launch it holds)
+ENERGY_OVERHEAD = 0.02  # at most this fraction of the stepping's wall time goes into energy checks
+PROGRESS_SECONDS = 0.25  # the progress bar is updated at most this often within a segment
 
 
 class StepPathError(UserError):
@@ -198,7 +201,7 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
         if energy_check:
             from .energy import EnergyMonitor
 
-            monitor = EnergyMonitor(sim)
+            monitor = EnergyMonitor(sim, max_overhead=ENERGY_OVERHEAD)
     except BaseException:
         _abort(stream, recorder)
         raise
@@ -214,6 +217,10 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
         bar = tqdm(total=steps, unit="step", leave=False)
     done, wall, failures, energy_fail, interrupted = 0, 0.0, [], None, None
     seg = min(steps, chunk)
+    # the first segment (it measures the rate) in graphs of few steps: its graph is captured again by the next,
+    # longer segment (new history arrays), and a graph's capture costs in proportion to the launches it holds
+    seg_chunk = chunk if recorder is not None else min(chunk, FIRST_CHUNK)
+    shown = [0, time.perf_counter()]  # steps on the progress bar, when it was last updated
     try:
         while done < steps and not failures and energy_fail is None:
             n = min(seg, steps - done)
@@ -227,17 +234,22 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
                     msg = monitor.check(offset + d)
                     if msg:
                         energy_fail = (offset + d, msg)
+                if bar is not None and time.perf_counter() - shown[1] >= PROGRESS_SECONDS:
+                    bar.update(offset + d - shown[0])
+                    shown[:] = offset + d, time.perf_counter()
 
             t0 = time.perf_counter()
-            res = sim.run(n, chunk=chunk, on_chunk=on_chunk)
+            res = sim.run(n, chunk=seg_chunk, on_chunk=on_chunk)
             seconds = time.perf_counter() - t0
+            seg_chunk = chunk
             rows.add(res.time, res.sphere_q, res.sphere_qd, first_row=False)
             done += int(res.steps_done[0])
             wall += res.wall_seconds
             failures = res.failures
             irq.defer()  # from the first completed segment on, a signal waits for the segment in flight
             if bar is not None:
-                bar.update(int(res.steps_done[0]))
+                bar.update(done - shown[0])
+                shown[:] = done, time.perf_counter()
             if irq.pending:
                 break
             # the next segment: a whole number of chunks, at most 64x longer, of a wall time that keeps the cost
