@@ -40,6 +40,7 @@ SEGMENT_MAX_SECONDS = 5.0  # longest: an interrupt waits at most about this long
 FIRST_CHUNK = 10  # steps a graph of the first segment (a CPU graph's capture costs ~0.8 ms a launch it holds)
 ENERGY_OVERHEAD = 0.02  # at most this fraction of the stepping's wall time goes into energy checks
 PROGRESS_SECONDS = 0.25  # the progress bar is updated at most this often within a segment
+PROGRESS_DELAY = 0.5  # the progress bar appears once a run has taken this long (a shorter run never imports tqdm)
 
 
 class StepPathError(UserError):
@@ -211,16 +212,29 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
     rows.add(np.array([float(sim.completed_steps()[0]) * scene.dt]), sim.state.sphere_q.numpy()[None].astype(float),
              sim.state.sphere_qd.numpy()[None].astype(float), first_row=True)
     bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, unit="step", leave=False)
     done, wall, failures, energy_fail, interrupted = 0, 0.0, [], None, None
     seg = min(steps, chunk)
     # the first segment (it measures the rate) in graphs of few steps: its graph is captured again by the next,
     # longer segment (new history arrays), and a graph's capture costs in proportion to the launches it holds
     seg_chunk = chunk if recorder is not None else min(chunk, FIRST_CHUNK)
     shown = [0, time.perf_counter()]  # steps on the progress bar, when it was last updated
+    started = shown[1]
+
+    def show(step: int) -> None:
+        """The progress bar at ``step``, at most every PROGRESS_SECONDS, from PROGRESS_DELAY into the run on."""
+        nonlocal bar
+        now = time.perf_counter()
+        if bar is None:
+            if not progress or now - started < PROGRESS_DELAY or step >= steps:
+                return
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps, unit="step", leave=False)
+        elif now - shown[1] < PROGRESS_SECONDS and step < steps:
+            return
+        bar.update(step - shown[0])
+        shown[:] = step, now
+
     try:
         while done < steps and not failures and energy_fail is None:
             n = min(seg, steps - done)
@@ -234,9 +248,8 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
                     msg = monitor.check(offset + d)
                     if msg:
                         energy_fail = (offset + d, msg)
-                if bar is not None and time.perf_counter() - shown[1] >= PROGRESS_SECONDS:
-                    bar.update(offset + d - shown[0])
-                    shown[:] = offset + d, time.perf_counter()
+                if progress:
+                    show(offset + d)
 
             t0 = time.perf_counter()
             res = sim.run(n, chunk=seg_chunk, on_chunk=on_chunk)
@@ -247,9 +260,8 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
             wall += res.wall_seconds
             failures = res.failures
             irq.defer()  # from the first completed segment on, a signal waits for the segment in flight
-            if bar is not None:
-                bar.update(done - shown[0])
-                shown[:] = done, time.perf_counter()
+            if progress:
+                show(done)
             if irq.pending:
                 break
             # the next segment: a whole number of chunks, at most 64x longer, of a wall time that keeps the cost
