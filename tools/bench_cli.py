@@ -10,9 +10,15 @@ For the paper scene textured and untextured, ``--rounds`` interleaved rounds (be
 * ``cli fused``: the same with ``--path fused``;
 * ``loop <path>``: tools/bench_paper.py's loop in this process: a Simulator of the path, graphs of 50 steps
   replayed back to back without recording, N steps (reset to the initial state each round); for the fused path
-  and for the one ``auto`` took.
+  and for the one ``auto`` took;
+* ``in-process auto``, ``in-process fused``: ``warp_rheo.cli.main(["run", ...])`` in this process (the command's
+  code without the interpreter's start-up), ``--inproc-rounds`` rounds interleaved with the loop: the ratio of the
+  rate it reports to the loop's in the same round, whose median is the overhead figure least spoilt by the load;
+* with ``--baseline TREE``: ``base cli auto`` and ``base cli fused``, the command of another source tree
+  (``git archive COMMIT | tar -x -C TREE``), in the same rounds (before/after figures).
 
-The CLI's reported rate over the loop's on the same path is the CLI's overhead (the target: within 10 %).
+The CLI's reported rate over the loop's on the same path is the CLI's overhead (the target: within 10 %); the
+commands' CPU seconds (``command_cpu_seconds``, start-up included) compare two trees.
 Newton (``SolverSemiImplicit``) is timed only where ``newton`` imports (it is not installed here).
 The machine is shared: the figures are the best round, and the rounds interleave the variants.
 """
@@ -40,18 +46,25 @@ def path_of(kernels: list[str]) -> str:
     return "fused" if any(k.startswith("step_forces") for k in kernels) else "scatter"
 
 
-def cli_run(textured: bool, path: str, steps: int, tmp: Path) -> dict:
+def cli_run(textured: bool, path: str, steps: int, tmp: Path, tree: Path = ROOT) -> dict:
+    """``python -m warp_rheo run`` of the source tree ``tree``: the rate it reports, its wall and CPU seconds."""
+    import resource
+
     out = tmp / f"run_{path}_{int(textured)}"
-    cmd = [sys.executable, "-m", "warp_rheo", "run", str(SCENE), "--steps", str(steps), "--out", str(out),
-           "--set", f"texture.enabled={'true' if textured else 'false'}", "--path", path]
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "warp_rheo", "run", str(tree / "scenes" / SCENE.name), "--steps", str(steps),
+           "--out", str(out), "--set", f"texture.enabled={'true' if textured else 'false'}", "--path", path]
+    env = {**os.environ, "PYTHONPATH": str(tree) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tree)
     wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {p.returncode}: {p.stderr.strip()[-400:]}")
     s = json.loads((out / "summary.json").read_text())
-    return {"steps_per_second": s["steps_per_second"], "command_seconds": wall, "path": path_of(s["kernels"])}
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return {"steps_per_second": s["steps_per_second"], "command_seconds": wall, "command_cpu_seconds": cpu,
+            "path": path_of(s["kernels"])}
 
 
 class Loop:
@@ -80,25 +93,46 @@ class Loop:
         return reps * self.chunk / (time.perf_counter() - t0), reps * self.chunk / (time.thread_time() - c0)
 
 
-def runner_cpu_rate(textured: bool, path: str, steps: int, tmp: Path) -> float:
-    """Steps per CPU second of the CLI's runner in this process (``run_scene``, progress bar on, outputs written):
-    everything the command does for a run but the interpreter's start-up, free of the other processes' load."""
-    from warp_rheo import load_scene
-    from warp_rheo.runner import run_scene
+def inproc_cli(textured: bool, path: str, steps: int, tmp: Path) -> dict:
+    """``warp_rheo.cli.main(["run", ...])`` in this process (the command's code, without the interpreter's
+    start-up): the rate it reports."""
+    import contextlib
+    import io
 
-    scene = load_scene(SCENE, {"texture.enabled": textured})
-    c0 = time.thread_time()
-    run_scene(scene, tmp / f"runner_{path}_{int(textured)}", device="cpu", steps=steps, path=path, progress=True,
-              notify=None)
-    return steps / (time.thread_time() - c0)
+    from warp_rheo.cli import main as cli_main
+
+    out = tmp / f"inproc_{path}_{int(textured)}"
+    argv = ["run", str(SCENE), "--steps", str(steps), "--out", str(out), "--set",
+            f"texture.enabled={'true' if textured else 'false'}", "--path", path]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        rc = cli_main(argv)
+    if rc != 0:
+        raise RuntimeError(f"warp-rheo {' '.join(argv)} exited {rc}")
+    s = json.loads((out / "summary.json").read_text())
+    return {"steps_per_second": s["steps_per_second"], "path": path_of(s["kernels"])}
+
+
+def collect(best: dict, textured: bool, rows: dict) -> None:
+    """Keep every round; each figure's best round (the highest rate, the shortest command)."""
+    for name, row in rows.items():
+        b = best.setdefault((textured, name), {"path": row["path"], "rounds": []})
+        b["rounds"].append({k: v for k, v in row.items() if k != "path"})
+        for k, v in row.items():
+            if k != "path":
+                b[k] = (min if k.startswith("command") else max)(b.get(k, v), v)
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=4000, help="steps a run (the paper scene's 1000 is 0.1 s)")
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=3, help="rounds of the commands (a new interpreter each)")
+    p.add_argument("--inproc-rounds", type=int, default=7, help="rounds of the in-process CLI against the loop")
     p.add_argument("--out", default=None)
+    p.add_argument("--baseline", type=Path, default=None,
+                   help="another source tree (e.g. `git archive` of an earlier commit): its `run` too, interleaved")
     args = p.parse_args(argv)
+
+    import statistics
 
     import warp as wp
 
@@ -111,59 +145,74 @@ def main(argv=None):
     except ImportError:
         newton_note = "newton is not importable here: no Newton comparison"
     best: dict = {}
+    ratios: dict = {}  # per round: the CLI's reported rate over the loop's of the same path, same round
     t_start = time.perf_counter()
     loops = {}
+
+    def loop_rows(textured, paths):
+        rows = {}
+        for path in sorted(paths):
+            if (textured, path) not in loops:
+                loops[textured, path] = Loop(textured, path)
+            sps, cpu = loops[textured, path].rate(args.steps)
+            rows[f"loop {path}"] = {"steps_per_second": sps, "steps_per_cpu_second": cpu, "path": path}
+        return rows
+
+    def show(label, rows):
+        print(f"{label}: " + ", ".join(f"{k} {v['steps_per_second']:.0f}/s" for k, v in rows.items()), flush=True)
+
     with tempfile.TemporaryDirectory(prefix="bench_cli_") as tmp:
         tmp = Path(tmp)
-        for r in range(args.rounds):
+        for r in range(args.rounds):  # the command as a user runs it
             for textured in (True, False):
                 rows = {"cli auto": cli_run(textured, "auto", args.steps, tmp),
                         "cli fused": cli_run(textured, "fused", args.steps, tmp)}
-                auto_path = rows["cli auto"]["path"]
-                for path in sorted({"fused", auto_path}):
-                    if (textured, path) not in loops:
-                        loops[textured, path] = Loop(textured, path)
-                    sps, cpu = loops[textured, path].rate(args.steps)
-                    rows[f"loop {path}"] = {"steps_per_second": sps, "steps_per_cpu_second": cpu, "path": path}
-                rows["runner fused"] = {"path": "fused",
-                                        "steps_per_cpu_second": runner_cpu_rate(textured, "fused", args.steps, tmp)}
-                for name, row in rows.items():
-                    b = best.setdefault((textured, name), {"path": row["path"], "rounds": []})
-                    b["rounds"].append({k: v for k, v in row.items() if k != "path"})
-                    for k, v in row.items():  # the best round of each figure
-                        if k != "path":
-                            b[k] = (min if k == "command_seconds" else max)(b.get(k, v), v)
-                print(f"round {r + 1} texture={textured}: " + ", ".join(
-                    f"{k} " + " ".join(f"{v[f]:.0f}{u}" for f, u in (("steps_per_second", "/s"),
-                                                                     ("steps_per_cpu_second", "/cpu s")) if f in v)
-                    for k, v in rows.items()), flush=True)
+                if args.baseline is not None:
+                    for path in ("auto", "fused"):
+                        rows[f"base cli {path}"] = cli_run(textured, path, args.steps, tmp, args.baseline.resolve())
+                rows.update(loop_rows(textured, {"fused"} | {v["path"] for v in rows.values()}))
+                collect(best, textured, rows)
+                show(f"round {r + 1} texture={textured}", rows)
+        for r in range(args.inproc_rounds):  # the CLI's code in this process, many rounds
+            for textured in (True, False):
+                rows = {"in-process auto": inproc_cli(textured, "auto", args.steps, tmp),
+                        "in-process fused": inproc_cli(textured, "fused", args.steps, tmp)}
+                rows.update(loop_rows(textured, {"fused", rows["in-process auto"]["path"]}))
+                collect(best, textured, rows)
+                for name in ("in-process auto", "in-process fused"):
+                    ratios.setdefault((textured, name), []).append(
+                        rows[name]["steps_per_second"] / rows[f"loop {rows[name]['path']}"]["steps_per_second"])
+                show(f"in-process round {r + 1} texture={textured}", rows)
     results = []
     for (textured, name), b in best.items():
         loop = best.get((textured, f"loop {b['path']}"))
         b = {"texture": textured, "variant": name, **b}
-        if name.startswith("cli") and loop:
+        if ("cli" in name or "in-process" in name) and loop:
             b["vs_loop_same_path"] = b["steps_per_second"] / loop["steps_per_second"]
-        if name.startswith("runner") and loop:
-            b["cpu_vs_loop_same_path"] = b["steps_per_cpu_second"] / loop["steps_per_cpu_second"]
+        if (textured, name) in ratios:
+            b["vs_loop_same_round_median"] = statistics.median(ratios[textured, name])
         results.append(b)
-    print(f"\npaper scene on the CPU, {args.steps} steps a run, best of {args.rounds} interleaved rounds "
-          f"({time.perf_counter() - t_start:.0f} s)")
-    print(f"{'texture':>8} {'variant':>14} {'path':>8} {'steps/s':>9} {'vs loop':>8} {'command s':>10} "
-          f"{'steps/cpu s':>12} {'vs loop':>8}")
+    print(f"\npaper scene on the CPU, {args.steps} steps a run; best of {args.rounds} interleaved rounds of the "
+          f"commands, {args.inproc_rounds} in-process ({time.perf_counter() - t_start:.0f} s)")
+    print(f"{'texture':>8} {'variant':>17} {'path':>8} {'steps/s':>9} {'vs loop':>8} {'median':>7} "
+          f"{'command s':>10} {'cpu s':>6}")
     for b in results:
         vs = f"{b['vs_loop_same_path']:.2f}" if "vs_loop_same_path" in b else ""
+        med = f"{b['vs_loop_same_round_median']:.2f}" if "vs_loop_same_round_median" in b else ""
         cs = f"{b['command_seconds']:.2f}" if "command_seconds" in b else ""
-        cpu = f"{b['steps_per_cpu_second']:.0f}" if "steps_per_cpu_second" in b else ""
-        cvs = f"{b['cpu_vs_loop_same_path']:.2f}" if "cpu_vs_loop_same_path" in b else ""
-        sps = f"{b['steps_per_second']:.0f}" if "steps_per_second" in b else ""
-        print(f"{str(b['texture']):>8} {b['variant']:>14} {b['path']:>8} {sps:>9} {vs:>8} {cs:>10} {cpu:>12} "
-              f"{cvs:>8}")
+        ccs = f"{b['command_cpu_seconds']:.2f}" if "command_cpu_seconds" in b else ""
+        print(f"{str(b['texture']):>8} {b['variant']:>17} {b['path']:>8} {b['steps_per_second']:>9.0f} {vs:>8} "
+              f"{med:>7} {cs:>10} {ccs:>6}")
+    print("vs loop: best round over the loop's best round (same path); median: the median over the in-process "
+          "rounds of the ratio within a round")
     print(newton_note)
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"benchmark": "bench_cli", "machine": machine_info("cpu"), "steps": args.steps,
-                                   "rounds": args.rounds, "newton": newton_note, "results": results},
+                                   "rounds": args.rounds, "inproc_rounds": args.inproc_rounds,
+                                   "baseline": str(args.baseline) if args.baseline else None,
+                                   "load_average": os.getloadavg(), "newton": newton_note, "results": results},
                                   indent=2) + "\n")
         print(f"wrote {out}")
 
