@@ -67,7 +67,14 @@ def cache_dir() -> Path:
     """``$WARP_RHEO_CACHE_DIR``, else ``$XDG_CACHE_HOME/warp_rheo``, else ``~/.cache/warp_rheo``."""
     if os.environ.get(ENV_CACHE_DIR):
         return Path(os.environ[ENV_CACHE_DIR]).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = str(Path.home() / ".cache")
+        except RuntimeError:  # no home folder known
+            import tempfile
+
+            base = tempfile.gettempdir()
     return Path(base).expanduser() / "warp_rheo"
 
 
