@@ -17,7 +17,8 @@ For the paper scene textured and untextured, ``--rounds`` interleaved rounds (be
 * with ``--baseline TREE``: ``base cli auto`` and ``base cli fused``, the command of another source tree
   (``git archive COMMIT | tar -x -C TREE``), in the same rounds (before/after figures).
 
-The CLI's reported rate over the loop's on the same path is the CLI's overhead (the target: within 10 %); the
+The CLI's reported rate over the loop's on the same path and in the same round (the median over the rounds) is
+the CLI's overhead (the target: within 10 %); the
 commands' CPU seconds (``command_cpu_seconds``, start-up included) compare two trees.
 Newton (``SolverSemiImplicit``) is timed only where ``newton`` imports (it is not installed here).
 The machine is shared: the figures are the best round, and the rounds interleave the variants.
@@ -172,6 +173,9 @@ def main(argv=None):
                         rows[f"base cli {path}"] = cli_run(textured, path, args.steps, tmp, args.baseline.resolve())
                 rows.update(loop_rows(textured, {"fused"} | {v["path"] for v in rows.values()}))
                 collect(best, textured, rows)
+                for name in [k for k in rows if "cli" in k]:
+                    ratios.setdefault((textured, name), []).append(
+                        rows[name]["steps_per_second"] / rows[f"loop {rows[name]['path']}"]["steps_per_second"])
                 show(f"round {r + 1} texture={textured}", rows)
         for r in range(args.inproc_rounds):  # the CLI's code in this process, many rounds
             for textured in (True, False):
@@ -203,8 +207,8 @@ def main(argv=None):
         ccs = f"{b['command_cpu_seconds']:.2f}" if "command_cpu_seconds" in b else ""
         print(f"{str(b['texture']):>8} {b['variant']:>17} {b['path']:>8} {b['steps_per_second']:>9.0f} {vs:>8} "
               f"{med:>7} {cs:>10} {ccs:>6}")
-    print("vs loop: best round over the loop's best round (same path); median: the median over the in-process "
-          "rounds of the ratio within a round")
+    print("vs loop: best round over the loop's best round (same path); median: the median over the rounds of the "
+          "ratio to the loop of the same round")
     print(newton_note)
     if args.out:
         out = Path(args.out)

@@ -40,7 +40,8 @@ SEGMENT_MAX_SECONDS = 5.0  # longest: an interrupt waits at most about this long
 FIRST_CHUNK = 10  # steps a graph of the first segment (a CPU graph's capture costs ~0.8 ms a launch it holds)
 ENERGY_OVERHEAD = 0.02  # at most this fraction of the stepping's wall time goes into energy checks
 PROGRESS_SECONDS = 0.25  # the progress bar is updated at most this often within a segment
-PROGRESS_DELAY = 0.5  # the progress bar appears once a run has taken this long (a shorter run never imports tqdm)
+PROGRESS_DELAY = 0.5  # the progress bar is shown for a run expected to take this long (a shorter one never imports
+# tqdm: 0.1 s); it appears at the end of a segment (the first is 50 steps), outside the stepping's clock
 
 
 class StepPathError(UserError):
@@ -220,12 +221,13 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
     shown = [0, time.perf_counter()]  # steps on the progress bar, when it was last updated
     started = shown[1]
 
-    def show(step: int) -> None:
-        """The progress bar at ``step``, at most every PROGRESS_SECONDS, from PROGRESS_DELAY into the run on."""
+    def show(step: int, rate: float | None = None) -> None:
+        """The progress bar at ``step``, at most every PROGRESS_SECONDS. ``rate``: a segment ended (steps per
+        second): the bar is created there if the whole run is expected to take PROGRESS_DELAY or more."""
         nonlocal bar
         now = time.perf_counter()
         if bar is None:
-            if not progress or now - started < PROGRESS_DELAY or step >= steps:
+            if rate is None or step >= steps or now - started + (steps - step) / rate < PROGRESS_DELAY:
                 return
             from tqdm import tqdm
 
@@ -248,7 +250,7 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
                     msg = monitor.check(offset + d)
                     if msg:
                         energy_fail = (offset + d, msg)
-                if progress:
+                if bar is not None:
                     show(offset + d)
 
             t0 = time.perf_counter()
@@ -261,7 +263,7 @@ def _run(scene, out, folder, device, steps, progress, csv_name, summary_name, us
             failures = res.failures
             irq.defer()  # from the first completed segment on, a signal waits for the segment in flight
             if progress:
-                show(done)
+                show(done, max(int(res.steps_done[0]), 1) / max(res.wall_seconds, 1e-9))
             if irq.pending:
                 break
             # the next segment: a whole number of chunks, at most 64x longer, of a wall time that keeps the cost
