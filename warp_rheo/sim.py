@@ -166,7 +166,8 @@ class Simulator:
                         position_limit=sc(self.position_limit), velocity_limit=sc(self.velocity_limit))
         record = fill(R.Record, origin=self._record_origin, history_q=hq, history_qd=hqd)
         return {"elements": m.elements, "rest": m.rest, "surface": m.surface, "params": m.params, "obj": s.obj,
-                "bodies": s.bodies, "proximity": s.proximity, "watchdog": watchdog, "record": record, "dt": sc(m.dt / m.features.substeps)}
+                "bodies": s.bodies, "proximity": s.proximity, "watchdog": watchdog, "record": record,
+                "dt": sc(m.dt / m.features.substeps)}
 
     def launches(self, history=None) -> list[Launch]:
         """The kernel launches of one step (all substeps), chosen from the scene's features by the step path.
