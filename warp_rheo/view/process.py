@@ -39,14 +39,18 @@ class ViewerError(RuntimeError):
 
 def surface_payload(scene, lattice=None) -> dict:
     """What the viewer's page needs of a scene to draw it (picklable): the scene's tables, the surface."""
-    if lattice is None:
-        from ..builder import build_lattice
+    if lattice is None and scene.object.mesh is None and len(scene.objects) == 1:
+        from ..builder import build_lattice  # (no Warp in this process for a box)
 
         o = scene.object
         lattice = build_lattice(o.points_per_side, o.spacing, o.center)
+    elif lattice is None:
+        from ..model import object_lattice
+
+        lattice = object_lattice(scene)
     return {"scene": scene.to_dict(), "scene_path": str(scene.path) if scene.path else None,
             "tris": np.asarray(lattice.tris), "tri_uv": np.asarray(lattice.tri_uv),
-            "tri_face": np.asarray(lattice.tri_face)}
+            "tri_face": np.asarray(lattice.tri_face), "points": np.asarray(lattice.points)}
 
 
 def geometry_payload(sim, world: int = 0) -> dict:
@@ -287,7 +291,8 @@ class RemoteRun:
 
         self.interactive = interactive
         self.scene = _scene_of(surface)
-        self._surface = SurfaceInfo(self.scene, surface["tris"], surface["tri_uv"], surface["tri_face"])
+        self._surface = SurfaceInfo(self.scene, surface["tris"], surface["tri_uv"], surface["tri_face"],
+                                    surface.get("points"))
         self._commands = commands
         self._control = control
         self.messages: list[str] = []
@@ -412,7 +417,8 @@ def viewer_main(cfg: dict, commands, info, events) -> None:
                                                    geo["dt"], geo["world"], geo["fail_names"], geo["no_failure"])}
                     from .sampler import SurfaceInfo
 
-                    live._surface = SurfaceInfo(scene, surface["tris"], surface["tri_uv"], surface["tri_face"])
+                    live._surface = SurfaceInfo(scene, surface["tris"], surface["tri_uv"], surface["tri_face"],
+                                                 surface.get("points"))
                     live.scene = scene
                 elif msg[0] == "messages":
                     live.messages.extend(msg[1])

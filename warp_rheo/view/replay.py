@@ -27,7 +27,7 @@ class StageReplay:
     def __init__(self, path: str | Path):
         from pxr import Tf, Usd, UsdGeom
 
-        from ..builder import build_lattice
+        from ..model import object_lattice
 
         path = Path(path)
         self.path = path
@@ -53,10 +53,10 @@ class StageReplay:
         self.plastic = (np.stack([np.asarray(plastic.Get(float(t)), np.float32) for t in codes]) if plastic
                         else np.zeros(self.points.shape[:2], np.float32))
         tris = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), np.int64).reshape(-1, 3)
-        o = scene.object
-        lat = build_lattice(o.points_per_side, o.spacing, o.center)
+        lat = object_lattice(scene)
         same = lat.tris.shape == tris.shape and np.array_equal(lat.tris, tris)
-        self.info = SurfaceInfo(scene, tris, lat.tri_uv if same else None, lat.tri_face if same else None)
+        self.info = SurfaceInfo(scene, tris, lat.tri_uv if same else None, lat.tri_face if same else None,
+                                self.points[0])
         self.spheres: dict[str, np.ndarray] = {}
         for name in ("sphere", "pointer"):
             prim = stage.GetPrimAtPath(f"{WORLD}/{name.capitalize()}")
@@ -66,7 +66,7 @@ class StageReplay:
             self.spheres[name] = np.stack([np.asarray(attr.Get(float(t)), np.float64) for t in codes])
         self.force = {n: self._force(n, q) for n, q in self.spheres.items()}
         largest = float(self.plastic.max()) if self.plastic.size else 0.0
-        self.color_scale = max(largest, COLOR_SCALE_FLOOR * float(o.spacing))
+        self.color_scale = max(largest, COLOR_SCALE_FLOOR * float(lat.spacing))
 
     def _force(self, name: str, q: np.ndarray) -> np.ndarray:
         """m a - m g by central differences of the sampled centres (the pointer: also its coupling, not removed)."""

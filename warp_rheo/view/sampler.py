@@ -99,8 +99,19 @@ def coupling_force(fr: Frame, name: str, scene) -> np.ndarray:
 class SurfaceInfo:
     """What the page needs of a scene besides the frames: triangles, per-triangle texture values, floor, spheres."""
 
-    def __init__(self, scene, tris: np.ndarray, tri_uv: np.ndarray | None, tri_face: np.ndarray | None):
+    def __init__(self, scene, tris: np.ndarray, tri_uv: np.ndarray | None, tri_face: np.ndarray | None,
+                 points: np.ndarray | None = None):
         self.scene = scene
+        # where the object is and how large (the floor's and the arrows' scale): from its rest points where given
+        # (a mesh object, several objects), else the box's keys
+        o = scene.object
+        if points is not None and len(points):
+            pts = np.asarray(points, np.float64)
+            self.center = 0.5 * (pts.min(0) + pts.max(0))
+            self.size = float(np.ptp(pts, axis=0).max())
+        else:
+            self.center = np.asarray(o.center, np.float64)
+            self.size = float(o.spacing) * max(o.points_per_side)
         self.tris = np.asarray(tris, np.int64)
         self.texture = None  # [F] 0..1 height-map grey at each textured triangle's centre, NaN elsewhere
         t = scene.texture
@@ -123,7 +134,7 @@ class SurfaceInfo:
     @classmethod
     def of_simulator(cls, sim) -> SurfaceInfo:
         lat = sim.model.lattice
-        return cls(sim.model.scene, lat.tris, lat.tri_uv, lat.tri_face)
+        return cls(sim.model.scene, lat.tris, lat.tri_uv, lat.tri_face, sim.model.rest_points(0))
 
 
 class FrameGeometry:
@@ -153,8 +164,8 @@ class FrameGeometry:
         m = sim.model
         scene = m.scenes[world]
         lat = m.lattice
-        rest = (lat.points - lat.points.mean(0)) / lat.spacing * scene.object.spacing + np.asarray(scene.object.center)
-        return cls(scene, lat.edges, rest, scene.material.a0, m.sphere_names, m.dt, world, FAIL_NAMES, NO_FAILURE)
+        return cls(scene, lat.edges, m.rest_points(world), scene.material.a0, m.sphere_names, m.dt, world, FAIL_NAMES,
+                   NO_FAILURE)
 
 
 def make_frame(raw: dict, g: FrameGeometry, generation: int, prev: Frame | None) -> Frame:

@@ -94,9 +94,8 @@ class ViewServer:
         sc = self.server.scene
         self._info = info
         if info.floor_y is not None:
-            rest = info.scene.object.center
-            half = max(5.0, 6.0 * info.spacing * max(info.scene.object.points_per_side))
-            c = np.asarray(rest, np.float64)
+            half = max(5.0, 6.0 * info.size)
+            c = np.asarray(info.center, np.float64)
             y = info.floor_y
             v = np.array([[c[0] - half, y, c[2] - half], [c[0] - half, y, c[2] + half],
                           [c[0] + half, y, c[2] + half], [c[0] + half, y, c[2] - half]], np.float32)
@@ -112,8 +111,8 @@ class ViewServer:
                                             opacity=0.6)
             self._tether = sc.add_line_segments("/device_tether", np.zeros((1, 2, 3), np.float32), TARGET_COLOR,
                                                 thickness=0.25 * r)
-        c = np.asarray(info.scene.object.center, np.float64)
-        size = info.spacing * max(info.scene.object.points_per_side)
+        c = np.asarray(info.center, np.float64)
+        size = info.size
         self._arrow_max = 2.0 * size
         # a haptic pointer: the object see-through (the pointer presses into the height-mapped surface, below the
         # drawn lattice), the camera on the pointer
@@ -253,7 +252,7 @@ class ViewServer:
             r = info.spheres.get(body, info.spacing)
             scale = 2.0 * r / weight  # the sphere's weight: its diameter
             if "pointer" in info.spheres:  # ten times the device's largest force: the object's size
-                size = info.spacing * max(info.scene.object.points_per_side)
+                size = info.size
                 scale = size / (10.0 * float(info.scene.pointer.max_force))
             self.force_scale = gui.add_number("arrow m/N", float(f"{scale:.4g}"), step=1e-4,
                                               hint="arrow length per newton of contact force")
