@@ -219,7 +219,7 @@ class State:
 def _structure_check(scenes: list[Scene]) -> None:
     first = scenes[0]
     for s in scenes[1:]:
-        if [o.as_dict() for o in s.objects] != [o.as_dict() for o in first.objects]:
+        if len(first.objects) > 1 and [o.as_dict() for o in s.objects] != [o.as_dict() for o in first.objects]:
             raise SceneError("objects: every world of one batch must share its [[objects]]")
         for key in STRUCTURAL_KEYS:
             if s.get(key) != first.get(key):
