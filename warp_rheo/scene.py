@@ -243,8 +243,7 @@ def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] 
 
 def _check_object(name: str, o: dict, given: set) -> None:
     """A box's keys with a mesh, or a mesh's without one (set away from their defaults or given explicitly)."""
-    changed = {k for k in o if k in SCHEMA["object"] and o[k] != SCHEMA["object"][k].default} | (
-        given & set(SCHEMA["object"]))
+    changed = {k for k in o if k in SCHEMA["object"] and o[k] != SCHEMA["object"][k].default}
     if o["mesh"] is not None:
         if not Path(o["mesh"]).is_file():
             raise SceneError(f"{name}.mesh: file not found: {o['mesh']}")

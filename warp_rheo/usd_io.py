@@ -57,6 +57,7 @@ Python API::
 from __future__ import annotations
 
 import collections
+import json
 import os
 import pickle
 import select
@@ -750,6 +751,11 @@ def _author_scene(prim, scene: Scene, tex: dict[str, str | None]) -> None:
              "path": (Sdf.ValueTypeNames.Asset, Sdf.AssetPath)}
     tables = scene.to_dict()
     tables["texture"].update(tex)
+    objects = tables.pop("objects", None)
+    if objects is not None:  # several objects ([[objects]]): their tables as one JSON string
+        attr = prim.CreateAttribute(f"{SCENE_PREFIX}objects", Sdf.ValueTypeNames.String, custom=True)
+        attr.Set(json.dumps(objects))
+        attr.SetDocumentation("the scene's [[objects]] entries (docs/model.md §5.12), JSON")
     for section, table in tables.items():
         for key, value in table.items():
             f = SCHEMA[section][key]
@@ -1012,7 +1018,9 @@ def read_stage_tables(path: str | Path) -> tuple[dict[str, dict], dict]:
         name, value = attr.name, attr.default
         if value is None:
             continue
-        if name.startswith(SCENE_PREFIX):
+        if name == f"{SCENE_PREFIX}objects":
+            tables["objects"] = json.loads(value)
+        elif name.startswith(SCENE_PREFIX):
             section, _, key = name[len(SCENE_PREFIX):].partition(":")
             tables.setdefault(section, {})[key] = _plain(value, path.resolve().parent)
         elif name.startswith(RUN_PREFIX):

@@ -110,6 +110,8 @@ def surface_gap(scene, textured: bool = True) -> float:
     the proxy; with ``textured`` the face is the rendered one, lowered by the height map there (MODEL.md
     5.3: ``h_max (255 - x) / 255``, bilinear, ``uv = (0, 0)`` at the image's bottom-left)."""
     o, p = scene.object, scene.pointer
+    if o.mesh is not None or len(scene.objects) > 1:  # any shape: the highest rest point under the proxy
+        return p.position[1] - p.radius - _top_under(scene)
     nx, ny, nz = o.points_per_side
     top = o.center[1] + (ny - 1) * o.spacing / 2
     tex = scene.texture
@@ -125,10 +127,26 @@ def surface_gap(scene, textured: bool = True) -> float:
     return p.position[1] - p.radius - top
 
 
+def _top_under(scene) -> float:
+    """[m] a mesh object's (or several objects') highest rest point within one spacing of the proxy's vertical
+    line (the texture's lowering is not taken off: the mesh's uv are its own), else its highest point."""
+    import numpy as np
+
+    from warp_rheo.model import object_lattice
+
+    lat = object_lattice(scene)
+    p = scene.pointer.position
+    near = np.hypot(lat.points[:, 0] - p[0], lat.points[:, 2] - p[2]) <= lat.spacing
+    return float(lat.points[near, 1].max() if near.any() else lat.points[:, 1].max())
+
+
 def untextured_twin(scene):
     """The scene with its texture off and the pointer starting at the same gap above the (now flat) top face,
     so that a scripted press goes equally deep into the face it touches: the comparison run."""
     o, p = scene.object, scene.pointer
+    if o.mesh is not None or len(scene.objects) > 1:
+        y = _top_under(scene) + p.radius + surface_gap(scene, textured=True)
+        return scene.with_overrides({"texture.enabled": False, "pointer.position": [p.position[0], y, p.position[2]]})
     top = o.center[1] + (o.points_per_side[1] - 1) * o.spacing / 2
     y = top + p.radius + surface_gap(scene, textured=True)
     return scene.with_overrides({"texture.enabled": False, "pointer.position": [p.position[0], y, p.position[2]]})
