@@ -117,3 +117,18 @@ def test_bad_objects_tables():
         wr.scene_from_dict({"objects": [{}, {"colour": 1}]})
     with pytest.raises(wr.SceneError, match=r"objects\[0\].translate: a mesh key"):
         wr.scene_from_dict({"objects": [{"translate": [1.0, 0.0, 0.0]}]})
+
+
+def test_several_objects_stage_reruns_the_same(tmp_path):
+    """A USD stage of a run with several objects records them and re-runs to the same trajectory."""
+    import subprocess
+    import sys
+
+    path = stack_scene(tmp_path, precision="float32")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "warp_rheo", "-q", "run", *a], capture_output=True,  # noqa: E731
+                                    text=True, timeout=300)
+    r1 = run(str(path), "--steps", "60", "--out", str(tmp_path / "a"), "--usd", str(tmp_path / "a" / "s.usdc"))
+    assert r1.returncode == 0, r1.stderr
+    r2 = run(str(tmp_path / "a" / "s.usdc"), "--steps", "60", "--out", str(tmp_path / "b"))
+    assert r2.returncode == 0, r2.stderr
+    assert (tmp_path / "a" / "sphere.csv").read_text() == (tmp_path / "b" / "sphere.csv").read_text()
