@@ -49,11 +49,13 @@ def edge_kernel(features, *, watchdog: bool, update_state: bool = True, apply_fo
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
     """
-    return _edge_kernel(features.scalar, features.axial, features.force_clamp, update_state, apply_force, watchdog)
+    return _edge_kernel(features.scalar, features.axial, features.force_clamp, update_state, apply_force, watchdog,
+                        features.materials)
 
 
 @functools.cache
-def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
+def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool,
+                 materials: bool = False):
     """Build the edge kernel.
 
     Args:
@@ -61,6 +63,7 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         force_clamp: ``paper_force_clamp``: F = 0 when |f1| < |f2| and |f2| > 1e-6 N.
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
+        materials: each object its own material (``Params.material`` by ``Elements.edge_object``).
     """
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
@@ -75,10 +78,18 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         i = elements.edge_indices[e, 0]
         j = elements.edge_indices[e, 1]
         world = world_of(params, w)
+        kv = world.kv
+        cv = world.cv
+        cd = world.cd
+        if wp.static(materials):
+            mat = params.material[param_row(params.material, w), elements.edge_object[e]]
+            kv = mat.kv
+            cv = mat.cv
+            cd = mat.cd
         rest_length = rest.edge_rest_voigt_length[param_row(rest.edge_rest_voigt_length, w), e]
         a = obj.edge_voigt_fraction[w, e]
         force, da = edge_math(obj.particle_q[w, i], obj.particle_q[w, j], obj.particle_qd[w, i],
-                              obj.particle_qd[w, j], a, rest_length, world.kv, world.cv, world.cd)
+                              obj.particle_qd[w, j], a, rest_length, kv, cv, cd)
         if wp.static(apply_force):
             if wp.static(guarded):
                 if bad_vec(force, watchdog.force_limit):

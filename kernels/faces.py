@@ -40,11 +40,11 @@ def tri_math_func(scalar, gradient: bool):
 
 def area_kernel(features, *, watchdog: bool):
     """The area-preservation kernel of a feature set: one thread per (world, surface triangle)."""
-    return _area_kernel(features.scalar, features.gradient, watchdog)
+    return _area_kernel(features.scalar, features.gradient, watchdog, features.materials)
 
 
 @functools.cache
-def _area_kernel(scalar, gradient: bool, watchdog: bool):
+def _area_kernel(scalar, gradient: bool, watchdog: bool, materials: bool = False):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
@@ -59,8 +59,11 @@ def _area_kernel(scalar, gradient: bool, watchdog: bool):
         ib = elements.tri_indices[t, 1]
         ic = elements.tri_indices[t, 2]
         g = param_row(rest.tri_rest_area, w)
+        k_area = world_of(params, w).k_area
+        if wp.static(materials):  # each object its own material
+            k_area = params.material[param_row(params.material, w), elements.tri_object[t]].k_area
         fa, fb, fc = tri_math(obj.particle_q[w, ia], obj.particle_q[w, ib], obj.particle_q[w, ic],
-                              rest.tri_rest_area[g, t], world_of(params, w).k_area, rest.tri_rest_grad[g, t])
+                              rest.tri_rest_area[g, t], k_area, rest.tri_rest_grad[g, t])
         if wp.static(guarded):
             if bad_vec(fa, watchdog.force_limit) or bad_vec(fb, watchdog.force_limit):
                 record_failure(watchdog, w, FAIL_TRIANGLE)

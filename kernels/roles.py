@@ -69,11 +69,24 @@ def roles(scalar) -> SimpleNamespace:
         half_z: scalar
 
     @wp.struct
+    class MaterialParams:
+        """One object's own material (several objects with their own, ``Features.materials``): an element of
+        ``Params.material``."""
+
+        kv: scalar  # [N/m]
+        cv: scalar  # [N s/m]
+        cd: scalar  # [N s/m]
+        k_area: scalar  # [N]
+        k_volume: scalar  # [N]
+
+    @wp.struct
     class Params:
-        """Per-world constants, [W or 1] (broadcast), and per-sphere ones, [(W or 1) * S]."""
+        """Per-world constants, [W or 1] (broadcast), per-sphere ones, [(W or 1) * S], and per-object materials,
+        [W or 1, O] (a [1, 1] placeholder where the objects share the world's)."""
 
         world: wp.array(dtype=WorldParams)
         sphere: wp.array(dtype=SphereParams)
+        material: wp.array2d(dtype=MaterialParams)
 
     @wp.struct
     class Elements:
@@ -82,6 +95,10 @@ def roles(scalar) -> SimpleNamespace:
         edge_indices: wp.array2d(dtype=wp.int32)  # [E, 2]
         tri_indices: wp.array2d(dtype=wp.int32)  # [F, 3] surface triangles, wound outwards
         tet_indices: wp.array2d(dtype=wp.int32)  # [T, 4]
+        # the object of each element (several objects with their own materials; else [1] zeros)
+        edge_object: wp.array(dtype=wp.int32)  # [E]
+        tri_object: wp.array(dtype=wp.int32)  # [F]
+        tet_object: wp.array(dtype=wp.int32)  # [T]
 
     @wp.struct
     class Rest:
@@ -205,16 +222,30 @@ def roles(scalar) -> SimpleNamespace:
         acc_sq: wp.array2d(dtype=vec3)
         acc_sqd: wp.array2d(dtype=vec3)
 
-    return SimpleNamespace(WorldParams=WorldParams, SphereParams=SphereParams, Params=Params, Elements=Elements,
+    return SimpleNamespace(WorldParams=WorldParams, SphereParams=SphereParams, MaterialParams=MaterialParams,
+                           Params=Params, Elements=Elements,
                            Rest=Rest, Surface=Surface, ObjectState=ObjectState, Bodies=Bodies, Proximity=Proximity,
                            Watchdog=Watchdog,
                            Record=Record, Counts=Counts, Grid=Grid, RkState=RkState)
 
 
+# fields a caller may leave out: a one-element placeholder (zeros) on the device of the given arrays; they are read
+# only by kernels compiled for the feature that needs them (several objects with their own materials)
+OPTIONAL_FIELDS = {"Params": ("material",), "Elements": ("edge_object", "tri_object", "tet_object")}
+
+
 def fill(struct, **fields):
-    """A role struct instance with its fields set by name (every field must be given)."""
+    """A role struct instance with its fields set by name (every field must be given, but for the
+    ``OPTIONAL_FIELDS``, which default to one-element placeholders)."""
     inst = struct()
     missing = set(struct.vars) - set(fields)
+    optional = set(OPTIONAL_FIELDS.get(struct.key.rsplit("__", 1)[-1], ())) & missing
+    if optional:
+        device = next((v.device for v in fields.values() if isinstance(v, wp.array)), None)
+        for k in optional:
+            t = struct.vars[k].type
+            fields[k] = wp.zeros((1,) * t.ndim, dtype=t.dtype, device=device)
+        missing -= optional
     if missing:
         raise TypeError(f"{struct.key}: fields not given: {', '.join(sorted(missing))}")
     for k, v in fields.items():

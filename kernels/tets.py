@@ -42,11 +42,11 @@ def tet_math_func(scalar, gradient: bool):
 
 def volume_kernel(features, *, watchdog: bool):
     """The volume-preservation kernel of a feature set: one thread per (world, tet)."""
-    return _volume_kernel(features.scalar, features.gradient, watchdog)
+    return _volume_kernel(features.scalar, features.gradient, watchdog, features.materials)
 
 
 @functools.cache
-def _volume_kernel(scalar, gradient: bool, watchdog: bool):
+def _volume_kernel(scalar, gradient: bool, watchdog: bool, materials: bool = False):
     """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
@@ -62,8 +62,11 @@ def _volume_kernel(scalar, gradient: bool, watchdog: bool):
         ic = elements.tet_indices[t, 2]
         id = elements.tet_indices[t, 3]
         g = param_row(rest.tet_rest_volume, w)
+        k_volume = world_of(params, w).k_volume
+        if wp.static(materials):  # each object its own material
+            k_volume = params.material[param_row(params.material, w), elements.tet_object[t]].k_volume
         fa, fb, fc, fd = tet_math(obj.particle_q[w, ia], obj.particle_q[w, ib], obj.particle_q[w, ic],
-                                  obj.particle_q[w, id], rest.tet_rest_volume[g, t], world_of(params, w).k_volume,
+                                  obj.particle_q[w, id], rest.tet_rest_volume[g, t], k_volume,
                                   rest.tet_rest_grad[g, t])
         if wp.static(guarded):
             # every vertex force carries the same s = k (V - V0) / |V0|: a NaN, inf or runaway s shows in fa

@@ -1108,8 +1108,17 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                                             lat["object_masses"])])
     else:
         m = point_masses(x, tets, obj["mass"], obj["mass_distribution"])
-    kv, cv, cd = float(mat["kv"]), float(mat["cv"]), float(mat["cd"])
-    a = np.full(len(edges), float(mat["a0"]))
+    # each object its own material (several objects, lattice["object_materials"]): the elements of object o take
+    # object o's kv, cv, cd, a0, k_area, k_volume; one object: [material]
+    materials = lattice.get("object_materials") if lattice is not None else None
+    if materials:
+        groups = [(np.flatnonzero(lattice["edge_object"] == o), np.flatnonzero(lattice["tri_object"] == o),
+                   np.flatnonzero(lattice["tet_object"] == o), {**mat, **materials[o]}) for o in range(len(materials))]
+    else:
+        groups = [(np.arange(len(edges)), np.arange(len(tris)), np.arange(len(tets)), mat)]
+    a = np.empty(len(edges))
+    for e_sel, _, _, mo in groups:
+        a[e_sel] = float(mo["a0"])
     rest_len = a * _norm(x[edges[:, 1]] - x[edges[:, 0]])
     rest_area = tri_areas(x, tris)
     rest_vol = tet_volumes(x, tets)
@@ -1141,10 +1150,17 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
 
     for step in range(steps):
         for _ in range(substeps):
-            f, da = edge_forces(x, vel, a, edges, rest_len, kv, cv, cd, mat["voigt_damping"],
-                                mat["paper_force_clamp"])
-            f += area_forces(x, tris, rest_area, mat["k_area"], mode, rest_g0=g0_area)
-            f += volume_forces(x, tets, rest_vol, mat["k_volume"], mode, rest_g0=g0_vol)
+            f = np.zeros_like(x)
+            da = np.zeros(len(edges))
+            for e_sel, t_sel, v_sel, mo in groups:
+                fe, da[e_sel] = edge_forces(x, vel, a[e_sel], edges[e_sel], rest_len[e_sel], float(mo["kv"]),
+                                            float(mo["cv"]), float(mo["cd"]), mat["voigt_damping"],
+                                            mat["paper_force_clamp"])
+                f += fe
+                f += area_forces(x, tris[t_sel], rest_area[t_sel], mo["k_area"], mode,
+                                 rest_g0=None if g0_area is None else g0_area[t_sel])
+                f += volume_forces(x, tets[v_sel], rest_vol[v_sel], mo["k_volume"], mode,
+                                   rest_g0=None if g0_vol is None else g0_vol[v_sel])
             if "tri_object" in lat:
                 f += object_contact(x, vel, lat, con["stiffness"], con["damping"], damping_model, con["damping_depth"])
             fs = np.zeros(3)
@@ -1179,7 +1195,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
             vel_new = vel + h * (f / m[:, None] + gravity)
             x_new = x + h * vel_new
             if end_of_step:
-                da = voigt_fraction_rate(x, vel_new, a, edges, rest_len, kv, cv, cd)
+                for e_sel, _, _, mo in groups:
+                    da[e_sel] = voigt_fraction_rate(x, vel_new, a[e_sel], edges[e_sel], rest_len[e_sel],
+                                                    float(mo["kv"]), float(mo["cv"]), float(mo["cd"]))
             a = a + h * da
             x, vel = x_new, vel_new
             if sphere_on:

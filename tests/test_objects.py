@@ -32,6 +32,7 @@ scale = 0.6
 spacing = 0.3
 mass = 20.0
 mass_distribution = "equal"
+material = {{ kv = 300.0, a0 = 0.6, k_volume = 200.0 }}
 """
 
 
@@ -44,17 +45,21 @@ def stack_scene(tmp_path, precision="float64", textured=False):
 def reference_objects(lat, scene) -> dict:
     out = reference_lattice(lat)
     out.update({"object_points": lat.object_points, "tri_object": lat.tri_object, "point_object": lat.point_object,
-                "object_masses": [(o.mass, o.mass_distribution) for o in scene.objects]})
+                "object_masses": [(o.mass, o.mass_distribution) for o in scene.objects],
+                "object_materials": [o.material for o in scene.objects], "edge_object": lat.edge_object,
+                "tet_object": lat.tet_object})
     return out
 
 
 @pytest.mark.parametrize("textured", [True])
 def test_pudding_on_a_box_matches_reference(tmp_path, textured):
-    """A pudding falls on a box and a sphere on the pudding: Warp float64 = the reference (object-object contact
-    included), on the scatter and the fused path."""
+    """A pudding (its own material: softer, another a0 and k_volume) falls on a box and a sphere on the pudding:
+    Warp float64 = the reference (object-object contact and per-object materials included), on the scatter and
+    the fused path."""
     path = stack_scene(tmp_path, textured=textured)
     scene = wr.load_scene(path)
     steps = 350
+    assert [o.material["kv"] for o in scene.objects] == [800.0, 300.0]
     sims = [wr.Simulator(scene, device="cpu", path=p) for p in ("scatter", "fused")]
     lat = sims[0].model.lattice
     r = ref.simulate(path, steps=steps, lattice=reference_objects(lat, scene))

@@ -61,6 +61,8 @@ class EnergyMonitor:
         self.rest_length = row(m.edge_rest_voigt_length)
         self.a0, self.ga0 = row(m.tri_rest_area), row(m.tri_rest_grad)
         self.v0, self.gv0 = row(m.tet_rest_volume), row(m.tet_rest_grad)
+        # the elements' constants: the world's, or each object's own (several objects with their own materials)
+        self.kv, self.k_area, self.k_volume = m.element_constants(self.world)
         self.g = np.asarray(scene.simulation.gravity, dtype=np.float64)
         self.sphere_names = list(m.sphere_names)
         self.sphere_params = (m.sphere_params_np[self.world % m.sphere_params_np.shape[0]]
@@ -106,23 +108,22 @@ class EnergyMonitor:
         x, v = self._row(sim.state.particle_q), self._row(sim.state.particle_qd)
         out = {"kinetic": 0.5 * float(np.sum(self.mass[:, None] * v * v)),
                "gravity": float(np.sum(self.mass * (-(x @ self.g) - self.gravity_ref)))}
-        mat = sc.material
         a = self._row(sim.state.edge_voigt_fraction)
         e = self.edges
         length = np.linalg.norm(x[e[:, 1]] - x[e[:, 0]], axis=1)
-        out["edges"] = 0.5 * mat.kv * float(np.sum((a * length - self.rest_length) ** 2))
+        out["edges"] = 0.5 * float(np.sum(self.kv * (a * length - self.rest_length) ** 2))
         fl = sc.floor
         out["floor"] = 0.5 * fl.stiffness * float(np.sum(np.maximum(fl.y - x[:, 1], 0.0) ** 2)) if fl.enabled else 0.0
         out["area"] = out["volume"] = 0.0
-        if mat.k_area > 0:
+        if np.any(self.k_area > 0):
             t = x[self.tris]
             area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-            out["area"] = 0.5 * mat.k_area * float(np.sum((area - self.a0) ** 2 / (np.abs(self.a0) * self.ga0)))
-        if mat.k_volume > 0:
+            out["area"] = 0.5 * float(np.sum(self.k_area * (area - self.a0) ** 2 / (np.abs(self.a0) * self.ga0)))
+        if np.any(self.k_volume > 0):
             from .builder import tet_signed_volumes
 
             vol = tet_signed_volumes(x, self.tets)
-            out["volume"] = 0.5 * mat.k_volume * float(np.sum((vol - self.v0) ** 2 / (np.abs(self.v0) * self.gv0)))
+            out["volume"] = 0.5 * float(np.sum(self.k_volume * (vol - self.v0) ** 2 / (np.abs(self.v0) * self.gv0)))
         out["coupling"] = 0.0
         if self.sphere_names:
             st = sim.state

@@ -73,6 +73,9 @@ class Model:
     point_svert: wp.array  # [N] int32 the surface-point index of each point (-1 inside)
     tri_object: wp.array  # [F] int32 the object of each surface triangle (several [[objects]]; else [1] zeros)
     svert_object: wp.array  # [SV] int32 the object of each surface point (else [1] zeros)
+    edge_object: wp.array  # [E] int32 the object of each edge (several objects; else [1] zeros)
+    tet_object: wp.array  # [T] int32 the object of each tet (else [1] zeros)
+    material_params: wp.array  # [W or 1, O] MaterialParams: each object's own material (else [1, 1] unused)
     height_map: wp.array  # [H, W] raw 0..255 (1 x 1 white where there is none)
     normal_map: wp.array  # [H, W] vec3 raw RGB 0..255
     # constants by name (kernels/roles.py WorldParams, SphereParams)
@@ -85,7 +88,8 @@ class Model:
     def __post_init__(self):
         R = roles(self.scalar)
         # the role structs the kernels take, built once (docs: kernels/roles.py)
-        self.elements = fill(R.Elements, edge_indices=self.edge_indices, tri_indices=self.tri_indices,
+        self.elements = fill(R.Elements, edge_object=self.edge_object, tri_object=self.tri_object,
+                             tet_object=self.tet_object, edge_indices=self.edge_indices, tri_indices=self.tri_indices,
                              tet_indices=self.tet_indices)
         self.rest = fill(R.Rest, edge_rest_voigt_length=self.edge_rest_voigt_length,
                          tri_rest_area=self.tri_rest_area, tri_rest_grad=self.tri_rest_grad,
@@ -97,12 +101,25 @@ class Model:
                             svert_tris=self.svert_tris, tri_sedge=self.tri_sedge, point_svert=self.point_svert,
                             tri_object=self.tri_object, svert_object=self.svert_object,
                             height_map=self.height_map, normal_map=self.normal_map)
-        self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params)
+        self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params,
+                           material=self.material_params)
         self._lattice_rest = None
 
     @property
     def scene(self) -> Scene:
         return self.scenes[0]
+
+    def element_constants(self, world: int = 0) -> tuple:
+        """(kv per edge, k_area per surface triangle, k_volume per tet) of world ``world``: float64 arrays where the
+        objects have their own materials (``Features.materials``), else the world's scalars."""
+        w = self.world_params_np[min(world, len(self.world_params_np) - 1)]
+        if not self.features.materials:
+            return float(w["kv"]), float(w["k_area"]), float(w["k_volume"])
+        table = self.material_params.numpy()
+        row = table[min(world, len(table) - 1)]
+        lat = self.lattice
+        return (row["kv"].astype(np.float64)[lat.edge_object], row["k_area"].astype(np.float64)[lat.tri_object],
+                row["k_volume"].astype(np.float64)[lat.tet_object])
 
     def rest_points(self, world: int = 0) -> np.ndarray:
         """World ``world``'s rest positions [N, 3] float64 [m] (the lattice at its spacing and centre)."""
@@ -228,9 +245,10 @@ def _structure_check(scenes: list[Scene]) -> None:
 
 
 def _world_param_row(s: Scene) -> dict:
-    m, fl, c, tex = s.material, s.floor, s.contact, s.texture
+    fl, c, tex = s.floor, s.contact, s.texture
+    m = scene_material(s)
     return {
-        "kv": m.kv, "cv": m.cv, "cd": m.cd, "k_area": m.k_area, "k_volume": m.k_volume,
+        "kv": m["kv"], "cv": m["cv"], "cd": m["cd"], "k_area": m["k_area"], "k_volume": m["k_volume"],
         "floor_y": fl.y, "k_floor": fl.stiffness, "c_floor": fl.damping, "mu_floor": fl.friction,
         "floor_damping_depth": fl.damping_depth, "k_contact": c.stiffness, "c_contact": c.damping,
         "contact_damping_depth": c.damping_depth,
@@ -314,7 +332,8 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
         "tet_rest_grad": wp.empty((G, T), dtype=scalar, device=device),
     }
     points = wp.array(pts, dtype=vec3, device=device)
-    a0 = wp.array(np.array([r[3] for r in rows]), dtype=scalar, device=device)
+    # several objects: the rest lengths at a0 = 1, then each edge's object's a0 (below)
+    a0 = wp.array(np.array([r[3] if np.isscalar(r[3]) else 1.0 for r in rows]), dtype=scalar, device=device)
     masses = wp.array(np.array([r[2] if np.isscalar(r[2]) else 1.0 for r in rows]), dtype=scalar, device=device)
     lumped = wp.zeros((G, N), dtype=scalar, device=device)
     k_edge, k_tri, k_tet = rest_kernels(scalar)
@@ -337,6 +356,11 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
                 inv_mass[g, a:b] = (b - a) / total
             else:
                 inv_mass[g, a:b] = vol[g, a:b].sum() / (vol[g, a:b] * total)
+    if not np.isscalar(rows[0][3]):
+        lengths = out["edge_rest_voigt_length"].numpy().astype(np.float64)
+        for g, r in enumerate(rows):
+            lengths[g] *= np.asarray(r[3])[lat.edge_object]
+        out["edge_rest_voigt_length"] = wp.array(lengths.astype(np_scalar), dtype=scalar, device=device)
     out["particle_inv_mass"] = wp.array(np.ascontiguousarray(inv_mass, dtype=np_scalar), dtype=scalar, device=device)
     return out
 
@@ -402,6 +426,8 @@ class Objects(Lattice):
     tri_object: np.ndarray | None = None  # [F] int32
     point_object: np.ndarray | None = None  # [N] int32
     tri_untextured: np.ndarray | None = None  # [F] bool: the object's entry says textured = false
+    edge_object: np.ndarray | None = None  # [E] int32
+    tet_object: np.ndarray | None = None  # [T] int32
     parts: list | None = None  # the objects' own lattices
 
 
@@ -418,7 +444,34 @@ def combine_lattices(parts: list[Lattice], textured: list[bool] | None = None) -
                    tri_uv=cat("tri_uv", False), object_points=offsets, object_tris=tri_offsets,
                    tri_object=np.repeat(np.arange(len(parts), dtype=np.int32), np.diff(tri_offsets)),
                    point_object=np.repeat(np.arange(len(parts), dtype=np.int32), np.diff(offsets)),
-                   tri_untextured=np.repeat(~np.asarray(textured, dtype=bool), np.diff(tri_offsets)), parts=parts)
+                   tri_untextured=np.repeat(~np.asarray(textured, dtype=bool), np.diff(tri_offsets)), parts=parts,
+                   edge_object=np.repeat(np.arange(len(parts), dtype=np.int32), [len(p.edges) for p in parts]),
+                   tet_object=np.repeat(np.arange(len(parts), dtype=np.int32), [len(p.tets) for p in parts]))
+
+
+def scene_material(x: Scene) -> dict:
+    """The world's material constants: ``[material]``, or a single ``[[objects]]`` entry's own over it."""
+    m = x.material.as_dict()
+    if x._objects is not None and len(x._objects) == 1:
+        m.update(x._objects[0]["material"])
+    return m
+
+
+def own_materials(x: Scene) -> bool:
+    """Several objects, not all of the world's material: the elements read theirs (``Features.materials``)."""
+    objects = x.objects
+    if len(objects) < 2:
+        return False
+    world = scene_material(x)
+    return any(any(o.material[k] != world[k] for k in o.material) for o in objects)
+
+
+def edge_a0(x: Scene, lat: Lattice) -> np.ndarray:
+    """[E] the initial Voigt fraction a0 of every edge: its object's."""
+    objects = x.objects
+    if len(objects) < 2:
+        return np.full(len(lat.edges), scene_material(x)["a0"])
+    return np.array([o.material["a0"] for o in objects])[lat.edge_object]
 
 
 def _geometry_key(x: Scene, lat: Lattice) -> tuple:
@@ -426,11 +479,13 @@ def _geometry_key(x: Scene, lat: Lattice) -> tuple:
     ``object.spacing`` and ``object.center``; a mesh object's lattice is where it was built (every world shares it)."""
     objects = x.objects
     if len(objects) > 1:
-        return (lat.spacing, None, tuple((o.mass, o.mass_distribution) for o in objects), x.material.a0)
+        return (lat.spacing, None, tuple((o.mass, o.mass_distribution) for o in objects),
+                tuple(o.material["a0"] for o in objects))
     o = objects[0]
+    a0 = scene_material(x)["a0"]
     if o.mesh is not None:
-        return (lat.spacing, None, o.mass, x.material.a0)
-    return (o.spacing, o.center, o.mass, x.material.a0)
+        return (lat.spacing, None, o.mass, a0)
+    return (o.spacing, o.center, o.mass, a0)
 
 
 def _world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
@@ -441,6 +496,10 @@ def _world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
     return unit * spacing + np.asarray(center)
 
 
+def _materials(x: Scene) -> list[dict]:
+    return [o.material for o in x.objects] if len(x.objects) > 1 else [scene_material(x)]
+
+
 def features_of(scenes: list[Scene]) -> Features:
     s = scenes[0]
     precision = {"float32": wp.float32, "float64": wp.float64}[s.simulation.precision]
@@ -448,9 +507,10 @@ def features_of(scenes: list[Scene]) -> Features:
     spheres = int(s.sphere.enabled) + int(s.pointer.enabled)
     return Features(
         scalar=precision,
-        edges=any_(lambda x: x.material.kv > 0 or x.material.cv > 0),
-        area=any_(lambda x: x.material.k_area > 0),
-        volume=any_(lambda x: x.material.k_volume > 0),
+        edges=any_(lambda x: any(m["kv"] > 0 or m["cv"] > 0 for m in _materials(x))),
+        area=any_(lambda x: any(m["k_area"] > 0 for m in _materials(x))),
+        volume=any_(lambda x: any(m["k_volume"] > 0 for m in _materials(x))),
+        materials=any_(own_materials),
         floor=s.floor.enabled,
         friction=s.floor.enabled and any_(lambda x: x.floor.friction > 0),
         spheres=spheres,
@@ -474,7 +534,7 @@ def _initial_values(scenes: list[Scene], lat: Lattice):
     sph = [_sphere_rows(x) for x in scenes]
     W, S = len(scenes), len(sph[0][3])
     q0 = np.stack([_world_points(lat, *_geometry_key(x, lat)[:2]) for x in scenes])
-    a0 = np.repeat(np.array([x.material.a0 for x in scenes])[:, None], len(lat.edges), axis=1)
+    a0 = np.stack([edge_a0(x, lat) for x in scenes])
     sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
     sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
     return q0, a0, sq, sqd
@@ -564,6 +624,15 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     # object-object contact (several [[objects]]): whose each surface triangle and point is
     objects = getattr(lat, "point_object", None)
     put("tri_object", lat.tri_object if objects is not None else np.zeros(1, np.int32), wp.int32)
+    put("edge_object", lat.edge_object if objects is not None else np.zeros(1, np.int32), wp.int32)
+    put("tet_object", lat.tet_object if objects is not None else np.zeros(1, np.int32), wp.int32)
+    mat_rows = [[(o.material["kv"], o.material["cv"], o.material["cd"], o.material["k_area"], o.material["k_volume"])
+                 for o in x.objects] if feat.materials else [(0.0,) * 5] for x in scenes]
+    mat = _stack([np.array(r, dtype=np.float64) for r in mat_rows])  # [W or 1, O, 5]
+    table = np.zeros(mat.shape[:2], dtype=R.MaterialParams.numpy_dtype())
+    for j, name in enumerate(("kv", "cv", "cd", "k_area", "k_volume")):
+        table[name] = mat[..., j]
+    put("material_params", table, R.MaterialParams)
     put("svert_object", objects[surf["svert"]] if objects is not None else np.zeros(1, np.int32), wp.int32)
     if feat.textured:
         height, normal = _load_images(s0.texture, scalar)

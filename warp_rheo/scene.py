@@ -211,7 +211,9 @@ def plain_items(table: dict):
     return [(k, str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v)) for k, v in table.items()]
 
 
-OBJECT_ENTRY_KEYS = ("textured",)  # keys an [[objects]] entry has beyond [object]'s
+OBJECT_ENTRY_KEYS = ("textured", "material")  # keys an [[objects]] entry has beyond [object]'s
+# the [material] keys an [[objects]] entry may set for itself (the others fix the kernels: one for all objects)
+OBJECT_MATERIAL_KEYS = ("kv", "cv", "cd", "a0", "k_area", "k_volume")
 
 
 def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] | None:
@@ -225,12 +227,24 @@ def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] 
     for i, entry in enumerate(entries):
         table = dict(values["object"])
         table["textured"] = True
+        table["material"] = {k: values["material"][k] for k in OBJECT_MATERIAL_KEYS}
         for key, value in entry.items():
             where = f"objects[{i}].{key}"
             if key == "textured":
                 if not isinstance(value, bool):
                     raise SceneError(f"{where}: expected true or false, got {value!r}")
                 table[key] = value
+                continue
+            if key == "material":
+                if not isinstance(value, dict):
+                    raise SceneError(f"{where}: expected a table of {', '.join(OBJECT_MATERIAL_KEYS)}")
+                for mk, mv in value.items():
+                    if mk not in OBJECT_MATERIAL_KEYS:
+                        raise SceneError(f"unknown scene key '{where}.{mk}' (an object's own material: "
+                                         f"{', '.join(OBJECT_MATERIAL_KEYS)}; the rest of [material] is shared)")
+                    table["material"][mk] = _check_field(f"{where}.{mk}", SCHEMA["material"][mk], mv, base)
+                if table["material"]["kv"] == 0 and table["material"]["cv"] == 0:
+                    raise SceneError(f"{where}.kv, {where}.cv: an edge needs kv > 0 or cv > 0")
                 continue
             if key not in SCHEMA["object"]:
                 raise SceneError(f"unknown scene key '{where}' (keys of an [[objects]] entry: "
