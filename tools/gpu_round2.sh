@@ -14,7 +14,7 @@ t() {  # name timeout files... : CUDA tests
   PYTHONPATH=$NEW:/tmp/site WARP_RHEO_TEST_DEVICES=cuda:0 timeout $to python3 -m pytest -q -p no:cacheprovider "$@" \
     > $R/tests_$name.txt 2>&1; echo "tests $name rc $?"; tail -2 $R/tests_$name.txt; save
 }
-t paths 120 tests/test_step_paths.py -x
+t paths 120 tests/test_step_paths.py -k cuda
 t contact 120 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py tests/test_shapes.py -k "cuda or CUDA or gpu"
 PYTHONPATH=$NEW:/tmp/site timeout 150 python3 tools/bench_shapes.py --device cuda:0 --organ-cells ${ORGAN_CELLS:-210} \
   --out $R/bench_shapes_gpu.json > $R/bench_shapes.txt 2>&1; echo "shapes rc $?"; tail -5 $R/bench_shapes.txt; save
