@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -178,6 +179,27 @@ def _shape_vectors(grad: np.ndarray, gradient: bool) -> np.ndarray:
         return grad / np.linalg.norm(grad, axis=2).mean(1)[:, None, None]
     u = grad / np.linalg.norm(grad, axis=2, keepdims=True)
     return u - (u.sum(1, keepdims=True) - u) / (grad.shape[1] - 1)
+
+
+def _estimate_objects(scene: Scene, method: str, integrator: str) -> StabilityEstimate:
+    """Several objects (``[[objects]]``): each estimated as the scene's only object (its lattice, masses and own
+    material; the sphere and floor as given), the terms of all of them, each named by its object. The
+    object-object contact is taken as the sphere contact's penalty is (not added on top: a known limit)."""
+    from .scene import scene_from_dict
+
+    terms, extra, first = [], {}, None
+    for i, o in enumerate(scene.objects):
+        tables = scene.to_dict()
+        tables.pop("objects", None)
+        entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in o.as_dict().items()
+                 if k not in ("textured", "material") and v is not None}
+        tables["object"] = entry
+        tables["material"].update(o.material)
+        est = estimate_dt(scene_from_dict(tables, scene.path), method=method, integrator=integrator)
+        first = first or est
+        terms += [Term(t.key, f"objects[{i}]: {t.name}", t.dt_max, t.detail) for t in est.terms]
+        extra[f"objects[{i}]"] = est.extra
+    return StabilityEstimate(terms, first.dt, first.substeps, first.method, extra)
 
 
 def object_points(scene: Scene) -> int:
@@ -378,6 +400,8 @@ def estimate_dt(scene: Scene, method: str = "auto", integrator: str = "euler") -
     """
     if method not in ("auto", "modal", "bound"):
         raise ValueError(f"method must be auto, modal or bound, got {method!r}")
+    if len(scene.objects) > 1:
+        return _estimate_objects(scene, method, integrator)
     if integrator not in ("euler", "rk4"):
         raise ValueError(f"integrator must be euler or rk4 (RK2 is unstable for undamped oscillation at any dt), "
                          f"got {integrator!r}")
@@ -639,8 +663,11 @@ def cmd_check(args) -> int:
     if args.json:
         print(json.dumps(est.to_dict(), indent=2))
     else:
-        print(f"{scene.name}: {scene.object.points_per_side[0]}x{scene.object.points_per_side[1]}x"
-              f"{scene.object.points_per_side[2]} points, {scene.simulation.precision}, "
+        o = scene.object
+        shape = (f"{len(scene.objects)} objects" if len(scene.objects) > 1 else
+                 f"{o.mesh.name} ({object_points(scene):,} points)" if o.mesh is not None else
+                 "x".join(str(int(d)) for d in o.points_per_side) + " points")
+        print(f"{scene.name}: {shape}, {scene.simulation.precision}, "
               f"voigt_damping={scene.material.voigt_damping}, edge_state_update={scene.simulation.edge_state_update}")
         for line in est.lines():
             print(line)
