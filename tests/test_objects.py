@@ -137,3 +137,11 @@ def test_several_objects_stage_reruns_the_same(tmp_path):
     r2 = run(str(tmp_path / "a" / "s.usdc"), "--steps", "60", "--out", str(tmp_path / "b"))
     assert r2.returncode == 0, r2.stderr
     assert (tmp_path / "a" / "sphere.csv").read_text() == (tmp_path / "b" / "sphere.csv").read_text()
+
+
+def test_an_object_too_large_is_one_line_before_allocating():
+    from warp_rheo.memory import MemoryLimitError
+
+    with pytest.raises(MemoryLimitError, match="3000x3000x3000"):
+        wr.Simulator(wr.scene_from_dict({"objects": [{"points_per_side": [3000, 3000, 3000]},
+                                                     {"center": [5.0, 0.0, 0.0]}]}), device="cpu")

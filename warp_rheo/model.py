@@ -579,6 +579,14 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     geometry = {(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes}
     if scenes[0].object.mesh is None and len(scenes[0].objects) == 1:
         check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1)
+    elif len(scenes[0].objects) > 1:  # each box entry as if alone (a mesh entry is checked by its voxeliser)
+        from .scene import scene_from_dict
+
+        for o in scenes[0].objects:
+            if o.mesh is None:
+                check_memory(scene_from_dict({"simulation": {"precision": scenes[0].simulation.precision},
+                                              "object": {"points_per_side": list(o.points_per_side)}}),
+                             len(scenes), device)
     feat = features_of(scenes)
     scalar = feat.scalar
     vec2, vec3 = types(scalar)
