@@ -49,11 +49,13 @@ def edge_kernel(features, *, watchdog: bool, update_state: bool = True, apply_fo
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
     """
-    return _edge_kernel(features.scalar, features.axial, features.force_clamp, update_state, apply_force, watchdog)
+    return _edge_kernel(features.scalar, features.axial, features.force_clamp, update_state, apply_force, watchdog,
+                        features.fracture)
 
 
 @functools.cache
-def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool):
+def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool,
+                 fracture: bool = False):
     """Build the edge kernel.
 
     Args:
@@ -61,6 +63,7 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         force_clamp: ``paper_force_clamp``: F = 0 when |f1| < |f2| and |f2| > 1e-6 N.
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
+        fracture: a broken edge (``obj.edge_active`` 0) acts no more, its Voigt fraction frozen (docs/cutting.md).
     """
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
@@ -72,6 +75,9 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
     def edge_forces_element(w: int, e: int, elements: R.Elements, rest: R.Rest, params: R.Params,
                             obj: R.ObjectState, watchdog: R.Watchdog, dt: scalar):
         """Edge e of world w: its force scattered into both end points, its Voigt fraction advanced in place."""
+        if wp.static(fracture):
+            if obj.edge_active[w, e] == 0:
+                return
         i = elements.edge_indices[e, 0]
         j = elements.edge_indices[e, 1]
         world = world_of(params, w)

@@ -40,12 +40,13 @@ def tri_math_func(scalar, gradient: bool):
 
 def area_kernel(features, *, watchdog: bool):
     """The area-preservation kernel of a feature set: one thread per (world, surface triangle)."""
-    return _area_kernel(features.scalar, features.gradient, watchdog)
+    return _area_kernel(features.scalar, features.gradient, watchdog, features.fracture)
 
 
 @functools.cache
-def _area_kernel(scalar, gradient: bool, watchdog: bool):
-    """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|)."""
+def _area_kernel(scalar, gradient: bool, watchdog: bool, fracture: bool = False):
+    """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dA/dx|);
+    ``fracture``: a triangle whose tet is gone (``obj.tri_active`` 0) has no area term (docs/cutting.md)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
     R = roles(scalar)
@@ -55,6 +56,9 @@ def _area_kernel(scalar, gradient: bool, watchdog: bool):
     @wp.func(inline=True)
     def area_forces_element(w: int, t: int, elements: R.Elements, rest: R.Rest, params: R.Params,
                             obj: R.ObjectState, watchdog: R.Watchdog):
+        if wp.static(fracture):
+            if obj.tri_active[w, t] == 0:
+                return
         ia = elements.tri_indices[t, 0]
         ib = elements.tri_indices[t, 1]
         ic = elements.tri_indices[t, 2]

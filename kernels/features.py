@@ -45,6 +45,8 @@ class Features:
     gradient: bool = False  # shape_forces = "gradient"
     end_of_step_edges: bool = False  # edge_state_update = "end_of_step"
     substeps: int = 1
+    fracture: bool = False  # edges break ([fracture] limits or a [blade] cut): the edge, area and volume
+    #                         kernels skip gone elements, a fracture pass runs at each step's start (docs/cutting.md)
     feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
     damping_model: str = DAMPING_MODELS[0]  # penalty damping of the sphere, pointer and floor contacts
     textured_contact: str = TEXTURED_CONTACTS[0]  # the textured contact rule (docs/model.md §5.7)

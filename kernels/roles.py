@@ -122,6 +122,35 @@ def roles(scalar) -> SimpleNamespace:
         particle_qd: wp.array2d(dtype=vec3)  # [W, N] [m/s]
         particle_f: wp.array2d(dtype=vec3)  # [W, N] [N] force accumulator, cleared by the point update
         edge_voigt_fraction: wp.array2d(dtype=scalar)  # [W, E] a, the Voigt part's share of the edge
+        # fracture and cutting (Features.fracture, docs/cutting.md): 1 while the element acts, 0 once gone; left
+        # unset (null) without the feature, whose kernels never read them
+        edge_active: wp.array2d(dtype=wp.int32)  # [W, E]
+        tri_active: wp.array2d(dtype=wp.int32)  # [W, F] the area term of each surface triangle
+        tet_active: wp.array2d(dtype=wp.int32)  # [W, T]
+
+    @wp.struct
+    class Cutting:
+        """Fracture and the blade (Features.fracture, docs/cutting.md): the limits, the tet-face topology of the
+        active surface, and the blade's pose."""
+
+        tet_edges: wp.array2d(dtype=wp.int32)  # [T, 6] the edges of each tet
+        face_tets: wp.array2d(dtype=wp.int32)  # [FF, 2] the one or two tets of each tet face (-1: none)
+        face_tri: wp.array(dtype=wp.int32)  # [FF] the boundary surface triangle of each tet face (-1: interior)
+        edge_rest_length: wp.array2d(dtype=scalar)  # [G, E] X0 [m]
+        edge_rest_damper: wp.array2d(dtype=scalar)  # [G, E] (1 - a0) X0 [m], the series damper's rest length
+        face_side: wp.array2d(dtype=wp.int32)  # [W, FF] 1: on the active surface, wound as declared; -1: reversed
+        edges_broken: wp.array(dtype=wp.int32)  # [W] edges broken so far
+        blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses
+        blade_set: wp.array2d(dtype=vec3)  # [W, 2] the pose set_blade gave (a, b) [m]
+        blade_last: wp.array2d(dtype=vec3)  # [W, 2] the pose at the start of the current step [m]
+        blade_a: vec3  # scripted: end a at t = 0 [m]
+        blade_b: vec3  # end b at t = 0 [m]
+        blade_velocity: vec3  # [m/s]
+        blade_start: scalar  # [s] the blade moves from here ...
+        blade_stop: scalar  # [s] ... to here (stop <= start: for ever)
+        step_dt: scalar  # [s] one step (all substeps)
+        max_strain: scalar  # |X - X0| / X0 at which an edge breaks (0: off)
+        max_plastic: scalar  # |(1 - a) X - (1 - a0) X0| / X0 at which it breaks (0: off)
 
     @wp.struct
     class Bodies:
@@ -206,15 +235,20 @@ def roles(scalar) -> SimpleNamespace:
         acc_sqd: wp.array2d(dtype=vec3)
 
     return SimpleNamespace(WorldParams=WorldParams, SphereParams=SphereParams, Params=Params, Elements=Elements,
-                           Rest=Rest, Surface=Surface, ObjectState=ObjectState, Bodies=Bodies, Proximity=Proximity,
-                           Watchdog=Watchdog,
+                           Rest=Rest, Surface=Surface, ObjectState=ObjectState, Cutting=Cutting, Bodies=Bodies,
+                           Proximity=Proximity, Watchdog=Watchdog,
                            Record=Record, Counts=Counts, Grid=Grid, RkState=RkState)
 
 
+# fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture)
+OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active")}
+
+
 def fill(struct, **fields):
-    """A role struct instance with its fields set by name (every field must be given)."""
+    """A role struct instance with its fields set by name (every field must be given but ``OPTIONAL_FIELDS``)."""
     inst = struct()
-    missing = set(struct.vars) - set(fields)
+    optional = {f for name, names in OPTIONAL_FIELDS.items() if struct.key.endswith(name) for f in names}
+    missing = set(struct.vars) - set(fields) - optional
     if missing:
         raise TypeError(f"{struct.key}: fields not given: {', '.join(sorted(missing))}")
     for k, v in fields.items():

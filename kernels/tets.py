@@ -42,12 +42,13 @@ def tet_math_func(scalar, gradient: bool):
 
 def volume_kernel(features, *, watchdog: bool):
     """The volume-preservation kernel of a feature set: one thread per (world, tet)."""
-    return _volume_kernel(features.scalar, features.gradient, watchdog)
+    return _volume_kernel(features.scalar, features.gradient, watchdog, features.fracture)
 
 
 @functools.cache
-def _volume_kernel(scalar, gradient: bool, watchdog: bool):
-    """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|)."""
+def _volume_kernel(scalar, gradient: bool, watchdog: bool, fracture: bool = False):
+    """``gradient`` selects ``shape_forces = "gradient"`` (energy gradient, scaled by the rest mean |dV/dx|);
+    ``fracture``: a gone tet (``obj.tet_active`` 0) has no volume term (docs/cutting.md)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
     R = roles(scalar)
@@ -57,6 +58,9 @@ def _volume_kernel(scalar, gradient: bool, watchdog: bool):
     @wp.func(inline=True)
     def volume_forces_element(w: int, t: int, elements: R.Elements, rest: R.Rest, params: R.Params,
                               obj: R.ObjectState, watchdog: R.Watchdog):
+        if wp.static(fracture):
+            if obj.tet_active[w, t] == 0:
+                return
         ia = elements.tet_indices[t, 0]
         ib = elements.tet_indices[t, 1]
         ic = elements.tet_indices[t, 2]

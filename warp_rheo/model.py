@@ -30,6 +30,8 @@ STRUCTURAL_KEYS = (
     "contact.damping_model", "contact.textured_contact", "texture.faces", "object.mesh", "object.prim",
     "object.translate", "object.rotate", "object.scale", "object.cells", "object.snap_surface",
     "texture.height_map", "texture.normal_map",
+    "fracture.enabled", "fracture.max_strain", "fracture.max_plastic", "blade.enabled", "blade.a", "blade.b",
+    "blade.velocity", "blade.start", "blade.stop",
 )
 
 
@@ -133,6 +135,8 @@ class Model:
             return None, "the lattice has fewer than 2 points along an axis"
         if getattr(self.lattice, "point_object", None) is not None:
             return None, "the scene has several objects ([[objects]])"
+        if self.features.fracture:
+            return None, "the scene has fracture or a blade (docs/cutting.md)"
         mask = getattr(self.lattice, "cell_mask", None)
         if mask is not None and not mask.all():
             return None, "the object is not a box (a mesh object's cells: docs/shapes.md)"
@@ -200,11 +204,21 @@ class State:
     step_now: wp.array  # [W] the step count as the current step began (written by the fused force launch)
     fail_step: wp.array  # [W] index of the step in which the world failed (NO_FAILURE if fine)
     fail_kind: wp.array  # [W] FAIL_* code of the element kind that failed first
+    # fracture and cutting (Features.fracture, docs/cutting.md; [1, 1] placeholders without it)
+    edge_active: wp.array  # [W, E] int32 1 while the edge acts
+    tri_active: wp.array  # [W, F] int32 1 while the surface triangle's area term acts
+    tet_active: wp.array  # [W, T] int32 1 while the tet's volume term acts
+    face_side: wp.array  # [W, FF] int32 each tet face on the active surface: 1 wound as declared, -1 reversed, 0 off
+    edges_broken: wp.array  # [W] int32 edges broken so far
+    blade_mode: wp.array  # [1] int32 0 no blade, 1 scripted, 2 set_blade
+    blade_set: wp.array  # [W, 2] vec3 the pose set_blade gave [m]
+    blade_last: wp.array  # [W, 2] vec3 the blade's pose at the start of the step [m]
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)
         self.obj = fill(R.ObjectState, particle_q=self.particle_q, particle_qd=self.particle_qd,
-                        particle_f=self.particle_f, edge_voigt_fraction=self.edge_voigt_fraction)
+                        particle_f=self.particle_f, edge_voigt_fraction=self.edge_voigt_fraction,
+                        edge_active=self.edge_active, tri_active=self.tri_active, tet_active=self.tet_active)
         self.proximity = fill(R.Proximity, svert_nearest_d2=self.svert_nearest_d2,
                               svert_nearest_tri=self.svert_nearest_tri)
         self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
@@ -466,7 +480,20 @@ def features_of(scenes: list[Scene]) -> Features:
         feature_test=s.contact.feature_test,
         damping_model=s.contact.damping_model,
         textured_contact=s.contact.textured_contact,
+        fracture=_fracture_on(s),
     )
+
+
+def _fracture_on(scene: Scene) -> bool:
+    from .fracture import fracture_enabled
+
+    return fracture_enabled(scene)
+
+
+def _fracture_initial(scenes: list[Scene], lat: Lattice) -> dict[str, np.ndarray]:
+    from .fracture import initial_fracture_state
+
+    return initial_fracture_state(scenes, lat, _fracture_on(scenes[0]))
 
 
 def _initial_values(scenes: list[Scene], lat: Lattice):
@@ -502,7 +529,9 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
             "svert_nearest_d2": np.full((W, _proximity_count(model.lattice)), NEAREST_NONE_D2, np_scalar),
             "svert_nearest_tri": np.full((W, _proximity_count(model.lattice)), NEAREST_NONE_TRI, np.int32),
             "world_step": np.zeros(W, np.int32), "step_now": np.zeros(W, np.int32),
-            "fail_step": np.full(W, NO_FAILURE, np.int32), "fail_kind": np.zeros(W, np.int32)}
+            "fail_step": np.full(W, NO_FAILURE, np.int32), "fail_kind": np.zeros(W, np.int32),
+            **{k: (v.astype(np_scalar) if v.dtype.kind == "f" else v)
+               for k, v in _fracture_initial(model.scenes, model.lattice).items()}}
 
 
 def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]:
@@ -609,5 +638,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),
         fail_kind=wp.zeros(W, dtype=wp.int32, device=device),
+        **{k: wp.array(v.astype(np_scalar) if v.dtype.kind == "f" else v, dtype=vec3 if v.dtype.kind == "f"
+                       else wp.int32, device=device) for k, v in _fracture_initial(scenes, lat).items()},
     )
     return model, state

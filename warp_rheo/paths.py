@@ -98,7 +98,7 @@ class StepPath:
 
     def launches(self, env: dict) -> list[Launch]:
         """Every launch of one step, all substeps."""
-        out: list[Launch] = []
+        out: list[Launch] = self.fracture_launches(env)
         n = self.features.substeps
         for sub in range(n):
             out += self.force_launches(env)
@@ -106,6 +106,13 @@ class StepPath:
         return out + self.end_launches(env)
 
     # ---- shared pieces -----------------------------------------------------------------------------------
+    def fracture_launches(self, env) -> list[Launch]:
+        """Fracture and cutting at the start of a step, once before its substeps (kernels/fracture.py,
+        docs/cutting.md): nothing where the scene has neither."""
+        from .fracture import fracture_launches
+
+        return fracture_launches(self.sim, env)
+
     def nearest_launches(self, env) -> list[Launch]:
         """The nearest-triangle pass of ``textured_contact = "nearest"`` (docs/model.md §5.7), before the
         contacts: nothing where the scene does not take that rule."""
@@ -330,6 +337,9 @@ class RungeKuttaPath(StepPath):
         if force_path.name == "lattice":
             raise ValueError("a Runge-Kutta integrator reads its stages' forces from the force accumulator, which "
                              "the lattice path does not fill: use path='fused' or 'scatter'")
+        if self.features.fracture:
+            raise ValueError("fracture and cutting ([fracture], [blade]) run with simulation.integrator = 'euler' "
+                             "only (docs/cutting.md)")
         if self.features.end_of_step_edges:
             raise ValueError("simulation.edge_state_update = 'end_of_step' has no meaning for a Runge-Kutta "
                              "integrator (the Voigt fraction is one of its integrated states): use 'start_of_step'")

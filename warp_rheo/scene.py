@@ -126,6 +126,22 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "use_height": Field("bool", True),
         "use_normal": Field("bool", True),
     },
+    # fracture and cutting (issue 21, docs/cutting.md)
+    "fracture": {
+        "enabled": Field("bool", False, doc="edges break at a strain or plastic limit (their tets go with them)"),
+        "max_strain": Field("float", 0.0, "nonneg", doc="|X - X0| / X0 at which an edge breaks (0: off)"),
+        "max_plastic": Field("float", 0.0, "nonneg",
+                             doc="|(1 - a) X - (1 - a0) X0| / X0, the series damper's permanent elongation at "
+                             "which an edge breaks (0: off)"),
+    },
+    "blade": {
+        "enabled": Field("bool", False, doc="a cutting blade: the segment a-b severs the edges it sweeps across"),
+        "a": Field("vec3", (0.0, 3.0, -3.0), doc="[m] one end at t = 0"),
+        "b": Field("vec3", (0.0, 3.0, 3.0), doc="[m] the other end at t = 0"),
+        "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s] (0 0 0: a blade moved by Simulator.set_blade)"),
+        "start": Field("float", 0.0, "nonneg", doc="[s] the blade moves from this time ..."),
+        "stop": Field("float", 0.0, "nonneg", doc="[s] ... to this one (0: never stops)"),
+    },
 }
 
 
@@ -405,6 +421,14 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
                                  "(its inside test needs one centre); use \"face_region\" with a capsule")
         elif b["half_length"] != 0:
             raise SceneError(f"{body}.half_length: only a capsule has one (set {body}.shape = \"capsule\")")
+    fr, bl = v["fracture"], v["blade"]
+    if fr["enabled"] and fr["max_strain"] == 0 and fr["max_plastic"] == 0:
+        raise SceneError("fracture.enabled: set fracture.max_strain or fracture.max_plastic above 0 (0 is off)")
+    if bl["enabled"]:
+        if bl["a"] == bl["b"]:
+            raise SceneError("blade.a, blade.b: the blade's two ends must differ")
+        if bl["stop"] and bl["stop"] <= bl["start"]:
+            raise SceneError(f"blade.stop: must come after blade.start ({bl['start']!r}), got {bl['stop']!r}")
     if v["material"]["kv"] == 0 and v["material"]["cv"] == 0:
         raise SceneError("material.kv, material.cv: an edge needs kv > 0 or cv > 0")
 

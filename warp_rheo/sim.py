@@ -377,6 +377,45 @@ class Simulator:
     def pointer_state(self, world: int = 0) -> tuple[np.ndarray, np.ndarray]:
         return self.sphere_state("pointer", world)
 
+    # ---- fracture and cutting (docs/cutting.md) --------------------------------------------------------
+    def set_blade(self, a, b, world: int | None = None, sweep: bool = True) -> None:
+        """Move the blade to the segment a-b [m] (one world, or every world): the next step severs the edges that
+        cross the quad it sweeps from its last pose to this one. The first call (or ``sweep=False``) only places
+        it. From then on the scene's scripted motion ([blade] velocity) no longer moves it."""
+        from .kernels.fracture import BLADE_SET
+
+        if not self.model.features.fracture:
+            raise ValueError("set_blade needs a scene with [blade] or [fracture] enabled")
+        pose = np.array([a, b], dtype=np.float64)
+        if pose.shape != (2, 3) or not np.isfinite(pose).all():
+            raise ValueError(f"set_blade: a and b must be two finite 3-vectors, got {a!r}, {b!r}")
+        if np.array_equal(pose[0], pose[1]):
+            raise ValueError("set_blade: the blade's two ends must differ")
+        worlds = range(self.model.worlds) if world is None else [int(world)]
+        st = self.state
+        placed = st.blade_mode.numpy()[0] == BLADE_SET
+        bset, blast = st.blade_set.numpy().copy(), st.blade_last.numpy().copy()
+        for w in worlds:
+            bset[w] = pose
+            if not (sweep and placed):
+                blast[w] = pose
+        st.blade_set.assign(bset)
+        st.blade_last.assign(blast)
+        st.blade_mode.assign(np.array([BLADE_SET], np.int32))
+
+    def surface_triangles(self, world: int = 0) -> np.ndarray:
+        """[K, 3] the object's surface triangles of one world, wound outward: with fracture, the faces of its
+        active tets that no other active tet shares (docs/cutting.md); else the boundary."""
+        from .fracture import active_surface
+
+        return active_surface(self, world)
+
+    def edges_broken(self) -> np.ndarray:
+        """[W] edges broken so far in each world (fracture and cutting; zeros without)."""
+        if not self.model.features.fracture:
+            return np.zeros(self.model.worlds, np.int64)
+        return self.state.edges_broken.numpy().astype(np.int64)
+
 
 def _count(name: str, value, minimum: int = 0) -> int:
     """A step count given by a caller: an integer (not a bool, not a float, not a string) >= ``minimum``."""
