@@ -1023,7 +1023,55 @@ SCENE_DEFAULTS = {
     "texture": {"enabled": True, "faces": ["+y"], "height_map": "../textures/paper_slope_height.png",
                 "normal_map": "../textures/paper_slope_normal.png", "height_scale": 0.3, "use_height": True,
                 "use_normal": True},
+    # fracture and cutting (issue 21; docs/cutting.md)
+    "fracture": {"enabled": False, "max_strain": 0.0, "max_plastic": 0.0},
+    "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
+              "start": 0.0, "stop": 0.0},
 }
+
+
+def segment_crosses_triangle(p, q, a, b, c):
+    """Whether the segment p-q meets the triangle (a, b, c), by signed volumes (orientation tests): p and q on
+    opposite sides of the triangle's plane (or on it) and the segment's line inside the three edges' wedges.
+    A degenerate triangle or a segment in its plane meets nothing."""
+    def orient(u, v, w, z):
+        return float(np.dot(np.cross(v - u, w - u), z - u))
+
+    if np.linalg.norm(np.cross(b - a, c - a)) == 0.0:
+        return False
+    sp, sq = orient(a, b, c, p), orient(a, b, c, q)
+    if sp * sq > 0.0 or (sp == 0.0 and sq == 0.0):
+        return False
+    s1, s2, s3 = orient(p, q, a, b), orient(p, q, b, c), orient(p, q, c, a)
+    return (s1 >= 0.0 and s2 >= 0.0 and s3 >= 0.0) or (s1 <= 0.0 and s2 <= 0.0 and s3 <= 0.0)
+
+
+def blade_at(blade, t):
+    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped)."""
+    tau = max(t - float(blade["start"]), 0.0)
+    if float(blade["stop"]) > float(blade["start"]):
+        tau = min(tau, float(blade["stop"]) - float(blade["start"]))
+    v = np.asarray(blade["velocity"], dtype=np.float64)
+    return np.asarray(blade["a"], dtype=np.float64) + v * tau, np.asarray(blade["b"], dtype=np.float64) + v * tau
+
+
+def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None):
+    """One step's start of docs/cutting.md, in place: edges reaching the strain or plastic limit, or crossing the
+    blade's swept quad (``blade_poses``: (a0, b0, a1, b1)), break; a tet with a broken edge goes."""
+    length = _norm(x[edges[:, 1]] - x[edges[:, 0]])
+    broken = np.zeros(len(edges), dtype=bool)
+    if fracture["enabled"] and float(fracture["max_strain"]) > 0.0:
+        broken |= np.abs(length - rest_x0) >= float(fracture["max_strain"]) * rest_x0
+    if fracture["enabled"] and float(fracture["max_plastic"]) > 0.0:
+        broken |= np.abs((1.0 - a) * length - rest_d0) >= float(fracture["max_plastic"]) * rest_x0
+    if blade_poses is not None:
+        a0, b0, a1, b1 = blade_poses
+        for e in np.nonzero(edge_on & ~broken)[0]:
+            p, q = x[edges[e, 0]], x[edges[e, 1]]
+            if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
+                broken[e] = True
+    edge_on &= ~broken
+    tet_on &= edge_on[tet_edge_ids].all(axis=1)
 
 
 def load_scene(scene_path, overrides=None):
@@ -1139,12 +1187,32 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     if sphere_on:
         history[0] = np.concatenate([ps, us])
 
+    # fracture and cutting (docs/cutting.md): every element's on/off flag, its tet's edges, a triangle's tet
+    fra, bla = scene["fracture"], scene["blade"]
+    fracturing = bool(fra["enabled"] or bla["enabled"])
+    edge_on, tet_on = np.ones(len(edges), dtype=bool), np.ones(len(tets), dtype=bool)
+    edge_id = {(int(min(i, j)), int(max(i, j))): k for k, (i, j) in enumerate(edges)}
+    tet_edge_ids = np.array([[edge_id[(int(min(t[i], t[j])), int(max(t[i], t[j])))]
+                              for i in range(4) for j in range(i + 1, 4)] for t in tets]).reshape(-1, 6)
+    face_tet = {tuple(sorted(int(t[k]) for k in face)): n for n, t in enumerate(tets) for face, _ in _TET_FACES}
+    tri_tet = np.array([face_tet[tuple(sorted(int(v) for v in tri))] for tri in tris], dtype=np.int64)
+    rest_x0 = _norm(x[edges[:, 1]] - x[edges[:, 0]])
+    rest_d0 = (1.0 - a) * rest_x0
+
     for step in range(steps):
+        if fracturing:
+            poses = (*blade_at(bla, step * dt), *blade_at(bla, (step + 1) * dt)) if bla["enabled"] else None
+            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
+        tri_on = tet_on[tri_tet]
         for _ in range(substeps):
-            f, da = edge_forces(x, vel, a, edges, rest_len, kv, cv, cd, mat["voigt_damping"],
-                                mat["paper_force_clamp"])
-            f += area_forces(x, tris, rest_area, mat["k_area"], mode, rest_g0=g0_area)
-            f += volume_forces(x, tets, rest_vol, mat["k_volume"], mode, rest_g0=g0_vol)
+            f, da_on = edge_forces(x, vel, a[edge_on], edges[edge_on], rest_len[edge_on], kv, cv, cd,
+                                   mat["voigt_damping"], mat["paper_force_clamp"])
+            da = np.zeros(len(edges))
+            da[edge_on] = da_on
+            f += area_forces(x, tris[tri_on], rest_area[tri_on], mat["k_area"], mode,
+                             rest_g0=None if g0_area is None else g0_area[tri_on])
+            f += volume_forces(x, tets[tet_on], rest_vol[tet_on], mat["k_volume"], mode,
+                               rest_g0=None if g0_vol is None else g0_vol[tet_on])
             if "tri_object" in lat:
                 f += object_contact(x, vel, lat, con["stiffness"], con["damping"], damping_model, con["damping_depth"])
             fs = np.zeros(3)
@@ -1179,7 +1247,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
             vel_new = vel + h * (f / m[:, None] + gravity)
             x_new = x + h * vel_new
             if end_of_step:
-                da = voigt_fraction_rate(x, vel_new, a, edges, rest_len, kv, cv, cd)
+                da = np.zeros(len(edges))
+                da[edge_on] = voigt_fraction_rate(x, vel_new, a[edge_on], edges[edge_on], rest_len[edge_on], kv, cv,
+                                                  cd)
             a = a + h * da
             x, vel = x_new, vel_new
             if sphere_on:
@@ -1192,4 +1262,4 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                "masses": m})
 
     return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
-            "masses": m, "scene": scene}
+            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on}
