@@ -327,3 +327,40 @@ def test_refused_combinations():
         cut.set_blade([0, 0, 0], [0, 0, 0])
     with pytest.raises(ValueError, match="finite"):
         cut.set_blade([0, np.nan, 0], [0, 0, 0])
+
+
+# ---- USD ------------------------------------------------------------------------------------------------------
+def canonical(tris):
+    """Triangles as sorted rows, each rotated to start at its lowest vertex (its winding kept)."""
+    tris = np.asarray(tris)
+    k = tris.argmin(1)
+    rolled = np.stack([tris[np.arange(len(tris)), (k + j) % 3] for j in range(3)], 1)
+    return rolled[np.lexsort(rolled.T[::-1])]
+
+
+@pytest.mark.parametrize("background", [False, "process"])
+def test_usd_time_samples_the_changing_surface(tmp_path, background):
+    """A cut recorded to USD: the surface's face indices (and the volume's tets) are time-sampled where the topology
+    changed, the last sample is the simulator's active surface; the points keep one sample a frame."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    from warp_rheo.usd_io import UsdRecorder
+
+    sim = wr.Simulator(scene(blade=BLADE), device="cpu")
+    rec = UsdRecorder(sim, tmp_path / "cut.usda", every=10, background=background)
+    sim.run(200, on_chunk=rec.on_chunk, chunk=10)
+    path = rec.finish()
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Object/Surface"))
+    indices = mesh.GetFaceVertexIndicesAttr()
+    samples = indices.GetTimeSamples()
+    assert 2 < len(samples) < 21 and samples[0] == 0.0
+    np.testing.assert_array_equal(canonical(np.array(indices.Get(samples[0])).reshape(-1, 3)),
+                                  canonical(sim.model.lattice.tris))
+    last = np.array(indices.Get(samples[-1])).reshape(-1, 3)
+    np.testing.assert_array_equal(last, sim.surface_triangles())
+    assert len(mesh.GetFaceVertexCountsAttr().Get(samples[-1])) == len(last)
+    tets = UsdGeom.TetMesh(stage.GetPrimAtPath("/World/Object/Volume")).GetTetVertexIndicesAttr().Get(20.0)
+    assert len(tets) == sim.state.tet_active.numpy().sum()
+    assert len(mesh.GetPointsAttr().GetTimeSamples()) == 21

@@ -128,15 +128,17 @@ class _Samples:
     """
 
     FIELDS = ("particle_q", "point_deformation", "sphere_q")
+    FRACTURE_FIELDS = ("face_side", "tet_active")  # the surface's topology, where it changes (docs/cutting.md)
 
-    def __init__(self, state, world: int, on_block=None, on_host: bool | None = None):
+    def __init__(self, state, world: int, on_block=None, on_host: bool | None = None, fracture: bool = False):
         from ._warp import wp
 
         self._wp = wp
         self.state = state
         self.world = world
         self.on_block = on_block
-        self.src = {k: getattr(state, k) for k in self.FIELDS if getattr(state, k).shape[1]}
+        names = self.FIELDS + (self.FRACTURE_FIELDS if fracture else ())
+        self.src = {k: getattr(state, k) for k in names if getattr(state, k).shape[1]}
         cpu = all(a.device.is_cpu for a in self.src.values()) and state.world_step.device.is_cpu
         self.on_host = cpu if on_host is None else bool(on_host and cpu)
         per_sample = sum(a.shape[1] * wp.types.type_size_in_bytes(a.dtype) for a in self.src.values())
@@ -225,11 +227,16 @@ def _stage_spec(sim, path: Path, every: int, world: int, split: bool) -> dict:
 
     scene = sim.model.scenes[world]
     lat = sim.model.lattice
-    return {"path": str(path.resolve()), "split": split, "every": every, "world": world, "version": __version__,
+    spec = {"path": str(path.resolve()), "split": split, "every": every, "world": world, "version": __version__,
             "device": str(sim.device), "tables": scene.to_dict(), "scene_file": str(scene.path) if scene.path else None,
             "sphere_names": list(sim.model.sphere_names), "rest": _rest_points(sim, world),
             "lattice": {"edges": lat.edges, "tris": lat.tris, "tets": lat.tets, "tri_uv": lat.tri_uv,
                         "tri_face": lat.tri_face}}
+    if sim.model.features.fracture:  # every tet face, for the surface of the active tets (docs/cutting.md)
+        from .fracture import topology
+
+        spec["lattice"]["faces"] = topology(lat)["faces"]
+    return spec
 
 
 def _run_record(result, world: int) -> dict:
@@ -328,7 +335,8 @@ class UsdRecorder:
         self._writer = _WriterProcess.start(self._spec) if background == "process" else None
         self._thread = _WriterThread(self._spec) if background == "thread" else None
         self._source = _RecordSource(sim, self.world)
-        self._samples = _Samples(self._source, self.world, on_block=self._on_block)
+        self._samples = _Samples(self._source, self.world, on_block=self._on_block,
+                                 fracture=sim.model.features.fracture)
         self._warned = False
         self.first_step = self._samples.current_step()
         self._source.update()
@@ -623,6 +631,8 @@ class _StageWriter:
                 prim_spec = Sdf.CreatePrimInLayer(self.layer, attr.GetPrim().GetPath())
                 Sdf.AttributeSpec(prim_spec, attr.GetName(), attr.GetTypeName())
         self.paths = {k: a.GetPath() for k, a in sampled.items()}
+        self.faces = spec["lattice"].get("faces")  # fracture: the topology is time-sampled where it changes
+        self._topology_key = None
         self.steps: list[np.ndarray] = []
         self.plastic: list[np.ndarray] = []
 
@@ -656,6 +666,29 @@ class _StageWriter:
                 if spheres is not None:
                     for j in range(spheres.shape[1]):
                         layer.SetTimeSample(paths[f"sphere{j}"], t, Gf.Vec3d(*spheres[k, j].tolist()))
+                if self.faces is not None and "face_side" in fields:
+                    self._add_topology(t, fields["face_side"][k], fields["tet_active"][k])
+
+    def _add_topology(self, t: float, side: np.ndarray, tet_active: np.ndarray) -> None:
+        """Fracture and cutting: the surface of the active tets (outward) and the active tets, a new time sample of
+        the face indices wherever they changed since the last one (held in between)."""
+        from pxr import Vt
+
+        key = (side.tobytes(), tet_active.tobytes())
+        if key == self._topology_key:
+            return
+        self._topology_key = key
+        on = side != 0
+        tris = self.faces[on].astype(np.int32)
+        flip = side[on] < 0
+        tris[flip] = tris[flip][:, [0, 2, 1]]
+        tris = np.ascontiguousarray(tris)
+        tets = np.ascontiguousarray(self.spec["lattice"]["tets"][tet_active != 0], np.int32)
+        layer, paths = self.layer, self.paths
+        layer.SetTimeSample(paths["faceVertexCounts"], t, Vt.IntArray.FromNumpy(np.full(len(tris), 3, np.int32)))
+        layer.SetTimeSample(paths["faceVertexIndices"], t, Vt.IntArray.FromNumpy(tris.ravel()))
+        layer.SetTimeSample(paths["tetVertexIndices"], t, Vt.Vec4iArray.FromNumpy(tets.reshape(-1, 4)))
+        layer.SetTimeSample(paths["surfaceFaceVertexIndices"], t, Vt.Vec3iArray.FromNumpy(tris.reshape(-1, 3)))
 
     def finish(self, run: dict) -> None:
         """displayColor (it needs the run's largest deformation), the run record, the time range; write the files."""
@@ -806,18 +839,24 @@ def _author_object(stage, lattice: dict, scene: Scene, looks: dict) -> dict:
 
     UsdGeom.Xform.Define(stage, f"{WORLD}/Object")
     tris = np.ascontiguousarray(lattice["tris"], np.int32)
+    fracture = "faces" in lattice  # the surface's topology changes: time-sampled (docs/cutting.md)
     mesh = UsdGeom.Mesh.Define(stage, f"{WORLD}/Object/Surface")
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(tris), 3, np.int32)))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tris.ravel()))
+    # (with fracture only time samples, every one in the samples' layer: a default here would hide them there)
+    counts = mesh.CreateFaceVertexCountsAttr(None if fracture else Vt.IntArray.FromNumpy(np.full(len(tris), 3,
+                                                                                                  np.int32)))
+    indices = mesh.CreateFaceVertexIndicesAttr(None if fracture else Vt.IntArray.FromNumpy(tris.ravel()))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # flat triangles, as simulated
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)  # MODEL.md winds the surface outwards
     mesh.CreateDoubleSidedAttr(False)
     api = UsdGeom.PrimvarsAPI(mesh)
-    st = api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
-    st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(lattice["tri_uv"].reshape(-1, 2), np.float32)))
+    if not fracture:  # per-face data would not follow a changing topology: a cut object is plain
+        st = api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+        st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(lattice["tri_uv"].reshape(-1, 2), np.float32)))
     textured = _textured_faces(scene, lattice["tri_face"])
     binding = UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim())
-    if "textured" in looks and textured.any() and not textured.all():
+    if fracture:
+        binding.Bind(looks["plain"])
+    elif "textured" in looks and textured.any() and not textured.all():
         for name, mask in (("textured", textured), ("plain", ~textured)):
             subset = binding.CreateMaterialBindSubset(name, Vt.IntArray.FromNumpy(
                 np.flatnonzero(mask).astype(np.int32)), UsdGeom.Tokens.face)
@@ -839,12 +878,16 @@ def _author_object(stage, lattice: dict, scene: Scene, looks: dict) -> dict:
     sampled["displayColor"] = pv.GetAttr()
 
     vol = UsdGeom.TetMesh.Define(stage, f"{WORLD}/Object/Volume")
-    vol.CreateTetVertexIndicesAttr(Vt.Vec4iArray.FromNumpy(np.ascontiguousarray(lattice["tets"], np.int32)))
-    vol.CreateSurfaceFaceVertexIndicesAttr(Vt.Vec3iArray.FromNumpy(tris))
+    tet_indices = vol.CreateTetVertexIndicesAttr(None if fracture else Vt.Vec4iArray.FromNumpy(
+        np.ascontiguousarray(lattice["tets"], np.int32)))
+    surface_indices = vol.CreateSurfaceFaceVertexIndicesAttr(None if fracture else Vt.Vec3iArray.FromNumpy(tris))
     vol.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)  # MODEL.md's tet vertex order is right-handed to USD
     vol.CreateVisibilityAttr(UsdGeom.Tokens.invisible)
     vol.GetPrim().SetDocumentation("the lattice's tetrahedra on the surface's points; make it visible to see them")
     sampled.update(volume_points=vol.CreatePointsAttr(), volume_extent=vol.CreateExtentAttr())
+    if fracture:
+        sampled.update(faceVertexCounts=counts, faceVertexIndices=indices, tetVertexIndices=tet_indices,
+                       surfaceFaceVertexIndices=surface_indices)
     return sampled
 
 
