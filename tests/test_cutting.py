@@ -212,6 +212,11 @@ def test_set_blade_places_then_sweeps():
     sim.set_blade([0.1, -2.0, -2.0], [0.1, -2.0, 2.0])
     sim.step(1)
     assert pieces(sim).max() + 1 == 2
+    saved = sim.save_state()
+    sim.reset()  # the state's flags go back with it: whole again
+    assert sim.edges_broken()[0] == 0 and pieces(sim).max() + 1 == 1 and sim.state.blade_mode.numpy()[0] == 0
+    sim.load_state(saved)
+    assert pieces(sim).max() + 1 == 2
 
 
 # ---- the float64 reference ------------------------------------------------------------------------------------
