@@ -63,7 +63,9 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         force_clamp: ``paper_force_clamp``: F = 0 when |f1| < |f2| and |f2| > 1e-6 N.
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
-        fracture: a broken edge (``obj.edge_active`` 0) acts no more, its Voigt fraction frozen (docs/cutting.md).
+        fracture: a broken edge (``obj.edge_active`` 0) acts no more, its Voigt fraction frozen; an edge whose
+            start-of-step length reaches its limits (``rest.edge_limits``) breaks here, before it acts
+            (docs/cutting.md §2). Only where the force is applied (the end-of-step state update tests nothing).
     """
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
@@ -80,6 +82,18 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
                 return
         i = elements.edge_indices[e, 0]
         j = elements.edge_indices[e, 1]
+        if wp.static(fracture and apply_force):
+            lim = rest.edge_limits[param_row(rest.edge_limits, w), e]  # (long, short, (1 - a0) X0, tol)
+            x = wp.length(obj.particle_q[w, j] - obj.particle_q[w, i])
+            damper = (scalar(1.0) - obj.edge_voigt_fraction[w, e]) * x
+            if x >= lim[0] or x <= lim[1] or wp.abs(damper - lim[2]) >= lim[3]:
+                frozen = False
+                if wp.static(guarded):
+                    frozen = watchdog.fail_step[w] != NO_FAILURE
+                if not frozen:
+                    obj.edge_active[w, e] = 0
+                    obj.last_break[w] = watchdog.world_step[w]  # every breaking edge writes the same value
+                    return
         world = world_of(params, w)
         rest_length = rest.edge_rest_voigt_length[param_row(rest.edge_rest_voigt_length, w), e]
         a = obj.edge_voigt_fraction[w, e]

@@ -1,26 +1,26 @@
 """Fracture and cutting (docs/cutting.md): the pass that runs at the start of a step, before any force.
 
-Three launches, only in a scene with ``Features.fracture``:
+An edge breaks (``obj.edge_active`` 0, for ever) in two places, both reading the start-of-step state:
 
-- ``break_edges`` (a thread per (world, edge)): an active edge breaks (``obj.edge_active`` 0, for ever) when,
-  in the start-of-step state, its strain |X - X0| / X0 reaches ``max_strain``, its series damper's permanent
-  elongation |(1 - a) X - (1 - a0) X0| / X0 reaches ``max_plastic`` (either limit 0: off), or it crosses the
-  quad the blade sweeps during the step;
-- ``break_tets`` (world, tet): a tet with a broken edge goes (``obj.tet_active`` 0); thread 0 of a world moves the
-  blade's start-of-step pose on to its end-of-step pose (the next step's sweep starts there);
-- ``surface_faces`` (world, tet face): a tet face is on the active surface iff exactly one of its (at most two)
-  tets is active, wound outward from that tet (``cutting.face_side``); a boundary triangle keeps its area term
-  while its tet is active (``obj.tri_active``).
+- in the edge kernel (kernels/edges.py, ``Features.fracture``), before it acts, when its length reaches its strain
+  limits or its series damper's permanent elongation reaches its limit (``rest.edge_limits``);
+- here, in ``blade_edges`` (a thread per (world, edge)), when it crosses the quad the blade sweeps during the step.
 
-Apart launches, not a branch of the edge kernel: the tet and face tests read every edge's final flag, which a
-fused force launch (edges, triangles and tets in one) could not order.
+Either records the step in ``obj.last_break``. At the start of the next step, ``break_tets`` (world, tet) removes the
+tets with a broken edge (``obj.tet_active`` 0) and ``surface_faces`` (world, tet face) recomputes the active surface:
+a tet face is on it iff exactly one of its (at most two) tets is active, wound outward from that tet
+(``cutting.face_side``); a boundary triangle keeps its area term while its tet is active (``obj.tri_active``).
+Both only run in a world where an edge broke in the step before. So an edge that breaks in step n acts no more
+from step n; its tets and the surface follow from step n + 1 (in the same step no launch could order the element
+forces reading the flags after every edge set its own: the fused launch computes them all at once).
+
+On the CPU the three are one launch, a thread a world (``serial``).
 """
-
 import functools
 
 import warp as wp
 
-from .common import NO_FAILURE, helpers, types
+from .common import NO_FAILURE, types
 from .roles import roles
 
 BLADE_NONE = 0
@@ -81,50 +81,43 @@ def blade_pose_func(scalar):
 
 
 @functools.cache
-def fracture_kernels(scalar):
-    """(break_edges, break_tets, surface_faces) of one scalar type."""
+def fracture_kernels(scalar, serial: bool = False):
+    """(break_tets, surface_faces, blade_edges) of one scalar type; ``serial`` (the CPU): one kernel, a thread a
+    world looping over its tets, faces and edges in that order (the same result without a thread an element)."""
     _, vec3 = types(scalar)
     R = roles(scalar)
-    param_row = helpers(scalar).param_row
     meets = segment_triangle_func(scalar)
     blade_pose = blade_pose_func(scalar)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def break_edges(elements: R.Elements, cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
-        w, e = wp.tid()
-        if obj.edge_active[w, e] == 0 or watchdog.fail_step[w] != NO_FAILURE:
+    @wp.func
+    def sweep_of(cutting: R.Cutting, watchdog: R.Watchdog, w: int):
+        """The blade's quad this step (a0, b0, a1, b1), its bounding box, and whether it sweeps anything."""
+        a0 = cutting.blade_last[w, 0]
+        b0 = cutting.blade_last[w, 1]
+        a1, b1 = blade_pose(cutting, watchdog, w)
+        lo = wp.min(wp.min(a0, b0), wp.min(a1, b1))
+        hi = wp.max(wp.max(a0, b0), wp.max(a1, b1))
+        moving = cutting.blade_mode[0] != BLADE_NONE and (wp.length_sq(a1 - a0) + wp.length_sq(b1 - b0)) > scalar(0.0)
+        return a0, b0, a1, b1, lo, hi, moving
+
+    @wp.func
+    def cut_edge(w: int, e: int, elements: R.Elements, obj: R.ObjectState, watchdog: R.Watchdog, a0: vec3,
+                 b0: vec3, a1: vec3, b1: vec3, lo: vec3, hi: vec3):
+        """Edge e of world w breaks if it crosses the quad a0 b0 b1 a1 the blade sweeps during this step."""
+        if obj.edge_active[w, e] == 0:
             return
         xi = obj.particle_q[w, elements.edge_indices[e, 0]]
         xj = obj.particle_q[w, elements.edge_indices[e, 1]]
-        g = param_row(cutting.edge_rest_length, w)
-        x0 = cutting.edge_rest_length[g, e]
-        length = wp.length(xj - xi)
-        broken = False
-        if cutting.max_strain > scalar(0.0):
-            if wp.abs(length - x0) >= cutting.max_strain * x0:
-                broken = True
-        if cutting.max_plastic > scalar(0.0):
-            a = obj.edge_voigt_fraction[w, e]
-            if wp.abs((scalar(1.0) - a) * length - cutting.edge_rest_damper[g, e]) >= cutting.max_plastic * x0:
-                broken = True
-        if cutting.blade_mode[0] != BLADE_NONE and not broken:
-            a0 = cutting.blade_last[w, 0]
-            b0 = cutting.blade_last[w, 1]
-            a1, b1 = blade_pose(cutting, watchdog, w)
-            # the quad a0 b0 b1 a1 the blade sweeps during this step, as two triangles
-            if meets(xi, xj, a0, b0, b1) or meets(xi, xj, a0, b1, a1):
-                broken = True
-        if broken:
+        elo = wp.min(xi, xj)
+        ehi = wp.max(xi, xj)
+        if elo[0] > hi[0] or elo[1] > hi[1] or elo[2] > hi[2] or ehi[0] < lo[0] or ehi[1] < lo[1] or ehi[2] < lo[2]:
+            return
+        if meets(xi, xj, a0, b0, b1) or meets(xi, xj, a0, b1, a1):  # the quad as two triangles
             obj.edge_active[w, e] = 0
-            wp.atomic_add(cutting.edges_broken, w, 1)
+            obj.last_break[w] = watchdog.world_step[w]  # every writer writes the same value
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def break_tets(cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
-        w, t = wp.tid()
-        if t == 0 and cutting.blade_mode[0] != BLADE_NONE and watchdog.fail_step[w] == NO_FAILURE:
-            a1, b1 = blade_pose(cutting, watchdog, w)
-            cutting.blade_last[w, 0] = a1
-            cutting.blade_last[w, 1] = b1
+    @wp.func
+    def check_tet(w: int, t: int, cutting: R.Cutting, obj: R.ObjectState):
         if obj.tet_active[w, t] == 0:
             return
         for k in range(6):
@@ -132,9 +125,8 @@ def fracture_kernels(scalar):
                 obj.tet_active[w, t] = 0
                 return
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def surface_faces(cutting: R.Cutting, obj: R.ObjectState):
-        w, f = wp.tid()
+    @wp.func
+    def update_face(w: int, f: int, cutting: R.Cutting, obj: R.ObjectState):
         t0 = cutting.face_tets[f, 0]
         t1 = cutting.face_tets[f, 1]
         on0 = obj.tet_active[w, t0] != 0
@@ -154,4 +146,59 @@ def fracture_kernels(scalar):
             else:
                 obj.tri_active[w, tri] = 0
 
-    return break_edges, break_tets, surface_faces
+    @wp.func
+    def broke_last_step(w: int, obj: R.ObjectState, watchdog: R.Watchdog):
+        return obj.last_break[w] == watchdog.world_step[w] - 1 and watchdog.fail_step[w] == NO_FAILURE
+
+    if serial:
+        @wp.kernel(module="unique", enable_backward=False)
+        def fracture_step(elements: R.Elements, cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
+            w = wp.tid()
+            if watchdog.fail_step[w] != NO_FAILURE:
+                return
+            if broke_last_step(w, obj, watchdog):
+                for t in range(cutting.tet_edges.shape[0]):
+                    check_tet(w, t, cutting, obj)
+                for f in range(cutting.face_tets.shape[0]):
+                    update_face(w, f, cutting, obj)
+            if cutting.blade_mode[0] != BLADE_NONE:
+                cutting.blade_last[w, 0] = cutting.blade_used[w, 0]
+                cutting.blade_last[w, 1] = cutting.blade_used[w, 1]
+                a0, b0, a1, b1, lo, hi, moving = sweep_of(cutting, watchdog, w)
+                if moving:
+                    for e in range(elements.edge_indices.shape[0]):
+                        cut_edge(w, e, elements, obj, watchdog, a0, b0, a1, b1, lo, hi)
+                cutting.blade_used[w, 0] = a1
+                cutting.blade_used[w, 1] = b1
+
+        return (fracture_step,)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def break_tets(cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
+        w, t = wp.tid()
+        if t == 0 and cutting.blade_mode[0] != BLADE_NONE and watchdog.fail_step[w] == NO_FAILURE:
+            # the last step's end pose starts this step's sweep
+            cutting.blade_last[w, 0] = cutting.blade_used[w, 0]
+            cutting.blade_last[w, 1] = cutting.blade_used[w, 1]
+        if broke_last_step(w, obj, watchdog):
+            check_tet(w, t, cutting, obj)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def surface_faces(cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
+        w, f = wp.tid()
+        if broke_last_step(w, obj, watchdog):
+            update_face(w, f, cutting, obj)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def blade_edges(elements: R.Elements, cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
+        w, e = wp.tid()
+        if cutting.blade_mode[0] == BLADE_NONE or watchdog.fail_step[w] != NO_FAILURE:
+            return
+        a0, b0, a1, b1, lo, hi, moving = sweep_of(cutting, watchdog, w)
+        if moving:
+            cut_edge(w, e, elements, obj, watchdog, a0, b0, a1, b1, lo, hi)
+        if e == 0:  # blade_last is what the others read: the end pose waits in blade_used
+            cutting.blade_used[w, 0] = a1
+            cutting.blade_used[w, 1] = b1
+
+    return break_tets, surface_faces, blade_edges

@@ -31,6 +31,7 @@ def types(scalar):
 def roles(scalar) -> SimpleNamespace:
     """The role structs of one scalar type (``wp.float32`` or ``wp.float64``)."""
     vec2, vec3 = types(scalar)
+    vec4 = wp.types.vector(4, scalar)
 
     @wp.struct
     class WorldParams:
@@ -93,6 +94,9 @@ def roles(scalar) -> SimpleNamespace:
         tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] signed V0 [m^3]
         tet_rest_grad: wp.array2d(dtype=scalar)  # [G, T] mean rest |dV/dx_k| [m^2]
         particle_inv_mass: wp.array2d(dtype=scalar)  # [G, N] [1/kg]
+        # fracture (Features.fracture, docs/cutting.md; unset without): an edge breaks when its length X reaches
+        # (long, short) or its series damper's |(1 - a) X - (1 - a0) X0| reaches tol: (long, short, (1 - a0) X0, tol)
+        edge_limits: wp.array2d(dtype=vec4)  # [G, E] [m]
 
     @wp.struct
     class Surface:
@@ -127,6 +131,7 @@ def roles(scalar) -> SimpleNamespace:
         edge_active: wp.array2d(dtype=wp.int32)  # [W, E]
         tri_active: wp.array2d(dtype=wp.int32)  # [W, F] the area term of each surface triangle
         tet_active: wp.array2d(dtype=wp.int32)  # [W, T]
+        last_break: wp.array(dtype=wp.int32)  # [W] the step in which an edge last broke (-1: none yet)
 
     @wp.struct
     class Cutting:
@@ -136,21 +141,17 @@ def roles(scalar) -> SimpleNamespace:
         tet_edges: wp.array2d(dtype=wp.int32)  # [T, 6] the edges of each tet
         face_tets: wp.array2d(dtype=wp.int32)  # [FF, 2] the one or two tets of each tet face (-1: none)
         face_tri: wp.array(dtype=wp.int32)  # [FF] the boundary surface triangle of each tet face (-1: interior)
-        edge_rest_length: wp.array2d(dtype=scalar)  # [G, E] X0 [m]
-        edge_rest_damper: wp.array2d(dtype=scalar)  # [G, E] (1 - a0) X0 [m], the series damper's rest length
         face_side: wp.array2d(dtype=wp.int32)  # [W, FF] 1: on the active surface, wound as declared; -1: reversed
-        edges_broken: wp.array(dtype=wp.int32)  # [W] edges broken so far
         blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses
         blade_set: wp.array2d(dtype=vec3)  # [W, 2] the pose set_blade gave (a, b) [m]
         blade_last: wp.array2d(dtype=vec3)  # [W, 2] the pose at the start of the current step [m]
+        blade_used: wp.array2d(dtype=vec3)  # [W, 2] the pose at its end (the next step's blade_last) [m]
         blade_a: vec3  # scripted: end a at t = 0 [m]
         blade_b: vec3  # end b at t = 0 [m]
         blade_velocity: vec3  # [m/s]
         blade_start: scalar  # [s] the blade moves from here ...
         blade_stop: scalar  # [s] ... to here (stop <= start: for ever)
         step_dt: scalar  # [s] one step (all substeps)
-        max_strain: scalar  # |X - X0| / X0 at which an edge breaks (0: off)
-        max_plastic: scalar  # |(1 - a) X - (1 - a0) X0| / X0 at which it breaks (0: off)
 
     @wp.struct
     class Bodies:
@@ -241,7 +242,7 @@ def roles(scalar) -> SimpleNamespace:
 
 
 # fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture)
-OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active")}
+OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"), "Rest": ("edge_limits",)}
 
 
 def fill(struct, **fields):

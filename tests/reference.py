@@ -1056,8 +1056,10 @@ def blade_at(blade, t):
 
 
 def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None):
-    """One step's start of docs/cutting.md, in place: edges reaching the strain or plastic limit, or crossing the
-    blade's swept quad (``blade_poses``: (a0, b0, a1, b1)), break; a tet with a broken edge goes."""
+    """One step's start of docs/cutting.md, in place: first a tet with an edge broken in an earlier step goes; then
+    the edges reaching the strain or plastic limit, or crossing the blade's swept quad (``blade_poses``: (a0, b0,
+    a1, b1)), break (they act no more from this step; their tets go at the next step's start)."""
+    tet_on &= edge_on[tet_edge_ids].all(axis=1)
     length = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     broken = np.zeros(len(edges), dtype=bool)
     if fracture["enabled"] and float(fracture["max_strain"]) > 0.0:
@@ -1071,7 +1073,6 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
                 broken[e] = True
     edge_on &= ~broken
-    tet_on &= edge_on[tet_edge_ids].all(axis=1)
 
 
 def load_scene(scene_path, overrides=None):

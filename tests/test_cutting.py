@@ -45,7 +45,8 @@ def test_an_edge_at_its_strain_limit_breaks_and_one_below_does_not(device, side)
     s = 0.2
     sim = wr.Simulator(scene(fracture={"enabled": True, "max_strain": s * side}), device=device)
     stretched(sim, (1.0 + s, 1.0, 1.0))
-    sim.step(1)
+    sim.step(1)  # the edges break in this step's edge kernel ...
+    tets_after_one = sim.state.tet_active.numpy().sum()
     nx, ny, nz = sim.model.lattice.dims
     cells = (nx - 1) * (ny - 1) * (nz - 1)
     edges = sim.model.lattice.edges
@@ -57,7 +58,8 @@ def test_an_edge_at_its_strain_limit_breaks_and_one_below_does_not(device, side)
         assert along_x.sum() == (nx - 1) * ny * nz
         np.testing.assert_array_equal(active, ~along_x)
         assert sim.edges_broken()[0] == along_x.sum()
-        assert sim.state.tet_active.numpy().sum() == cells
+        sim.step(1)  # ... their tets at the next step's start
+        assert sim.state.tet_active.numpy().sum() == cells and tets_after_one == 5 * cells
     else:
         assert active.all() and sim.edges_broken()[0] == 0
         assert sim.state.tet_active.numpy().sum() == 5 * cells
@@ -75,6 +77,8 @@ def test_an_edge_at_its_plastic_limit_breaks_and_one_below_does_not(side):
     sim.step(1)
     broken = sim.edges_broken()[0]
     assert broken == (len(sim.model.lattice.edges) if side < 1.0 else 0)
+    if side < 1.0:
+        sim.step(1)  # their tets go at the next step's start
     assert sim.state.tet_active.numpy().sum() == (0 if side < 1.0 else len(sim.model.lattice.tets))
 
 
@@ -86,7 +90,7 @@ def test_no_fracture_no_new_kernels():
     sim = wr.Simulator(wr.load_scene(ROOT / "scenes" / "paper_sphere_drop.toml"), device="cpu", path="scatter")
     assert not sim.model.features.fracture
     names = [ln.name for ln in sim.launches()]
-    assert not any(n in names for n in ("break_edges", "break_tets", "surface_faces"))
+    assert not any(n in names for n in ("blade_edges", "break_tets", "surface_faces", "fracture_step"))
     f = sim.model.features
     edge = next(ln for ln in sim.launches() if ln.name == "edge_forces")
     assert edge.kernel is _edge_kernel(f.scalar, f.axial, f.force_clamp, True, True, True)
@@ -210,7 +214,7 @@ def test_set_blade_places_then_sweeps():
     sim.step(3)
     assert sim.edges_broken()[0] == 0
     sim.set_blade([0.1, -2.0, -2.0], [0.1, -2.0, 2.0])
-    sim.step(1)
+    sim.step(2)  # the edges break in the first, their tets go at the second's start
     assert pieces(sim).max() + 1 == 2
     saved = sim.save_state()
     sim.reset()  # the state's flags go back with it: whole again
@@ -292,6 +296,24 @@ def test_matches_the_float64_reference(tmp_path, device, which):
         np.testing.assert_array_equal(sim.state.tet_active.numpy()[0].astype(bool), r["tet_active"])
         np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
         np.testing.assert_allclose(sim.voigt_fraction(), r["voigt_fraction"][to_ref], atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("which", ["cut", "column"])
+def test_gpu_layout_on_the_cpu_matches_the_serial_one(tmp_path, which):
+    """The fracture pass's parallel layout (a thread an element: the GPU's) run on the CPU = its serial one (a
+    thread a world), on the fused path: the same edges break, the same points."""
+    path = tmp_path / f"{which}.toml"
+    path.write_text(CUT_SCENE if which == "cut" else COLUMN_SCENE)
+    out = []
+    for serial in (True, False):
+        sim = wr.Simulator(wr.load_scene(path), device="cpu", path="fused")
+        sim.serial = serial
+        assert any(ln.name == ("fracture_step" if serial else "blade_edges") for ln in sim.launches())
+        sim.step(300)
+        out.append((sim.state.edge_active.numpy().copy(), sim.state.face_side.numpy().copy(), sim.points()))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    np.testing.assert_allclose(out[0][2], out[1][2], atol=1e-12, rtol=0)
 
 
 def test_float32_cut_on_every_device():

@@ -105,16 +105,36 @@ def initial_fracture_state(scenes, lat, on: bool) -> dict[str, np.ndarray]:
     if not on:
         one = np.ones((1, 1), np.int32)
         return {"edge_active": one, "tri_active": one.copy(), "tet_active": one.copy(),
-                "face_side": np.zeros((1, 1), np.int32), "edges_broken": np.zeros(1, np.int32),
+                "face_side": np.zeros((1, 1), np.int32), "last_break": np.full(1, -1, np.int32),
                 "blade_mode": np.zeros(1, np.int32), "blade_set": np.zeros((1, 2, 3)),
-                "blade_last": np.zeros((1, 2, 3))}
+                "blade_last": np.zeros((1, 2, 3)), "blade_used": np.zeros((1, 2, 3))}
     top = topology(lat)
     side = (top["face_tets"][:, 1] < 0).astype(np.int32)  # every tet active: the boundary faces, as declared
     pose = np.stack([np.stack(blade_pose(s, 0.0)) for s in scenes])
     return {"edge_active": np.ones((W, len(lat.edges)), np.int32), "tri_active": np.ones((W, len(lat.tris)), np.int32),
             "tet_active": np.ones((W, len(lat.tets)), np.int32), "face_side": np.repeat(side[None], W, 0),
-            "edges_broken": np.zeros(W, np.int32), "blade_mode": np.array([blade_mode(scenes[0])], np.int32),
-            "blade_set": pose.copy(), "blade_last": pose}
+            "last_break": np.full(W, -1, np.int32), "blade_mode": np.array([blade_mode(scenes[0])], np.int32),
+            "blade_set": pose.copy(), "blade_last": pose.copy(), "blade_used": pose}
+
+
+def edge_limits(model) -> np.ndarray:
+    """[G, E, 4] (long, short, (1 - a0) X0, tol) of each geometry row's edges: an edge breaks once its length X
+    reaches long = (1 + max_strain) X0 or short = (1 - max_strain) X0, or |(1 - a) X - (1 - a0) X0| reaches
+    tol = max_plastic X0 (a limit 0: never, docs/cutting.md §2)."""
+    from .model import _world_points
+
+    lat, fr = model.lattice, model.scene.fracture
+    strain = fr.max_strain if fr.enabled else 0.0
+    plastic = fr.max_plastic if fr.enabled else 0.0
+    rows = []
+    for spacing, center, _, a0 in model.geometry_rows:
+        p = _world_points(lat, spacing, center)
+        x0 = np.linalg.norm(p[lat.edges[:, 1]] - p[lat.edges[:, 0]], axis=1)
+        never = np.full_like(x0, 1.0e30)
+        rows.append(np.stack([(1.0 + strain) * x0 if strain > 0 else never,
+                              (1.0 - strain) * x0 if strain > 0 else -never,
+                              (1.0 - a0) * x0, plastic * x0 if plastic > 0 else never], axis=1))
+    return np.array(rows)
 
 
 def cutting_struct(model, state):
@@ -124,48 +144,38 @@ def cutting_struct(model, state):
     R = roles(model.scalar)
     _, vec3 = types(model.scalar)
     sc = model.scalar
-    np_scalar = np.float64 if sc == wp.float64 else np.float32
     lat, dev = model.lattice, model.device
     cache = getattr(model, "_cutting_arrays", None)
     if cache is None:
-        from .model import _world_points
-
         top = topology(lat)
-        x0, d0 = [], []
-        for spacing, center, _, a0 in model.geometry_rows:
-            p = _world_points(lat, spacing, center)
-            length = np.linalg.norm(p[lat.edges[:, 1]] - p[lat.edges[:, 0]], axis=1)
-            x0.append(length)
-            d0.append((1.0 - a0) * length)
         cache = {"tet_edges": wp.array(top["tet_edges"], dtype=wp.int32, device=dev),
                  "face_tets": wp.array(top["face_tets"], dtype=wp.int32, device=dev),
-                 "face_tri": wp.array(top["face_tri"], dtype=wp.int32, device=dev),
-                 "edge_rest_length": wp.array(np.array(x0, np_scalar), dtype=sc, device=dev),
-                 "edge_rest_damper": wp.array(np.array(d0, np_scalar), dtype=sc, device=dev)}
+                 "face_tri": wp.array(top["face_tri"], dtype=wp.int32, device=dev)}
         model._cutting_arrays = cache
     s = model.scene
-    return fill(R.Cutting, **cache, face_side=state.face_side, edges_broken=state.edges_broken,
-                blade_mode=state.blade_mode, blade_set=state.blade_set, blade_last=state.blade_last,
+    return fill(R.Cutting, **cache, face_side=state.face_side, blade_mode=state.blade_mode,
+                blade_set=state.blade_set, blade_last=state.blade_last, blade_used=state.blade_used,
                 blade_a=vec3(*s.blade.a), blade_b=vec3(*s.blade.b), blade_velocity=vec3(*s.blade.velocity),
-                blade_start=sc(s.blade.start), blade_stop=sc(s.blade.stop), step_dt=sc(model.dt),
-                max_strain=sc(s.fracture.max_strain if s.fracture.enabled else 0.0),
-                max_plastic=sc(s.fracture.max_plastic if s.fracture.enabled else 0.0))
+                blade_start=sc(s.blade.start), blade_stop=sc(s.blade.stop), step_dt=sc(model.dt))
 
 
-def fracture_launches(sim, env) -> list:
-    """The fracture pass at the start of a step (kernels/fracture.py): nothing without ``Features.fracture``."""
+def fracture_launches(sim, env, serial: bool) -> list:
+    """The fracture pass at the start of a step (kernels/fracture.py): nothing without ``Features.fracture``;
+    ``serial`` (the CPU): one launch, a thread a world."""
     m = sim.model
     if not m.features.fracture:
         return []
     from .kernels.fracture import fracture_kernels
 
-    ke, kt, kf = fracture_kernels(m.scalar)
     env = {**env, "cutting": cutting_struct(m, sim.state)}
     W = m.worlds
+    if serial:
+        (k,) = fracture_kernels(m.scalar, serial=True)
+        return [launch("fracture_step", k, (W,), env)]
+    kt, kf, kb = fracture_kernels(m.scalar)
     FF = len(topology(m.lattice)["faces"])
-    return [launch("break_edges", ke, (W, len(m.lattice.edges)), env),
-            launch("break_tets", kt, (W, len(m.lattice.tets)), env),
-            launch("surface_faces", kf, (W, FF), env)]
+    return [launch("break_tets", kt, (W, len(m.lattice.tets)), env), launch("surface_faces", kf, (W, FF), env),
+            launch("blade_edges", kb, (W, len(m.lattice.edges)), env)]
 
 
 def active_surface(sim, world: int = 0) -> np.ndarray:

@@ -83,6 +83,7 @@ class Model:
     world_params_np: np.ndarray  # the same on the host, a structured array [W or 1]
     sphere_params_np: np.ndarray  # [W or 1, S, 8] float64, columns SPHERE_PARAM_NAMES
     geometry_rows: list[tuple]  # [G] (spacing [m], centre [m], mass [kg], a0) of each rest-state row
+    edge_limits: wp.array | None = None  # [G, E] vec4 fracture limits of each edge (Features.fracture; else None)
 
     def __post_init__(self):
         R = roles(self.scalar)
@@ -92,7 +93,8 @@ class Model:
         self.rest = fill(R.Rest, edge_rest_voigt_length=self.edge_rest_voigt_length,
                          tri_rest_area=self.tri_rest_area, tri_rest_grad=self.tri_rest_grad,
                          tet_rest_volume=self.tet_rest_volume, tet_rest_grad=self.tet_rest_grad,
-                         particle_inv_mass=self.particle_inv_mass)
+                         particle_inv_mass=self.particle_inv_mass,
+                         **({} if self.edge_limits is None else {"edge_limits": self.edge_limits}))
         self.surface = fill(R.Surface, tri_uv=self.tri_uv, tri_textured=self.tri_textured,
                             tri_nbr_offsets=self.tri_nbr_offsets, tri_nbr=self.tri_nbr, sedge=self.sedge,
                             sedge_tris=self.sedge_tris, svert=self.svert, svert_offsets=self.svert_offsets,
@@ -209,16 +211,18 @@ class State:
     tri_active: wp.array  # [W, F] int32 1 while the surface triangle's area term acts
     tet_active: wp.array  # [W, T] int32 1 while the tet's volume term acts
     face_side: wp.array  # [W, FF] int32 each tet face on the active surface: 1 wound as declared, -1 reversed, 0 off
-    edges_broken: wp.array  # [W] int32 edges broken so far
+    last_break: wp.array  # [W] int32 the step in which an edge last broke (-1: none yet)
     blade_mode: wp.array  # [1] int32 0 no blade, 1 scripted, 2 set_blade
     blade_set: wp.array  # [W, 2] vec3 the pose set_blade gave [m]
     blade_last: wp.array  # [W, 2] vec3 the blade's pose at the start of the step [m]
+    blade_used: wp.array  # [W, 2] vec3 its pose at the end of the last step [m]
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)
         self.obj = fill(R.ObjectState, particle_q=self.particle_q, particle_qd=self.particle_qd,
                         particle_f=self.particle_f, edge_voigt_fraction=self.edge_voigt_fraction,
-                        edge_active=self.edge_active, tri_active=self.tri_active, tet_active=self.tet_active)
+                        edge_active=self.edge_active, tri_active=self.tri_active, tet_active=self.tet_active,
+                        last_break=self.last_break)
         self.proximity = fill(R.Proximity, svert_nearest_d2=self.svert_nearest_d2,
                               svert_nearest_tri=self.svert_nearest_tri)
         self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
@@ -615,6 +619,12 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
 
     model = Model(device=device, features=feat, worlds=W, lattice=lat, scenes=scenes, dt=s0.dt,
                   sphere_names=names, world_params_np=wparams, sphere_params_np=sparams, geometry_rows=rows, **arr)
+    if feat.fracture:  # the edges' breaking limits, in the Rest struct the edge kernel reads (docs/cutting.md)
+        from .fracture import edge_limits
+
+        model.edge_limits = wp.array(edge_limits(model).astype(np_scalar), dtype=wp.types.vector(4, scalar),
+                                     device=device)
+        model.rest.edge_limits = model.edge_limits
 
     N = lat.point_count
     q0, a0, sq, sqd = _initial_values(scenes, lat)

@@ -111,7 +111,7 @@ class StepPath:
         docs/cutting.md): nothing where the scene has neither."""
         from .fracture import fracture_launches
 
-        return fracture_launches(self.sim, env)
+        return fracture_launches(self.sim, env, self.serial)
 
     def nearest_launches(self, env) -> list[Launch]:
         """The nearest-triangle pass of ``textured_contact = "nearest"`` (docs/model.md §5.7), before the

@@ -394,13 +394,13 @@ class Simulator:
         worlds = range(self.model.worlds) if world is None else [int(world)]
         st = self.state
         placed = st.blade_mode.numpy()[0] == BLADE_SET
-        bset, blast = st.blade_set.numpy().copy(), st.blade_last.numpy().copy()
+        bset, bused = st.blade_set.numpy().copy(), st.blade_used.numpy().copy()
         for w in worlds:
             bset[w] = pose
             if not (sweep and placed):
-                blast[w] = pose
+                bused[w] = pose  # the next step's sweep starts here
         st.blade_set.assign(bset)
-        st.blade_last.assign(blast)
+        st.blade_used.assign(bused)
         st.blade_mode.assign(np.array([BLADE_SET], np.int32))
 
     def surface_triangles(self, world: int = 0) -> np.ndarray:
@@ -414,7 +414,7 @@ class Simulator:
         """[W] edges broken so far in each world (fracture and cutting; zeros without)."""
         if not self.model.features.fracture:
             return np.zeros(self.model.worlds, np.int64)
-        return self.state.edges_broken.numpy().astype(np.int64)
+        return (self.state.edge_active.numpy() == 0).sum(axis=1).astype(np.int64)
 
 
 def _count(name: str, value, minimum: int = 0) -> int:
