@@ -391,3 +391,35 @@ def test_usd_time_samples_the_changing_surface(tmp_path, background):
     tets = UsdGeom.TetMesh(stage.GetPrimAtPath("/World/Object/Volume")).GetTetVertexIndicesAttr().Get(20.0)
     assert len(tets) == sim.state.tet_active.numpy().sum()
     assert len(mesh.GetPointsAttr().GetTimeSamples()) == 21
+
+
+# ---- the built-in scenes and the energy check -----------------------------------------------------------------
+def test_broken_elements_hold_no_energy():
+    """The run's energy check counts only the elements still acting: every edge broken, no edge, area or volume
+    energy is left however stretched the box is."""
+    from warp_rheo.energy import EnergyMonitor
+
+    sim = wr.Simulator(scene(fracture={"enabled": True, "max_strain": 0.05}), device="cpu")
+    stretched(sim, (1.3, 1.3, 1.3))
+    before = EnergyMonitor(sim).parts()
+    assert before["edges"] > 0 and before["volume"] > 0
+    sim.step(2)
+    after = EnergyMonitor(sim).parts()
+    assert sim.edges_broken()[0] == len(sim.model.lattice.edges)
+    assert after["edges"] == after["area"] == after["volume"] == 0.0
+
+
+@pytest.mark.parametrize("name,pieces_at_least", [("cut_box", 2), ("column_collapse", 2)])
+def test_builtin_scenes_run_and_fall_apart(tmp_path, name, pieces_at_least):
+    """`warp-rheo run` of each scene with its USD: no error (the energy check included), and the object ends in
+    pieces."""
+    pytest.importorskip("pxr")
+    from warp_rheo.cli import main
+
+    path = ROOT / "scenes" / f"{name}.toml"
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet", "--usd", str(tmp_path / "s.usda")]) == 0
+    assert (tmp_path / "s.usda").is_file()
+    sc = wr.load_scene(path)
+    sim = wr.Simulator(sc, device="cpu")
+    sim.step(sc.simulation.steps)
+    assert not sim.failures() and pieces(sim).max() + 1 >= pieces_at_least

@@ -110,19 +110,25 @@ class EnergyMonitor:
         a = self._row(sim.state.edge_voigt_fraction)
         e = self.edges
         length = np.linalg.norm(x[e[:, 1]] - x[e[:, 0]], axis=1)
-        out["edges"] = 0.5 * mat.kv * float(np.sum((a * length - self.rest_length) ** 2))
+        # fracture and cutting: only the elements still acting hold energy (docs/cutting.md)
+        on_e = on_t = on_f = 1.0
+        if sim.model.features.fracture:
+            st = sim.state
+            on_e, on_f, on_t = (self._row(st.edge_active), self._row(st.tri_active), self._row(st.tet_active))
+        out["edges"] = 0.5 * mat.kv * float(np.sum(on_e * (a * length - self.rest_length) ** 2))
         fl = sc.floor
         out["floor"] = 0.5 * fl.stiffness * float(np.sum(np.maximum(fl.y - x[:, 1], 0.0) ** 2)) if fl.enabled else 0.0
         out["area"] = out["volume"] = 0.0
         if mat.k_area > 0:
             t = x[self.tris]
             area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-            out["area"] = 0.5 * mat.k_area * float(np.sum((area - self.a0) ** 2 / (np.abs(self.a0) * self.ga0)))
+            out["area"] = 0.5 * mat.k_area * float(np.sum(on_f * (area - self.a0) ** 2 / (np.abs(self.a0) * self.ga0)))
         if mat.k_volume > 0:
             from .builder import tet_signed_volumes
 
             vol = tet_signed_volumes(x, self.tets)
-            out["volume"] = 0.5 * mat.k_volume * float(np.sum((vol - self.v0) ** 2 / (np.abs(self.v0) * self.gv0)))
+            out["volume"] = 0.5 * mat.k_volume * float(np.sum(on_t * (vol - self.v0) ** 2 / (np.abs(self.v0)
+                                                                                          * self.gv0)))
         out["coupling"] = 0.0
         if self.sphere_names:
             st = sim.state
