@@ -354,6 +354,8 @@ def test_refused_combinations():
         cut.set_blade([0, 0, 0], [0, 0, 0])
     with pytest.raises(ValueError, match="finite"):
         cut.set_blade([0, np.nan, 0], [0, 0, 0])
+    with pytest.raises(ValueError, match="world"):
+        cut.set_blade([0, 0, 0], [1, 0, 0], world=3)
 
 
 # ---- USD ------------------------------------------------------------------------------------------------------

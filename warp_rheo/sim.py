@@ -391,6 +391,9 @@ class Simulator:
             raise ValueError(f"set_blade: a and b must be two finite 3-vectors, got {a!r}, {b!r}")
         if np.array_equal(pose[0], pose[1]):
             raise ValueError("set_blade: the blade's two ends must differ")
+        if world is not None and (isinstance(world, bool) or not isinstance(world, (int, np.integer))
+                                  or not 0 <= world < self.model.worlds):
+            raise ValueError(f"set_blade: world must be an integer in 0..{self.model.worlds - 1}, got {world!r}")
         worlds = range(self.model.worlds) if world is None else [int(world)]
         st = self.state
         placed = st.blade_mode.numpy()[0] == BLADE_SET
