@@ -425,3 +425,21 @@ def test_builtin_scenes_run_and_fall_apart(tmp_path, name, pieces_at_least):
     sim = wr.Simulator(sc, device="cpu")
     sim.step(sc.simulation.steps)
     assert not sim.failures() and pieces(sim).max() + 1 >= pieces_at_least
+
+
+def test_each_world_breaks_its_own_edges(tmp_path):
+    """Two worlds of a batch (the tearing column, two stiffnesses) break their own edges: each world's flags and
+    points equal its run alone."""
+    path = tmp_path / "column.toml"
+    path.write_text(COLUMN_SCENE)
+    worlds = [wr.load_scene(path, {"material.kv": kv}) for kv in (100.0, 300.0)]
+    batch = wr.Simulator(worlds, device="cpu", path="fused")
+    batch.step(250)
+    flags = batch.state.edge_active.numpy()
+    assert (flags[0] != flags[1]).any()
+    for w, sc in enumerate(worlds):
+        alone = wr.Simulator(sc, device="cpu", path="fused")
+        alone.step(250)
+        np.testing.assert_array_equal(flags[w], alone.state.edge_active.numpy()[0])
+        np.testing.assert_array_equal(batch.state.face_side.numpy()[w], alone.state.face_side.numpy()[0])
+        np.testing.assert_allclose(batch.points(w), alone.points(), atol=1e-12, rtol=0)
