@@ -6,15 +6,17 @@ An edge breaks (``obj.edge_active`` 0, for ever) in two places, both reading the
   limits or its series damper's permanent elongation reaches its limit (``rest.edge_limits``);
 - here, in ``blade_edges`` (a thread per (world, edge)), when it crosses the quad the blade sweeps during the step.
 
-Either records the step in ``obj.last_break``. At the start of the next step, ``break_tets`` (world, tet) removes the
-tets with a broken edge (``obj.tet_active`` 0) and ``surface_faces`` (world, tet face) recomputes the active surface:
+Either records the step in ``obj.last_break``. At the start of the next step, ``break_tets`` (a thread per (world,
+tet), then one per (world, tet face)) removes the tets with a broken edge (``obj.tet_active`` 0) and recomputes the
+active surface:
 a tet face is on it iff exactly one of its (at most two) tets is active, wound outward from that tet
 (``cutting.face_side``); a boundary triangle keeps its area term while its tet is active (``obj.tri_active``).
 Both only run in a world where an edge broke in the step before. So an edge that breaks in step n acts no more
 from step n; its tets and the surface follow from step n + 1 (in the same step no launch could order the element
 forces reading the flags after every edge set its own: the fused launch computes them all at once).
 
-On the CPU the three are one launch, a thread a world (``serial``).
+On a GPU two launches (``blade_edges`` only in a scene with a ``[blade]``); on the CPU one, a thread a world
+(``serial``).
 """
 import functools
 
@@ -82,8 +84,9 @@ def blade_pose_func(scalar):
 
 @functools.cache
 def fracture_kernels(scalar, serial: bool = False):
-    """(break_tets, surface_faces, blade_edges) of one scalar type; ``serial`` (the CPU): one kernel, a thread a
-    world looping over its tets, faces and edges in that order (the same result without a thread an element)."""
+    """(break_tets, blade_edges) of one scalar type (``break_tets`` also recomputes the surface); ``serial`` (the
+    CPU): one kernel, a thread a world looping over its tets, faces and edges in that order (the same result
+    without a thread an element)."""
     _, vec3 = types(scalar)
     R = roles(scalar)
     meets = segment_triangle_func(scalar)
@@ -126,13 +129,23 @@ def fracture_kernels(scalar, serial: bool = False):
                 return
 
     @wp.func
+    def tet_alive(w: int, t: int, cutting: R.Cutting, obj: R.ObjectState):
+        """Whether tet t keeps all six edges: what ``tet_active`` becomes in this pass (a tet goes only with one)."""
+        alive = True
+        for k in range(6):
+            if obj.edge_active[w, cutting.tet_edges[t, k]] == 0:
+                alive = False
+        return alive
+
+    @wp.func
     def update_face(w: int, f: int, cutting: R.Cutting, obj: R.ObjectState):
         t0 = cutting.face_tets[f, 0]
         t1 = cutting.face_tets[f, 1]
-        on0 = obj.tet_active[w, t0] != 0
+        # from the edges, not from tet_active: the tets' threads may be writing it in the same launch
+        on0 = tet_alive(w, t0, cutting, obj)
         on1 = False
         if t1 >= 0:
-            on1 = obj.tet_active[w, t1] != 0
+            on1 = tet_alive(w, t1, cutting, obj)
         side = int(0)  # noqa: UP018 (a Warp variable assigned in branches needs its type)
         if on0 and not on1:
             side = 1
@@ -175,19 +188,18 @@ def fracture_kernels(scalar, serial: bool = False):
 
     @wp.kernel(module="unique", enable_backward=False)
     def break_tets(cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
-        w, t = wp.tid()
-        if t == 0 and cutting.blade_mode[0] != BLADE_NONE and watchdog.fail_step[w] == NO_FAILURE:
+        """Thread k < T: tet k; then tet face k - T (both from the edges' flags, which no thread here writes)."""
+        w, k = wp.tid()
+        if k == 0 and cutting.blade_mode[0] != BLADE_NONE and watchdog.fail_step[w] == NO_FAILURE:
             # the last step's end pose starts this step's sweep
             cutting.blade_last[w, 0] = cutting.blade_used[w, 0]
             cutting.blade_last[w, 1] = cutting.blade_used[w, 1]
         if broke_last_step(w, obj, watchdog):
-            check_tet(w, t, cutting, obj)
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def surface_faces(cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
-        w, f = wp.tid()
-        if broke_last_step(w, obj, watchdog):
-            update_face(w, f, cutting, obj)
+            tets = cutting.tet_edges.shape[0]
+            if k < tets:
+                check_tet(w, k, cutting, obj)
+            else:
+                update_face(w, k - tets, cutting, obj)
 
     @wp.kernel(module="unique", enable_backward=False)
     def blade_edges(elements: R.Elements, cutting: R.Cutting, obj: R.ObjectState, watchdog: R.Watchdog):
@@ -201,4 +213,4 @@ def fracture_kernels(scalar, serial: bool = False):
             cutting.blade_used[w, 0] = a1
             cutting.blade_used[w, 1] = b1
 
-    return break_tets, surface_faces, blade_edges
+    return break_tets, blade_edges

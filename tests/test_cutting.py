@@ -90,7 +90,7 @@ def test_no_fracture_no_new_kernels():
     sim = wr.Simulator(wr.load_scene(ROOT / "scenes" / "paper_sphere_drop.toml"), device="cpu", path="scatter")
     assert not sim.model.features.fracture
     names = [ln.name for ln in sim.launches()]
-    assert not any(n in names for n in ("blade_edges", "break_tets", "surface_faces", "fracture_step"))
+    assert not any(n in names for n in ("blade_edges", "break_tets", "fracture_step"))
     f = sim.model.features
     edge = next(ln for ln in sim.launches() if ln.name == "edge_forces")
     assert edge.kernel is _edge_kernel(f.scalar, f.axial, f.force_clamp, True, True, True)
@@ -192,7 +192,7 @@ def test_random_cuts_leave_a_closed_outward_surface(seed):
     active tets no other active tet shares) is closed (every side in exactly two triangles, run both ways) and
     outward (positive enclosed volume of each piece)."""
     rng = np.random.default_rng(seed)
-    sim = wr.Simulator(scene(fracture={"enabled": True, "max_strain": 10.0}), device="cpu")
+    sim = wr.Simulator(scene(blade={"enabled": True}), device="cpu")  # a blade moved only by set_blade
     assert closed_and_outward(sim) == 1
     for _ in range(3):
         u = rng.standard_normal(3)
@@ -209,7 +209,7 @@ def test_random_cuts_leave_a_closed_outward_surface(seed):
 
 def test_set_blade_places_then_sweeps():
     """The first set_blade only places the blade; the next sweeps from there and severs what it crosses."""
-    sim = wr.Simulator(scene(fracture={"enabled": True, "max_strain": 10.0}), device="cpu")
+    sim = wr.Simulator(scene(blade={"enabled": True}, fracture={"enabled": True, "max_strain": 10.0}), device="cpu")
     sim.set_blade([0.1, 2.0, -2.0], [0.1, 2.0, 2.0])
     sim.step(3)
     assert sim.edges_broken()[0] == 0
@@ -218,7 +218,7 @@ def test_set_blade_places_then_sweeps():
     assert pieces(sim).max() + 1 == 2
     saved = sim.save_state()
     sim.reset()  # the state's flags go back with it: whole again
-    assert sim.edges_broken()[0] == 0 and pieces(sim).max() + 1 == 1 and sim.state.blade_mode.numpy()[0] == 0
+    assert sim.edges_broken()[0] == 0 and pieces(sim).max() + 1 == 1 and sim.state.blade_mode.numpy()[0] == 1
     sim.load_state(saved)
     assert pieces(sim).max() + 1 == 2
 
@@ -308,7 +308,7 @@ def test_gpu_layout_on_the_cpu_matches_the_serial_one(tmp_path, which):
     for serial in (True, False):
         sim = wr.Simulator(wr.load_scene(path), device="cpu", path="fused")
         sim.serial = serial
-        assert any(ln.name == ("fracture_step" if serial else "blade_edges") for ln in sim.launches())
+        assert any(ln.name == ("fracture_step" if serial else "break_tets") for ln in sim.launches())
         sim.step(300)
         out.append((sim.state.edge_active.numpy().copy(), sim.state.face_side.numpy().copy(), sim.points()))
     np.testing.assert_array_equal(out[0][0], out[1][0])
@@ -346,7 +346,7 @@ def test_refused_combinations():
         wr.Simulator(scene(blade=BLADE, simulation={"integrator": "rk4"}), device="cpu")
     with pytest.raises(ValueError, match="fracture"):
         wr.Simulator(scene(blade=BLADE), device="cpu", path="lattice")
-    sim = wr.Simulator(scene(), device="cpu", path="fused")
+    sim = wr.Simulator(scene(fracture={"enabled": True, "max_strain": 1.0}), device="cpu", path="fused")
     with pytest.raises(ValueError, match="set_blade"):
         sim.set_blade([0, 0, 0], [1, 0, 0])
     cut = wr.Simulator(scene(blade=BLADE), device="cpu")

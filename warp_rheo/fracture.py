@@ -172,10 +172,12 @@ def fracture_launches(sim, env, serial: bool) -> list:
     if serial:
         (k,) = fracture_kernels(m.scalar, serial=True)
         return [launch("fracture_step", k, (W,), env)]
-    kt, kf, kb = fracture_kernels(m.scalar)
+    kt, kb = fracture_kernels(m.scalar)
     FF = len(topology(m.lattice)["faces"])
-    return [launch("break_tets", kt, (W, len(m.lattice.tets)), env), launch("surface_faces", kf, (W, FF), env),
-            launch("blade_edges", kb, (W, len(m.lattice.edges)), env)]
+    out = [launch("break_tets", kt, (W, len(m.lattice.tets) + FF), env)]
+    if m.scene.blade.enabled:
+        out.append(launch("blade_edges", kb, (W, len(m.lattice.edges)), env))
+    return out
 
 
 def active_surface(sim, world: int = 0) -> np.ndarray:

@@ -381,11 +381,12 @@ class Simulator:
     def set_blade(self, a, b, world: int | None = None, sweep: bool = True) -> None:
         """Move the blade to the segment a-b [m] (one world, or every world): the next step severs the edges that
         cross the quad it sweeps from its last pose to this one. The first call (or ``sweep=False``) only places
-        it. From then on the scene's scripted motion ([blade] velocity) no longer moves it."""
+        it. From then on the scene's scripted motion ([blade] velocity) no longer moves it. Needs ``[blade]``."""
         from .kernels.fracture import BLADE_SET
 
-        if not self.model.features.fracture:
-            raise ValueError("set_blade needs a scene with [blade] or [fracture] enabled")
+        if not self.model.scene.blade.enabled:
+            raise ValueError("set_blade needs a scene with [blade] enabled (blade.velocity = [0, 0, 0]: a blade moved "
+                             "only by set_blade)")
         pose = np.array([a, b], dtype=np.float64)
         if pose.shape != (2, 3) or not np.isfinite(pose).all():
             raise ValueError(f"set_blade: a and b must be two finite 3-vectors, got {a!r}, {b!r}")
