@@ -50,12 +50,12 @@ def edge_kernel(features, *, watchdog: bool, update_state: bool = True, apply_fo
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
     """
     return _edge_kernel(features.scalar, features.axial, features.force_clamp, update_state, apply_force, watchdog,
-                        features.materials)
+                        features.materials, features.fracture)
 
 
 @functools.cache
 def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, apply_force: bool, watchdog: bool,
-                 materials: bool = False):
+                 materials: bool = False, fracture: bool = False):
     """Build the edge kernel.
 
     Args:
@@ -64,6 +64,9 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
         materials: each object its own material (``Params.material`` by ``Elements.edge_object``).
+        fracture: a broken edge (``obj.edge_active`` 0) acts no more, its Voigt fraction frozen; an edge whose
+            start-of-step length reaches its limits (``rest.edge_limits``) breaks here, before it acts
+            (docs/cutting.md §2). Only where the force is applied (the end-of-step state update tests nothing).
     """
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     h = helpers(scalar)
@@ -75,8 +78,23 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
     def edge_forces_element(w: int, e: int, elements: R.Elements, rest: R.Rest, params: R.Params,
                             obj: R.ObjectState, watchdog: R.Watchdog, dt: scalar):
         """Edge e of world w: its force scattered into both end points, its Voigt fraction advanced in place."""
+        if wp.static(fracture):
+            if obj.edge_active[w, e] == 0:
+                return
         i = elements.edge_indices[e, 0]
         j = elements.edge_indices[e, 1]
+        if wp.static(fracture and apply_force):
+            lim = rest.edge_limits[param_row(rest.edge_limits, w), e]  # (long, short, (1 - a0) X0, tol)
+            x = wp.length(obj.particle_q[w, j] - obj.particle_q[w, i])
+            damper = (scalar(1.0) - obj.edge_voigt_fraction[w, e]) * x
+            if x >= lim[0] or x <= lim[1] or wp.abs(damper - lim[2]) >= lim[3]:
+                frozen = False
+                if wp.static(guarded):
+                    frozen = watchdog.fail_step[w] != NO_FAILURE
+                if not frozen:
+                    obj.edge_active[w, e] = 0
+                    obj.last_break[w] = watchdog.world_step[w]  # every breaking edge writes the same value
+                    return
         world = world_of(params, w)
         kv = world.kv
         cv = world.cv

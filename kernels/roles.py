@@ -31,6 +31,7 @@ def types(scalar):
 def roles(scalar) -> SimpleNamespace:
     """The role structs of one scalar type (``wp.float32`` or ``wp.float64``)."""
     vec2, vec3 = types(scalar)
+    vec4 = wp.types.vector(4, scalar)
 
     @wp.struct
     class WorldParams:
@@ -110,6 +111,9 @@ def roles(scalar) -> SimpleNamespace:
         tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] signed V0 [m^3]
         tet_rest_grad: wp.array2d(dtype=scalar)  # [G, T] mean rest |dV/dx_k| [m^2]
         particle_inv_mass: wp.array2d(dtype=scalar)  # [G, N] [1/kg]
+        # fracture (Features.fracture, docs/cutting.md; unset without): an edge breaks when its length X reaches
+        # (long, short) or its series damper's |(1 - a) X - (1 - a0) X0| reaches tol: (long, short, (1 - a0) X0, tol)
+        edge_limits: wp.array2d(dtype=vec4)  # [G, E] [m]
 
     @wp.struct
     class Surface:
@@ -139,6 +143,32 @@ def roles(scalar) -> SimpleNamespace:
         particle_qd: wp.array2d(dtype=vec3)  # [W, N] [m/s]
         particle_f: wp.array2d(dtype=vec3)  # [W, N] [N] force accumulator, cleared by the point update
         edge_voigt_fraction: wp.array2d(dtype=scalar)  # [W, E] a, the Voigt part's share of the edge
+        # fracture and cutting (Features.fracture, docs/cutting.md): 1 while the element acts, 0 once gone; left
+        # unset (null) without the feature, whose kernels never read them
+        edge_active: wp.array2d(dtype=wp.int32)  # [W, E]
+        tri_active: wp.array2d(dtype=wp.int32)  # [W, F] the area term of each surface triangle
+        tet_active: wp.array2d(dtype=wp.int32)  # [W, T]
+        last_break: wp.array(dtype=wp.int32)  # [W] the step in which an edge last broke (-1: none yet)
+
+    @wp.struct
+    class Cutting:
+        """Fracture and the blade (Features.fracture, docs/cutting.md): the limits, the tet-face topology of the
+        active surface, and the blade's pose."""
+
+        tet_edges: wp.array2d(dtype=wp.int32)  # [T, 6] the edges of each tet
+        face_tets: wp.array2d(dtype=wp.int32)  # [FF, 2] the one or two tets of each tet face (-1: none)
+        face_tri: wp.array(dtype=wp.int32)  # [FF] the boundary surface triangle of each tet face (-1: interior)
+        face_side: wp.array2d(dtype=wp.int32)  # [W, FF] 1: on the active surface, wound as declared; -1: reversed
+        blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses
+        blade_set: wp.array2d(dtype=vec3)  # [W, 2] the pose set_blade gave (a, b) [m]
+        blade_last: wp.array2d(dtype=vec3)  # [W, 2] the pose at the start of the current step [m]
+        blade_used: wp.array2d(dtype=vec3)  # [W, 2] the pose at its end (the next step's blade_last) [m]
+        blade_a: vec3  # scripted: end a at t = 0 [m]
+        blade_b: vec3  # end b at t = 0 [m]
+        blade_velocity: vec3  # [m/s]
+        blade_start: scalar  # [s] the blade moves from here ...
+        blade_stop: scalar  # [s] ... to here (stop <= start: for ever)
+        step_dt: scalar  # [s] one step (all substeps)
 
     @wp.struct
     class Bodies:
@@ -223,29 +253,22 @@ def roles(scalar) -> SimpleNamespace:
         acc_sqd: wp.array2d(dtype=vec3)
 
     return SimpleNamespace(WorldParams=WorldParams, SphereParams=SphereParams, MaterialParams=MaterialParams,
-                           Params=Params, Elements=Elements,
-                           Rest=Rest, Surface=Surface, ObjectState=ObjectState, Bodies=Bodies, Proximity=Proximity,
-                           Watchdog=Watchdog,
+                           Params=Params, Elements=Elements, Rest=Rest, Surface=Surface, ObjectState=ObjectState,
+                           Cutting=Cutting, Bodies=Bodies, Proximity=Proximity, Watchdog=Watchdog,
                            Record=Record, Counts=Counts, Grid=Grid, RkState=RkState)
 
 
-# fields a caller may leave out: a one-element placeholder (zeros) on the device of the given arrays; they are read
-# only by kernels compiled for the feature that needs them (several objects with their own materials)
-OPTIONAL_FIELDS = {"Params": ("material",), "Elements": ("edge_object", "tri_object", "tet_object")}
+# fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture: the active
+# flags and limits; Features.materials: the per-object materials and the elements' objects)
+OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"), "Rest": ("edge_limits",),
+                   "Params": ("material",), "Elements": ("edge_object", "tri_object", "tet_object")}
 
 
 def fill(struct, **fields):
-    """A role struct instance with its fields set by name (every field must be given, but for the
-    ``OPTIONAL_FIELDS``, which default to one-element placeholders)."""
+    """A role struct instance with its fields set by name (every field must be given but ``OPTIONAL_FIELDS``)."""
     inst = struct()
-    missing = set(struct.vars) - set(fields)
-    optional = set(OPTIONAL_FIELDS.get(struct.key.rsplit("__", 1)[-1], ())) & missing
-    if optional:
-        device = next((v.device for v in fields.values() if isinstance(v, wp.array)), None)
-        for k in optional:
-            t = struct.vars[k].type
-            fields[k] = wp.zeros((1,) * t.ndim, dtype=t.dtype, device=device)
-        missing -= optional
+    optional = {f for name, names in OPTIONAL_FIELDS.items() if struct.key.endswith(name) for f in names}
+    missing = set(struct.vars) - set(fields) - optional
     if missing:
         raise TypeError(f"{struct.key}: fields not given: {', '.join(sorted(missing))}")
     for k, v in fields.items():

@@ -377,6 +377,49 @@ class Simulator:
     def pointer_state(self, world: int = 0) -> tuple[np.ndarray, np.ndarray]:
         return self.sphere_state("pointer", world)
 
+    # ---- fracture and cutting (docs/cutting.md) --------------------------------------------------------
+    def set_blade(self, a, b, world: int | None = None, sweep: bool = True) -> None:
+        """Move the blade to the segment a-b [m] (one world, or every world): the next step severs the edges that
+        cross the quad it sweeps from its last pose to this one. The first call (or ``sweep=False``) only places
+        it. From then on the scene's scripted motion ([blade] velocity) no longer moves it. Needs ``[blade]``."""
+        from .kernels.fracture import BLADE_SET
+
+        if not self.model.scene.blade.enabled:
+            raise ValueError("set_blade needs a scene with [blade] enabled (blade.velocity = [0, 0, 0]: a blade moved "
+                             "only by set_blade)")
+        pose = np.array([a, b], dtype=np.float64)
+        if pose.shape != (2, 3) or not np.isfinite(pose).all():
+            raise ValueError(f"set_blade: a and b must be two finite 3-vectors, got {a!r}, {b!r}")
+        if np.array_equal(pose[0], pose[1]):
+            raise ValueError("set_blade: the blade's two ends must differ")
+        if world is not None and (isinstance(world, bool) or not isinstance(world, (int, np.integer))
+                                  or not 0 <= world < self.model.worlds):
+            raise ValueError(f"set_blade: world must be an integer in 0..{self.model.worlds - 1}, got {world!r}")
+        worlds = range(self.model.worlds) if world is None else [int(world)]
+        st = self.state
+        placed = st.blade_mode.numpy()[0] == BLADE_SET
+        bset, bused = st.blade_set.numpy().copy(), st.blade_used.numpy().copy()
+        for w in worlds:
+            bset[w] = pose
+            if not (sweep and placed):
+                bused[w] = pose  # the next step's sweep starts here
+        st.blade_set.assign(bset)
+        st.blade_used.assign(bused)
+        st.blade_mode.assign(np.array([BLADE_SET], np.int32))
+
+    def surface_triangles(self, world: int = 0) -> np.ndarray:
+        """[K, 3] the object's surface triangles of one world, wound outward: with fracture, the faces of its
+        active tets that no other active tet shares (docs/cutting.md); else the boundary."""
+        from .fracture import active_surface
+
+        return active_surface(self, world)
+
+    def edges_broken(self) -> np.ndarray:
+        """[W] edges broken so far in each world (fracture and cutting; zeros without)."""
+        if not self.model.features.fracture:
+            return np.zeros(self.model.worlds, np.int64)
+        return (self.state.edge_active.numpy() == 0).sum(axis=1).astype(np.int64)
+
 
 def _count(name: str, value, minimum: int = 0) -> int:
     """A step count given by a caller: an integer (not a bool, not a float, not a string) >= ``minimum``."""
