@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Lattice", "build_lattice", "point_masses", "FACE_NAMES"]
+__all__ = ["Lattice", "build_lattice", "point_masses", "world_points", "FACE_NAMES"]
 
 FACE_NAMES = ("-x", "+x", "-y", "+y", "-z", "+z")  # face id = 2 * axis + (1 if + else 0)
 
@@ -162,6 +162,15 @@ def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
     tri_uv = _uv(points, tri_face // 2, tris)
     return Lattice((nx, ny, nz), float(spacing), points, edges.astype(np.int32, copy=False),
                    tets.astype(np.int32, copy=False), tris.astype(np.int32), tri_face, tri_uv)
+
+
+def world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
+    """The points of a rest-state (geometry) row: a box's unit lattice scaled to ``spacing`` and centred at
+    ``center``, or, with ``center`` None (a mesh object, several objects), the lattice's own points."""
+    if center is None:
+        return lat.points
+    unit = (lat.points - lat.points.mean(0)) / lat.spacing
+    return unit * spacing + np.asarray(center)
 
 
 def tet_signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._warp import wp
-from .builder import Lattice, build_lattice, surface_adjacency
+from .builder import Lattice, build_lattice, surface_adjacency, world_points
 from .kernels.common import NEAREST_NONE_D2, NEAREST_NONE_TRI, NO_FAILURE, types
 from .kernels.features import Features
 from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
@@ -127,7 +127,7 @@ class Model:
 
     def rest_points(self, world: int = 0) -> np.ndarray:
         """World ``world``'s rest positions [N, 3] float64 [m] (the lattice at its spacing and centre)."""
-        return _world_points(self.lattice, *_geometry_key(self.scenes[world], self.lattice)[:2])
+        return world_points(self.lattice, *_geometry_key(self.scenes[world], self.lattice)[:2])
 
     @property
     def counts(self) -> dict[str, int]:
@@ -338,7 +338,7 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
     E, F, T = len(lat.edges), len(lat.tris), len(lat.tets)
     pts = np.empty((G, N, 3), dtype=np_scalar)
     for g, (spacing, center, _, _) in enumerate(rows):
-        pts[g] = _world_points(lat, spacing, center)
+        pts[g] = world_points(lat, spacing, center)
     out = {
         "edge_indices": wp.array(lat.edges, dtype=wp.int32, device=device),
         "tri_indices": wp.array(lat.tris, dtype=wp.int32, device=device),
@@ -506,14 +506,6 @@ def _geometry_key(x: Scene, lat: Lattice) -> tuple:
     return (o.spacing, o.center, o.mass, a0)
 
 
-def _world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
-    """The points of a geometry row: the box's unit lattice scaled and centred, or a mesh lattice's own."""
-    if center is None:
-        return lat.points
-    unit = (lat.points - lat.points.mean(0)) / lat.spacing
-    return unit * spacing + np.asarray(center)
-
-
 def _materials(x: Scene) -> list[dict]:
     return [o.material for o in x.objects] if len(x.objects) > 1 else [scene_material(x)]
 
@@ -564,7 +556,7 @@ def _initial_values(scenes: list[Scene], lat: Lattice):
     """The worlds' start: points [W, N, 3], Voigt fractions [W, E], sphere centres and velocities [W, S, 3]."""
     sph = [_sphere_rows(x) for x in scenes]
     W, S = len(scenes), len(sph[0][3])
-    q0 = np.stack([_world_points(lat, *_geometry_key(x, lat)[:2]) for x in scenes])
+    q0 = np.stack([world_points(lat, *_geometry_key(x, lat)[:2]) for x in scenes])
     a0 = np.stack([edge_a0(x, lat) for x in scenes])
     sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
     sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
