@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# Round 2's GPU measurements in one device call (after .devx1's part0 was copied, see tools/device_bundle.sh):
-# the CUDA tests of the new work, the mesh-object benchmark (a ~2 M-cell organ against a box of the same cell
-# count), then the before/after step times of this tree and an earlier one (.devbase) at 65^3 and 129^3.
-# Results in $OUT/res.tgz, saved after every step. Carry: .devx2, .devbase, .whl (trimesh).
+# Round 2's GPU measurements in one device call (after .devx1's part0 was copied, see tools/device_bundle.sh),
+# most wanted first, each step skipped once BUDGET seconds (default 560) have gone: the CUDA tests of the contact
+# rules, the tools and the objects; the before/after step times of this tree and an earlier one (.devbase) at 65^3
+# and 129^3 (lattice, then fused); the mesh-object benchmark (a ~2 M-cell organ against a box of the same cells);
+# the CUDA step-path tests. Results in $OUT/res.tgz, saved after every step. Carry: .devx2, .devbase, .whl.
 set -u
+T0=$(date +%s); BUDGET=${BUDGET:-560}
+left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 bash .devx2/unpack.sh || exit 1
 export PYTHONUNBUFFERED=1
 NEW=$PWD; BASE=$PWD/.devbase; R=/tmp/r; mkdir -p $R
@@ -11,17 +14,23 @@ save() { tar czf $OUT/res.tgz -C $R . ; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/gpu.txt
 t() {  # name timeout files... : CUDA tests
   local name=$1 to=$2; shift 2
+  [ $(left) -gt 20 ] || { echo "skip tests $name"; return; }; [ $to -gt $(left) ] && to=$(left)
   PYTHONPATH=$NEW:/tmp/site WARP_RHEO_TEST_DEVICES=cuda:0 timeout $to python3 -m pytest -q -p no:cacheprovider "$@" \
     > $R/tests_$name.txt 2>&1; echo "tests $name rc $?"; tail -2 $R/tests_$name.txt; save
 }
-t paths 120 tests/test_step_paths.py -k cuda
-t contact 120 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py tests/test_shapes.py -k "cuda or CUDA or gpu"
-PYTHONPATH=$NEW:/tmp/site timeout 150 python3 tools/bench_shapes.py --device cuda:0 --organ-cells ${ORGAN_CELLS:-210} \
-  --out $R/bench_shapes_gpu.json > $R/bench_shapes.txt 2>&1; echo "shapes rc $?"; tail -5 $R/bench_shapes.txt; save
 bl() {  # version path sizes
+  [ $(left) -gt 60 ] || { echo "skip bl $1 $2"; return; }
   local d=$NEW; [ $1 = base ] && d=$BASE
   (cd $d && PYTHONPATH=$d:/tmp/site timeout 55 python3 tools/bench_lattice.py --device cuda:0 --path $2 --sizes $3 \
      --min-seconds 0.3 --out $R/bl_$2_$1.json > /tmp/bl_$2_$1.txt 2>&1); echo "$1 $2 rc $?"
   grep -v "^Module\|^Warp" /tmp/bl_$2_$1.txt | tail -3; save
 }
+t contact 110 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
+  tests/test_shapes.py tests/test_cutting.py -k "cuda or CUDA or gpu"
 bl new lattice 65,129; bl base lattice 65,129; bl new fused 65,129; bl base fused 65,129
+if [ $(left) -gt 80 ]; then
+  PYTHONPATH=$NEW:/tmp/site timeout $(( $(left) - 10 )) python3 tools/bench_shapes.py --device cuda:0 \
+    --organ-cells ${ORGAN_CELLS:-210} --out $R/bench_shapes_gpu.json > $R/bench_shapes.txt 2>&1
+  echo "shapes rc $?"; tail -5 $R/bench_shapes.txt; save
+fi
+t paths 120 tests/test_step_paths.py -k cuda
