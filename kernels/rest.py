@@ -16,12 +16,12 @@ def rest_kernels(scalar):
     def edge_rest(
         edge_indices: wp.array2d(dtype=wp.int32),
         points: wp.array2d(dtype=vec3),  # [G, N] rest positions
-        a0: wp.array(dtype=scalar),  # [G] initial Voigt fraction
+        a0: wp.array2d(dtype=scalar),  # [G, E or 1] initial Voigt fraction of each edge (one column: all edges)
         rest_voigt_length: wp.array2d(dtype=scalar),  # [G, E] out: a0 * X0
     ):
         g, e = wp.tid()
         d = points[g, edge_indices[e, 1]] - points[g, edge_indices[e, 0]]
-        rest_voigt_length[g, e] = a0[g] * wp.length(d)
+        rest_voigt_length[g, e] = a0[g, wp.min(e, a0.shape[1] - 1)] * wp.length(d)
 
     @wp.kernel(module="unique", enable_backward=False)
     def tri_rest(

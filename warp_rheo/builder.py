@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Lattice", "build_lattice", "point_masses", "world_points", "FACE_NAMES"]
+__all__ = ["Lattice", "build_lattice", "point_masses", "world_points", "row_edge_a0", "FACE_NAMES"]
 
 FACE_NAMES = ("-x", "+x", "-y", "+y", "-z", "+z")  # face id = 2 * axis + (1 if + else 0)
 
@@ -171,6 +171,12 @@ def world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
         return lat.points
     unit = (lat.points - lat.points.mean(0)) / lat.spacing
     return unit * spacing + np.asarray(center)
+
+
+def row_edge_a0(a0, lat: Lattice) -> np.ndarray:
+    """A rest-state (geometry) row's a0 as an array over the edges: [1] (one number, every edge) or, with one a0
+    per object (several objects), [E] each edge's object's."""
+    return np.atleast_1d(np.asarray(a0, dtype=np.float64)) if np.isscalar(a0) else np.asarray(a0)[lat.edge_object]
 
 
 def tet_signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

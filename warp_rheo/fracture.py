@@ -117,16 +117,11 @@ def initial_fracture_state(scenes, lat, on: bool) -> dict[str, np.ndarray]:
             "blade_set": pose.copy(), "blade_last": pose.copy(), "blade_used": pose}
 
 
-def edge_a0(a0, lat):
-    """A geometry row's a0: one number, or (several objects) one per object, given to each edge by its object."""
-    return a0 if np.isscalar(a0) else np.asarray(a0)[lat.edge_object]
-
-
 def edge_limits(model) -> np.ndarray:
     """[G, E, 4] (long, short, (1 - a0) X0, tol) of each geometry row's edges: an edge breaks once its length X
     reaches long = (1 + max_strain) X0 or short = (1 - max_strain) X0, or |(1 - a) X - (1 - a0) X0| reaches
     tol = max_plastic X0 (a limit 0: never, docs/cutting.md §2)."""
-    from .builder import world_points
+    from .builder import row_edge_a0, world_points
 
     lat, fr = model.lattice, model.scene.fracture
     strain = fr.max_strain if fr.enabled else 0.0
@@ -138,7 +133,7 @@ def edge_limits(model) -> np.ndarray:
         never = np.full_like(x0, 1.0e30)
         rows.append(np.stack([(1.0 + strain) * x0 if strain > 0 else never,
                               (1.0 - strain) * x0 if strain > 0 else -never,
-                              (1.0 - edge_a0(a0, lat)) * x0, plastic * x0 if plastic > 0 else never], axis=1))
+                              (1.0 - row_edge_a0(a0, lat)) * x0, plastic * x0 if plastic > 0 else never], axis=1))
     return np.array(rows)
 
 

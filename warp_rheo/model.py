@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._warp import wp
-from .builder import Lattice, build_lattice, surface_adjacency, world_points
+from .builder import Lattice, build_lattice, row_edge_a0, surface_adjacency, world_points
 from .kernels.common import NEAREST_NONE_D2, NEAREST_NONE_TRI, NO_FAILURE, types
 from .kernels.features import Features
 from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
@@ -350,8 +350,8 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
         "tet_rest_grad": wp.empty((G, T), dtype=scalar, device=device),
     }
     points = wp.array(pts, dtype=vec3, device=device)
-    # several objects: the rest lengths at a0 = 1, then each edge's object's a0 (below)
-    a0 = wp.array(np.array([r[3] if np.isscalar(r[3]) else 1.0 for r in rows]), dtype=scalar, device=device)
+    # [G, 1] (one a0 for every edge) or [G, E] (several objects: each edge its object's); the worlds share the form
+    a0 = wp.array(np.stack([row_edge_a0(r[3], lat) for r in rows]), dtype=scalar, device=device)
     masses = wp.array(np.array([r[2] if np.isscalar(r[2]) else 1.0 for r in rows]), dtype=scalar, device=device)
     lumped = wp.zeros((G, N), dtype=scalar, device=device)
     k_edge, k_tri, k_tet = rest_kernels(scalar)
@@ -374,11 +374,6 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
                 inv_mass[g, a:b] = (b - a) / total
             else:
                 inv_mass[g, a:b] = vol[g, a:b].sum() / (vol[g, a:b] * total)
-    if not np.isscalar(rows[0][3]):
-        lengths = out["edge_rest_voigt_length"].numpy().astype(np.float64)
-        for g, r in enumerate(rows):
-            lengths[g] *= np.asarray(r[3])[lat.edge_object]
-        out["edge_rest_voigt_length"] = wp.array(lengths.astype(np_scalar), dtype=scalar, device=device)
     out["particle_inv_mass"] = wp.array(np.ascontiguousarray(inv_mass, dtype=np_scalar), dtype=scalar, device=device)
     return out
 
@@ -485,11 +480,8 @@ def own_materials(x: Scene) -> bool:
 
 
 def edge_a0(x: Scene, lat: Lattice) -> np.ndarray:
-    """[E] the initial Voigt fraction a0 of every edge: its object's."""
-    objects = x.objects
-    if len(objects) < 2:
-        return np.full(len(lat.edges), scene_material(x)["a0"])
-    return np.array([o.material["a0"] for o in objects])[lat.edge_object]
+    """[E] the initial Voigt fraction a0 of every edge: its object's (the scene's geometry row's)."""
+    return np.broadcast_to(row_edge_a0(_geometry_key(x, lat)[3], lat), (len(lat.edges),))
 
 
 def _geometry_key(x: Scene, lat: Lattice) -> tuple:
