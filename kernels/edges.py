@@ -63,7 +63,7 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         force_clamp: ``paper_force_clamp``: F = 0 when |f1| < |f2| and |f2| > 1e-6 N.
         update_state: integrate the Voigt fraction a += dt da in the same thread (start-of-step reading).
         apply_force: scatter the force (False for the end-of-step state update, which only integrates a).
-        materials: each object its own material (``Params.material`` by ``Elements.edge_object``).
+        materials: each object its own material (``Rest.material`` by ``Elements.edge_object``).
         fracture: a broken edge (``obj.edge_active`` 0) acts no more, its Voigt fraction frozen; an edge whose
             start-of-step length reaches its limits (``rest.edge_limits``) breaks here, before it acts
             (docs/cutting.md §2). Only where the force is applied (the end-of-step state update tests nothing).
@@ -100,7 +100,7 @@ def _edge_kernel(scalar, axial: bool, force_clamp: bool, update_state: bool, app
         cv = world.cv
         cd = world.cd
         if wp.static(materials):
-            mat = params.material[param_row(params.material, w), elements.edge_object[e]]
+            mat = rest.material[param_row(rest.material, w), elements.edge_object[e]]
             kv = mat.kv
             cv = mat.cv
             cd = mat.cd

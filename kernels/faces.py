@@ -66,7 +66,7 @@ def _area_kernel(scalar, gradient: bool, watchdog: bool, materials: bool = False
         g = param_row(rest.tri_rest_area, w)
         k_area = world_of(params, w).k_area
         if wp.static(materials):  # each object its own material
-            k_area = params.material[param_row(params.material, w), elements.tri_object[t]].k_area
+            k_area = rest.material[param_row(rest.material, w), elements.tri_object[t]].k_area
         fa, fb, fc = tri_math(obj.particle_q[w, ia], obj.particle_q[w, ib], obj.particle_q[w, ic],
                               rest.tri_rest_area[g, t], k_area, rest.tri_rest_grad[g, t])
         if wp.static(guarded):

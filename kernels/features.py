@@ -37,7 +37,7 @@ class Features:
     friction: bool = False  # Coulomb friction on the floor
     spheres: int = 0  # rigid spheres a world (the dropped sphere, the haptic proxy)
     objects: int = 1  # objects a world ([[objects]]): more than one launches the object-object contact
-    materials: bool = False  # the objects have materials of their own: elements read Params.material by object
+    materials: bool = False  # the objects have materials of their own: elements read Rest.material by object
     capsules: bool = False  # a sphere is a capsule (a segment swept by its radius): the contacts find its
     #                         deepest point per feature (docs/model.md §5.11); off, a sphere scene compiles none of it
     textured: bool = False  # a sphere meets a height or normal map

@@ -72,7 +72,8 @@ def roles(scalar) -> SimpleNamespace:
     @wp.struct
     class MaterialParams:
         """One object's own material (several objects with their own, ``Features.materials``): an element of
-        ``Params.material``."""
+        ``Rest.material`` (not of ``Params``, which every contact takes: its registers stay those of a sphere
+        scene)."""
 
         kv: scalar  # [N/m]
         cv: scalar  # [N s/m]
@@ -82,12 +83,10 @@ def roles(scalar) -> SimpleNamespace:
 
     @wp.struct
     class Params:
-        """Per-world constants, [W or 1] (broadcast), per-sphere ones, [(W or 1) * S], and per-object materials,
-        [W or 1, O] (a [1, 1] placeholder where the objects share the world's)."""
+        """Per-world constants, [W or 1] (broadcast), and per-sphere ones, [(W or 1) * S]."""
 
         world: wp.array(dtype=WorldParams)
         sphere: wp.array(dtype=SphereParams)
-        material: wp.array2d(dtype=MaterialParams)
 
     @wp.struct
     class Elements:
@@ -114,6 +113,8 @@ def roles(scalar) -> SimpleNamespace:
         # fracture (Features.fracture, docs/cutting.md; unset without): an edge breaks when its length X reaches
         # (long, short) or its series damper's |(1 - a) X - (1 - a0) X0| reaches tol: (long, short, (1 - a0) X0, tol)
         edge_limits: wp.array2d(dtype=vec4)  # [G, E] [m]
+        # several objects with their own materials (Features.materials; unset without): each object's, [W or 1, O]
+        material: wp.array2d(dtype=MaterialParams)
 
     @wp.struct
     class Surface:
@@ -260,8 +261,8 @@ def roles(scalar) -> SimpleNamespace:
 
 # fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture: the active
 # flags and limits; Features.materials: the per-object materials and the elements' objects)
-OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"), "Rest": ("edge_limits",),
-                   "Params": ("material",), "Elements": ("edge_object", "tri_object", "tet_object")}
+OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
+                   "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object")}
 
 
 def fill(struct, **fields):

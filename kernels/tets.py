@@ -69,7 +69,7 @@ def _volume_kernel(scalar, gradient: bool, watchdog: bool, materials: bool = Fal
         g = param_row(rest.tet_rest_volume, w)
         k_volume = world_of(params, w).k_volume
         if wp.static(materials):  # each object its own material
-            k_volume = params.material[param_row(params.material, w), elements.tet_object[t]].k_volume
+            k_volume = rest.material[param_row(rest.material, w), elements.tet_object[t]].k_volume
         fa, fb, fc, fd = tet_math(obj.particle_q[w, ia], obj.particle_q[w, ib], obj.particle_q[w, ic],
                                   obj.particle_q[w, id], rest.tet_rest_volume[g, t], k_volume,
                                   rest.tet_rest_grad[g, t])

@@ -97,7 +97,7 @@ class Model:
         self.rest = fill(R.Rest, edge_rest_voigt_length=self.edge_rest_voigt_length,
                          tri_rest_area=self.tri_rest_area, tri_rest_grad=self.tri_rest_grad,
                          tet_rest_volume=self.tet_rest_volume, tet_rest_grad=self.tet_rest_grad,
-                         particle_inv_mass=self.particle_inv_mass,
+                         particle_inv_mass=self.particle_inv_mass, material=self.material_params,
                          **({} if self.edge_limits is None else {"edge_limits": self.edge_limits}))
         self.surface = fill(R.Surface, tri_uv=self.tri_uv, tri_textured=self.tri_textured,
                             tri_nbr_offsets=self.tri_nbr_offsets, tri_nbr=self.tri_nbr, sedge=self.sedge,
@@ -105,8 +105,7 @@ class Model:
                             svert_tris=self.svert_tris, tri_sedge=self.tri_sedge, point_svert=self.point_svert,
                             tri_object=self.tri_object, svert_object=self.svert_object,
                             height_map=self.height_map, normal_map=self.normal_map)
-        self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params,
-                           material=self.material_params)
+        self.params = fill(R.Params, world=self.world_params, sphere=self.sphere_params)
         self._lattice_rest = None
 
     @property
