@@ -118,27 +118,105 @@ def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None):
             **sim.model.counts}
 
 
-def bench_newton(wp, n, device, min_seconds):
-    """Newton's SolverSemiImplicit on the same lattice: add_soft_grid tets plus one spring per lattice edge."""
+def newton_model_from_arrays(newton, wp, lat, device, mass, k_mu=1000.0, k_lambda=1000.0):
+    """Newton's ``Model`` of a warp_rheo lattice built from NumPy arrays: Newton's ``ModelBuilder`` adds one
+    element at a time in Python (minutes at 65^3, hours at 129^3), so a one-tet model is finalised for the
+    structure and its particle, spring and tet arrays are replaced by the lattice's. Every warp_rheo tet (wound
+    to a positive volume, as ``add_tetrahedron`` needs), one spring per lattice edge and the surface triangles as
+    membrane triangles (Newton's default triangle material; ``add_soft_grid`` adds them too, with bending edges,
+    which warp_rheo has no counterpart of and this model leaves out); rest matrices as ``add_tetrahedron`` and
+    ``add_triangle`` compute them."""
+    b = newton.ModelBuilder()
+    for p in lat.points[lat.tets[0]]:
+        b.add_particle(wp.vec3(*p), wp.vec3(0.0, 0.0, 0.0), mass)
+    b.add_tetrahedron(0, 1, 2, 3, k_mu=k_mu, k_lambda=k_lambda, k_damp=0.0)
+    b.add_triangle(0, 1, 2)
+    b.add_spring(0, 1, 1000.0, 0.8, 0.0)
+    tri_material = b.tri_materials[0]
+    model = b.finalize(device=device)
+    like = {k: (getattr(model, k).dtype, getattr(model, k).ndim)
+            for k in ("tet_indices", "tet_materials", "spring_indices", "tet_poses", "tri_indices", "tri_poses",
+                      "tri_materials", "tri_areas", "tri_activations")}
+    x = lat.points.astype(np.float64)
+    tets = lat.tets.astype(np.int32).copy()
+    dm = np.stack([x[tets[:, k]] - x[tets[:, 0]] for k in (1, 2, 3)], axis=-1)
+    flip = np.linalg.det(dm) < 0
+    tets[flip, 1], tets[flip, 2] = tets[flip, 2].copy(), tets[flip, 1].copy()
+    dm = np.stack([x[tets[:, k]] - x[tets[:, 0]] for k in (1, 2, 3)], axis=-1)
+    n, e, t = len(x), len(lat.edges), len(tets)
+
+    def arr(a, dtype):
+        return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
+
+    model.particle_q = arr(x.astype(np.float32), wp.vec3)
+    model.particle_qd = arr(np.zeros((n, 3), np.float32), wp.vec3)
+    model.particle_mass = arr(np.full(n, mass, np.float32), wp.float32)
+    model.particle_inv_mass = arr(np.full(n, 1.0 / mass, np.float32), wp.float32)
+    model.particle_radius = arr(np.full(n, 0.1, np.float32), wp.float32)
+    model.particle_flags = arr(np.full(n, model.particle_flags.numpy()[0], np.int32), wp.int32)
+    model.particle_world = arr(np.zeros(n, np.int32), wp.int32)
+    model.particle_world_start = arr(np.array([0, n], np.int32), wp.int32)
+    rest = np.linalg.norm(x[lat.edges[:, 1]] - x[lat.edges[:, 0]], axis=1)
+    model.spring_indices = arr(lat.edges.astype(np.int32).ravel(), wp.int32)
+    model.spring_rest_length = arr(rest.astype(np.float32), wp.float32)
+    model.spring_stiffness = arr(np.full(e, 1000.0, np.float32), wp.float32)
+    model.spring_damping = arr(np.full(e, 0.8, np.float32), wp.float32)
+    model.spring_control = arr(np.zeros(e, np.float32), wp.float32)
+    model.tet_indices = arr(tets, wp.int32)
+    model.tet_poses = arr(np.linalg.inv(dm).astype(np.float32), wp.mat33)
+    model.tet_activations = arr(np.zeros(t, np.float32), wp.float32)
+    model.tet_materials = arr(np.tile(np.array([[k_mu, k_lambda, 0.0]], np.float32), (t, 1)), wp.float32)
+    # the surface triangles (warp_rheo's area terms) as Newton's membrane triangles: the 2-D rest frame of
+    # ``ModelBuilder.add_triangle``
+    tri = lat.tris.astype(np.int32)
+    qp, rp = x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]
+    nrm = np.cross(qp, rp)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    e1 = qp / np.linalg.norm(qp, axis=1, keepdims=True)
+    e2 = np.cross(nrm, e1)
+    d = np.stack([np.stack([np.sum(e1 * qp, 1), np.sum(e1 * rp, 1)], -1),
+                  np.stack([np.sum(e2 * qp, 1), np.sum(e2 * rp, 1)], -1)], 1)
+    f = len(tri)
+    model.tri_indices = arr(tri, wp.int32)
+    model.tri_poses = arr(np.linalg.inv(d).astype(np.float32), wp.mat22)
+    model.tri_activations = arr(np.zeros(f, np.float32), wp.float32)
+    model.tri_materials = arr(np.tile(np.array([tri_material], np.float32), (f, 1)), wp.float32)
+    model.tri_areas = arr((0.5 * np.linalg.det(d)).astype(np.float32), wp.float32)
+    model.tri_color = arr(np.ones((f, 3), np.float32), wp.vec3)
+    model.tri_opacity = arr(np.ones(f, np.float32), wp.float32)
+    model.particle_count, model.spring_count, model.tet_count, model.tri_count = n, e, t, f
+    for k, (dtype, ndim) in like.items():  # the layout this Newton version's kernels expect
+        a = getattr(model, k)
+        if (a.dtype, a.ndim) != (dtype, ndim):
+            raise RuntimeError(f"Newton's {k} is {dtype} of {ndim} dims here, not {a.dtype} of {a.ndim}")
+    return model
+
+
+def bench_newton(wp, n, device, min_seconds, build="arrays"):
+    """Newton's SolverSemiImplicit on the same lattice: its tets plus one spring per lattice edge. ``build``:
+    ``arrays`` (the lattice's own tets, any n) or ``grid`` (Newton's ``add_soft_grid``, its Python builder)."""
     import newton
 
     from warp_rheo.builder import build_lattice
 
     t0 = time.perf_counter()
-    b = newton.ModelBuilder()
     h = 0.6
-    density = PAPER_POINT_MASS / h**3
-    b.add_soft_grid(pos=wp.vec3(0.0, 0.5, 0.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=n - 1,
-                    dim_y=n - 1, dim_z=n - 1, cell_x=h, cell_y=h, cell_z=h, density=density, k_mu=1000.0,
-                    k_lambda=1000.0, k_damp=0.0)
     lat = build_lattice((n, n, n), h)
-    b.spring_indices.extend(lat.edges.ravel().tolist())
-    rest = np.linalg.norm(lat.points[lat.edges[:, 1]] - lat.points[lat.edges[:, 0]], axis=1)
-    b.spring_rest_length.extend(rest.tolist())
-    b.spring_stiffness.extend([1000.0] * len(rest))
-    b.spring_damping.extend([0.8] * len(rest))
-    b.spring_control.extend([0.0] * len(rest))
-    model = b.finalize(device=device)
+    if build == "arrays":
+        model = newton_model_from_arrays(newton, wp, lat, device, PAPER_POINT_MASS)
+    else:
+        b = newton.ModelBuilder()
+        density = PAPER_POINT_MASS / h**3
+        b.add_soft_grid(pos=wp.vec3(0.0, 0.5, 0.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0),
+                        dim_x=n - 1, dim_y=n - 1, dim_z=n - 1, cell_x=h, cell_y=h, cell_z=h, density=density,
+                        k_mu=1000.0, k_lambda=1000.0, k_damp=0.0)
+        b.spring_indices.extend(lat.edges.ravel().tolist())
+        rest = np.linalg.norm(lat.points[lat.edges[:, 1]] - lat.points[lat.edges[:, 0]], axis=1)
+        b.spring_rest_length.extend(rest.tolist())
+        b.spring_stiffness.extend([1000.0] * len(rest))
+        b.spring_damping.extend([0.8] * len(rest))
+        b.spring_control.extend([0.0] * len(rest))
+        model = b.finalize(device=device)
     model.particle_grid = None
     solver = newton.solvers.SolverSemiImplicit(model, enable_tri_contact=False)
     s0, s1 = model.state(), model.state()
@@ -164,14 +242,15 @@ def bench_newton(wp, n, device, min_seconds):
     per_two, reps = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
     return {"n": n, "build_seconds": build_s, "seconds_per_step": per_two / 2, "steps_timed": 2 * reps,
             "particles": model.particle_count, "springs": model.spring_count, "tets": model.tet_count,
-            "graph": graph is not None}
+            "graph": graph is not None, "build": build}
 
 
-def newton_in_subprocess(n, device, min_seconds, timeout):
+def newton_in_subprocess(n, device, min_seconds, timeout, build="arrays"):
     """Newton in a child process with a time limit (its first use compiles every Newton module)."""
     import subprocess
 
-    cmd = [sys.executable, __file__, "--newton-only", str(n), "--device", device, "--min-seconds", str(min_seconds)]
+    cmd = [sys.executable, __file__, "--newton-only", str(n), "--device", device, "--min-seconds", str(min_seconds),
+           "--newton-build", build]
     t0 = time.perf_counter()
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -223,7 +302,10 @@ def main(argv=None):
     p.add_argument("--out", default="tools/results/bench_lattice_cpu.json")
     p.add_argument("--min-seconds", type=float, default=0.5, help="time each size at least this long")
     p.add_argument("--newton", action="store_true", help="also time Newton's SolverSemiImplicit (if installed)")
-    p.add_argument("--newton-max", type=int, default=65, help="largest n for Newton (its builder loops in Python)")
+    p.add_argument("--newton-max", type=int, default=129, help="largest n for Newton")
+    p.add_argument("--newton-build", default="arrays", choices=("arrays", "grid"),
+                   help="Newton's model from the lattice's arrays (any n), or its add_soft_grid builder (Python "
+                        "loops: minutes at 65^3)")
     p.add_argument("--newton-timeout", type=float, default=300.0, help="seconds per Newton size, compile included")
     p.add_argument("--newton-only", type=int, metavar="N", help=argparse.SUPPRESS)
     p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"))
@@ -253,7 +335,8 @@ def main(argv=None):
 
     wp.config.log_level = wp.LOG_WARNING
     if args.newton_only:
-        print(json.dumps(bench_newton(wp, args.newton_only, wp.get_device(args.device), args.min_seconds)))
+        print(json.dumps(bench_newton(wp, args.newton_only, wp.get_device(args.device), args.min_seconds,
+                                      args.newton_build)))
         return
     from warp_rheo.io import machine_info
     from warp_rheo.sim import Simulator
@@ -277,7 +360,8 @@ def main(argv=None):
         r["steps_per_second"] = 1.0 / r["seconds_per_step"]
         ratio = ""
         if args.newton and n <= args.newton_max:
-            r["newton"] = newton_in_subprocess(n, args.device, args.min_seconds, args.newton_timeout)
+            r["newton"] = newton_in_subprocess(n, args.device, args.min_seconds, args.newton_timeout,
+                                              args.newton_build)
             if "seconds_per_step" in r["newton"]:
                 r["newton_over_warp_rheo"] = r["newton"]["seconds_per_step"] / r["seconds_per_step"]
                 ratio = f"{r['newton_over_warp_rheo']:.2f}"
