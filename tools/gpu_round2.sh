@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Round 2's GPU measurements in one device call (after .devx1's part0 was copied, see tools/device_bundle.sh),
 # most wanted first, each step skipped once BUDGET seconds (default 560) have gone: the CUDA tests of the contact
-# rules, the tools and the objects; the before/after step times of this tree and an earlier one (.devbase) at 65^3
-# and 129^3 (lattice, then fused); the mesh-object benchmark (a ~2 M-cell organ against a box of the same cells);
-# the CUDA step-path tests. Results in $OUT/res.tgz, saved after every step. Carry: .devx2, .devbase, .whl.
+# rules, the tools, the objects and cutting; the before/after step times of this tree and an earlier one (.devbase) at
+# 65^3 and 129^3 (lattice); the mesh-object benchmark (a ~2 M-cell organ against a box of the same cells); every
+# example scene through the CLI; the cutting overhead; the fused before/after; the CUDA step-path tests. Results in $OUT/res.tgz, saved after every step. Carry: .devx2, .devbase, .whl.
 set -u
 T0=$(date +%s); BUDGET=${BUDGET:-560}
 left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
@@ -27,10 +27,22 @@ bl() {  # version path sizes
 }
 t contact 110 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
   tests/test_shapes.py tests/test_cutting.py -k "cuda or CUDA or gpu"
-bl new lattice 65,129; bl base lattice 65,129; bl new fused 65,129; bl base fused 65,129
+bl new lattice 65,129; bl base lattice 65,129
 if [ $(left) -gt 80 ]; then
   PYTHONPATH=$NEW:/tmp/site timeout $(( $(left) - 10 )) python3 tools/bench_shapes.py --device cuda:0 \
     --organ-cells ${ORGAN_CELLS:-210} --out $R/bench_shapes_gpu.json > $R/bench_shapes.txt 2>&1
   echo "shapes rc $?"; tail -5 $R/bench_shapes.txt; save
 fi
+# each example scene as a user runs it, on the GPU (the CLI's own line: steps, rate)
+for sc in paper_sphere_drop organ_drop torus_drop pudding_drop stack_drop capsule_drop cut_box column_collapse; do
+  [ $(left) -gt 30 ] || break
+  PYTHONPATH=$NEW:/tmp/site timeout 25 python3 -m warp_rheo run scenes/$sc.toml --device cuda:0 --quiet \
+    --out /tmp/run_$sc > $R/run_$sc.txt 2>&1; echo "run $sc rc $? $(tail -1 $R/run_$sc.txt)"
+  cp /tmp/run_$sc/summary.json $R/run_$sc.summary.json 2>/dev/null
+done; save
+if [ $(left) -gt 70 ]; then
+  PYTHONPATH=$NEW:/tmp/site timeout 60 python3 tools/bench_cut.py --device cuda:0 --sizes 17 33 65 --rounds 5 \
+    --out $R/bench_cut_gpu.json > $R/bench_cut.txt 2>&1; echo "cut rc $?"; tail -5 $R/bench_cut.txt; save
+fi
+bl new fused 65,129; bl base fused 65,129
 t paths 120 tests/test_step_paths.py -k cuda
