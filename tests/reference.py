@@ -411,6 +411,33 @@ def sample_bilinear(img, u, v):
     return top * (1.0 - fi) + bottom * fi
 
 
+
+class FaceImages:
+    """One image per face: ``images[tri_image[f]]`` for face f (objects with their own texture images)."""
+
+    def __init__(self, images, tri_image):
+        self.images = list(images)
+        self.tri_image = np.asarray(tri_image, dtype=np.int64)
+
+
+def sample_face(img, f, u, v):
+    """:func:`sample_bilinear` of face f's image (f an index, or an index array matching u and v)."""
+    if not isinstance(img, FaceImages):
+        return sample_bilinear(img, u, v)
+    f = np.asarray(f)
+    if f.ndim == 0:
+        return sample_bilinear(img.images[img.tri_image[f]], u, v)
+    u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    which = img.tri_image[f]
+    out = None
+    for k in np.unique(which):
+        sel = which == k
+        val = sample_bilinear(img.images[k], u[sel], v[sel])
+        if out is None:
+            out = np.empty(u.shape + val.shape[1:])
+        out[sel] = val
+    return out
+
 def decode_normal(rgb):
     """Tangent-space normal from (bilinearly filtered) raw RGB: normalize((rgb - 128) / 127)."""
     return _unit((np.asarray(rgb, dtype=np.float64) - 128.0) / 127.0)
@@ -636,7 +663,8 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     if use_h:
         sel = inside & tri_textured
         if sel.any():
-            delta[sel] = h_max * (255.0 - sample_bilinear(height_img, uv_c[sel, 0], uv_c[sel, 1])) / 255.0
+            delta[sel] = h_max * (255.0 - sample_face(height_img, np.flatnonzero(sel), uv_c[sel, 0],
+                                                         uv_c[sel, 1])) / 255.0
     c_low = c - delta[:, None] * n
     candidates = np.flatnonzero(inside & (dist + delta > 0.0))  # (p - c') . n > 0
 
@@ -684,7 +712,7 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
 
     def mapped_normal(f, uv, base):
         """Normal-mapped contact normal at uv in triangle f's tangent frame, orthonormalised against base."""
-        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        nt = decode_normal(sample_face(normal_img, f, uv[0], uv[1]))
         tangent, bitangent = tangent_frame(p0[f], p1[f], p2[f], tri_uv[f], base)
         nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * base
         return nc / np.linalg.norm(nc)
@@ -734,7 +762,7 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
             else:
                 base, s = pnormal / np.linalg.norm(pnormal), 0.0
             uv = w_all[first] @ tri_uv[first]
-            d_low = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0 if use_h else 0.0
+            d_low = h_max * (255.0 - float(sample_face(height_img, first, uv[0], uv[1]))) / 255.0 if use_h else 0.0
             if s + d_low <= 0.0 or (s < 0.0 and not centre_inside):
                 continue  # behind the lowered surface, or behind the surface but outside the object
             nc = mapped_normal(first, uv, base) if use_n else base
@@ -851,7 +879,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     def contact_normal(f, n, uv):
         if not (use_n and tri_textured[f]):
             return n
-        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        nt = decode_normal(sample_face(normal_img, f, uv[0], uv[1]))
         tangent, bitangent = tangent_frame(*x[tris[f]], tri_uv[f], n)
         nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n
         return nc / np.linalg.norm(nc)
@@ -881,7 +909,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         uv = bary @ tri_uv[f]
         delta = 0.0
         if use_h and inside and tri_textured[f]:
-            delta = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0
+            delta = h_max * (255.0 - float(sample_face(height_img, f, uv[0], uv[1]))) / 255.0
         return p, n, dist, c, bary, inside and dist + delta > 0.0, uv, delta
 
     # pruning only: a feature within the radius of the segment has a corner within the radius plus the longest
@@ -1106,6 +1134,38 @@ def _load_textures(scene, scene_path):
     return height, cv2.cvtColor(normal, cv2.COLOR_BGR2RGB)
 
 
+def _object_entries(scene_path) -> list[dict]:
+    with open(scene_path, "rb") as fh:
+        return list(tomllib.load(fh).get("objects", []))
+
+
+def _object_textures(scene, scene_path, entries, lat):
+    """FaceImages of each kind: a face reads its object's own image (the entry's ``texture`` table) or the
+    scene's."""
+    import cv2
+
+    base = Path(scene_path).resolve().parent
+    tex = scene["texture"]
+    tri_object = np.asarray(lat["tri_object"])
+    out = []
+    for key, flag in (("height_map", cv2.IMREAD_GRAYSCALE), ("normal_map", cv2.IMREAD_COLOR)):
+        images, cache = [], {}
+        for e in entries:
+            path = (e.get("texture") or {}).get(key) or tex[key]
+            if path is None:
+                images.append(None)
+                continue
+            path = str(base / path)
+            if path not in cache:
+                img = cv2.imread(path, flag)
+                if img is None:
+                    raise FileNotFoundError(path)
+                cache[path] = img if flag == cv2.IMREAD_GRAYSCALE else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            images.append(cache[path])
+        out.append(FaceImages(images, tri_object) if any(im is not None for im in images) else None)
+    return tuple(out)
+
+
 def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_step=None, lattice=None):
     """Run a scene in float64 with the semi-implicit Euler of MODEL.md section 6.
 
@@ -1182,7 +1242,14 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
         if unknown:
             raise ValueError(f"unknown texture faces {sorted(unknown)}")
         textured = np.isin(lat["tri_face"], list(tex["faces"]))
-        height_img, normal_img = textures if textures is not None else _load_textures(scene, scene_path)
+        entries = _object_entries(scene_path)
+        if entries and "tri_object" in lat:  # [[objects]]: each its own texture switch and, maybe, images
+            on = np.array([bool(e.get("textured", True)) for e in entries])
+            textured &= on[np.asarray(lat["tri_object"])]
+        if entries and any(e.get("texture") for e in entries):
+            height_img, normal_img = _object_textures(scene, scene_path, entries, lat)
+        else:
+            height_img, normal_img = textures if textures is not None else _load_textures(scene, scene_path)
 
     sphere_on = bool(sph["enabled"])
     ps = np.asarray(sph["position"], dtype=np.float64).copy()

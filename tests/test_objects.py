@@ -145,3 +145,92 @@ def test_an_object_too_large_is_one_line_before_allocating():
     with pytest.raises(MemoryLimitError, match="3000x3000x3000"):
         wr.Simulator(wr.scene_from_dict({"objects": [{"points_per_side": [3000, 3000, 3000]},
                                                      {"center": [5.0, 0.0, 0.0]}]}), device="cpu")
+
+
+def _second_texture(tmp_path):
+    """Another image pair of the paper texture's size (its height map turned a quarter, a normal map tilted)."""
+    from warp_rheo.textures import load_height_map, load_normal_map, save_png
+
+    h = load_height_map(ROOT / "textures" / "paper_slope_height.png")
+    n = load_normal_map(ROOT / "textures" / "paper_slope_normal.png")
+    save_png(tmp_path / "h2.png", np.ascontiguousarray(np.rot90(h)))
+    n2 = n.astype(np.int64)
+    n2[..., 0] = 255 - n2[..., 0]  # the R (u) tilt mirrored
+    save_png(tmp_path / "n2.png", np.ascontiguousarray(np.flipud(n2).astype(np.uint8)))
+    return tmp_path / "h2.png", tmp_path / "n2.png"
+
+
+def own_texture_scene(tmp_path, precision="float64", which=(None, "second")):
+    """The stack with each object's own images: ``which`` per object None (the scene's) or "second"."""
+    h2, n2 = _second_texture(tmp_path)
+    text = STACK.format(precision=precision, textured="true", root=ROOT)
+    parts = text.split("[[objects]]")
+    for k, w in enumerate(which):
+        if w == "second":
+            parts[k + 1] = parts[k + 1].rstrip("\n") + f'\ntexture = {{ height_map = "{h2}", normal_map = "{n2}" }}\n'
+    p = tmp_path / "own.toml"
+    p.write_text("[[objects]]".join(parts))
+    return p
+
+
+@pytest.mark.parametrize("which", [(None, "second"), ("second", None)])
+def test_textures_per_object_match_reference(tmp_path, which):
+    """Each object reads its own images (docs/model.md §5.12): the kernels' atlas of the two image pairs = the
+    float64 reference sampling each object's image by itself, and the pudding's own texture changes the drop."""
+    path = own_texture_scene(tmp_path, which=which)
+    scene = wr.load_scene(path)
+    steps = 480  # the sphere meets the pudding at ~0.42 s
+    sim = wr.Simulator(scene, device="cpu", path="fused")
+    assert sim.model.height_map.shape[0] > 256  # two bands
+    lat = sim.model.lattice
+    r = ref.simulate(path, steps=steps, lattice=reference_objects(lat, scene))
+    q = sim.run(steps).sphere_q[:, 0, 0]
+    np.testing.assert_allclose(q, r["sphere"][:, :3], atol=1e-9)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9)
+    same = wr.Simulator(wr.load_scene(stack_scene(tmp_path, textured=True)), device="cpu", path="fused")
+    differs = np.abs(same.run(steps).sphere_q[:, 0, 0] - q).max()
+    assert (differs > 1e-4) == (which[1] == "second")  # the sphere lands on the pudding (object 1)
+
+
+def test_textures_per_object_bad_input(tmp_path):
+    h2, n2 = _second_texture(tmp_path)
+    with pytest.raises(wr.SceneError, match=r"objects\[1\].texture.bump"):
+        wr.scene_from_dict({"objects": [{}, {"texture": {"bump": str(h2)}}]})
+    with pytest.raises(wr.SceneError, match=r"objects\[0\].texture.height_map: file not found"):
+        wr.scene_from_dict({"objects": [{"texture": {"height_map": str(tmp_path / "none.png"),
+                                                     "normal_map": str(n2)}}]})
+    with pytest.raises(wr.SceneError, match=r"objects\[1\].texture.height_map: required"):
+        wr.scene_from_dict({"objects": [{"texture": {"height_map": str(h2), "normal_map": str(n2)}},
+                                        {"center": [4.0, 0.0, 0.0]}]})
+    small = tmp_path / "small.png"
+    from warp_rheo.textures import save_png
+
+    save_png(small, np.full((64, 64), 200, np.uint8))
+    scene = wr.scene_from_dict({"texture": {"height_map": str(ROOT / "textures" / "paper_slope_height.png"),
+                                            "normal_map": str(n2)},
+                                "objects": [{}, {"center": [4.0, 0.0, 0.0], "texture": {"height_map": str(small)}}]})
+    from warp_rheo.textures import TextureError
+
+    with pytest.raises(TextureError, match="height maps differ in size"):
+        wr.Simulator(scene, device="cpu")
+
+
+def test_textures_per_object_stage(tmp_path):
+    """The stage of a run with textures per object shows the atlas at the atlas uv and re-runs the same."""
+    import subprocess
+    import sys
+
+    from pxr import Usd, UsdGeom
+
+    path = own_texture_scene(tmp_path, precision="float32")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "warp_rheo", "-q", "run", *a], capture_output=True,  # noqa: E731
+                                    text=True, timeout=300)
+    r1 = run(str(path), "--steps", "60", "--out", str(tmp_path / "a"), "--usd", str(tmp_path / "a" / "s.usdc"))
+    assert r1.returncode == 0, r1.stderr
+    assert (tmp_path / "a" / "s_atlas_height.png").is_file() and (tmp_path / "a" / "s_atlas_normal.png").is_file()
+    stage = Usd.Stage.Open(str(tmp_path / "a" / "s.usdc"))
+    st = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Object/Surface")).GetPrimvar("st").Get()
+    assert max(v[1] for v in st) < 1.0 and min(v[1] for v in st) >= 0.0
+    r2 = run(str(tmp_path / "a" / "s.usdc"), "--steps", "60", "--out", str(tmp_path / "b"))
+    assert r2.returncode == 0, r2.stderr
+    assert (tmp_path / "a" / "sphere.csv").read_text() == (tmp_path / "b" / "sphere.csv").read_text()

@@ -8,6 +8,7 @@ between worlds and [1, ...] (broadcast) when every world shares them. A single r
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,7 @@ from .builder import Lattice, build_lattice, row_edge_a0, surface_adjacency, wor
 from .kernels.common import NEAREST_NONE_D2, NEAREST_NONE_TRI, NO_FAILURE, types
 from .kernels.features import Features
 from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, object_images
 
 __all__ = ["Model", "State", "Features", "build_model", "STRUCTURAL_KEYS"]
 
@@ -318,13 +319,85 @@ def _stack(rows: list[np.ndarray]) -> np.ndarray:
     return np.stack(rows)
 
 
-def _load_images(tex, scalar):
+def _load_images(tex, scalar=None):
     from .textures import load_height_map, load_normal_map
 
     height = load_height_map(tex.height_map) if tex.use_height and tex.height_map else np.full((1, 1), 255, np.uint8)
     normal = (load_normal_map(tex.normal_map) if tex.use_normal and tex.normal_map
               else np.full((1, 1, 3), (128, 128, 255), np.uint8))
     return height.astype(np.float64), normal.astype(np.float64)
+
+
+def image_bands(scene: Scene) -> list[tuple]:
+    """The distinct (height map, normal map) pairs of the textured objects, in order: one band each in the
+    atlas of :func:`texture_atlas` (one pair: no atlas)."""
+    per_object = object_images(scene)
+    textured = [o.as_dict().get("textured", True) for o in scene.objects]
+    return list(dict.fromkeys(p for p, t in zip(per_object, textured) if t)) or [per_object[0]]
+
+
+def texture_atlas(scene: Scene, lat: Lattice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(height, normal, tri_uv) for the device: where the objects bring their own images, one atlas image of each
+    kind holding every distinct image pair as a band of rows, and each face's uv moved into its object's band.
+
+    The kernels then sample one image as before (docs/model.md §5.12). A band is its image with ``g`` rows above
+    and below repeating its edge rows, ``g`` chosen so that a band is the same fraction of both atlases
+    (``g_h / H_h = g_n / H_n``): one uv then addresses both, and a lookup anywhere in ``[0, 1]`` of the object's
+    uv reads only its own image, clamped to its edge texels exactly as the image alone would be. Every height
+    map must have one size and every normal map one size. Without images per object: the scene's images and uv,
+    unchanged."""
+    from .textures import TextureError, load_height_map, load_normal_map
+
+    per_object = object_images(scene)
+    textured = [o.as_dict().get("textured", True) for o in scene.objects]
+    pairs = image_bands(scene)
+    uv = lat.tri_uv.astype(np.float64)
+    loaders = (load_height_map, load_normal_map)
+    blank = (np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0)))
+    if len(pairs) == 1:
+        return (*(loaders[k](pairs[0][k]).astype(np.float64) if pairs[0][k] is not None else blank[k]
+                  for k in (0, 1)), uv)
+    # a map kind is on for every textured object or for none (scene.py checks each has its images)
+    images = [[loaders[k](p[k]) if p[k] is not None else None for k in (0, 1)] for p in pairs]
+    sizes = []
+    for k, what in ((0, "height"), (1, "normal")):
+        shapes = {im[k].shape[:2] for im in images if im[k] is not None}
+        if len(shapes) > 1:
+            listed = ", ".join(f"{w}x{h}" for h, w in sorted(shapes))
+            raise TextureError(f"the objects' {what} maps differ in size ({listed}): textures per object need one "
+                               "size of each kind")
+        sizes.append(shapes.pop()[0] if shapes else None)
+    rows = [h for h in sizes if h is not None]
+    d = math.gcd(*rows)
+    bands = len(pairs)
+
+    def atlas(k):
+        if sizes[k] is None:
+            return blank[k]
+        g = sizes[k] // d
+        out = []
+        for im in images:
+            out += [np.repeat(im[k][:1], g, 0), im[k], np.repeat(im[k][-1:], g, 0)]
+        return np.concatenate(out).astype(np.float64)
+
+    height, normal = atlas(0), atlas(1)
+    # band b's image starts at row b (H + 2 g) + g of (H + 2 g) bands rows: as fractions of the atlas, with
+    # g / H = 1 / d, the same in both
+    ref = rows[0]
+    g = ref // d
+    tri_object = getattr(lat, "tri_object", None)
+    tri_object = np.zeros(len(lat.tris), np.int64) if tri_object is None else np.asarray(tri_object)
+    band_of_object = np.array([pairs.index(p) if t else 0 for p, t in zip(per_object, textured)])
+    band = band_of_object[tri_object]
+    v = uv[..., 1]
+    outside = np.any((v < -1e-9) | (v > 1.0 + 1e-9), axis=1) & np.asarray(textured)[tri_object]
+    if outside.any():
+        bad = int(tri_object[np.flatnonzero(outside)[0]])
+        raise TextureError(f"objects[{bad}]: texture coordinates outside [0, 1] (textures per object need each "
+                           f"object's uv inside its image)")
+    top = (band[:, None] * (ref + 2 * g) + g + (1.0 - v) * ref) / (bands * (ref + 2 * g))
+    uv[..., 1] = 1.0 - top
+    return height, normal, uv
 
 
 def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar, device) -> dict:
@@ -626,7 +699,12 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     arr.update({k: rest[k] for k in ("edge_indices", "edge_rest_voigt_length", "tri_indices", "tri_rest_area",
                                      "tri_rest_grad", "tet_indices", "tet_rest_volume", "tet_rest_grad",
                                      "particle_inv_mass")})
-    put("tri_uv", lat.tri_uv.astype(np_scalar), vec2)
+    if feat.textured:
+        height, normal, tri_uv = texture_atlas(s0, lat)
+    else:
+        height, normal = np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0))
+        tri_uv = lat.tri_uv
+    put("tri_uv", tri_uv.astype(np_scalar), vec2)
     R = roles(scalar)
     world_rows = [_world_param_row(x) for x in scenes]
     wparams = _struct_rows(R.WorldParams, WORLD_PARAM_NAMES,
@@ -658,10 +736,6 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         table[name] = mat[..., j]
     put("material_params", table, R.MaterialParams)
     put("svert_object", objects[surf["svert"]] if objects is not None else np.zeros(1, np.int32), wp.int32)
-    if feat.textured:
-        height, normal = _load_images(s0.texture, scalar)
-    else:
-        height, normal = np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0))
     put("height_map", height.astype(np_scalar), scalar)
     put("normal_map", normal.astype(np_scalar), vec3)
 

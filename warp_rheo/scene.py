@@ -202,13 +202,9 @@ class Scene:
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Every value, defaults filled in, paths as strings: what USD stages and summaries record."""
-        def plain(table):
-            return {k: (str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v))
-                    for k, v in table.items()}
-
-        out = {name: plain(table) for name, table in self._values.items()}
+        out = {name: _plain_table(table) for name, table in self._values.items()}
         if self._objects is not None:
-            out["objects"] = [plain(t) for t in self._objects]
+            out["objects"] = [_plain_table(t) for t in self._objects]
         return out
 
     def flat(self) -> dict[str, Any]:
@@ -223,11 +219,29 @@ class Scene:
         return _validate(raw, self.path)
 
 
+def _plain(v):
+    """A value as TOML/JSON writes it: paths as strings, tuples as lists, tables (an object's own material or
+    images) value by value."""
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, tuple):
+        return list(v)
+    if isinstance(v, dict):
+        return _plain_table(v)
+    return v
+
+
+def _plain_table(table: dict) -> dict:
+    return {k: _plain(v) for k, v in table.items()}
+
+
 def plain_items(table: dict):
-    return [(k, str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v)) for k, v in table.items()]
+    return list(_plain_table(table).items())
 
 
-OBJECT_ENTRY_KEYS = ("textured", "material")  # keys an [[objects]] entry has beyond [object]'s
+OBJECT_ENTRY_KEYS = ("textured", "material", "texture")  # keys an [[objects]] entry has beyond [object]'s
+# the [texture] keys an [[objects]] entry may set for itself (its own images; the rest of [texture] is shared)
+OBJECT_TEXTURE_KEYS = ("height_map", "normal_map")
 # the [material] keys an [[objects]] entry may set for itself (the others fix the kernels: one for all objects)
 OBJECT_MATERIAL_KEYS = ("kv", "cv", "cd", "a0", "k_area", "k_volume")
 
@@ -244,6 +258,7 @@ def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] 
         table = dict(values["object"])
         table["textured"] = True
         table["material"] = {k: values["material"][k] for k in OBJECT_MATERIAL_KEYS}
+        table["texture"] = {k: None for k in OBJECT_TEXTURE_KEYS}  # None: the scene's [texture] image
         for key, value in entry.items():
             where = f"objects[{i}].{key}"
             if key == "textured":
@@ -261,6 +276,16 @@ def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] 
                     table["material"][mk] = _check_field(f"{where}.{mk}", SCHEMA["material"][mk], mv, base)
                 if table["material"]["kv"] == 0 and table["material"]["cv"] == 0:
                     raise SceneError(f"{where}.kv, {where}.cv: an edge needs kv > 0 or cv > 0")
+                continue
+            if key == "texture":
+                if not isinstance(value, dict):
+                    raise SceneError(f"{where}: expected a table of {', '.join(OBJECT_TEXTURE_KEYS)}")
+                for tk, tv in value.items():
+                    if tk not in OBJECT_TEXTURE_KEYS:
+                        raise SceneError(f"unknown scene key '{where}.{tk}' (an object's own images: "
+                                         f"{', '.join(OBJECT_TEXTURE_KEYS)}; the rest of [texture] is shared)")
+                    if tv is not None:  # (a stage's record of an entry writes the scene's as null)
+                        table["texture"][tk] = _check_field(f"{where}.{tk}", SCHEMA["texture"][tk], tv, base)
                 continue
             if key not in SCHEMA["object"]:
                 raise SceneError(f"unknown scene key '{where}' (keys of an [[objects]] entry: "
@@ -399,22 +424,66 @@ def _validate(raw: dict, path: Path | None) -> Scene:
         for key, f in fields.items():
             table[key] = _check_field(f"{section}.{key}", f, given[key], base) if key in given else f.default
         values[section] = table
-    # textures given in a scene file default to enabled, as a user would expect
-    if "texture" in raw and "enabled" not in raw["texture"]:
-        values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"])
-    _cross_checks(values)
+    # textures given in a scene file default to enabled, as a user would expect (an object's own images too)
+    own_images = _objects_with_images(raw)
+    if "enabled" not in raw.get("texture", {}) and ("texture" in raw or own_images):
+        values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"]
+                                            or own_images)
+    _cross_checks(values, images_per_object=bool(own_images))
     objects = _validate_objects(raw, values, base)
+    if own_images:
+        _check_object_images(values["texture"], objects)
     if objects is None:  # (with [[objects]], [object] is only the entries' defaults)
         _check_object("object", values["object"], set())
     return Scene(values, path, raw, objects)
 
 
-def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
+def object_images(scene: Scene) -> list[tuple]:
+    """Each object's (height map, normal map) paths as its textured faces use them: its own
+    (``[[objects]] texture``) over the scene's ``[texture]`` ones, None for a map that is off."""
+    tex = scene.texture
+    out = []
+    for o in scene.objects:
+        own = o.as_dict().get("texture") or {}
+        out.append(tuple((own.get(k) or getattr(tex, k)) if getattr(tex, "use_" + k.split("_")[0]) else None
+                         for k in ("height_map", "normal_map")))
+    return out
+
+
+def _objects_with_images(raw: dict) -> list[int]:
+    """The [[objects]] entries that give their own texture images."""
+    entries = raw.get("objects")
+    if not isinstance(entries, list):
+        return []
+    return [i for i, e in enumerate(entries) if isinstance(e, dict) and isinstance(e.get("texture"), dict)
+            and any(e["texture"].get(k) is not None for k in OBJECT_TEXTURE_KEYS)]
+
+
+def _check_object_images(tex: dict, objects: list[dict]) -> None:
+    """Every textured object has the images the scene uses, its own or [texture]'s (docs/model.md §5.12)."""
+    if not tex["enabled"]:
+        return
+    for i, o in enumerate(objects):
+        if not o["textured"]:
+            continue
+        for key in OBJECT_TEXTURE_KEYS:
+            if not tex["use_" + key.split("_")[0]]:
+                continue
+            p = o["texture"][key] or tex[key]
+            if p is None:
+                raise SceneError(f"objects[{i}].texture.{key}: required (the object is textured and [texture] has "
+                                 f"no {key}); or set objects[{i}].textured = false")
+            if not p.is_file():
+                where = f"objects[{i}].texture.{key}" if o["texture"][key] else f"texture.{key}"
+                raise SceneError(f"{where}: file not found: {p}")
+
+
+def _cross_checks(v: dict[str, dict[str, Any]], images_per_object: bool = False) -> None:
     tex = v["texture"]
     if tex["enabled"]:
-        if tex["use_height"] and tex["height_map"] is None:
+        if tex["use_height"] and tex["height_map"] is None and not images_per_object:
             raise SceneError("texture.height_map: required when texture.enabled and texture.use_height are true")
-        if tex["use_normal"] and tex["normal_map"] is None:
+        if tex["use_normal"] and tex["normal_map"] is None and not images_per_object:
             raise SceneError("texture.normal_map: required when texture.enabled and texture.use_normal are true")
         for key in ("height_map", "normal_map"):
             p = tex[key]

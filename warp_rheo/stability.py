@@ -185,14 +185,14 @@ def _estimate_objects(scene: Scene, method: str, integrator: str) -> StabilityEs
     """Several objects (``[[objects]]``): each estimated as the scene's only object (its lattice, masses and own
     material; the sphere and floor as given), the terms of all of them, each named by its object. The
     object-object contact is taken as the sphere contact's penalty is (not added on top: a known limit)."""
-    from .scene import scene_from_dict
+    from .scene import OBJECT_ENTRY_KEYS, scene_from_dict
 
     terms, extra, first = [], {}, None
     for i, o in enumerate(scene.objects):
         tables = scene.to_dict()
         tables.pop("objects", None)
         entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in o.as_dict().items()
-                 if k not in ("textured", "material") and v is not None}
+                 if k not in OBJECT_ENTRY_KEYS and v is not None}
         tables["object"] = entry
         tables["material"].update(o.material)
         est = estimate_dt(scene_from_dict(tables, scene.path), method=method, integrator=integrator)

@@ -233,6 +233,13 @@ def _stage_spec(sim, path: Path, every: int, world: int, split: bool) -> dict:
             "sphere_names": list(sim.model.sphere_names), "rest": _rest_points(sim, world),
             "lattice": {"edges": lat.edges, "tris": lat.tris, "tets": lat.tets, "tri_uv": lat.tri_uv,
                         "tri_face": lat.tri_face}}
+    from .model import image_bands, texture_atlas
+
+    if sim.model.features.textured and len(image_bands(scene)) > 1:
+        # objects with their own images: the material shows the kernels' atlas of them, at the atlas uv
+        height, normal, uv = texture_atlas(scene, lat)
+        spec["atlas"] = {"height": height.astype(np.uint8), "normal": normal.astype(np.uint8)}
+        spec["lattice"]["tri_uv"] = uv
     if sim.model.features.fracture:  # every tet face, for the surface of the active tets (docs/cutting.md)
         from .fracture import topology
 
@@ -606,6 +613,15 @@ class _StageWriter:
         self.rows = int(np.clip(_BLOCK_BYTES // max(64 * len(self.edges), 1), 1, _AUTHOR_ROWS))
         self.rate = 1.0 / (self.every * scene.dt)
         self.tex = _copy_textures(scene, path)
+        shown = dict(self.tex)
+        if spec.get("atlas"):  # textures per object: the images the material shows (the scene keeps its own)
+            from .textures import save_png
+
+            for key, role in (("height_map", "height"), ("normal_map", "normal")):
+                if getattr(scene.texture, f"use_{role}"):
+                    dst = path.parent / f"{path.stem}_atlas_{role}.png"
+                    save_png(dst, spec["atlas"][role])
+                    shown[key] = f"./{dst.name}"
 
         self.root = Sdf.Layer.CreateAnonymous(path.suffix)  # held here: it outlives the stages opened on it
         stage = Usd.Stage.Open(self.root)
@@ -617,7 +633,7 @@ class _StageWriter:
         root = UsdGeom.Xform.Define(stage, WORLD)
         stage.SetDefaultPrim(root.GetPrim())
         _author_scene(root.GetPrim(), scene, self.tex)
-        looks = _author_materials(stage, scene, self.tex, spec["sphere_names"])
+        looks = _author_materials(stage, scene, shown, spec["sphere_names"])
         sampled = _author_object(stage, spec["lattice"], scene, looks)
         for k, op in enumerate(_author_spheres(stage, spec["sphere_names"], scene, looks)):
             sampled[f"sphere{k}"] = op
