@@ -94,11 +94,11 @@ def time_steps(step, sync, min_seconds: float) -> tuple[float, int]:
         k = max(2 * k, int(k * min_seconds / max(dt, 1e-6) * 1.2))
 
 
-def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None):
+def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None, sphere=True):
     from warp_rheo.sim import Simulator
 
     t0 = time.perf_counter()
-    scene = lattice_scene(n)
+    scene = lattice_scene(n, sphere=sphere)
     sim = Simulator(scene, device=device, path=path, lattice_segment=segment)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
@@ -309,6 +309,8 @@ def main(argv=None):
     p.add_argument("--newton-timeout", type=float, default=300.0, help="seconds per Newton size, compile included")
     p.add_argument("--newton-only", type=int, metavar="N", help=argparse.SUPPRESS)
     p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"))
+    p.add_argument("--no-sphere", action="store_true",
+                   help="no sphere (and so no contact kernels): the element set Newton's model has")
     p.add_argument("--segment", type=int, default=None,
                    help="lattice path: cells a thread walks along z (default: the Simulator's)")
     p.add_argument("--max-registers", type=int, default=None,
@@ -352,7 +354,8 @@ def main(argv=None):
     print(f"{'n':>5} {'points':>9} {'edges':>10} {'tets':>10} {'ms/step':>9} {'steps/s':>10} {'MB/step':>8} "
           f"{'GB/s':>7} {'%copy':>6} {'build s':>7} {'newton x':>8}")
     for n in [int(s) for s in args.sizes.split(",")]:
-        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path, args.segment)
+        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path, args.segment, sphere=not args.no_sphere)
+        r["sphere"] = not args.no_sphere
         b = least_bytes(r, r["path"])
         r["least_bytes_per_step"] = b
         r["achieved_bandwidth"] = b["total"] / r["seconds_per_step"]
