@@ -160,7 +160,7 @@ def roles(scalar) -> SimpleNamespace:
         face_tets: wp.array2d(dtype=wp.int32)  # [FF, 2] the one or two tets of each tet face (-1: none)
         face_tri: wp.array(dtype=wp.int32)  # [FF] the boundary surface triangle of each tet face (-1: interior)
         face_side: wp.array2d(dtype=wp.int32)  # [W, FF] 1: on the active surface, wound as declared; -1: reversed
-        blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses
+        blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses, 3: keyed
         blade_set: wp.array2d(dtype=vec3)  # [W, 2] the pose set_blade gave (a, b) [m]
         blade_last: wp.array2d(dtype=vec3)  # [W, 2] the pose at the start of the current step [m]
         blade_used: wp.array2d(dtype=vec3)  # [W, 2] the pose at its end (the next step's blade_last) [m]
@@ -170,6 +170,8 @@ def roles(scalar) -> SimpleNamespace:
         blade_start: scalar  # [s] the blade moves from here ...
         blade_stop: scalar  # [s] ... to here (stop <= start: for ever)
         step_dt: scalar  # [s] one step (all substeps)
+        blade_keys: wp.array2d(dtype=scalar)  # [K, 7] a keyed blade's (t, a, b) rows [s, m] (blade_mode 3; else [1, 7])
+        cut_energy: wp.array2d(dtype=scalar)  # [W, 2] energy of the elements cut in step n, in slot n % 2 [J]
 
     @wp.struct
     class Bodies:

@@ -1026,7 +1026,8 @@ SCENE_DEFAULTS = {
     # fracture and cutting (issue 21; docs/cutting.md)
     "fracture": {"enabled": False, "max_strain": 0.0, "max_plastic": 0.0},
     "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
-              "start": 0.0, "stop": 0.0},
+              "start": 0.0, "stop": 0.0, "keys": []},
+    "haptic": {"tool": "pointer", "cut_window": 0.01},
 }
 
 
@@ -1047,7 +1048,21 @@ def segment_crosses_triangle(p, q, a, b, c):
 
 
 def blade_at(blade, t):
-    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped)."""
+    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped).
+    A keyed blade (``keys``: rows t, ax, ay, az, bx, by, bz): the first key's pose before it, the last's after it,
+    linear in between."""
+    keys = blade.get("keys") or []
+    if len(keys):
+        k = np.asarray(keys, dtype=np.float64)
+        if t <= k[0, 0]:
+            row = k[0, 1:]
+        elif t >= k[-1, 0]:
+            row = k[-1, 1:]
+        else:
+            j = int(np.nonzero(k[:, 0] <= t)[0][-1])
+            s = (t - k[j, 0]) / (k[j + 1, 0] - k[j, 0])
+            row = k[j, 1:] + s * (k[j + 1, 1:] - k[j, 1:])
+        return row[:3].copy(), row[3:].copy()
     tau = max(t - float(blade["start"]), 0.0)
     if float(blade["stop"]) > float(blade["start"]):
         tau = min(tau, float(blade["stop"]) - float(blade["start"]))
@@ -1066,13 +1081,30 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
         broken |= np.abs(length - rest_x0) >= float(fracture["max_strain"]) * rest_x0
     if fracture["enabled"] and float(fracture["max_plastic"]) > 0.0:
         broken |= np.abs((1.0 - a) * length - rest_d0) >= float(fracture["max_plastic"]) * rest_x0
+    cut = np.zeros(len(edges), dtype=bool)
     if blade_poses is not None:
         a0, b0, a1, b1 = blade_poses
-        for e in np.nonzero(edge_on & ~broken)[0]:
+        for e in np.nonzero(edge_on)[0]:
             p, q = x[edges[e, 0]], x[edges[e, 1]]
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
-                broken[e] = True
-    edge_on &= ~broken
+                cut[e] = True
+    edge_on &= ~(broken | cut)
+    return cut
+
+
+def cut_energy(x, a, edges, rest_len, kv, cut, tets, rest_vol, g0_vol, k_volume, tets_gone, tris, rest_area,
+               g0_area, k_area, tris_gone):
+    """The energy of what a step cut (docs/cutting.md §7): the Voigt springs kv (a X - L)^2 / 2 of the edges the
+    blade severed (``cut``), the volume terms k_volume (V - V0)^2 / (2 |V0| g0) of the tets that went and the area
+    terms k_area (A - A0)^2 / (2 |A0| g0) of the surface triangles that went with them, in the state ``x``, ``a``."""
+    length = _norm(x[edges[cut, 1]] - x[edges[cut, 0]])
+    e = 0.5 * kv * np.sum((a[cut] * length - rest_len[cut]) ** 2)
+    v = tet_volumes(x, tets[tets_gone])
+    e += 0.5 * k_volume * np.sum((v - rest_vol[tets_gone]) ** 2 / (np.abs(rest_vol[tets_gone]) * g0_vol[tets_gone]))
+    ar = tri_areas(x, tris[tris_gone])
+    e += 0.5 * k_area * np.sum((ar - rest_area[tris_gone]) ** 2
+                               / (np.abs(rest_area[tris_gone]) * g0_area[tris_gone]))
+    return float(e)
 
 
 def load_scene(scene_path, overrides=None):
@@ -1209,10 +1241,17 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     rest_x0 = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     rest_d0 = (1.0 - a) * rest_x0
 
+    cut_energies = np.zeros(steps)  # the energy each step cut (one object's material)
+    g0v_all, g0a_all = rest_gradient_scale_volume(lat["points"], tets), rest_gradient_scale_area(lat["points"], tris)
     for step in range(steps):
         if fracturing:
             poses = (*blade_at(bla, step * dt), *blade_at(bla, (step + 1) * dt)) if bla["enabled"] else None
-            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
+            tets_before = tet_on.copy()
+            cut = fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
+            gone = tets_before & ~tet_on
+            cut_energies[step] = cut_energy(x, a, edges, rest_len, float(mat["kv"]), cut, tets, rest_vol, g0v_all,
+                                            float(mat["k_volume"]), gone, tris, rest_area, g0a_all,
+                                            float(mat["k_area"]), gone[tri_tet])
         tri_on = tet_on[tri_tet]
         for _ in range(substeps):
             f = np.zeros_like(x)
@@ -1277,4 +1316,4 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                "masses": m})
 
     return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
-            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on}
+            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on, "cut_energy": cut_energies}

@@ -13,7 +13,8 @@ from ._warp import wp
 from .kernels.roles import fill, roles, types
 from .launch import launch
 
-__all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "initial_fracture_state",
+__all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "keyed_pose", "blade_key_rows",
+           "initial_fracture_state",
            "cutting_struct", "fracture_launches", "active_surface", "components"]
 
 # the faces of a tet (a, b, c, d), each with its opposite vertex (MODEL.md's order)
@@ -26,14 +27,38 @@ def fracture_enabled(scene) -> bool:
 
 
 def blade_mode(scene) -> int:
-    from .kernels.fracture import BLADE_NONE, BLADE_SCRIPTED
+    from .kernels.fracture import BLADE_KEYED, BLADE_NONE, BLADE_SCRIPTED
 
-    return BLADE_SCRIPTED if scene.blade.enabled else BLADE_NONE
+    if not scene.blade.enabled:
+        return BLADE_NONE
+    return BLADE_KEYED if scene.blade.keys else BLADE_SCRIPTED
+
+
+def blade_key_rows(scene) -> np.ndarray:
+    """[K, 7] a keyed blade's rows (t, ax, ay, az, bx, by, bz); one row of zeros for another blade."""
+    keys = scene.blade.keys
+    return np.array(keys, dtype=np.float64) if keys else np.zeros((1, 7))
+
+
+def keyed_pose(keys: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """A keyed blade's ends at time t: the first key's before it, the last's after it, linear in between (the
+    kernels' rule: kernels/fracture.py ``blade_pose``)."""
+    if t <= keys[0, 0]:
+        row = keys[0, 1:]
+    elif t >= keys[-1, 0]:
+        row = keys[-1, 1:]
+    else:
+        k = int(np.searchsorted(keys[:, 0], t, side="right")) - 1
+        s = (t - keys[k, 0]) / (keys[k + 1, 0] - keys[k, 0])
+        row = keys[k, 1:] + s * (keys[k + 1, 1:] - keys[k, 1:])
+    return row[:3].copy(), row[3:].copy()
 
 
 def blade_pose(scene, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """The scripted blade's ends (a, b) [m] at time t [s] (the kernels' rule: kernels/fracture.py)."""
+    """The scripted or keyed blade's ends (a, b) [m] at time t [s] (the kernels' rule: kernels/fracture.py)."""
     bl = scene.blade
+    if bl.keys:
+        return keyed_pose(blade_key_rows(scene), t)
     tau = max(t - bl.start, 0.0)
     if bl.stop > bl.start:
         tau = min(tau, bl.stop - bl.start)
@@ -107,14 +132,14 @@ def initial_fracture_state(scenes, lat, on: bool) -> dict[str, np.ndarray]:
         return {"edge_active": one, "tri_active": one.copy(), "tet_active": one.copy(),
                 "face_side": np.zeros((1, 1), np.int32), "last_break": np.full(1, -1, np.int32),
                 "blade_mode": np.zeros(1, np.int32), "blade_set": np.zeros((1, 2, 3)),
-                "blade_last": np.zeros((1, 2, 3)), "blade_used": np.zeros((1, 2, 3))}
+                "blade_last": np.zeros((1, 2, 3)), "blade_used": np.zeros((1, 2, 3)), "cut_energy": np.zeros((1, 2))}
     top = topology(lat)
     side = (top["face_tets"][:, 1] < 0).astype(np.int32)  # every tet active: the boundary faces, as declared
     pose = np.stack([np.stack(blade_pose(s, 0.0)) for s in scenes])
     return {"edge_active": np.ones((W, len(lat.edges)), np.int32), "tri_active": np.ones((W, len(lat.tris)), np.int32),
             "tet_active": np.ones((W, len(lat.tets)), np.int32), "face_side": np.repeat(side[None], W, 0),
             "last_break": np.full(W, -1, np.int32), "blade_mode": np.array([blade_mode(scenes[0])], np.int32),
-            "blade_set": pose.copy(), "blade_last": pose.copy(), "blade_used": pose}
+            "blade_set": pose.copy(), "blade_last": pose.copy(), "blade_used": pose, "cut_energy": np.zeros((W, 2))}
 
 
 def edge_limits(model) -> np.ndarray:
@@ -150,11 +175,13 @@ def cutting_struct(model, state):
         top = topology(lat)
         cache = {"tet_edges": wp.array(top["tet_edges"], dtype=wp.int32, device=dev),
                  "face_tets": wp.array(top["face_tets"], dtype=wp.int32, device=dev),
-                 "face_tri": wp.array(top["face_tri"], dtype=wp.int32, device=dev)}
+                 "face_tri": wp.array(top["face_tri"], dtype=wp.int32, device=dev),
+                 "blade_keys": wp.array(blade_key_rows(model.scene), dtype=sc, device=dev)}
         model._cutting_arrays = cache
     s = model.scene
     return fill(R.Cutting, **cache, face_side=state.face_side, blade_mode=state.blade_mode,
                 blade_set=state.blade_set, blade_last=state.blade_last, blade_used=state.blade_used,
+                cut_energy=state.cut_energy,
                 blade_a=vec3(*s.blade.a), blade_b=vec3(*s.blade.b), blade_velocity=vec3(*s.blade.velocity),
                 blade_start=sc(s.blade.start), blade_stop=sc(s.blade.stop), step_dt=sc(model.dt))
 
@@ -169,10 +196,11 @@ def fracture_launches(sim, env, serial: bool) -> list:
 
     env = {**env, "cutting": cutting_struct(m, sim.state)}
     W = m.worlds
+    materials = bool(m.features.materials)
     if serial:
-        (k,) = fracture_kernels(m.scalar, serial=True)
+        (k,) = fracture_kernels(m.scalar, serial=True, materials=materials)
         return [launch("fracture_step", k, (W,), env)]
-    kt, kb = fracture_kernels(m.scalar)
+    kt, kb = fracture_kernels(m.scalar, materials=materials)
     FF = len(topology(m.lattice)["faces"])
     out = [launch("break_tets", kt, (W, len(m.lattice.tets) + FF), env)]
     if m.scene.blade.enabled:

@@ -31,7 +31,7 @@ STRUCTURAL_KEYS = (
     "object.translate", "object.rotate", "object.scale", "object.cells", "object.snap_surface",
     "texture.height_map", "texture.normal_map",
     "fracture.enabled", "fracture.max_strain", "fracture.max_plastic", "blade.enabled", "blade.a", "blade.b",
-    "blade.velocity", "blade.start", "blade.stop",
+    "blade.velocity", "blade.start", "blade.stop", "blade.keys",
 )
 
 
@@ -228,10 +228,11 @@ class State:
     tet_active: wp.array  # [W, T] int32 1 while the tet's volume term acts
     face_side: wp.array  # [W, FF] int32 each tet face on the active surface: 1 wound as declared, -1 reversed, 0 off
     last_break: wp.array  # [W] int32 the step in which an edge last broke (-1: none yet)
-    blade_mode: wp.array  # [1] int32 0 no blade, 1 scripted, 2 set_blade
+    blade_mode: wp.array  # [1] int32 0 no blade, 1 scripted, 2 set_blade, 3 keyed
     blade_set: wp.array  # [W, 2] vec3 the pose set_blade gave [m]
     blade_last: wp.array  # [W, 2] vec3 the blade's pose at the start of the step [m]
     blade_used: wp.array  # [W, 2] vec3 its pose at the end of the last step [m]
+    cut_energy: wp.array  # [W, 2] the energy of the elements cut in step n, in slot n % 2 [J] (docs/cutting.md)
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)
@@ -708,7 +709,8 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),
         fail_kind=wp.zeros(W, dtype=wp.int32, device=device),
-        **{k: wp.array(v.astype(np_scalar) if v.dtype.kind == "f" else v, dtype=vec3 if v.dtype.kind == "f"
-                       else wp.int32, device=device) for k, v in _fracture_initial(scenes, lat).items()},
+        **{k: wp.array(v.astype(np_scalar) if v.dtype.kind == "f" else v, dtype=vec3 if v.ndim == 3 else
+                       (scalar if v.dtype.kind == "f" else wp.int32), device=device)
+           for k, v in _fracture_initial(scenes, lat).items()},
     )
     return model, state

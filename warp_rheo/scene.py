@@ -141,6 +141,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s] (0 0 0: a blade moved by Simulator.set_blade)"),
         "start": Field("float", 0.0, "nonneg", doc="[s] the blade moves from this time ..."),
         "stop": Field("float", 0.0, "nonneg", doc="[s] ... to this one (0: never stops)"),
+        "keys": Field("keys", (), doc="[[t, ax, ay, az, bx, by, bz], ...] [s, m]: the blade's pose at increasing "
+                      "times, linear in between, held outside (instead of a, b, velocity, start, stop)"),
+    },
+    # a haptic device moving the blade (docs/haptics.md, "Cutting")
+    "haptic": {
+        "tool": Field("str", "pointer", choices=("pointer", "blade"),
+                      doc="what the device moves: the [pointer] proxy, or the [blade] (with a cutting force)"),
+        "cut_window": Field("float", 0.01, "positive",
+                            doc="[s] the cutting force is the energy cut over the blade's travel in this window"),
     },
 }
 
@@ -361,6 +370,8 @@ def _check_field(where: str, f: Field, value: Any, base: Path | None) -> Any:
         if min(v) <= 0:
             raise SceneError(f"{where}: must be positive, got {list(v)}")
         return v
+    if f.kind == "keys":
+        return _blade_keys(where, value)
     if f.kind == "faces":
         if isinstance(value, str):
             value = [value]
@@ -377,6 +388,26 @@ def _check_field(where: str, f: Field, value: Any, base: Path | None) -> Any:
             p = base / p
         return p.resolve()
     raise AssertionError(f.kind)
+
+
+def _blade_keys(where: str, value: Any) -> tuple:
+    """A keyed blade's rows (t, ax, ay, az, bx, by, bz): at least two, times strictly increasing, ends apart (an
+    empty list: no keys, the default)."""
+    if isinstance(value, list | tuple) and len(value) == 0:
+        return ()
+    if not isinstance(value, list | tuple) or len(value) < 2:
+        raise SceneError(f"{where}: expected a list of at least two [t, ax, ay, az, bx, by, bz], got {value!r}")
+    rows = []
+    for i, row in enumerate(value):
+        if not isinstance(row, list | tuple) or len(row) != 7:
+            raise SceneError(f"{where}[{i}]: expected [t, ax, ay, az, bx, by, bz] (7 numbers), got {row!r}")
+        r = tuple(_number(f"{where}[{i}][{k}]", x, False) for k, x in enumerate(row))
+        if r[1:4] == r[4:7]:
+            raise SceneError(f"{where}[{i}]: the blade's two ends must differ, got {list(r[1:4])} twice")
+        if rows and not r[0] > rows[-1][0]:
+            raise SceneError(f"{where}[{i}]: times must be strictly increasing, got {r[0]!r} after {rows[-1][0]!r}")
+        rows.append(r)
+    return tuple(rows)
 
 
 def _validate(raw: dict, path: Path | None) -> Scene:
@@ -437,11 +468,25 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
     fr, bl = v["fracture"], v["blade"]
     if fr["enabled"] and fr["max_strain"] == 0 and fr["max_plastic"] == 0:
         raise SceneError("fracture.enabled: set fracture.max_strain or fracture.max_plastic above 0 (0 is off)")
+    # a keyed blade's pose is its keys: the scripted motion's keys keep their defaults (so a USD stage, which writes
+    # every key, reads back the same)
+    both = [k for k in ("a", "b", "velocity", "start", "stop") if bl[k] != SCHEMA["blade"][k].default]
+    if bl["keys"] and both:
+        raise SceneError(f"blade.keys: give either keys or {', '.join(f'blade.{k}' for k in both)}, not both "
+                         "(a keyed blade's pose is its keys)")
     if bl["enabled"]:
         if bl["a"] == bl["b"]:
             raise SceneError("blade.a, blade.b: the blade's two ends must differ")
         if bl["stop"] and bl["stop"] <= bl["start"]:
             raise SceneError(f"blade.stop: must come after blade.start ({bl['start']!r}), got {bl['stop']!r}")
+    if v["haptic"]["tool"] == "blade":
+        if not bl["enabled"]:
+            raise SceneError("haptic.tool = \"blade\": the device moves the [blade]; set blade.enabled = true")
+        if bl["keys"] or any(bl["velocity"]):
+            raise SceneError("haptic.tool = \"blade\": the device moves the blade; drop blade.velocity and blade.keys")
+        if v["pointer"]["enabled"]:
+            raise SceneError("haptic.tool = \"blade\": the blade has no contact body; set pointer.enabled = false "
+                             "([pointer] max_force stays the device's force limit)")
     if v["material"]["kv"] == 0 and v["material"]["cv"] == 0:
         raise SceneError("material.kv, material.cv: an edge needs kv > 0 or cv > 0")
 

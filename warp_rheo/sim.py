@@ -414,6 +414,20 @@ class Simulator:
 
         return active_surface(self, world)
 
+    def cut_energy(self) -> np.ndarray:
+        """[W] the energy [J] of what the last step cut in each world (docs/cutting.md §7): the Voigt springs of the
+        edges the blade severed in it (at the step's start state) and the volume and area terms of the tets and
+        surface triangles that went at its start (those of an edge broken the step before). Edges broken at their
+        strain or plastic limit are not counted. Zeros without fracture and before the first step."""
+        W = self.model.worlds
+        if not self.model.features.fracture:
+            return np.zeros(W)
+        steps = self.state.world_step.numpy().astype(np.int64)
+        slots = self.state.cut_energy.numpy()
+        last = np.minimum(steps, self.state.fail_step.numpy()) - 1  # a failed world's last completed step
+        out = slots[np.arange(W), np.maximum(last, 0) % 2].astype(np.float64)
+        return np.where(last >= 0, out, 0.0)
+
     def edges_broken(self) -> np.ndarray:
         """[W] edges broken so far in each world (fracture and cutting; zeros without)."""
         if not self.model.features.fracture:

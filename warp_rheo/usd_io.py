@@ -781,7 +781,8 @@ def _author_scene(prim, scene: Scene, tex: dict[str, str | None]) -> None:
              "scale": (Sdf.ValueTypeNames.Double3, lambda v: Gf.Vec3d(*v)),
              "text": (Sdf.ValueTypeNames.String, str),
              "faces": (Sdf.ValueTypeNames.TokenArray, lambda v: Vt.TokenArray(list(v))),
-             "path": (Sdf.ValueTypeNames.Asset, Sdf.AssetPath)}
+             "path": (Sdf.ValueTypeNames.Asset, Sdf.AssetPath),
+             "keys": (Sdf.ValueTypeNames.String, lambda v: json.dumps([list(r) for r in v]))}  # blade.keys, JSON
     tables = scene.to_dict()
     tables["texture"].update(tex)
     objects = tables.pop("objects", None)
@@ -1065,7 +1066,9 @@ def read_stage_tables(path: str | Path) -> tuple[dict[str, dict], dict]:
             tables["objects"] = json.loads(value)
         elif name.startswith(SCENE_PREFIX):
             section, _, key = name[len(SCENE_PREFIX):].partition(":")
-            tables.setdefault(section, {})[key] = _plain(value, path.resolve().parent)
+            f = SCHEMA.get(section, {}).get(key)
+            plain = json.loads(value) if f is not None and f.kind == "keys" else _plain(value, path.resolve().parent)
+            tables.setdefault(section, {})[key] = plain
         elif name.startswith(RUN_PREFIX):
             run[name[len(RUN_PREFIX):]] = value
     if not tables:
