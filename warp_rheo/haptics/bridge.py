@@ -177,6 +177,10 @@ class BridgeConfig:
         max_ticks: stop by itself after this many tick slots (None: until told to stop).
         velocity_cutoff_hz: low-pass of the differentiated device velocity (devices without one).
         start_timeout: [s] how long to wait for the start signal before giving up.
+        tool: "pointer" (the device gets ``-F_vc``, recomputed every tick from the proxy state and the current
+            device pose) or "blade" (haptic cutting, :mod:`~warp_rheo.haptics.cutting`: the device gets the
+            cutting force the solver published in the proxy record's ``fvc`` cells, world frame; the "proxy" is
+            the blade's centre). Every safety rule applies alike.
     """
 
     device: dict = field(default_factory=lambda: {"backend": "sim"})
@@ -195,6 +199,7 @@ class BridgeConfig:
     max_ticks: int | None = None
     velocity_cutoff_hz: float = 100.0
     start_timeout: float = 60.0
+    tool: str = "pointer"
 
 
 def setup_realtime(cpu: int | None, rt_priority: int | None, nice: int, lock_memory: bool) -> dict:
@@ -263,6 +268,7 @@ class BridgeCore:
         self._fs = float(ws.force_scale)
         self._k = float(config.coupling_stiffness)
         self._c = float(config.coupling_damping)
+        self._blade = config.tool == "blade"
         self._prev_pos = None
         self._vel = (0.0, 0.0, 0.0)
         self._wc = 2 * math.pi * config.velocity_cutoff_hz
@@ -348,11 +354,14 @@ class BridgeCore:
                     code = FAULT_SOLVER_FROZEN  # republished, fresh time stamps, but the world no longer steps
                 if code:
                     self._trip(code, tick)
-            k, c = self._k, self._c
-            # -F_vc: the device is pulled toward the proxy (MODEL.md 5, virtual coupling)
-            rwx = -(k * (tx - xpx) - c * (vpx - tvx))
-            rwy = -(k * (ty - xpy) - c * (vpy - tvy))
-            rwz = -(k * (tz - xpz) - c * (vpz - tvz))
+            if self._blade:  # haptic cutting: the solver's cutting force on the device (world frame)
+                rwx, rwy, rwz = prox[9], prox[10], prox[11]
+            else:
+                k, c = self._k, self._c
+                # -F_vc: the device is pulled toward the proxy (MODEL.md 5, virtual coupling)
+                rwx = -(k * (tx - xpx) - c * (vpx - tvx))
+                rwy = -(k * (ty - xpy) - c * (vpy - tvy))
+                rwz = -(k * (tz - xpz) - c * (vpz - tvz))
         fs = self._fs
         rdx = fs * (R[0] * rwx + R[3] * rwy + R[6] * rwz)  # R^T: world -> device frame
         rdy = fs * (R[1] * rwx + R[4] * rwy + R[7] * rwz)

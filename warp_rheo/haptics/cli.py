@@ -102,8 +102,14 @@ def _prepare(args):
         scene = load_scene(args.scene, parse_overrides(args.set))
     except (CliError, SceneError) as e:
         raise _Bad(str(e)) from None
-    if not scene.pointer.enabled:
-        raise _Bad(f"{args.scene}: the scene has no haptic pointer (set [pointer] enabled = true)")
+    from .cutting import is_blade_scene
+
+    blade = is_blade_scene(scene)
+    if not scene.pointer.enabled and not blade:
+        raise _Bad(f"{args.scene}: the scene has no haptic pointer (set [pointer] enabled = true, or [haptic] "
+                   "tool = \"blade\" to cut with the device)")
+    if blade and args.solver == "mock":
+        raise _Bad("--solver mock has no blade: haptic cutting ([haptic] tool = \"blade\") needs --solver warp")
     for name in ("duration", "scale", "timeout_ms", "max_force", "max_force_rate", "workspace", "max_speed"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
@@ -129,7 +135,7 @@ def _prepare(args):
     if backend == "sim":
         try:
             if args.script in BUILTIN_SCRIPTS or Path(args.script).suffix.lower() != ".toml":
-                scale = scale or PRESS_SLIDE_SCALE
+                scale = scale or builtin_script(args.script).workspace_scale or PRESS_SLIDE_SCALE
                 script = builtin_script(args.script, approach=max(surface_gap(scene), 0.0) / scale)
             else:
                 script = load_script(args.script)
@@ -261,12 +267,20 @@ def _main(args, scene, script, scale, duration, safety, compare, out, view=None)
         write_trace_csv(out / names[label], res.trace)
         summary["runs"][label] = res.summary
     phases = next((s.phases for _, s in results.values() if s is not None), ())
-    from .plot import plot_force
+    from .cutting import is_blade_scene
+    from .plot import plot_cut, plot_force
 
-    plot_force(out / "haptic_force.png", {k: (r.trace, TRACE_COLUMNS) for k, (r, _) in results.items()}, phases,
-               title=f"{scene.name}: {args.device_backend} device"
-                     + (f" '{args.script}'" if args.device_backend == "sim" else "")
-                     + f", workspace scale {scale:g}, {args.clock} clock", max_force=safety.max_force)
+    named = f" '{args.script}'" if args.device_backend == "sim" else ""
+    title = f"{scene.name}: {args.device_backend} device{named}, workspace scale {scale:g}, {args.clock} clock"
+    if is_blade_scene(scene):
+        from .session import SOLVER_COLUMNS
+
+        res = next(iter(results.values()))[0]
+        plot_cut(out / "haptic_force.png", res.trace, TRACE_COLUMNS, res.solver, SOLVER_COLUMNS, phases,
+                 title=title + ", haptic cutting", max_force=safety.max_force)
+    else:
+        plot_force(out / "haptic_force.png", {k: (r.trace, TRACE_COLUMNS) for k, (r, _) in results.items()}, phases,
+                   title=title, max_force=safety.max_force)
     (out / "haptic_summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     failed = False
     for label, (res, _) in results.items():

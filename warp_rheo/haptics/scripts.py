@@ -25,6 +25,13 @@ stretched to ``--duration``):
     press 5 cm into the top face and hold (feel the creep of the rheological object).
 ``idle``
     hold the start pose.
+``cut_down`` (haptic cutting, ``[haptic] tool = "blade"``; natural duration 4.0 s; suggested scale ``CUT_SCALE``)
+    hold 0.8 s (the object settles on the floor); move down ``CUT_DEPTH`` (11 cm) in 2.0 s, a minimum-jerk stroke
+    that takes ``scenes/haptic_cut.toml``'s blade from 1 m above the box to just above the floor; hold 0.3 s;
+    back up in 0.9 s.
+``cut_down_6dof``
+    the same stroke with the handle yawed 30 degrees about the vertical while cutting (a 6-DOF device turns the
+    blade: the cut plane turns with it).
 
 A **script file** is TOML::
 
@@ -50,7 +57,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Script", "ScriptError", "builtin_script", "load_script", "BUILTIN_SCRIPTS", "PRESS_SLIDE_SCALE"]
+__all__ = ["Script", "ScriptError", "builtin_script", "load_script", "BUILTIN_SCRIPTS", "PRESS_SLIDE_SCALE",
+           "CUT_SCALE"]
 
 #: Device-to-world scale suggested by ``press_slide`` [world m per device m]. The press of 5 cm (device)
 #: becomes 0.1 m in the world and the 10 cm slide 0.2 m: with ``scenes/haptic_poke.toml`` the slide runs
@@ -62,6 +70,11 @@ __all__ = ["Script", "ScriptError", "builtin_script", "load_script", "BUILTIN_SC
 #: through at concave creases (MODEL.md 5: a face contact needs the centre's projection inside a triangle).
 #: The device feels at most ``max_force`` (9 N) either way.
 PRESS_SLIDE_SCALE = 2.0
+
+#: Device-to-world scale suggested by ``cut_down``: its 11 cm stroke becomes 4.4 m in the world, the blade of
+#: ``scenes/haptic_cut.toml`` from y = 2.5 m (1 m above the box) to -1.9 m (the floor is at -2 m).
+CUT_SCALE = 40.0
+CUT_DEPTH = 0.11  # [m] device space
 
 PRESS_DEPTH = 0.05  # [m] device space, the issue's 5 cm
 SLIDE_LENGTH = 0.10  # [m] device space, the issue's 10 cm
@@ -205,12 +218,24 @@ def _idle(approach: float) -> Script:
                   (("idle", 0.0, 1.0),))
 
 
+def _cut_down(yaw_deg: float = 0.0, name: str = "cut_down") -> Script:
+    keys = [(0.0, 0.0, None), (0.8, 0.0, "settle"), (2.8, -CUT_DEPTH, "cut"), (3.1, -CUT_DEPTH, "hold"),
+            (4.0, 0.0, "release")]
+    yaw = _quat_about((0.0, 1.0, 0.0), yaw_deg)
+    quats = (IDENTITY, IDENTITY, yaw, yaw, yaw)
+    phases = tuple((keys[i][2], keys[i - 1][0], keys[i][0]) for i in range(1, len(keys)))
+    return Script(name, tuple(k[0] for k in keys), tuple((0.0, k[1], 0.0) for k in keys), quats,
+                  6 if yaw_deg else 3, CUT_SCALE, phases)
+
+
 BUILTIN_SCRIPTS = {
     "press_slide": lambda approach=0.0: _press_slide(approach),
     "press_slide_6dof": lambda approach=0.0: _press_slide(approach, 30.0, "press_slide_6dof"),
     "press_slide_z": lambda approach=0.0: _press_slide(approach, 0.0, "press_slide_z", axis=2),
     "press_hold": _press_hold,
     "idle": _idle,
+    "cut_down": lambda approach=0.0: _cut_down(),  # (the approach of a press does not apply to a blade)
+    "cut_down_6dof": lambda approach=0.0: _cut_down(30.0, "cut_down_6dof"),
 }
 
 

@@ -41,7 +41,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bridge import LAYOUT, TRACE_COLUMNS, Bridge, BridgeConfig, BridgeCore, Workspace, unpack_peer
+from .bridge import LAYOUT, POSE_ORIENTED, TRACE_COLUMNS, Bridge, BridgeConfig, BridgeCore, Workspace, unpack_peer
 from .safety import (
     FAULT_BRIDGE_DEAD,
     FAULT_POSE_JUMP,
@@ -65,7 +65,7 @@ __all__ = ["SessionResult", "run_session", "make_workspace", "surface_gap", "unt
            "write_trace_csv", "solver_factory", "SOLVER_COLUMNS", "device_spec"]
 
 SOLVER_COLUMNS = ("wall_t", "sim_time", "steps", "batch", "step_ms", "target_x", "target_y", "target_z",
-                  "proxy_x", "proxy_y", "proxy_z", "fvc_x", "fvc_y", "fvc_z", "pose_age_ms")
+                  "proxy_x", "proxy_y", "proxy_z", "fvc_x", "fvc_y", "fvc_z", "pose_age_ms", "cut_j", "edges_cut")
 
 
 @dataclass
@@ -153,8 +153,12 @@ def untextured_twin(scene):
 
 
 def make_workspace(scene, scale: float, force_scale: float = 1.0) -> Workspace:
-    """Device workspace centre at the proxy's initial position, ``scale`` world m per device m."""
-    return Workspace(origin=tuple(scene.pointer.position), scale=scale, force_scale=force_scale)
+    """Device workspace centre at the proxy's initial position (haptic cutting: the blade's centre), ``scale``
+    world m per device m."""
+    from .cutting import blade_centre, is_blade_scene
+
+    origin = blade_centre(scene) if is_blade_scene(scene) else tuple(scene.pointer.position)
+    return Workspace(origin=origin, scale=scale, force_scale=force_scale)
 
 
 def device_spec(backend: str, *, script=None, replay=None, port=None, period: float = 1e-3, **extra) -> dict:
@@ -176,10 +180,13 @@ def _bridge_config(scene, spec, workspace, safety, period_ns, rt, ticks, trace_c
     safety = safety or SafetyConfig(max_force=p.max_force)
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     cpu = cpus[-1] if rt and len(cpus) >= 2 else None
+    from .cutting import is_blade_scene
+
     return BridgeConfig(device=spec, workspace=workspace, coupling_stiffness=p.coupling_stiffness,
                         coupling_damping=p.coupling_damping, safety=safety, period_ns=period_ns, cpu=cpu,
                         rt_priority=80 if rt else None, nice=-20 if rt else 0, lock_memory=rt,
-                        trace_capacity=trace_capacity or ticks + 2000, max_ticks=None)
+                        trace_capacity=trace_capacity or ticks + 2000, max_ticks=None,
+                        tool="blade" if is_blade_scene(scene) else "pointer")
 
 
 def run_session(scene, spec: dict, duration: float, *, clock: str = "realtime", make_solver=None,
@@ -190,7 +197,8 @@ def run_session(scene, spec: dict, duration: float, *, clock: str = "realtime", 
     """Run the solver and the device loop together for ``duration`` seconds.
 
     Args:
-        scene: a Scene with ``[pointer] enabled = true``.
+        scene: a Scene with ``[pointer] enabled = true``, or ``[haptic] tool = "blade"`` (haptic cutting: the
+            device moves the blade, :mod:`~warp_rheo.haptics.cutting`).
         spec: device spec (:func:`device_spec`).
         duration: [s] wall time (realtime) or virtual time (lockstep).
         clock: "realtime" or "lockstep" (module docstring).
@@ -222,9 +230,12 @@ def run_session(scene, spec: dict, duration: float, *, clock: str = "realtime", 
     cfg = _bridge_config(scene, spec, workspace, safety, period_ns, rt and clock == "realtime", ticks)
     if bridge_options:
         cfg = dataclasses.replace(cfg, **bridge_options)
+    from .cutting import is_blade_scene
+
     if warmup:
         w = make_solver(scene)
-        w.set_pointer_target(scene.pointer.position, (0.0, 0.0, 0.0))
+        if not is_blade_scene(scene):
+            w.set_pointer_target(scene.pointer.position, (0.0, 0.0, 0.0))
         w.step(1)
         del w
     sim = make_solver(scene)
@@ -232,6 +243,32 @@ def run_session(scene, spec: dict, duration: float, *, clock: str = "realtime", 
         return _run_lockstep(scene, sim, cfg, ticks, on_ready)
     return _run_realtime(scene, sim, cfg, duration, pacing, rt, bridge_timeout, max_batch, on_event, kill_bridge_at,
                          on_ready)
+
+
+def _blade_tool(scene, cfg: BridgeConfig, sim):
+    """Haptic cutting's blade (placed at its scene pose), or None for the pointer."""
+    if cfg.tool != "blade":
+        return None
+    from .cutting import BladeTool
+
+    tool = BladeTool(scene, cfg.workspace)
+    tool.place(sim)
+    return tool
+
+
+def _cut_log(blade, sim) -> tuple[float, float]:
+    """The solver log's cutting columns: the energy cut in the update [J], the edges broken so far."""
+    if blade is None:
+        return 0.0, 0.0
+    return blade.last_energy, float(sim.edges_broken()[0])
+
+
+def _cut_summary(blade, sim) -> dict:
+    """Haptic cutting's summary entry: the energy cut [J], the edges broken, the window of the force."""
+    if blade is None:
+        return {}
+    return {"cutting": {"energy_cut_j": blade.energy_total, "edges_broken": int(sim.edges_broken()[0]),
+                        "window_steps": blade.filter.window}}
 
 
 def _completed(sim, requested: int) -> int:
@@ -338,9 +375,14 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
         k, c = cfg.coupling_stiffness, cfg.coupling_damping
         dt_ns = int(round(scene.dt * 1e9))
         period_ns = cfg.period_ns
-        target, tvel = list(scene.pointer.position), [0.0, 0.0, 0.0]
-        sim.set_pointer_target(target, tvel)
-        _publish(block["proxy"], sim, 0, 0, target, tvel, k, c)
+        blade = _blade_tool(scene, cfg, sim)
+        if blade is None:
+            target, tvel = list(scene.pointer.position), [0.0, 0.0, 0.0]
+            sim.set_pointer_target(target, tvel)
+            _publish(block["proxy"], sim, 0, 0, target, tvel, k, c)
+        else:
+            target, tvel = [float(v) for v in blade.centre], [0.0, 0.0, 0.0]
+            blade.publish(block["proxy"], 0, 0, 0.0)
         steps = 0
         stop = None
         zero_since = None
@@ -358,10 +400,14 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
                 continue
             _, pose = block["pose"].read()
             target, tvel = list(pose[12:15]), list(pose[15:18])
-            sim.set_pointer_target(target, tvel)
             due = ((tick + 1) * period_ns) // dt_ns
+            if blade is None:
+                sim.set_pointer_target(target, tvel)
             if due > steps:
-                sim.step(due - steps)
+                if blade is None:
+                    sim.step(due - steps)
+                else:
+                    blade.drive(sim, target, pose[5:9], int(pose[19]) & POSE_ORIENTED != 0, due - steps)
                 n, steps = due - steps, due
                 done = _completed(sim, steps)
                 if done < steps:  # the world failed: the bridge latches at the next tick
@@ -369,8 +415,11 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
                     stop = _stop_record(FAULT_SOLVER_FAILED, now * 1e-9, None, "solver",
                                         _solver_failure(sim, done, steps))
                     continue
-                x, f = _publish(block["proxy"], sim, done, now, target, tvel, k, c)
-                log.append((now * 1e-9, float(sim.time), steps, n, 0.0, *target, *x, *f, 0.0))
+                if blade is None:
+                    x, f = _publish(block["proxy"], sim, done, now, target, tvel, k, c)
+                else:
+                    x, f = blade.publish(block["proxy"], done, now, sim.time)
+                log.append((now * 1e-9, float(sim.time), steps, n, 0.0, *target, *x, *f, 0.0, *_cut_log(blade, sim)))
         device.write((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.inf, core.final_flags())
         rows = trace.snapshot()
         if stop is not None:
@@ -386,7 +435,7 @@ def _run_lockstep(scene, sim, cfg: BridgeConfig, ticks: int, on_ready=None) -> S
         block.close()
     solver = np.array(log, dtype=float).reshape(-1, len(SOLVER_COLUMNS))
     summary = {"clock": "lockstep", "device": device.describe(), "safety_stop": stop, **trace_stats(rows, cfg),
-               **_solver_stats(solver)}
+               **_solver_stats(solver), **_cut_summary(blade, sim)}
     events = [(stop["t_s"], f"safety stop ({stop['reason']}): {stop['message']}")] if stop else []
     return SessionResult(rows, solver, summary, events)
 
@@ -424,6 +473,7 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
     prev_sched = None
     bridge = Bridge(cfg)
     log = []
+    blade = None
     dead_at = None
     stop = None
     ready: dict = {}
@@ -446,13 +496,24 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
         k, c = cfg.coupling_stiffness, cfg.coupling_damping
         dt = scene.dt
         clock = time.perf_counter_ns
-        target, tvel = list(scene.pointer.position), [0.0, 0.0, 0.0]
-        sim.set_pointer_target(target, tvel)
+        blade = _blade_tool(scene, cfg, sim)
+        orientation, oriented = (1.0, 0.0, 0.0, 0.0), False
+        if blade is None:
+            target, tvel = list(scene.pointer.position), [0.0, 0.0, 0.0]
+            sim.set_pointer_target(target, tvel)
+        else:
+            target, tvel = [float(v) for v in blade.centre], [0.0, 0.0, 0.0]
         start = bridge.begin(clock() + 30_000_000)
         proxy = bridge.block["proxy"]
         pose_rec = bridge.block["pose"]
         block = bridge.block
-        _publish(proxy, sim, 0, clock(), target, tvel, k, c)
+
+        def publish(steps, t_ns):
+            if blade is None:
+                return _publish(proxy, sim, steps, t_ns, target, tvel, k, c)
+            return blade.publish(proxy, steps, t_ns, sim.time)
+
+        publish(0, clock())
         steps = 0
         end = start + int(duration * 1e9)
         while True:
@@ -461,12 +522,13 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
                 break
             t_rel = (now - start) * 1e-9
             if t_rel < 0:  # keep the initial state fresh until tick 0
-                _publish(proxy, sim, 0, now, target, tvel, k, c)
+                publish(0, now)
                 time.sleep(min(-t_rel, 0.001))
                 continue
             _, pose = pose_rec.read()
             if pose is not None:
                 target, tvel = list(pose[12:15]), list(pose[15:18])
+                orientation, oriented = pose[5:9], int(pose[19]) & POSE_ORIENTED != 0
                 pose_age = (now - pose[1]) * 1e-6
             else:
                 pose_age = math.nan
@@ -504,9 +566,13 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
                 if n > max_batch:  # behind real time: catch up in batches, and let other processes breathe
                     n = max_batch
                     time.sleep(2e-5)
-            sim.set_pointer_target(target, tvel)
+            if blade is None:
+                sim.set_pointer_target(target, tvel)
             s0 = clock()
-            sim.step(n)
+            if blade is None:
+                sim.step(n)
+            else:  # one set_blade a solver step, the pose moving linearly over the batch
+                blade.drive(sim, target, orientation, oriented, n)
             s1 = clock()
             steps += n
             done = _completed(sim, steps)
@@ -515,8 +581,9 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
                 stop = _stop_record(FAULT_SOLVER_FAILED, t_rel, None, "solver", _solver_failure(sim, done, steps))
                 _wind_down(bridge, cfg)
                 break
-            x, f = _publish(proxy, sim, done, clock(), target, tvel, k, c)
-            log.append((t_rel, float(sim.time), steps, n, (s1 - s0) * 1e-6, *target, *x, *f, pose_age))
+            x, f = publish(done, clock())
+            log.append((t_rel, float(sim.time), steps, n, (s1 - s0) * 1e-6, *target, *x, *f, pose_age,
+                        *_cut_log(blade, sim)))
         final = bridge.stop()
         rows = bridge.trace.snapshot()
     finally:
@@ -554,7 +621,8 @@ def _run_realtime(scene, sim, cfg: BridgeConfig, duration, pacing, rt, bridge_ti
         event(stop["t_s"], f"safety stop ({stop['reason']}): {stop['message']}", notify=False)
     summary = {"clock": "realtime", "pacing": pacing, "duration_s": duration, "solver_policy": solver_policy,
                "bridge": {"ready": ready, "final": final}, "bridge_dead": dead_at is not None,
-               "bridge_dead_at_s": dead_at, "safety_stop": stop, **trace_stats(rows, cfg), **_solver_stats(solver)}
+               "bridge_dead_at_s": dead_at, "safety_stop": stop, **trace_stats(rows, cfg), **_solver_stats(solver),
+               **_cut_summary(blade, sim)}
     return SessionResult(rows, solver, summary, events)
 
 
