@@ -162,3 +162,22 @@ def test_the_cli_refuses_bad_keys_in_one_line(tmp_path):
                         str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "strictly increasing" in r.stderr
+
+
+def test_a_keyed_scene_reads_back_from_its_usd_stage(tmp_path):
+    """The stage records every scene key; a keyed blade's keys come back as they were (and an unkeyed scene's
+    empty keys stay empty)."""
+    pytest.importorskip("pxr")
+    import subprocess
+    import sys
+
+    from warp_rheo.usd_io import scene_from_stage
+
+    path = write(tmp_path, "two", TWO_SEGMENTS)
+    usd = tmp_path / "two.usda"
+    r = subprocess.run([sys.executable, "-m", "warp_rheo", "run", str(path), "--steps", "20", "--out",
+                        str(tmp_path / "o"), "--usd", str(usd)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    back = scene_from_stage(usd)
+    assert back.blade.keys == wr.load_scene(path).blade.keys and len(back.blade.keys) == 4
+    assert back.haptic.tool == "pointer"
