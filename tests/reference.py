@@ -1026,9 +1026,10 @@ SCENE_DEFAULTS = {
     # fracture and cutting (issue 21; docs/cutting.md)
     "fracture": {"enabled": False, "max_strain": 0.0, "max_plastic": 0.0},
     "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
-              "start": 0.0, "stop": 0.0, "keys": []},
-    "haptic": {"tool": "pointer", "cut_window": 0.01},
+              "start": 0.0, "stop": 0.0},
 }
+SCENE_DEFAULTS["blade"]["keys"] = []  # a keyed blade (docs/cutting.md §1)
+SCENE_DEFAULTS["haptic"] = {"tool": "pointer", "cut_window": 0.01}  # haptic cutting (docs/haptics.md)
 
 
 def segment_crosses_triangle(p, q, a, b, c):
@@ -1070,10 +1071,39 @@ def blade_at(blade, t):
     return np.asarray(blade["a"], dtype=np.float64) + v * tau, np.asarray(blade["b"], dtype=np.float64) + v * tau
 
 
-def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None):
+def cut_energy_context(x, tets, tris, rest_len, rest_vol, rest_area, material):
+    """What :func:`cut_energy` needs of an object at rest ``x`` (one material): its rest lengths, volumes, areas and
+    their mean rest gradients, the tet of each surface triangle, and ``log``, the energy of each step's cut."""
+    face_tet = {tuple(sorted(int(t[k]) for k in face)): n for n, t in enumerate(tets) for face, _ in _TET_FACES}
+    return {"rest_len": rest_len, "rest_vol": rest_vol, "rest_area": rest_area, "tets": tets, "tris": tris,
+            "g0_vol": rest_gradient_scale_volume(x, tets), "g0_area": rest_gradient_scale_area(x, tris),
+            "tri_tet": np.array([face_tet[tuple(sorted(int(v) for v in tri))] for tri in tris], dtype=np.int64),
+            "kv": float(material["kv"]), "k_area": float(material["k_area"]),
+            "k_volume": float(material["k_volume"]), "log": []}
+
+
+def cut_energy(x, a, edges, cut, tets_gone, ctx):
+    """The energy of what a step cut (docs/cutting.md §7), in the state ``x``, ``a`` it was removed from: the Voigt
+    springs kv (a X - L)^2 / 2 of the edges the blade severed (``cut``), the volume terms
+    k_volume (V - V0)^2 / (2 |V0| g0) of the tets that went and the area terms k_area (A - A0)^2 / (2 |A0| g0) of
+    the surface triangles that went with them (``ctx``: :func:`cut_energy_context`)."""
+    length = _norm(x[edges[cut, 1]] - x[edges[cut, 0]])
+    e = 0.5 * ctx["kv"] * np.sum((a[cut] * length - ctx["rest_len"][cut]) ** 2)
+    v0, g0 = ctx["rest_vol"][tets_gone], ctx["g0_vol"][tets_gone]
+    e += 0.5 * ctx["k_volume"] * np.sum((tet_volumes(x, ctx["tets"][tets_gone]) - v0) ** 2 / (np.abs(v0) * g0))
+    tris_gone = tets_gone[ctx["tri_tet"]]
+    a0, g0 = ctx["rest_area"][tris_gone], ctx["g0_area"][tris_gone]
+    e += 0.5 * ctx["k_area"] * np.sum((tri_areas(x, ctx["tris"][tris_gone]) - a0) ** 2 / (np.abs(a0) * g0))
+    return float(e)
+
+
+def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None,
+                  energy=None):
     """One step's start of docs/cutting.md, in place: first a tet with an edge broken in an earlier step goes; then
     the edges reaching the strain or plastic limit, or crossing the blade's swept quad (``blade_poses``: (a0, b0,
-    a1, b1)), break (they act no more from this step; their tets go at the next step's start)."""
+    a1, b1)), break (they act no more from this step; their tets go at the next step's start). ``energy``
+    (:func:`cut_energy_context`): the energy of what this step cut is appended to its ``log``."""
+    tets_before = tet_on.copy()
     tet_on &= edge_on[tet_edge_ids].all(axis=1)
     length = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     broken = np.zeros(len(edges), dtype=bool)
@@ -1081,30 +1111,16 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
         broken |= np.abs(length - rest_x0) >= float(fracture["max_strain"]) * rest_x0
     if fracture["enabled"] and float(fracture["max_plastic"]) > 0.0:
         broken |= np.abs((1.0 - a) * length - rest_d0) >= float(fracture["max_plastic"]) * rest_x0
-    cut = np.zeros(len(edges), dtype=bool)
+    cut = np.zeros(len(edges), dtype=bool)  # the blade's (an edge at its limit too counts: the kernels cut first)
     if blade_poses is not None:
         a0, b0, a1, b1 = blade_poses
         for e in np.nonzero(edge_on)[0]:
             p, q = x[edges[e, 0]], x[edges[e, 1]]
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
-                cut[e] = True
-    edge_on &= ~(broken | cut)
-    return cut
-
-
-def cut_energy(x, a, edges, rest_len, kv, cut, tets, rest_vol, g0_vol, k_volume, tets_gone, tris, rest_area,
-               g0_area, k_area, tris_gone):
-    """The energy of what a step cut (docs/cutting.md §7): the Voigt springs kv (a X - L)^2 / 2 of the edges the
-    blade severed (``cut``), the volume terms k_volume (V - V0)^2 / (2 |V0| g0) of the tets that went and the area
-    terms k_area (A - A0)^2 / (2 |A0| g0) of the surface triangles that went with them, in the state ``x``, ``a``."""
-    length = _norm(x[edges[cut, 1]] - x[edges[cut, 0]])
-    e = 0.5 * kv * np.sum((a[cut] * length - rest_len[cut]) ** 2)
-    v = tet_volumes(x, tets[tets_gone])
-    e += 0.5 * k_volume * np.sum((v - rest_vol[tets_gone]) ** 2 / (np.abs(rest_vol[tets_gone]) * g0_vol[tets_gone]))
-    ar = tri_areas(x, tris[tris_gone])
-    e += 0.5 * k_area * np.sum((ar - rest_area[tris_gone]) ** 2
-                               / (np.abs(rest_area[tris_gone]) * g0_area[tris_gone]))
-    return float(e)
+                broken[e] = cut[e] = True
+    if energy is not None:
+        energy["log"].append(cut_energy(x, a, edges, cut, tets_before & ~tet_on, energy))
+    edge_on &= ~broken
 
 
 def load_scene(scene_path, overrides=None):
@@ -1232,6 +1248,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     # fracture and cutting (docs/cutting.md): every element's on/off flag, its tet's edges, a triangle's tet
     fra, bla = scene["fracture"], scene["blade"]
     fracturing = bool(fra["enabled"] or bla["enabled"])
+    cut_ctx = cut_energy_context(x, tets, tris, rest_len, rest_vol, rest_area, mat) if fracturing else {"log": []}
     edge_on, tet_on = np.ones(len(edges), dtype=bool), np.ones(len(tets), dtype=bool)
     edge_id = {(int(min(i, j)), int(max(i, j))): k for k, (i, j) in enumerate(edges)}
     tet_edge_ids = np.array([[edge_id[(int(min(t[i], t[j])), int(max(t[i], t[j])))]
@@ -1241,17 +1258,10 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     rest_x0 = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     rest_d0 = (1.0 - a) * rest_x0
 
-    cut_energies = np.zeros(steps)  # the energy each step cut (one object's material)
-    g0v_all, g0a_all = rest_gradient_scale_volume(lat["points"], tets), rest_gradient_scale_area(lat["points"], tris)
     for step in range(steps):
         if fracturing:
             poses = (*blade_at(bla, step * dt), *blade_at(bla, (step + 1) * dt)) if bla["enabled"] else None
-            tets_before = tet_on.copy()
-            cut = fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
-            gone = tets_before & ~tet_on
-            cut_energies[step] = cut_energy(x, a, edges, rest_len, float(mat["kv"]), cut, tets, rest_vol, g0v_all,
-                                            float(mat["k_volume"]), gone, tris, rest_area, g0a_all,
-                                            float(mat["k_area"]), gone[tri_tet])
+            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses, cut_ctx)
         tri_on = tet_on[tri_tet]
         for _ in range(substeps):
             f = np.zeros_like(x)
@@ -1316,4 +1326,5 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                "masses": m})
 
     return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
-            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on, "cut_energy": cut_energies}
+            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on,
+            "cut_energy": np.array(cut_ctx["log"])}
