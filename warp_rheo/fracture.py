@@ -13,8 +13,7 @@ from ._warp import wp
 from .kernels.roles import fill, roles, types
 from .launch import launch
 
-__all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "keyed_pose", "blade_key_rows",
-           "initial_fracture_state",
+__all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "initial_fracture_state",
            "cutting_struct", "fracture_launches", "active_surface", "components"]
 
 # the faces of a tet (a, b, c, d), each with its opposite vertex (MODEL.md's order)

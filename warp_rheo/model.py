@@ -29,9 +29,9 @@ STRUCTURAL_KEYS = (
     "sphere.enabled", "pointer.enabled", "sphere.shape", "pointer.shape", "contact.feature_test",
     "contact.damping_model", "contact.textured_contact", "texture.faces", "object.mesh", "object.prim",
     "object.translate", "object.rotate", "object.scale", "object.cells", "object.snap_surface",
-    "texture.height_map", "texture.normal_map",
+    "texture.height_map", "texture.normal_map", "blade.keys",
     "fracture.enabled", "fracture.max_strain", "fracture.max_plastic", "blade.enabled", "blade.a", "blade.b",
-    "blade.velocity", "blade.start", "blade.stop", "blade.keys",
+    "blade.velocity", "blade.start", "blade.stop",
 )
 
 

@@ -468,17 +468,17 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
     fr, bl = v["fracture"], v["blade"]
     if fr["enabled"] and fr["max_strain"] == 0 and fr["max_plastic"] == 0:
         raise SceneError("fracture.enabled: set fracture.max_strain or fracture.max_plastic above 0 (0 is off)")
+    if bl["enabled"]:
+        if bl["a"] == bl["b"]:
+            raise SceneError("blade.a, blade.b: the blade's two ends must differ")
+        if bl["stop"] and bl["stop"] <= bl["start"]:
+            raise SceneError(f"blade.stop: must come after blade.start ({bl['start']!r}), got {bl['stop']!r}")
     # a keyed blade's pose is its keys: the scripted motion's keys keep their defaults (so a USD stage, which writes
     # every key, reads back the same)
     both = [k for k in ("a", "b", "velocity", "start", "stop") if bl[k] != SCHEMA["blade"][k].default]
     if bl["keys"] and both:
         raise SceneError(f"blade.keys: give either keys or {', '.join(f'blade.{k}' for k in both)}, not both "
                          "(a keyed blade's pose is its keys)")
-    if bl["enabled"]:
-        if bl["a"] == bl["b"]:
-            raise SceneError("blade.a, blade.b: the blade's two ends must differ")
-        if bl["stop"] and bl["stop"] <= bl["start"]:
-            raise SceneError(f"blade.stop: must come after blade.start ({bl['start']!r}), got {bl['stop']!r}")
     if v["haptic"]["tool"] == "blade":
         if not bl["enabled"]:
             raise SceneError("haptic.tool = \"blade\": the device moves the [blade]; set blade.enabled = true")
