@@ -1056,6 +1056,8 @@ SCENE_DEFAULTS = {
     "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
               "start": 0.0, "stop": 0.0},
 }
+SCENE_DEFAULTS["blade"]["keys"] = []  # a keyed blade (docs/cutting.md §1)
+SCENE_DEFAULTS["haptic"] = {"tool": "pointer", "cut_window": 0.01}  # haptic cutting (docs/haptics.md)
 
 
 def segment_crosses_triangle(p, q, a, b, c):
@@ -1075,7 +1077,21 @@ def segment_crosses_triangle(p, q, a, b, c):
 
 
 def blade_at(blade, t):
-    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped)."""
+    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped).
+    A keyed blade (``keys``: rows t, ax, ay, az, bx, by, bz): the first key's pose before it, the last's after it,
+    linear in between."""
+    keys = blade.get("keys") or []
+    if len(keys):
+        k = np.asarray(keys, dtype=np.float64)
+        if t <= k[0, 0]:
+            row = k[0, 1:]
+        elif t >= k[-1, 0]:
+            row = k[-1, 1:]
+        else:
+            j = int(np.nonzero(k[:, 0] <= t)[0][-1])
+            s = (t - k[j, 0]) / (k[j + 1, 0] - k[j, 0])
+            row = k[j, 1:] + s * (k[j + 1, 1:] - k[j, 1:])
+        return row[:3].copy(), row[3:].copy()
     tau = max(t - float(blade["start"]), 0.0)
     if float(blade["stop"]) > float(blade["start"]):
         tau = min(tau, float(blade["stop"]) - float(blade["start"]))
@@ -1083,10 +1099,39 @@ def blade_at(blade, t):
     return np.asarray(blade["a"], dtype=np.float64) + v * tau, np.asarray(blade["b"], dtype=np.float64) + v * tau
 
 
-def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None):
+def cut_energy_context(x, tets, tris, rest_len, rest_vol, rest_area, material):
+    """What :func:`cut_energy` needs of an object at rest ``x`` (one material): its rest lengths, volumes, areas and
+    their mean rest gradients, the tet of each surface triangle, and ``log``, the energy of each step's cut."""
+    face_tet = {tuple(sorted(int(t[k]) for k in face)): n for n, t in enumerate(tets) for face, _ in _TET_FACES}
+    return {"rest_len": rest_len, "rest_vol": rest_vol, "rest_area": rest_area, "tets": tets, "tris": tris,
+            "g0_vol": rest_gradient_scale_volume(x, tets), "g0_area": rest_gradient_scale_area(x, tris),
+            "tri_tet": np.array([face_tet[tuple(sorted(int(v) for v in tri))] for tri in tris], dtype=np.int64),
+            "kv": float(material["kv"]), "k_area": float(material["k_area"]),
+            "k_volume": float(material["k_volume"]), "log": []}
+
+
+def cut_energy(x, a, edges, cut, tets_gone, ctx):
+    """The energy of what a step cut (docs/cutting.md §7), in the state ``x``, ``a`` it was removed from: the Voigt
+    springs kv (a X - L)^2 / 2 of the edges the blade severed (``cut``), the volume terms
+    k_volume (V - V0)^2 / (2 |V0| g0) of the tets that went and the area terms k_area (A - A0)^2 / (2 |A0| g0) of
+    the surface triangles that went with them (``ctx``: :func:`cut_energy_context`)."""
+    length = _norm(x[edges[cut, 1]] - x[edges[cut, 0]])
+    e = 0.5 * ctx["kv"] * np.sum((a[cut] * length - ctx["rest_len"][cut]) ** 2)
+    v0, g0 = ctx["rest_vol"][tets_gone], ctx["g0_vol"][tets_gone]
+    e += 0.5 * ctx["k_volume"] * np.sum((tet_volumes(x, ctx["tets"][tets_gone]) - v0) ** 2 / (np.abs(v0) * g0))
+    tris_gone = tets_gone[ctx["tri_tet"]]
+    a0, g0 = ctx["rest_area"][tris_gone], ctx["g0_area"][tris_gone]
+    e += 0.5 * ctx["k_area"] * np.sum((tri_areas(x, ctx["tris"][tris_gone]) - a0) ** 2 / (np.abs(a0) * g0))
+    return float(e)
+
+
+def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None,
+                  energy=None):
     """One step's start of docs/cutting.md, in place: first a tet with an edge broken in an earlier step goes; then
     the edges reaching the strain or plastic limit, or crossing the blade's swept quad (``blade_poses``: (a0, b0,
-    a1, b1)), break (they act no more from this step; their tets go at the next step's start)."""
+    a1, b1)), break (they act no more from this step; their tets go at the next step's start). ``energy``
+    (:func:`cut_energy_context`): the energy of what this step cut is appended to its ``log``."""
+    tets_before = tet_on.copy()
     tet_on &= edge_on[tet_edge_ids].all(axis=1)
     length = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     broken = np.zeros(len(edges), dtype=bool)
@@ -1094,12 +1139,15 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
         broken |= np.abs(length - rest_x0) >= float(fracture["max_strain"]) * rest_x0
     if fracture["enabled"] and float(fracture["max_plastic"]) > 0.0:
         broken |= np.abs((1.0 - a) * length - rest_d0) >= float(fracture["max_plastic"]) * rest_x0
+    cut = np.zeros(len(edges), dtype=bool)  # the blade's (an edge at its limit too counts: the kernels cut first)
     if blade_poses is not None:
         a0, b0, a1, b1 = blade_poses
-        for e in np.nonzero(edge_on & ~broken)[0]:
+        for e in np.nonzero(edge_on)[0]:
             p, q = x[edges[e, 0]], x[edges[e, 1]]
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
-                broken[e] = True
+                broken[e] = cut[e] = True
+    if energy is not None:
+        energy["log"].append(cut_energy(x, a, edges, cut, tets_before & ~tet_on, energy))
     edge_on &= ~broken
 
 
@@ -1267,6 +1315,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     # fracture and cutting (docs/cutting.md): every element's on/off flag, its tet's edges, a triangle's tet
     fra, bla = scene["fracture"], scene["blade"]
     fracturing = bool(fra["enabled"] or bla["enabled"])
+    cut_ctx = cut_energy_context(x, tets, tris, rest_len, rest_vol, rest_area, mat) if fracturing else {"log": []}
     edge_on, tet_on = np.ones(len(edges), dtype=bool), np.ones(len(tets), dtype=bool)
     edge_id = {(int(min(i, j)), int(max(i, j))): k for k, (i, j) in enumerate(edges)}
     tet_edge_ids = np.array([[edge_id[(int(min(t[i], t[j])), int(max(t[i], t[j])))]
@@ -1279,7 +1328,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     for step in range(steps):
         if fracturing:
             poses = (*blade_at(bla, step * dt), *blade_at(bla, (step + 1) * dt)) if bla["enabled"] else None
-            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
+            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses, cut_ctx)
         tri_on = tet_on[tri_tet]
         for _ in range(substeps):
             f = np.zeros_like(x)
@@ -1344,4 +1393,5 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                "masses": m})
 
     return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
-            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on}
+            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on,
+            "cut_energy": np.array(cut_ctx["log"])}
