@@ -7,7 +7,8 @@ how the work is laid out:
   only one with ``edge_state_update = "end_of_step"``);
 - :class:`FusedPath`: two launches a step, every force in one, every point and sphere update in the other;
 - :class:`LatticePath`: the box lattice by index arithmetic, a thread per column segment of cells;
-- :class:`RungeKuttaPath`: an explicit Runge-Kutta step around the force launches of the scatter or fused path.
+- :class:`RungeKuttaPath`: an explicit Runge-Kutta step around the force launches of the scatter or fused path;
+- :class:`~warp_rheo.persistent.PersistentPath`: a chunk of steps in one launch, a thread block per world.
 
 A path gives its force launches and its update launches separately (``force_launches``, ``update_launches``),
 so an integrator can reuse the force stage of another path. Launch inputs are bound by name from the step's
@@ -21,7 +22,7 @@ from .kernels.roles import fill, roles
 from .launch import UPDATE, Launch, launch
 
 __all__ = ["StepPath", "ScatterPath", "FusedPath", "LatticePath", "RungeKuttaPath", "TABLEAUS", "auto_path",
-           "PATHS"]
+           "PATHS", "AUTO_PERSISTENT_MAX_POINTS"]
 
 # low-storage explicit RK: stage i at y0 + h alpha_i k_{i-1}; y1 = y0 + h sum b_i k_i
 TABLEAUS = {
@@ -34,6 +35,9 @@ TABLEAUS = {
 # GPU crossover, fused vs lattice path, in points of all worlds together: between 17^3 (4,913) and 33^3 (35,937)
 # points for one world, below 256 paper worlds (55,296) for a batch (H100)
 AUTO_LATTICE_MIN_POINTS = 20_000
+# GPU, points a world at most where auto takes the persistent path (warp_rheo/persistent.py, a scene it applies to):
+# 0, never, until it is measured on a GPU (tools/bench_persistent.py)
+AUTO_PERSISTENT_MAX_POINTS = 0
 
 
 def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
@@ -49,6 +53,8 @@ def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
       steps/s (six paired runs), sweeps 20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise
       (21.2 vs 20.8 ms); on another (an AMD EPYC, 2 cores) the paper scene's fused path is 30 % ahead, hence the
       measurement;
+    - on a GPU ``persistent`` (warp_rheo/persistent.py) where a world has at most ``AUTO_PERSISTENT_MAX_POINTS``
+      points and the path applies (0 until measured: never yet);
     - on a GPU (always the rule: the crossovers below hold across cards) ``lattice`` from
       ``AUTO_LATTICE_MIN_POINTS`` points of all worlds together, ``fused`` below. On one H100: 129^3 0.610 vs
       2.234 ms a step, 65^3 0.122 vs 0.297, 33^3 0.033 vs 0.050, 17^3 0.023 vs 0.016, 6^3 0.021 vs 0.011;
@@ -59,6 +65,11 @@ def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
     """
     if not fused_ok:
         return "scatter"
+    if cuda and sim is not None and sim.model.lattice.point_count <= AUTO_PERSISTENT_MAX_POINTS:
+        from .persistent import why_not_persistent
+
+        if why_not_persistent(sim) is None:
+            return "persistent"
     if not cuda and sim is not None:
         from . import autotune
 

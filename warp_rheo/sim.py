@@ -23,6 +23,7 @@ from .kernels.roles import fill, roles
 from .launch import Launch, replay_function
 from .model import Model, State, build_model
 from .paths import AUTO_LATTICE_MIN_POINTS, PATHS, TABLEAUS, LatticePath, RungeKuttaPath, StepPath, auto_path
+from .persistent import PersistentPath
 from .scene import Scene
 
 __all__ = ["Simulator", "RunResult", "Launch", "replay_function", "create_simulator", "auto_path",
@@ -64,7 +65,9 @@ class Simulator:
         path: "scatter" (one launch per element type, the reference path), "fused" (two launches a step:
             element forces and contacts, then points and spheres; one thread per element, or one per world on the CPU),
             "lattice" (the box lattice by index arithmetic: a thread per column segment of cells, no atomics for
-            the volume's elements), or "auto": see :func:`~warp_rheo.paths.auto_path` (the measured crossovers).
+            the volume's elements), "persistent" (a chunk of steps in one launch, a thread block per world:
+            :mod:`warp_rheo.persistent`), or "auto": see :func:`~warp_rheo.paths.auto_path` (the measured
+            crossovers).
         lattice_segment: on the lattice path, the cells along z one thread walks (a layer's corners are loaded
             once and its forces summed in registers); default: the whole column on the CPU; on a GPU 8 where the
             lattice has a million points or more (enough threads remain to fill it), else 1.
@@ -90,8 +93,8 @@ class Simulator:
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
                  path: str = "auto", lattice_segment: int | None = None, integrator: str | None = None):
-        if path not in ("auto", "fused", "scatter", "lattice"):
-            raise ValueError(f"path must be 'auto', 'fused', 'scatter' or 'lattice', got {path!r}")
+        if path not in ("auto", "fused", "scatter", "lattice", "persistent"):
+            raise ValueError(f"path must be 'auto', 'fused', 'scatter', 'lattice' or 'persistent', got {path!r}")
         if lattice_segment is not None and (isinstance(lattice_segment, bool) or not isinstance(lattice_segment, int)
                                             or lattice_segment < 1):
             raise ValueError(f"lattice_segment must be a positive integer, got {lattice_segment!r}")
@@ -135,6 +138,8 @@ class Simulator:
                 path = "scatter"  # refused below, with the reason
         if path == "lattice":
             base = LatticePath(self, self.lattice_segment)
+        elif path == "persistent":
+            base = PersistentPath(self)
         else:
             base = PATHS[path](self)
         return RungeKuttaPath(self, integrator, base) if rk else base
@@ -169,19 +174,23 @@ class Simulator:
                 "bodies": s.bodies, "proximity": s.proximity, "watchdog": watchdog, "record": record,
                 "dt": sc(m.dt / m.features.substeps)}
 
-    def launches(self, history=None) -> list[Launch]:
-        """The kernel launches of one step (all substeps), chosen from the scene's features by the step path.
+    def launches(self, history=None, steps: int = 1) -> list[Launch]:
+        """The kernel launches of one step (all substeps), chosen from the scene's features by the step path; on a
+        path that runs a chunk of steps in one launch (``step_path.chunked``: the persistent path) those of
+        ``steps`` steps.
 
         On a GPU a launch of few threads (the paper scene's ~3,000) takes smaller blocks than 256, spread over
         more SMs: its step is bound by the latency of its threads, not by their number. 64 threads, or 128 where
         the sphere meets a texture (the heavier face-contact threads): the faster of the two on both the H100 and
         the H200 for each scene (tools/paper_block_dim.py: textured 99.0k vs 94.7k steps/s on the H100, 110k vs
         107k on the H200; untextured 106.8k vs 97.0k and 108.4k vs 99.8k the other way)."""
-        out = self.step_path.launches(self.environment(history))
+        env = self.environment(history)
+        out = self.step_path.launches(env, steps) if getattr(self.step_path, "chunked", False) else \
+            self.step_path.launches(env)
         if self.device.is_cuda:
             small = 128 if self.model.features.textured else 64
             for ln in out:
-                if int(np.prod(ln.dim)) < self.SMALL_LAUNCH:
+                if int(np.prod(ln.dim)) < self.SMALL_LAUNCH and not getattr(ln, "fixed_block", False):
                     ln.block_dim = small
         return out
 
@@ -194,7 +203,10 @@ class Simulator:
         cache = self._graphs if cache is None else cache
         if steps_per_call in cache:
             return cache[steps_per_call]
-        fn, graphed = replay_function(self.launches(history), self.device, steps_per_call, self.use_graph)
+        if getattr(self.step_path, "chunked", False):  # the whole chunk in one launch
+            fn, graphed = replay_function(self.launches(history, steps_per_call), self.device, 1, self.use_graph)
+        else:
+            fn, graphed = replay_function(self.launches(history), self.device, steps_per_call, self.use_graph)
         self.use_graph = graphed
         cache[steps_per_call] = fn
         return fn

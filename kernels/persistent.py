@@ -1,0 +1,133 @@
+"""The persistent step: a chunk of steps in one launch, a thread block per world, block barriers between phases.
+
+The fused path (kernels/step.py) launches two kernels a (sub)step: ``step_forces`` and ``update_step``; on a
+small scene (the paper scene's 216 points, ~3,000 items a step) a step costs the latency of two dependent
+launches, not their work. ``persistent_step`` runs ``steps`` steps in one launch instead: block ``b`` holds
+worlds ``b P .. b P + P - 1``, ``L`` lanes each (``P L`` threads, the launch's ``block_dim``), and every lane
+loops over the chunk's steps and substeps:
+
+1. forces: lane 0 takes the world's step snapshot (``snapshot_step``), then lane ``l`` takes items
+   ``l, l + L, l + 2 L, ...`` of the fused kernel's item order (the world's edges, surface triangles, tets, then
+   each sphere's contact faces, surface edges and surface points), each by the element functions
+   ``step_forces`` calls (``element_dispatch``, ``contact_dispatch``), scattering atomically into the world's
+   force accumulators in global memory;
+2. barrier;
+3. update: lane ``l`` integrates points ``l, l + L, ...`` (the point function of ``update_step``, which clears
+   each point's accumulator), the world's last lane then its spheres (which clear theirs, and on a step's last
+   substep record them and advance the step counter, as ``update_step``'s thread N does);
+4. barrier.
+
+No phase zeroes an accumulator: the updates clear them, as on the fused path. The barrier is Warp's
+``WP_TILE_SYNC`` (``__syncthreads()`` on CUDA): it waits for every thread of the block and makes each one's
+global-memory writes (stores and atomics) before it visible to every other thread of the block after it; all
+threads of a world are in one block, and no world reads another's state, so no grid-wide synchronisation is
+needed. On the CPU, Warp runs a block of more than one thread as cooperative fibers
+(``wp.config.enable_cpu_blocks``), ``WP_TILE_SYNC`` switching between them: the same kernel is tested there,
+with ``L = 1`` (no barrier has anything to order) or several lanes (each barrier a real one).
+
+Every thread of every block reaches every barrier: the padded worlds of the last block (``w >= W``) run the
+loops without touching memory, and no lane returns early (a failed world keeps running its frozen step, as on
+the fused path, where a failed world's launches run too and its element and point functions test the failure).
+The counter thread's race with a failing point is the fused update's (kernels/step.py ``update_kernel``): the
+next step's snapshot clamps the counter and the host reads ``min(world_step, fail_step)``.
+"""
+
+import functools
+import inspect
+
+import warp as wp
+
+from .common import NO_FAILURE, helpers
+from .integrate import point_kernel, sphere_kernel
+from .roles import roles
+from .step import contact_dispatch, element_dispatch
+
+
+@wp.func_native("WP_TILE_SYNC();")
+def block_sync():
+    """A barrier of the thread block: ``__syncthreads()`` on CUDA (every thread of the block waits here, and its
+    earlier global- and shared-memory writes are visible to the block after it); on the CPU the cooperative fibers'
+    switch of a block of several threads, nothing for a block of one."""
+    ...
+
+
+# Warp 1.20 builds each kernel as a grid-stride loop unless told otherwise; the persistent kernel's threads each take
+# one index of a grid that covers the launch exactly (the block barriers need every thread to reach them)
+_KERNEL_OPTIONS = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).parameters else {}
+
+
+@functools.cache
+def persistent_kernel(features, *, watchdog: bool):
+    """``persistent_step(counts, elements, rest, surface, params, obj, bodies, record, watchdog, dt, steps,
+    substeps, lanes)``: ``steps`` steps of ``substeps`` substeps of ``dt``, launched over ``(P * blocks, lanes)``
+    with ``block_dim = P * lanes``. ``counts`` as for ``step_forces`` (contacts counted where the scene has
+    spheres)."""
+    scalar = features.scalar
+    R = roles(scalar)
+    snapshot_step = helpers(scalar).snapshot_step
+    one_element = element_dispatch(features, watchdog)
+    one_contact = contact_dispatch(features, watchdog)
+    point_el = point_kernel(features, watchdog=watchdog, snapshot=True).element
+    sphere_mid = sphere_kernel(features, watchdog=watchdog, records=False, snapshot=True).element
+    sphere_last = sphere_kernel(features, watchdog=watchdog, records=True, snapshot=True).element
+    with_contacts = features.spheres > 0
+
+    @wp.func(inline=True)
+    def world_forces(w: int, lane: int, lanes: int, counts: R.Counts, elements: R.Elements, rest: R.Rest,
+                     surface: R.Surface, params: R.Params, obj: R.ObjectState, bodies: R.Bodies,
+                     watchdog: R.Watchdog, dt: scalar):
+        """Phase 1 of world w for one lane: the items lane, lane + lanes, ... of step_forces' order."""
+        if lane == 0:
+            snapshot_step(w, watchdog)
+        n_el = counts.edges + counts.tris + counts.tets
+        k = lane
+        while k < n_el:
+            one_element(w, k, counts, elements, rest, params, obj, watchdog, dt)
+            k += lanes
+        if wp.static(with_contacts):
+            n_feat = counts.faces + counts.sedges + counts.sverts
+            c = k - n_el  # the lane's first contact item (the same stride over the one item range)
+            s = int(0)  # noqa: UP018 (a Warp loop variable needs its type)
+            while s < bodies.sphere_q.shape[1]:
+                while c < n_feat:
+                    one_contact(w, s, c, counts, elements, surface, params, obj, bodies, watchdog)
+                    c += lanes
+                c -= n_feat
+                s += 1
+
+    @wp.func(inline=True)
+    def world_update(w: int, lane: int, lanes: int, last_substep: bool, rest: R.Rest, params: R.Params,
+                     obj: R.ObjectState, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog, dt: scalar):
+        """Phase 2 of world w for one lane: its points, and on the last lane the spheres and the counter."""
+        k = lane
+        while k < obj.particle_q.shape[1]:
+            point_el(w, k, rest, params, obj, watchdog, dt)
+            k += lanes
+        if lane == lanes - 1:
+            if last_substep:
+                for s in range(bodies.sphere_q.shape[1]):
+                    sphere_last(w, s, params, bodies, record, watchdog, dt)
+                if watchdog.fail_step[w] == NO_FAILURE:
+                    watchdog.world_step[w] = watchdog.step_now[w] + 1
+            else:
+                for s in range(bodies.sphere_q.shape[1]):
+                    sphere_mid(w, s, params, bodies, record, watchdog, dt)
+
+    @wp.kernel(module="unique", enable_backward=False, **_KERNEL_OPTIONS)
+    def persistent_step(counts: R.Counts, elements: R.Elements, rest: R.Rest, surface: R.Surface,
+                        params: R.Params, obj: R.ObjectState, bodies: R.Bodies, record: R.Record,
+                        watchdog: R.Watchdog, dt: scalar, steps: int, substeps: int, lanes: int):
+        w, lane = wp.tid()
+        active = w < obj.particle_q.shape[0]  # the last block's padding worlds only meet the barriers
+        for _step in range(steps):
+            for sub in range(substeps):
+                if active:
+                    world_forces(w, lane, lanes, counts, elements, rest, surface, params, obj, bodies, watchdog,
+                                 dt)
+                block_sync()
+                if active:
+                    world_update(w, lane, lanes, sub == substeps - 1, rest, params, obj, bodies, record,
+                                 watchdog, dt)
+                block_sync()
+
+    return persistent_step
