@@ -51,17 +51,28 @@ def block_sync():
     ...
 
 
-# Warp 1.20 builds each kernel as a grid-stride loop unless told otherwise; the persistent kernel's threads each take
-# one index of a grid that covers the launch exactly (the block barriers need every thread to reach them)
-_KERNEL_OPTIONS = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).parameters else {}
+_KERNEL_ARGS = set(inspect.signature(wp.kernel).parameters)
+
+
+def _kernel_options(block_dim: int, max_registers: int | None) -> dict:
+    """Warp 1.20 builds each kernel as a grid-stride loop unless told otherwise: here each thread takes one index
+    of a grid that covers the launch exactly (every thread must reach the barriers). ``__launch_bounds__`` of
+    the block, so that the compiler keeps the registers a block of that size can have (a launch of more would
+    fail), unless a register cap is asked for (Warp takes one or the other)."""
+    out = {"grid_stride": False} if "grid_stride" in _KERNEL_ARGS else {}
+    if max_registers is not None and "cuda_max_registers" in _KERNEL_ARGS:
+        out["cuda_max_registers"] = int(max_registers)
+    elif "launch_bounds" in _KERNEL_ARGS:
+        out["launch_bounds"] = int(block_dim)
+    return out
 
 
 @functools.cache
-def persistent_kernel(features, *, watchdog: bool):
+def persistent_kernel(features, *, watchdog: bool, block_dim: int = 256, max_registers: int | None = None):
     """``persistent_step(counts, elements, rest, surface, params, obj, bodies, record, watchdog, dt, steps,
     substeps, lanes)``: ``steps`` steps of ``substeps`` substeps of ``dt``, launched over ``(P * blocks, lanes)``
-    with ``block_dim = P * lanes``. ``counts`` as for ``step_forces`` (contacts counted where the scene has
-    spheres)."""
+    with ``block_dim = P * lanes`` (the CUDA build's launch bounds; ``max_registers`` caps its registers
+    instead). ``counts`` as for ``step_forces`` (contacts counted where the scene has spheres)."""
     scalar = features.scalar
     R = roles(scalar)
     snapshot_step = helpers(scalar).snapshot_step
@@ -113,7 +124,7 @@ def persistent_kernel(features, *, watchdog: bool):
                 for s in range(bodies.sphere_q.shape[1]):
                     sphere_mid(w, s, params, bodies, record, watchdog, dt)
 
-    @wp.kernel(module="unique", enable_backward=False, **_KERNEL_OPTIONS)
+    @wp.kernel(module="unique", enable_backward=False, **_kernel_options(block_dim, max_registers))
     def persistent_step(counts: R.Counts, elements: R.Elements, rest: R.Rest, surface: R.Surface,
                         params: R.Params, obj: R.ObjectState, bodies: R.Bodies, record: R.Record,
                         watchdog: R.Watchdog, dt: scalar, steps: int, substeps: int, lanes: int):

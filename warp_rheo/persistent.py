@@ -63,7 +63,8 @@ class PersistentPath(StepPath):
     ``P * lanes`` (``P = worlds_per_block`` worlds a block, ``lanes`` threads a world).
 
     The layout: ``lanes`` and ``worlds_per_block`` (attributes, settable until the first step is built; None: the
-    defaults below). On a GPU ``GPU_LANES`` lanes a world, one world a block, for up to ``SWEEP_MIN_WORLDS``
+    defaults below), and ``max_registers`` (a CUDA register cap; None: the compiler's, within the block's launch
+    bounds). On a GPU ``GPU_LANES`` lanes a world, one world a block, for up to ``SWEEP_MIN_WORLDS``
     worlds (one block per SM or two: a few worlds); from there ``SWEEP_LANES`` lanes and ``SWEEP_WORLDS_PER_BLOCK``
     worlds a block (more worlds resident on an SM). On the CPU one lane a world (the fused serial kernel's loop
     order). The defaults are guesses until measured on a GPU (tools/bench_persistent.py sweeps the layouts).
@@ -85,13 +86,18 @@ class PersistentPath(StepPath):
             raise ValueError(f"the persistent step does not apply: {why}; use path='fused'")
         self.lanes: int | None = None
         self.worlds_per_block: int | None = None
+        self.max_registers: int | None = None  # a CUDA register cap (None: the block's launch bounds)
 
     def layout(self) -> tuple[int, int]:
         """(lanes a world, worlds a block) this path launches with."""
         cpu = self.sim.device.is_cpu
         few = self.model.worlds <= self.SWEEP_MIN_WORLDS
-        lanes = self.lanes or (self.CPU_LANES if cpu else self.GPU_LANES if few else self.SWEEP_LANES)
-        per_block = self.worlds_per_block or (1 if cpu or few else self.SWEEP_WORLDS_PER_BLOCK)
+        lanes = self.lanes
+        if lanes is None:
+            lanes = self.CPU_LANES if cpu else self.GPU_LANES if few else self.SWEEP_LANES
+        per_block = self.worlds_per_block
+        if per_block is None:
+            per_block = 1 if cpu or few else self.SWEEP_WORLDS_PER_BLOCK
         for name, v in (("lanes", lanes), ("worlds_per_block", per_block)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"persistent path: {name} must be a positive integer, got {v!r}")
@@ -119,7 +125,8 @@ class PersistentPath(StepPath):
         m, f = self.model, self.features
         lanes, per_block = self.layout()
         blocks = -(-m.worlds // per_block)
-        k = persistent_kernel(f, watchdog=self.sim.watchdog)
+        k = persistent_kernel(f, watchdog=self.sim.watchdog, block_dim=lanes * per_block,
+                              max_registers=self.max_registers)
         inputs = bind(k, env, counts=self.counts(), steps=int(steps), substeps=f.substeps, lanes=lanes)
         return [BlockLaunch(f"persistent_step[steps={steps},lanes={lanes},worlds_per_block={per_block}]", k,
                             (blocks * per_block, lanes), inputs, block_dim=lanes * per_block, stage=UPDATE)]
