@@ -1,12 +1,18 @@
 """Registers per thread of the step's CUDA kernels, compiled ahead of time for an architecture (no GPU needed).
 
     python tools/kernel_registers.py --n 33 --arch 90 [--path lattice] [--max-registers 128]
+    python tools/kernel_registers.py --scene paper --path persistent [--lanes 256 --worlds-per-block 1]
 
 Builds the lattice scene of tools/bench_lattice.py on the CPU, compiles each of its step's kernels for the CUDA
 architecture with Warp's NVRTC (``wp.compile_aot_module``) and reads every kernel's register count out of the
 cubin's ``.nv.info`` section (attribute EIATTR_REGCOUNT). Occupancy on an SM of 64 K registers is
 ``65536 // (regs * 32)`` warps at most; the frame bytes are the thread's local memory (spills, once capped).
 A compile-time check of a kernel change, before any GPU time is spent.
+
+``--scene paper``: the paper scene (textured; ``--untextured``) instead of the lattice scene. ``--path persistent``:
+the persistent kernel (warp_rheo/persistent.py) with the GPU layout (``--lanes``, default the path's
+``GPU_LANES``, and ``--worlds-per-block``), built with that block's launch bounds (``--max-registers``: a cap
+instead); its row gives the blocks an SM keeps resident by registers, ``65536 // (regs * block_dim)``.
 """
 
 import argparse
@@ -55,7 +61,11 @@ def cubin_registers(path: Path) -> list[tuple[int, int]]:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=33, help="points per side of the lattice scene")
-    p.add_argument("--path", default="lattice", choices=("lattice", "fused", "scatter"))
+    p.add_argument("--path", default="lattice", choices=("lattice", "fused", "scatter", "persistent"))
+    p.add_argument("--scene", default="lattice", choices=("lattice", "paper"))
+    p.add_argument("--untextured", action="store_true", help="the paper scene without its texture")
+    p.add_argument("--lanes", type=int, default=None, help="persistent path: threads a world")
+    p.add_argument("--worlds-per-block", type=int, default=1, help="persistent path: worlds a block")
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--max-registers", type=int, default=None, help="cap the cell kernel (Simulator attribute)")
     p.add_argument("--fast-math", action="store_true", help="the cell kernel with CUDA's fast math")
@@ -71,8 +81,22 @@ def main(argv=None):
     Simulator.LATTICE_MAX_REGISTERS = args.max_registers
     Simulator.LATTICE_FAST_MATH = args.fast_math
     # a CUDA-sized launch list from a CPU simulator: the CUDA variant (serial=False) of each kernel
-    sim = Simulator(lattice_scene(args.n), device="cpu", path=args.path)
+    if args.scene == "paper":
+        from warp_rheo import load_scene
+        from warp_rheo.paper import PAPER_SCENE
+
+        scene = load_scene(PAPER_SCENE, {"texture.enabled": not args.untextured})
+        where = "paper scene" + (" (untextured)" if args.untextured else " (textured)")
+    else:
+        scene, where = lattice_scene(args.n), f"{args.n}^3 lattice scene"
+    sim = Simulator(scene, device="cpu", path=args.path)
     sim.serial = False  # the step path's parallel (GPU) variants
+    block_dim = None
+    if args.path == "persistent":  # the GPU layout, not the CPU's one lane a world
+        sp = sim.step_path
+        sp.lanes, sp.worlds_per_block = args.lanes or sp.GPU_LANES, args.worlds_per_block
+        sp.max_registers = args.max_registers
+        block_dim = sp.lanes * sp.worlds_per_block
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, ln in enumerate(sim.launches()):
@@ -82,13 +106,16 @@ def main(argv=None):
             r, frame = max(regs) if regs else (None, None)
             rows.append({"kernel": ln.name, "registers": r, "frame_bytes": frame,
                          "warps_per_sm": 65536 // (r * 32) if r else None})
-    print(f"sm_{args.arch}, {args.path} path, {args.n}^3 lattice scene")
+            if block_dim and r:
+                rows[-1].update(block_dim=block_dim, blocks_per_sm=65536 // (r * block_dim))
+    print(f"sm_{args.arch}, {args.path} path, {where}")
     print(f"{'registers':>9} {'spill B':>8} {'warps/SM':>9}  kernel")
     for r in rows:
-        print(f"{r['registers']!s:>9} {r['frame_bytes']!s:>8} {r['warps_per_sm']!s:>9}  {r['kernel']}")
+        blocks = f"  ({r['blocks_per_sm']} blocks of {r['block_dim']} a SM)" if "block_dim" in r else ""
+        print(f"{r['registers']!s:>9} {r['frame_bytes']!s:>8} {r['warps_per_sm']!s:>9}  {r['kernel']}{blocks}")
     if args.out:
-        Path(args.out).write_text(json.dumps({"arch": args.arch, "path": args.path, "n": args.n, "kernels": rows},
-                                             indent=1))
+        Path(args.out).write_text(json.dumps({"arch": args.arch, "path": args.path, "scene": where, "n": args.n,
+                                              "kernels": rows}, indent=1))
 
 
 if __name__ == "__main__":
