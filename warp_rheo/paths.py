@@ -22,7 +22,7 @@ from .kernels.roles import fill, roles
 from .launch import UPDATE, Launch, launch
 
 __all__ = ["StepPath", "ScatterPath", "FusedPath", "LatticePath", "RungeKuttaPath", "TABLEAUS", "auto_path",
-           "PATHS", "AUTO_PERSISTENT_MAX_POINTS"]
+           "PATHS", "AUTO_PERSISTENT_MAX_POINTS", "why_not_persistent"]
 
 # low-storage explicit RK: stage i at y0 + h alpha_i k_{i-1}; y1 = y0 + h sum b_i k_i
 TABLEAUS = {
@@ -66,8 +66,6 @@ def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
     if not fused_ok:
         return "scatter"
     if cuda and sim is not None and sim.model.lattice.point_count <= AUTO_PERSISTENT_MAX_POINTS:
-        from .persistent import why_not_persistent
-
         if why_not_persistent(sim) is None:
             return "persistent"
     if not cuda and sim is not None:
@@ -78,6 +76,22 @@ def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
         if chosen is not None:
             return chosen
     return "lattice" if not cuda or points >= AUTO_LATTICE_MIN_POINTS else "fused"
+
+
+def why_not_persistent(sim) -> str | None:
+    """Why the persistent path (warp_rheo/persistent.py) does not apply to the Simulator being built (None: it does)."""
+    f = sim.model.features
+    if f.end_of_step_edges:
+        return "it does not implement edge_state_update = 'end_of_step' (use path='scatter')"
+    if getattr(sim, "integrator", "euler") != "euler":
+        return "it runs the semi-implicit Euler step only (simulation.integrator = 'euler')"
+    if f.fracture:
+        return "it does not implement fracture or a blade (docs/cutting.md)"
+    if f.nearest:
+        return "it does not implement contact.textured_contact = 'nearest'"
+    if f.objects > 1:
+        return "it does not implement the contact of several objects ([[objects]])"
+    return None
 
 
 class StepPath:

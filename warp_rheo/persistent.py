@@ -19,25 +19,9 @@ from __future__ import annotations
 from ._warp import wp
 from .kernels.roles import fill, roles
 from .launch import UPDATE, Launch, bind
-from .paths import StepPath
+from .paths import StepPath, why_not_persistent
 
 __all__ = ["PersistentPath", "BlockLaunch", "why_not_persistent"]
-
-
-def why_not_persistent(sim) -> str | None:
-    """Why the persistent path does not apply to the Simulator being built (None: it does)."""
-    f = sim.model.features
-    if f.end_of_step_edges:
-        return "it does not implement edge_state_update = 'end_of_step' (use path='scatter')"
-    if getattr(sim, "integrator", "euler") != "euler":
-        return "it runs the semi-implicit Euler step only (simulation.integrator = 'euler')"
-    if f.fracture:
-        return "it does not implement fracture or a blade (docs/cutting.md)"
-    if f.nearest:
-        return "it does not implement contact.textured_contact = 'nearest'"
-    if f.objects > 1:
-        return "it does not implement the contact of several objects ([[objects]])"
-    return None
 
 
 class BlockLaunch(Launch):
