@@ -11,6 +11,7 @@ import pytest
 
 import warp_rheo as wr
 from warp_rheo.paper import PAPER_SCENE
+from warp_rheo.persistent import PersistentPath
 
 F64 = {"simulation.precision": "float64"}
 STEPS = 700  # the paper scene's sphere meets the object at step ~525: contacts and texture act from there
@@ -55,17 +56,21 @@ def test_persistent_step_matches_the_fused_path(device, over):
     scene = wr.load_scene(PAPER_SCENE, {**F64, **over})
     fused = _run(scene, device, "fused")
     pers = _run(scene, device, "persistent")
-    assert len(pers[0].launches(steps=50)) == 1
+    (ln,) = pers[0].launches(steps=50)  # one launch a chunk, in blocks of its layout (on a GPU too)
+    lanes, per_block = pers[0].step_path.layout()
+    assert (lanes, per_block) == ((1, 1) if device == "cpu" else (PersistentPath.GPU_LANES, 1))
+    assert ln.block_dim == lanes * per_block and tuple(ln.dim) == (per_block, lanes)
     # the CPU's one lane a world is the fused serial kernel's order: bitwise
     _assert_same(*fused, *pers, atol=0.0 if device == "cpu" else 1e-9)
     if "sphere.enabled" not in over:  # the sphere has met the object: every contact kind had its chance
         assert (pers[0].state.sphere_depth_max.numpy() > 0).any()
 
 
-@pytest.mark.parametrize("lanes,per_block,worlds", [(3, 1, 1), (32, 2, 3), (64, 2, 2)])
+@pytest.mark.parametrize("lanes,per_block,worlds", [(3, 1, 1), (32, 2, 3), (64, 2, 2), (256, 1, 1)])
 def test_persistent_step_any_layout(lanes, per_block, worlds):
     """Several lanes a world (a stride that divides nothing, lanes left without points), several worlds a block
-    (the last block padded): Warp's cooperative CPU blocks run the barriers; the same step to rounding."""
+    (the last block padded), the GPU's default layouts (256 x 1, 64 x 2): Warp's cooperative CPU blocks run the
+    barriers; the same step to rounding."""
     base = wr.load_scene(PAPER_SCENE, F64)
     scenes = [base.with_overrides({"material.kv": kv, **NEAR}) for kv in (1000.0, 800.0, 1300.0)[:worlds]]
     steps = 200
@@ -98,10 +103,13 @@ def test_persistent_step_batched_worlds_with_their_own_parameters(device):
         {"material.kv": 800.0, "object.spacing": 0.6}, {"material.kv": 1200.0, "object.spacing": 0.55},
         {"material.cv": 2.0, "sphere.position": [-0.2, 1.9, 0.1]}, {"floor.friction": 0.3, "sphere.mass": 2.0})]
     # on a GPU more worlds than SWEEP_MIN_WORLDS take the sweep layout: the batch repeated
-    reps = 1 if device == "cpu" else 70
+    reps = 1 if device == "cpu" else PersistentPath.SWEEP_MIN_WORLDS // len(worlds) + 1
     scenes = worlds * reps
     fused = _run(scenes, device, "fused")
     pers = _run(scenes, device, "persistent")
+    if device != "cpu":
+        sweep = (PersistentPath.SWEEP_LANES, PersistentPath.SWEEP_WORLDS_PER_BLOCK)
+        assert pers[0].step_path.layout() == sweep and pers[0].launches()[0].block_dim == sweep[0] * sweep[1]
     _assert_same(*fused, *pers, atol=0.0 if device == "cpu" else 1e-9)
     for w, scene in enumerate(worlds):  # and each world as it runs alone
         alone = _run(scene, device, "fused")[1].sphere_q[:, 0]
@@ -195,3 +203,12 @@ def test_auto_takes_the_persistent_step_only_on_a_gpu_below_its_threshold(monkey
     assert paths.auto_path(True, True, 216, sim=nearest) == "fused"
     monkeypatch.setattr(paths, "AUTO_PERSISTENT_MAX_POINTS", 100)
     assert paths.auto_path(True, True, 216, sim=sim) == "fused"
+
+
+def test_persistent_step_without_the_watchdog(device):
+    scene = wr.load_scene(PAPER_SCENE, {**F64, **NEAR})
+    runs = []
+    for path in ("fused", "persistent"):
+        sim = wr.Simulator(scene, device=device, path=path, watchdog=False)
+        runs.append((sim, sim.run(200)))
+    _assert_same(*runs[0], *runs[1], atol=0.0 if device == "cpu" else 1e-9)

@@ -29,7 +29,7 @@ T="env WARP_RHEO_TEST_DEVICES=$dev python3 -m pytest -q -x -p no:cacheprovider t
 step tests_equal 150 $T -k "matches or batched"
 step tests_rest 150 $T -k "not (matches or batched)"
 B="python3 tools/bench_persistent.py --device $dev --seconds 1"
-step paper 150 $B --worlds 1 --layouts 128x1,256x1,512x1 --check-float64 --out "$out/bench_persistent_paper.json"
+step paper 150 $B --worlds 1 --layouts 128x1,256x1,512x1,1024x1 --check-float64 --out "$out/bench_persistent_paper.json"
 step paper_untextured 120 $B --worlds 1 --layouts 128x1,256x1,512x1 --untextured \
     --out "$out/bench_persistent_paper_untextured.json"
 step sweep1024 150 $B --worlds 1024 --paths fused,lattice,persistent --layouts 32x2,64x1,64x2,128x1,256x1 \
