@@ -39,7 +39,7 @@ import warp as wp
 
 from .common import NO_FAILURE, helpers
 from .integrate import point_kernel, sphere_kernel
-from .roles import roles
+from .roles import roles, types
 from .step import contact_dispatch, element_dispatch
 
 
@@ -67,14 +67,52 @@ def _kernel_options(block_dim: int, max_registers: int | None) -> dict:
     return out
 
 
+# the most bytes of force accumulators a block keeps in shared memory (CUDA's static limit is 48 KiB a block)
+SHARED_FORCE_BYTES = 32 * 1024
+
+
 @functools.cache
-def persistent_kernel(features, *, watchdog: bool, block_dim: int = 256, max_registers: int | None = None):
+def force_buffer_func(nbytes: int):
+    """``force_buffer(fallback, first_world, row_bytes) -> uint64``: on CUDA the address of a ``__shared__`` buffer
+    of ``nbytes`` (one per block), less ``first_world * row_bytes``, so that an array ``[W, N]`` built on it
+    addresses the block's worlds ``first_world ...`` in it; on the CPU ``fallback`` (the address of a global
+    ``[W, N]`` scratch array, which stands in for it there)."""
+    snippet = f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ __align__(16) unsigned char buffer[{int(nbytes)}];
+    return (uint64_t)(buffer) - (uint64_t)first_world * (uint64_t)row_bytes;
+#else
+    return fallback;
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def force_buffer(fallback: wp.uint64, first_world: int, row_bytes: int) -> wp.uint64:
+        ...
+
+    return force_buffer
+
+
+@functools.cache
+def persistent_kernel(features, *, watchdog: bool, block_dim: int = 256, max_registers: int | None = None,
+                      shared_points: int = 0, worlds_per_block: int = 1):
     """``persistent_step(counts, elements, rest, surface, params, obj, bodies, record, watchdog, dt, steps,
-    substeps, lanes)``: ``steps`` steps of ``substeps`` substeps of ``dt``, launched over ``(P * blocks, lanes)``
-    with ``block_dim = P * lanes`` (the CUDA build's launch bounds; ``max_registers`` caps its registers
-    instead). ``counts`` as for ``step_forces`` (contacts counted where the scene has spheres)."""
+    substeps, lanes, scratch)``: ``steps`` steps of ``substeps`` substeps of ``dt``, launched over
+    ``(P * blocks, lanes)`` with ``block_dim = P * lanes`` (the CUDA build's launch bounds; ``max_registers``
+    caps its registers instead). ``counts`` as for ``step_forces`` (contacts counted where the scene has spheres).
+
+    ``shared_points`` N > 0: the points' force accumulator lives in the block's shared memory for the launch
+    (``P = worlds_per_block`` worlds of N points; on the CPU a global scratch array ``[W, N]`` whose address is
+    ``scratch``): copied in from ``obj.particle_f`` at the start, every element's and contact's atomics go there
+    (shared-memory atomics instead of L2's), the point update reads and clears it there, and it is copied back at
+    the end, so the state after a launch is the global-accumulator kernel's (a failed world's frozen sums
+    included). The same functions take it through a copy of ``obj`` whose ``particle_f`` is an array on it."""
     scalar = features.scalar
     R = roles(scalar)
+    _, vec3 = types(scalar)
+    shared = shared_points > 0
+    row_bytes = shared_points * 3 * (8 if scalar == wp.float64 else 4)
+    force_buffer = force_buffer_func(max(1, worlds_per_block * row_bytes))
     snapshot_step = helpers(scalar).snapshot_step
     one_element = element_dispatch(features, watchdog)
     one_contact = contact_dispatch(features, watchdog)
@@ -127,18 +165,36 @@ def persistent_kernel(features, *, watchdog: bool, block_dim: int = 256, max_reg
     @wp.kernel(module="unique", enable_backward=False, **_kernel_options(block_dim, max_registers))
     def persistent_step(counts: R.Counts, elements: R.Elements, rest: R.Rest, surface: R.Surface,
                         params: R.Params, obj: R.ObjectState, bodies: R.Bodies, record: R.Record,
-                        watchdog: R.Watchdog, dt: scalar, steps: int, substeps: int, lanes: int):
+                        watchdog: R.Watchdog, dt: scalar, steps: int, substeps: int, lanes: int,
+                        scratch: wp.uint64):
         w, lane = wp.tid()
         active = w < obj.particle_q.shape[0]  # the last block's padding worlds only meet the barriers
+        n = obj.particle_q.shape[1]
+        acc = obj  # the state the functions see: obj, or obj with its force accumulator in shared memory
+        if wp.static(shared):
+            base = force_buffer(scratch, w - w % wp.static(worlds_per_block), wp.static(row_bytes))
+            acc.particle_f = wp.array(ptr=base, shape=(obj.particle_f.shape[0], n), dtype=vec3)
+            if active:
+                k = lane
+                while k < n:
+                    acc.particle_f[w, k] = obj.particle_f[w, k]
+                    k += lanes
+            block_sync()
         for _step in range(steps):
             for sub in range(substeps):
                 if active:
-                    world_forces(w, lane, lanes, counts, elements, rest, surface, params, obj, bodies, watchdog,
+                    world_forces(w, lane, lanes, counts, elements, rest, surface, params, acc, bodies, watchdog,
                                  dt)
                 block_sync()
                 if active:
-                    world_update(w, lane, lanes, sub == substeps - 1, rest, params, obj, bodies, record,
+                    world_update(w, lane, lanes, sub == substeps - 1, rest, params, acc, bodies, record,
                                  watchdog, dt)
                 block_sync()
+        if wp.static(shared):
+            if active:  # each lane its own points, which no other lane touches after the last barrier
+                k = lane
+                while k < n:
+                    obj.particle_f[w, k] = acc.particle_f[w, k]
+                    k += lanes
 
     return persistent_step

@@ -18,11 +18,15 @@ STEPS = 700  # the paper scene's sphere meets the object at step ~525: contacts 
 NEAR = {"sphere.position": [-1.7, 1.65, 0.0]}  # it meets it at step ~90
 
 
-def _run(scenes, device, path, steps=STEPS, lanes=None, worlds_per_block=None, **run):
+def _run(scenes, device, path, steps=STEPS, lanes=None, worlds_per_block=None, shared=None, **run):
     sim = wr.Simulator(scenes, device=device, path=path)
     assert sim.path == path
     if path == "persistent":
         sim.step_path.lanes, sim.step_path.worlds_per_block = lanes, worlds_per_block
+        sim.step_path.shared_forces = shared
+        if shared:
+            assert sim.step_path.shared_points() == sim.model.lattice.point_count
+            assert sim.launches()[0].name.endswith(",shared_forces]")
     res = sim.run(steps, **run)
     return sim, res
 
@@ -212,3 +216,47 @@ def test_persistent_step_without_the_watchdog(device):
         sim = wr.Simulator(scene, device=device, path=path, watchdog=False)
         runs.append((sim, sim.run(200)))
     _assert_same(*runs[0], *runs[1], atol=0.0 if device == "cpu" else 1e-9)
+
+
+@pytest.mark.parametrize("over", [CASES[0], CASES[2]], ids=[IDS[0], IDS[2]])
+def test_persistent_step_with_shared_force_accumulators(device, over):
+    """The points' force accumulators in the block's shared memory for the launch (on the CPU a global scratch
+    array stands in for it): the same step, the accumulators copied back at the end of each launch."""
+    scene = wr.load_scene(PAPER_SCENE, {**F64, **over})
+    fused = _run(scene, device, "fused", chunk=64)
+    pers = _run(scene, device, "persistent", shared=True, chunk=64)
+    _assert_same(*fused, *pers, atol=0.0 if device == "cpu" else 1e-9)
+    np.testing.assert_array_equal(pers[0].state.particle_f.numpy(), fused[0].state.particle_f.numpy())
+
+
+@pytest.mark.parametrize("lanes,per_block", [(1, 1), (32, 2)])
+def test_shared_force_accumulators_keep_a_failed_worlds_frozen_sums(lanes, per_block):
+    base = wr.load_scene(PAPER_SCENE, {**F64, **NEAR})
+    worlds = [base, base.with_overrides({"material.kv": 1e8}), base.with_overrides({"material.kv": 900.0})]
+    runs = [_run(worlds, "cpu", "persistent", 200, lanes=lanes, worlds_per_block=per_block, shared=shared, chunk=50)
+            for shared in (False, True)]
+    for _, res in runs:
+        assert [f["world"] for f in res.failures] == [1] and res.steps_done[0] == res.steps_done[2] == 200
+    if lanes == 1:  # one order: the same step, the failed world's frozen state and sums too
+        _assert_same(*runs[0], *runs[1], atol=0.0)
+        f = [r[0].state.particle_f.numpy() for r in runs]
+        assert np.abs(f[0][1]).max() > 0  # a failed world's accumulators are not cleared ...
+        np.testing.assert_array_equal(f[1], f[0])  # ... and come back from shared memory as they are
+    else:  # which of a failing world's points still move depends on the lanes' order: the healthy worlds
+        for w in (0, 2):
+            np.testing.assert_allclose(runs[1][1].sphere_q[:, w], runs[0][1].sphere_q[:, w], atol=1e-9, rtol=0)
+            np.testing.assert_allclose(runs[1][0].points(w), runs[0][0].points(w), atol=1e-9, rtol=0)
+
+
+def test_shared_force_accumulators_need_room():
+    from warp_rheo.kernels.persistent import SHARED_FORCE_BYTES
+
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, F64), device="cpu", path="persistent")
+    sp = sim.step_path
+    assert sp.shared_points() == 0  # off by default until measured on a GPU
+    sp.shared_forces = True
+    fits = SHARED_FORCE_BYTES // (216 * 24)
+    sp.lanes, sp.worlds_per_block = 1, fits
+    assert sp.shared_points() == 216
+    sp.worlds_per_block = fits + 1
+    assert sp.shared_points() == 0

@@ -47,8 +47,9 @@ class PersistentPath(StepPath):
     ``P * lanes`` (``P = worlds_per_block`` worlds a block, ``lanes`` threads a world).
 
     The layout: ``lanes`` and ``worlds_per_block`` (attributes, settable until the first step is built; None: the
-    defaults below), and ``max_registers`` (a CUDA register cap; None: the compiler's, within the block's launch
-    bounds). On a GPU ``GPU_LANES`` lanes a world, one world a block, for up to ``SWEEP_MIN_WORLDS``
+    defaults below), ``max_registers`` (a CUDA register cap; None: the compiler's, within the block's launch
+    bounds) and ``shared_forces`` (the points' force accumulators in shared memory: ``shared_points``; None:
+    ``SHARED_FORCES``). On a GPU ``GPU_LANES`` lanes a world, one world a block, for up to ``SWEEP_MIN_WORLDS``
     worlds (one block per SM or two: a few worlds); from there ``SWEEP_LANES`` lanes and ``SWEEP_WORLDS_PER_BLOCK``
     worlds a block (more worlds resident on an SM). On the CPU one lane a world (the fused serial kernel's loop
     order). The defaults are guesses until measured on a GPU (tools/bench_persistent.py sweeps the layouts).
@@ -61,6 +62,7 @@ class PersistentPath(StepPath):
     SWEEP_LANES = 64
     SWEEP_WORLDS_PER_BLOCK = 2
     CPU_LANES = 1
+    SHARED_FORCES = False  # off until measured and tested on a GPU (tools/bench_persistent.py: LANESxPs layouts)
     MAX_BLOCK = 1024  # CUDA's threads a block (and Warp's CPU blocks')
 
     def __init__(self, sim):
@@ -71,6 +73,9 @@ class PersistentPath(StepPath):
         self.lanes: int | None = None
         self.worlds_per_block: int | None = None
         self.max_registers: int | None = None  # a CUDA register cap (None: the block's launch bounds)
+        # the points' force accumulators in the block's shared memory (None: SHARED_FORCES; see shared_points)
+        self.shared_forces: bool | None = None
+        self._scratch = None
 
     def layout(self) -> tuple[int, int]:
         """(lanes a world, worlds a block) this path launches with."""
@@ -93,6 +98,19 @@ class PersistentPath(StepPath):
                              "(wp.config.enable_cpu_blocks, warp-lang 1.20); use lanes = worlds_per_block = 1")
         return lanes, per_block
 
+    def shared_points(self) -> int:
+        """Points a world whose force accumulators the kernel keeps in shared memory (0: in ``obj.particle_f``):
+        where ``shared_forces`` asks for it and the block's worlds fit ``SHARED_FORCE_BYTES``."""
+        from .kernels.persistent import SHARED_FORCE_BYTES
+
+        on = self.SHARED_FORCES if self.shared_forces is None else bool(self.shared_forces)
+        n = self.model.lattice.point_count
+        size = 3 * (8 if self.model.scalar == wp.float64 else 4)
+        return n if on and self.layout()[1] * n * size <= SHARED_FORCE_BYTES else 0
+
+    def buffers(self):
+        return [self._scratch] if self._scratch is not None else []
+
     def counts(self):
         m, f = self.model, self.features
         lat = m.lattice
@@ -109,11 +127,19 @@ class PersistentPath(StepPath):
         m, f = self.model, self.features
         lanes, per_block = self.layout()
         blocks = -(-m.worlds // per_block)
+        shared = self.shared_points()
         k = persistent_kernel(f, watchdog=self.sim.watchdog, block_dim=lanes * per_block,
-                              max_registers=self.max_registers)
-        inputs = bind(k, env, counts=self.counts(), steps=int(steps), substeps=f.substeps, lanes=lanes)
-        return [BlockLaunch(f"persistent_step[steps={steps},lanes={lanes},worlds_per_block={per_block}]", k,
-                            (blocks * per_block, lanes), inputs, block_dim=lanes * per_block, stage=UPDATE)]
+                              max_registers=self.max_registers, shared_points=shared, worlds_per_block=per_block)
+        scratch = 0
+        if shared and self.sim.device.is_cpu:  # the CPU's stand-in for the shared buffer
+            if self._scratch is None:
+                self._scratch = wp.zeros_like(self.sim.state.particle_f)
+            scratch = self._scratch.ptr
+        inputs = bind(k, env, counts=self.counts(), steps=int(steps), substeps=f.substeps, lanes=lanes,
+                      scratch=wp.uint64(scratch))
+        name = f"persistent_step[steps={steps},lanes={lanes},worlds_per_block={per_block}"
+        return [BlockLaunch(name + (",shared_forces]" if shared else "]"), k, (blocks * per_block, lanes), inputs,
+                            block_dim=lanes * per_block, stage=UPDATE)]
 
     def force_launches(self, env):
         raise NotImplementedError("the persistent step has no launch of forces alone: its one launch takes the "
