@@ -7,7 +7,8 @@
 
 Each row: one scene shape (the paper scene, textured unless ``--untextured``; W worlds that differ in kv, as in
 tools/bench_sweep.py), one path and, for the persistent path, one layout ``LANESxWORLDS_PER_BLOCK``
-(``--layouts``; ``default``: the path's own choice; the defaults of 1 world are 128x1, 256x1, 512x1). The rate:
+(``--layouts``; a trailing ``s``, e.g. ``256x1s``: the force accumulators in shared memory; ``default``: the
+path's own choice; the defaults of 1 world are 128x1, 256x1, 512x1, 256x1s). The rate:
 the Simulator's own stepping function of ``--chunk`` steps (``Simulator._step_fn``: a graph of ``chunk`` steps of
 the fused and lattice paths' launches, or the persistent path's one launch of ``chunk`` steps), replayed back to
 back, the best of five windows over ``--seconds``; compiling and capturing happen before the clock. W = 1 rows
@@ -32,7 +33,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 TARGETS = {1: 250e3, 16384: 20e6}  # steps/s of one world, world-steps/s of 16,384 (issue 19)
-DEFAULT_LAYOUTS = {1: ["128x1", "256x1", "512x1"]}
+DEFAULT_LAYOUTS = {1: ["128x1", "256x1", "512x1", "256x1s"]}
 
 
 def worlds_of(scene, W: int):
@@ -45,8 +46,13 @@ def make_sim(scenes, device, path: str, layout: str | None):
 
     sim = Simulator(scenes, device=device, path=path)
     if path == "persistent" and layout not in (None, "default"):
-        lanes, per_block = (int(v) for v in layout.lower().split("x"))
+        text = layout.lower()
+        shared = text.endswith("s")
+        lanes, per_block = (int(v) for v in text.rstrip("s").split("x"))
         sim.step_path.lanes, sim.step_path.worlds_per_block = lanes, per_block
+        sim.step_path.shared_forces = shared
+        if shared and not sim.step_path.shared_points():
+            raise ValueError(f"layout {layout}: the block's force accumulators do not fit its shared memory")
     return sim
 
 
@@ -81,8 +87,9 @@ def main(argv=None) -> int:
     p.add_argument("--worlds", default="1,1024,16384", help="comma-separated W values")
     p.add_argument("--paths", default="fused,persistent", help="step paths (comma-separated)")
     p.add_argument("--layouts", default=None,
-                   help="persistent layouts LANESxWORLDS_PER_BLOCK, comma-separated, or 'default' "
-                        "(default: 128x1,256x1,512x1 for 1 world, the path's own choice for more)")
+                   help="persistent layouts LANESxWORLDS_PER_BLOCK[s] (s: shared-memory accumulators), "
+                        "comma-separated, or 'default' (default: 128x1,256x1,512x1,256x1s for 1 world, the "
+                        "path's own choice for more)")
     p.add_argument("--seconds", type=float, default=2.0, help="timed seconds per row")
     p.add_argument("--chunk", type=int, default=50, help="steps per stepping call")
     p.add_argument("--untextured", action="store_true")
@@ -114,7 +121,7 @@ def main(argv=None) -> int:
     rows = []
     print(f"paper scene ({'untextured' if args.untextured else 'textured'}) on {device} ({device.name}), "
           f"chunk {args.chunk}")
-    print(f"{'worlds':>7} {'path':>10} {'layout':>7} {'world-steps/s':>14} {'steps/s':>10} {'vs fused':>8} "
+    print(f"{'worlds':>7} {'path':>10} {'layout':>8} {'world-steps/s':>14} {'steps/s':>10} {'vs fused':>8} "
           f"{'max |dx| vs fused [m]':>22} {'failed':>6}")
     for W in worlds:
         scenes = worlds_of(scene, W)
@@ -130,7 +137,7 @@ def main(argv=None) -> int:
                     sim = make_sim(scenes, device, path, layout)
                     r = rate(sim, args.seconds, args.chunk)
                 except (ValueError, RuntimeError) as e:  # a path that does not apply, a block that cannot launch
-                    print(f"{W:>7} {path:>10} {layout or '-':>7}  skipped: {str(e).splitlines()[0]}")
+                    print(f"{W:>7} {path:>10} {layout or '-':>8}  skipped: {str(e).splitlines()[0]}")
                     rows.append({"worlds": W, "path": path, "layout": layout, "skipped": str(e)})
                     continue
                 if path == "fused":
@@ -139,7 +146,8 @@ def main(argv=None) -> int:
                        "steps_per_second": r / W, "failed_worlds": len(sim.failures()),
                        "kernels": sim.explain(), "target": TARGETS.get(W)}
                 if path == "persistent":
-                    row["layout_used"] = "{}x{}".format(*sim.step_path.layout())
+                    row["layout_used"] = "{}x{}".format(*sim.step_path.layout()) + (
+                        "s" if sim.step_path.shared_points() else "")
                 if ref_q is not None:
                     q = trajectory(scene, device, path, layout, 1000)
                     row["max_position_diff_vs_fused_m"] = float(np.abs(q - ref_q).max())
@@ -152,7 +160,7 @@ def main(argv=None) -> int:
                 dx = row.get("max_position_diff_vs_fused_m")
                 dx64 = row.get("max_position_diff_vs_fused_float64_m")
                 dxs = "-" if dx is None else f"{dx:.2e}" + ("" if dx64 is None else f" ({dx64:.1e} f64)")
-                print(f"{W:>7} {path:>10} {row.get('layout_used', '-'):>7} {r:>14.4g} {r / W:>10.4g} {rel:>8} "
+                print(f"{W:>7} {path:>10} {row.get('layout_used', '-'):>8} {r:>14.4g} {r / W:>10.4g} {rel:>8} "
                       f"{dxs:>22} {row['failed_worlds']:>6}", flush=True)
                 del sim
     for W, target in TARGETS.items():

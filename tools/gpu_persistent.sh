@@ -4,15 +4,15 @@
 #
 #     bash tools/gpu_persistent.sh OUTDIR [DEVICE [STEP ...]]
 #
-# Steps: tests_equal tests_rest paper paper_untextured sweep1024 sweep16384 (default: all; about 11 minutes in all,
-# so a session runs them in groups under the 600 s of a call, e.g. "tests_equal tests_rest paper" then
-# "paper_untextured sweep1024 sweep16384"). Writes OUTDIR/<step>.txt and the benchmarks' JSON. Run from the
+# Steps: tests_equal tests_rest paper paper_untextured sweep1024 sweep16384 sweep16384b (default: all; at most
+# about 17 minutes in all, so a session runs them in groups under the 600 s of a call, e.g.
+# "tests_equal tests_rest paper", then "paper_untextured sweep1024 sweep16384", then "sweep16384b"). Writes OUTDIR/<step>.txt and the benchmarks' JSON. Run from the
 # repository root with warp-lang importable (e.g. PYTHONPATH=$PWD:/tmp/site after tools/device_bundle.sh).
 set -u
 out=${1:?usage: gpu_persistent.sh OUTDIR [DEVICE [STEP ...]]}
 dev=${2:-cuda:0}
 shift $(($# < 2 ? $# : 2))
-wanted=" ${*:-tests_equal tests_rest paper paper_untextured sweep1024 sweep16384} "
+wanted=" ${*:-tests_equal tests_rest paper paper_untextured sweep1024 sweep16384 sweep16384b} "
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 step() {
@@ -29,10 +29,13 @@ T="env WARP_RHEO_TEST_DEVICES=$dev python3 -m pytest -q -x -p no:cacheprovider t
 step tests_equal 150 $T -k "matches or batched"
 step tests_rest 150 $T -k "not (matches or batched)"
 B="python3 tools/bench_persistent.py --device $dev --seconds 1"
-step paper 150 $B --worlds 1 --layouts 128x1,256x1,512x1,1024x1 --check-float64 --out "$out/bench_persistent_paper.json"
-step paper_untextured 120 $B --worlds 1 --layouts 128x1,256x1,512x1 --untextured \
+step paper 150 $B --worlds 1 --layouts 256x1,512x1,1024x1,256x1s,512x1s --check-float64 \
+    --out "$out/bench_persistent_paper.json"
+step paper_untextured 120 $B --worlds 1 --layouts 128x1,256x1,512x1,256x1s,512x1s --untextured \
     --out "$out/bench_persistent_paper_untextured.json"
-step sweep1024 150 $B --worlds 1024 --paths fused,lattice,persistent --layouts 32x2,64x1,64x2,128x1,256x1 \
+step sweep1024 150 $B --worlds 1024 --paths fused,lattice,persistent --layouts 32x2,64x2,128x1,32x2s,64x2s,128x1s \
     --out "$out/bench_persistent_sweep1024.json"
-step sweep16384 150 $B --worlds 16384 --paths fused,lattice,persistent --layouts 32x2,32x4,64x2,128x1 \
+step sweep16384 150 $B --worlds 16384 --paths fused,lattice,persistent --layouts 64x2,64x2s \
     --out "$out/bench_persistent_sweep16384.json"
+step sweep16384b 150 $B --worlds 16384 --paths persistent --layouts 32x4,32x4s,128x1s \
+    --out "$out/bench_persistent_sweep16384b.json"

@@ -66,6 +66,7 @@ def main(argv=None):
     p.add_argument("--untextured", action="store_true", help="the paper scene without its texture")
     p.add_argument("--lanes", type=int, default=None, help="persistent path: threads a world")
     p.add_argument("--worlds-per-block", type=int, default=1, help="persistent path: worlds a block")
+    p.add_argument("--shared-forces", action="store_true", help="persistent path: accumulators in shared memory")
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--max-registers", type=int, default=None, help="cap the cell kernel (Simulator attribute)")
     p.add_argument("--fast-math", action="store_true", help="the cell kernel with CUDA's fast math")
@@ -96,6 +97,7 @@ def main(argv=None):
         sp = sim.step_path
         sp.lanes, sp.worlds_per_block = args.lanes or sp.GPU_LANES, args.worlds_per_block
         sp.max_registers = args.max_registers
+        sp.shared_forces = args.shared_forces
         block_dim = sp.lanes * sp.worlds_per_block
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
