@@ -145,8 +145,11 @@ def test_persistent_step_stops_a_single_world_run_at_its_failure(device):
     pers = _run(scene, device, "persistent", chunk=20)
     for _, res in (fused, pers):
         assert res.failures and res.steps_done[0] < STEPS
-    assert pers[1].steps_done[0] == fused[1].steps_done[0]
-    assert pers[1].sphere_q.shape == fused[1].sphere_q.shape
+    # the same step on the CPU; on a GPU the step a failure is recorded in may differ by one (the fused path's
+    # own GPU tolerance, tests/test_step_paths.py)
+    slack = 0 if device == "cpu" else 1
+    assert abs(int(pers[1].steps_done[0]) - int(fused[1].steps_done[0])) <= slack
+    assert abs(pers[1].sphere_q.shape[0] - fused[1].sphere_q.shape[0]) <= slack
 
 
 def test_persistent_step_records_across_chunks_and_runs(device):
