@@ -100,7 +100,8 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default=str(REPO / "scenes" / "paper_sphere_drop.toml"))
     p.add_argument("--no-texture", action="store_true", help="texture off (the plain contact kernel)")
     p.add_argument("--no-graph", action="store_true", help="launch kernels directly instead of graphs")
-    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"), help="step path")
+    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice", "persistent"),
+                   help="step path")
     p.add_argument("--out", help="JSON path (default tools/results/bench_sweep_<cpu|gpu>.json)")
     p.add_argument("--compare", nargs=2, metavar="DIR", help="compare two sweep outputs (sweep.csv) and exit")
     p.add_argument("--tolerance", type=float, default=1e-5, help="[m] for --compare (default 1e-5)")
