@@ -25,8 +25,10 @@ bl() {  # version path sizes
      --min-seconds 0.3 --out $R/bl_$2_$1.json > /tmp/bl_$2_$1.txt 2>&1); echo "$1 $2 rc $?"
   grep -v "^Module\|^Warp" /tmp/bl_$2_$1.txt | tail -3; save
 }
-t contact 110 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
-  tests/test_shapes.py tests/test_cutting.py -k "cuda or CUDA or gpu"
+NEWTESTS=$(ls tests/test_box_tool.py tests/test_mask_lattice.py tests/test_blade_keys.py tests/test_haptic_cut.py \
+  tests/test_cut_surface.py 2>/dev/null)
+t contact 150 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
+  tests/test_shapes.py tests/test_cutting.py $NEWTESTS -k "cuda or CUDA or gpu"
 bl new lattice 65,129; bl base lattice 65,129
 if [ $(left) -gt 80 ]; then
   PYTHONPATH=$NEW:/tmp/site timeout $(( $(left) - 10 )) python3 tools/bench_shapes.py --device cuda:0 \
@@ -34,8 +36,8 @@ if [ $(left) -gt 80 ]; then
   echo "shapes rc $?"; tail -5 $R/bench_shapes.txt; save
 fi
 # each example scene as a user runs it, on the GPU (the CLI's own line: steps, rate)
-for sc in paper_sphere_drop organ_drop torus_drop pudding_drop stack_drop capsule_drop cut_box column_collapse; do
-  [ $(left) -gt 30 ] || break
+for sc in paper_sphere_drop organ_drop torus_drop pudding_drop stack_drop capsule_drop box_drop cut_box column_collapse; do
+  [ $(left) -gt 30 ] || break; [ -f scenes/$sc.toml ] || continue
   PYTHONPATH=$NEW:/tmp/site timeout 25 python3 -m warp_rheo run scenes/$sc.toml --device cuda:0 --quiet \
     --out /tmp/run_$sc > $R/run_$sc.txt 2>&1; echo "run $sc rc $? $(tail -1 $R/run_$sc.txt)"
   cp /tmp/run_$sc/summary.json $R/run_$sc.summary.json 2>/dev/null

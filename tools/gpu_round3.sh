@@ -22,19 +22,15 @@ step() {  # name timeout command... : a benchmark or a run, its output kept
   [ $(left) -gt $(( to / 2 )) ] || { echo "skip $name"; return; }; [ $to -gt $(left) ] && to=$(left)
   timeout $to "$@" > $R/$name.txt 2>&1; echo "$name rc $?"; grep -v "^Module\|^Warp\|^   " $R/$name.txt | tail -4; save
 }
-# the CUDA tests of this session's additions (files that are not there are skipped by pytest's own error)
-NEWTESTS=$(ls tests/test_persistent.py tests/test_mask_lattice.py tests/test_box_tool.py tests/test_haptic_cut.py \
-  tests/test_blade_keys.py tests/test_cut_surface.py 2>/dev/null)
-[ -n "$NEWTESTS" ] && t new 150 $NEWTESTS -k "cuda or CUDA or gpu"
-[ -f tools/bench_persistent.py ] && step persistent 90 python3 tools/bench_persistent.py --device cuda:0 \
-  --out $R/bench_persistent_gpu.json
-step sweep 90 python3 tools/bench_sweep.py --device cuda:0 --worlds 1,1024,16384 --steps 1000 \
-  --out $R/bench_sweep_gpu.json
-step newton 200 python3 tools/bench_lattice.py --device cuda:0 --path lattice --sizes 65,129 --newton \
-  --newton-timeout 120 --min-seconds 0.3 --out $R/bench_lattice_newton_gpu.json
 step haptic33 40 python3 -m warp_rheo haptic scenes/haptic_poke.toml --device cuda:0 --quiet --no-compare \
   --set "object.points_per_side=[33,33,33]" --set object.spacing=0.09375 --set object.mass=16637 \
   --duration 5 --out /tmp/h33
 cp /tmp/h33/haptic_summary.json $R/haptic33_summary.json 2>/dev/null; save
+# the persistent path (issue 19): float64 equality with fused on the GPU, the paper scene, 16,384 worlds
+if [ $(left) -gt 200 ]; then
+  bash tools/gpu_persistent.sh $R/persist cuda:0 tests_equal paper sweep16384; save
+fi
+step newton 200 python3 tools/bench_lattice.py --device cuda:0 --path lattice --sizes 65,129 --newton \
+  --newton-timeout 120 --min-seconds 0.3 --out $R/bench_lattice_newton_gpu.json
 step shapes_lattice 120 python3 tools/bench_shapes.py --device cuda:0 --organ-cells ${ORGAN_CELLS:-210} \
   --out $R/bench_shapes_gpu3.json
