@@ -90,21 +90,126 @@ def cell_rest_constants(spacing: float, a0: float) -> list[float]:
     return rest_row(a0 * spacing, a0 * spacing * np.sqrt(2.0), v0[:5], v0[5:], g0[:5], g0[5:])
 
 
+# rows of the masked lattice's cell table ``Grid.cell_table`` [MASK_ROWS, segment x active segments]
+MASK_EDGE = 0  # 6 rows: the compact edge id of each edge the cell owns (axis +x +y +z, diagonals x y z), -1 absent
+MASK_CELL = 6  # the cell's index among the active cells (its tets are 5 c .. 5 c + 4), -1 inactive
+MASK_ROWS = 7
+
+
+def mask_tables(lattice, segment: int) -> dict:
+    """The host tables of the masked lattice path (a :class:`warp_rheo.shapes.MeshLattice`, ``segment`` cells a
+    thread), numpy int32, checked against the lattice's own elements:
+
+    - ``grid_point`` [nx ny nz]: the compact point of each grid point, -1 where absent;
+    - ``point_grid`` [N]: the grid point of each compact point (``lattice.grid_index``);
+    - ``segments`` [A]: the active column segments, each ``(s ny + y) nx + x``, grouped by the parity of their
+      first cell (then by s, y, x): a segment is active when a (possibly virtual) cell of it owns an element, an
+      active cell's tets or an edge of any active cell (an edge's owner, by the box's rule, may be inactive);
+    - ``cell_table`` [MASK_ROWS, segment A]: per cell slot ``dz A + i`` (cell z0 + dz of active segment i) the
+      compact ids of the 6 edges it owns and its active-cell index (-1: absent; the bit test of the kernel).
+
+    Raises ValueError where the lattice's elements are not the box lattice's restricted to the mask (an edge
+    other than the split's diagonal, a tet not in the cell order and split of ``lattice_from_mask``)."""
+    import numpy as np
+
+    nx, ny, nz = (int(d) for d in lattice.dims)
+    ng = nx * ny * nz
+    gi = np.asarray(lattice.grid_index, dtype=np.int64)
+    npts = len(gi)
+    grid_point = np.full(ng, -1, dtype=np.int32)
+    grid_point[gi] = np.arange(npts, dtype=np.int32)
+
+    def coords(g):
+        return g % nx, g // nx % ny, g // (nx * ny)
+
+    # ---- the owner cell and kind of every edge (the box's rule: axis edges from the origin, face diagonals of
+    # the faces through it)
+    edges = np.asarray(lattice.edges, dtype=np.int64)
+    ga, gb = gi[edges[:, 0]], gi[edges[:, 1]]
+    ca, cb = np.stack(coords(ga)), np.stack(coords(gb))
+    d = np.abs(cb - ca)
+    if d.max(initial=0) > 1:
+        raise ValueError("an edge joins points that are not neighbours in the grid")
+    n_diff = d.sum(0)
+    axis_of = np.argmax(d, 0)  # axis edges: the axis along which they run
+    normal_of = np.argmin(d, 0)  # face diagonals: the face's normal
+    kind = np.where(n_diff == 1, axis_of, 3 + normal_of)
+    if np.any((n_diff < 1) | (n_diff > 2)):
+        raise ValueError("an edge is neither an axis edge nor a face diagonal of a cell")
+    o = np.minimum(ca, cb)
+    owner = (o[2] * ny + o[1]) * nx + o[0]
+    diag = n_diff == 2
+    # a face's diagonal joins its two even points: through the owner where the owner is even
+    even_owner = ((o[0] + o[1] + o[2]) & 1) == 0
+    through_owner = np.minimum(ga, gb) == owner
+    if np.any(diag & (even_owner != through_owner)):
+        raise ValueError("a face diagonal is not the one the 5-tet split puts on that face")
+    own = np.full((6, ng), -1, dtype=np.int32)
+    own[kind, owner] = np.arange(len(edges), dtype=np.int32)
+    if np.count_nonzero(own >= 0) != len(edges):
+        raise ValueError("two edges of the lattice have the same owner and kind")
+    # ---- active cells: index in the mask's order (x fastest), tets 5 c .. 5 c + 4 in the split's order
+    mask = np.asarray(lattice.cell_mask, dtype=bool)
+    cz, cy, cx = np.nonzero(mask)
+    cells = (cz * ny + cy) * nx + cx
+    cell_index = np.full(ng, -1, dtype=np.int32)
+    cell_index[cells] = np.arange(len(cells), dtype=np.int32)
+    odd = ((cx + cy + cz) & 1).astype(bool)
+    corner_off = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in CORNERS], dtype=np.int64)
+    expect = np.where(odd[:, None, None], corner_off[np.array(ODD_SPLIT)], corner_off[np.array(EVEN_SPLIT)])
+    expect = grid_point[expect + cells[:, None, None]].reshape(-1, 4)
+    if np.asarray(lattice.tets).shape != expect.shape or not np.array_equal(np.asarray(lattice.tets), expect):
+        raise ValueError("the tets are not the active cells' 5-tet split in cell order")
+    # ---- the active column segments
+    segment = max(1, min(int(segment), nz))
+    nseg = -(-nz // segment)
+    owns = (own >= 0).any(0) | (cell_index >= 0)
+    pad = np.zeros((nseg * segment, ny, nx), dtype=bool)
+    pad[:nz] = owns.reshape(nz, ny, nx)
+    seg_active = pad.reshape(nseg, segment, ny, nx).any(1)  # [s, y, x]
+    s, y, x = np.nonzero(seg_active)
+    parity = (x + y + s * segment) & 1
+    order = np.lexsort((x, y, s, parity))
+    s, y, x = s[order], y[order], x[order]
+    codes = ((s * ny + y) * nx + x).astype(np.int32)
+    # ---- the cell table, slot dz A + i
+    n_active = len(codes)
+    z = s[None, :] * segment + np.arange(segment)[:, None]  # [segment, A]
+    inside = z < nz
+    g = np.where(inside, (z * ny + y[None, :]) * nx + x[None, :], 0)
+    table = np.full((MASK_ROWS, segment, n_active), -1, dtype=np.int32)
+    for k in range(6):
+        table[MASK_EDGE + k] = np.where(inside, own[k][g], -1)
+    table[MASK_CELL] = np.where(inside, cell_index[g], -1)
+    return {"grid_point": grid_point, "point_grid": gi.astype(np.int32), "segments": codes,
+            "cell_table": table.reshape(MASK_ROWS, segment * n_active), "segment": segment,
+            "cells": int(len(cells)), "grid_cells": int((nx - 1) * (ny - 1) * (nz - 1)),
+            "slots": int(segment * n_active)}
+
+
 def lattice_forces_kernel(features, *, watchdog: bool, serial: bool, snapshot: bool = False,
-                          max_registers: int | None = None, fast_math: bool = False):
+                          max_registers: int | None = None, fast_math: bool = False, masked: bool = False):
     """The cell kernel of a feature set (see :func:`_lattice_forces_kernel`)."""
     f = features
-    return _lattice_forces_kernel(f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, watchdog, serial,
-                                  snapshot, max_registers, fast_math)
+    args = (f.scalar, f.axial, f.force_clamp, f.gradient, f.edges, f.volume, watchdog, serial, snapshot,
+            max_registers, fast_math)
+    # the box's kernel is compiled from exactly the arguments it always had
+    return _lattice_forces_kernel(*args, masked=True) if masked else _lattice_forces_kernel(*args)
 
 
 @functools.cache
 def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volume_on, watchdog, serial,
-                           snapshot=False, max_registers=None, fast_math=False):
+                           snapshot=False, max_registers=None, fast_math=False, masked=False):
     """The cell kernel; with ``snapshot`` it also takes the step count as the step begins (``step_now``), which
     ``step_forces`` does where the scene has surface triangles or contacts. ``max_registers`` caps its CUDA
     registers per thread (more threads resident per SM, spilling past the cap); ``fast_math`` compiles it with
-    CUDA's approximate division and square root (a few ulp; denormals flushed to zero)."""
+    CUDA's approximate division and square root (a few ulp; denormals flushed to zero).
+
+    ``masked``: the kernel of a cell-masked lattice (a mesh object, docs/shapes.md): a thread per *active* column
+    segment (``Grid.segments``), points through ``Grid.grid_point``, each cell's edges and tets by the ids of
+    ``Grid.cell_table`` (-1: absent, a bit test at run time) with their own rest data (``Grid.edge_rest``,
+    ``Grid.tet_rest_volume``, ``Grid.tet_rest_grad``: the model's per-element arrays, so a snapped surface's
+    irregular rest shape is exact). The box's kernel does not contain any of it."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     mat83 = wp.types.matrix(shape=(8, 3), dtype=scalar)
@@ -300,6 +405,10 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
             for c in range(4):
                 grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
 
+    if masked:
+        return _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, edges_on, volume_on, guarded,
+                              serial, snapshot, max_registers, fast_math)
+
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
                module_options={"fast_math": fast_math})
     def lattice_forces(grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog, dt: scalar):
@@ -336,9 +445,213 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
     return lattice_forces
 
 
+def _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, edges_on, volume_on, guarded, serial,
+                   snapshot, max_registers, fast_math):
+    """The cell kernel of a cell-masked lattice (see :func:`_lattice_forces_kernel`)."""
+    _, vec3 = types(scalar)
+    vec10 = wp.types.vector(length=10, dtype=scalar)
+    snapshot_step, param_row, world_of = h.snapshot_step, h.param_row, h.world_of
+
+    def parity_elements(even: bool):
+        t = cell_tets(even)
+        dx_a, dx_b = (0, 6) if even else (2, 4)
+        dy_a, dy_b = (0, 5) if even else (1, 4)
+        dz_a, dz_b = (0, 3) if even else (1, 2)
+        tet_slots = wp.types.matrix(shape=(5, 4), dtype=wp.int32)(*[s for tet in t for s in tet])
+
+        @wp.func(module="unique", inline=True)
+        def elements(
+            X: mat83, V: mat83, F: mat83, A: vec6, RE: vec6, RT: vec10, has: vec6b, real: bool, w: int,
+            kvol: scalar, kv: scalar, cv: scalar, cd: scalar, dt: scalar, wd: ro.Watchdog,
+        ):
+            if wp.static(volume_on):
+                if real:
+                    for k in range(5):
+                        F = add_tet(X, F, wp.static(tet_slots)[k, 0], wp.static(tet_slots)[k, 1],
+                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w, RT[k], kvol,
+                                    RT[5 + k], wd)
+            if wp.static(edges_on):
+                if has[3]:
+                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3], RE[3], kv, cv, cd, dt,
+                                        wd)
+                    A[3] = a_new
+                if has[4]:
+                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4], RE[4], kv, cv, cd, dt,
+                                        wd)
+                    A[4] = a_new
+                if has[5]:
+                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5], RE[5], kv, cv, cd, dt,
+                                        wd)
+                    A[5] = a_new
+            return F, A
+
+        return elements
+
+    even_elements = parity_elements(True)
+    odd_elements = parity_elements(False)
+
+    @wp.func(inline=True)
+    def cell_elements(
+        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, slot: int, grid: ro.Grid, kvol: scalar,
+        kv: scalar, cv: scalar, cd: scalar, dt: scalar, obj: ro.ObjectState, wd: ro.Watchdog,
+    ):
+        """The elements the cell slot owns (ids from ``grid.cell_table``, -1 absent), added into F; every load
+        before any store, as the box's."""
+        E = vec6i()
+        has = vec6b()
+        for k in range(6):
+            E[k] = grid.cell_table[MASK_EDGE + k, slot]
+            has[k] = E[k] >= 0
+        c = grid.cell_table[MASK_CELL, slot]
+        real = c >= 0
+        odd = (x + y + z) & 1
+        A = vec6()
+        RE = vec6()
+        RT = vec10()
+        if wp.static(edges_on):
+            er = param_row(grid.edge_rest, w)
+            for k in range(6):
+                if has[k]:
+                    A[k] = obj.edge_voigt_fraction[w, E[k]]
+                    RE[k] = grid.edge_rest[er, E[k]]
+        if wp.static(volume_on):
+            if real:
+                tr = param_row(grid.tet_rest_volume, w)
+                gr = param_row(grid.tet_rest_grad, w)
+                for k in range(5):
+                    RT[k] = grid.tet_rest_volume[tr, 5 * c + k]
+                    RT[5 + k] = grid.tet_rest_grad[gr, 5 * c + k]
+        if wp.static(edges_on):
+            if has[0]:
+                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], RE[0], kv, cv, cd, dt, wd)
+                A[0] = a_new
+            if has[1]:
+                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], RE[1], kv, cv, cd, dt, wd)
+                A[1] = a_new
+            if has[2]:
+                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], RE[2], kv, cv, cd, dt, wd)
+                A[2] = a_new
+        if odd == 0:
+            F, A = even_elements(X, V, F, A, RE, RT, has, real, w, kvol, kv, cv, cd, dt, wd)
+        else:
+            F, A = odd_elements(X, V, F, A, RE, RT, has, real, w, kvol, kv, cv, cd, dt, wd)
+        if wp.static(edges_on):
+            for k in range(6):
+                if has[k]:
+                    obj.edge_voigt_fraction[w, E[k]] = A[k]
+        return F
+
+    @wp.func(inline=True)
+    def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, grid: ro.Grid,
+                   obj: ro.ObjectState):
+        """Corners top .. top + 3 from lattice layer z through ``grid.grid_point``; an absent point reads as 0
+        (no element of the cell uses it)."""
+        nx = grid.nx
+        p = (z * grid.ny + y) * nx + x
+        hx = x < nx - 1
+        hy = y < grid.ny - 1
+        for c in range(4):
+            g = p
+            if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
+                g = p + (c & 1) + ((c >> 1) & 1) * nx
+            idx = grid.grid_point[g]
+            if idx >= 0:
+                X[top + c] = obj.particle_q[w, idx]
+                if wp.static(edges_on):
+                    V[top + c] = obj.particle_qd[w, idx]
+            else:
+                X[top + c] = vec3(scalar(0.0))
+                if wp.static(edges_on):
+                    V[top + c] = vec3(scalar(0.0))
+        return X, V
+
+    @wp.func(inline=True)
+    def one_segment(w: int, i: int, grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog,
+                    dt: scalar):
+        """Active segment i (``grid.segments``): the box's column walk, cell slots dz A + i."""
+        world = world_of(params, w)
+        kv = world.kv
+        cv = world.cv
+        cd = world.cd
+        kvol = world.k_volume
+        nx = grid.nx
+        ny = grid.ny
+        nz = grid.nz
+        n_active = grid.segments.shape[0]
+        code = grid.segments[i]
+        x = code % nx
+        y = (code / nx) % ny
+        s = code / (nx * ny)
+        z0 = s * grid.segment
+        z1 = wp.min(z0 + grid.segment, nz)
+        X = mat83()
+        V = mat83()
+        F = mat83()
+        X, V = load_layer(X, V, 0, w, x, y, z0, grid, obj)
+        for z in range(z0, z1):
+            if z < nz - 1:
+                X, V = load_layer(X, V, 4, w, x, y, z + 1, grid, obj)
+            for c in range(4):
+                F[4 + c] = vec3(scalar(0.0))
+            F = cell_elements(X, V, F, w, x, y, z, (z - z0) * n_active + i, grid, kvol, kv, cv, cd, dt, obj,
+                              watchdog)
+            for c in range(4):
+                grid.cell_forces[w, c, column_slot(z, y, x, ny, grid.row_width)] = F[c]
+                X[c] = X[4 + c]
+                V[c] = V[4 + c]
+                F[c] = F[4 + c]
+        if z1 < nz:
+            for c in range(4):
+                grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
+
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
+               module_options={"fast_math": fast_math})
+    def lattice_forces_masked(grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog,
+                              dt: scalar):
+        """The edges and tets of the active column segments into the cell slots (the others' stay 0)."""
+        if wp.static(serial):
+            w = wp.tid()
+            if wp.static(snapshot):
+                snapshot_step(w, watchdog)
+            if wp.static(guarded):
+                if watchdog.fail_step[w] != NO_FAILURE:
+                    return
+            for i in range(grid.segments.shape[0]):
+                one_segment(w, i, grid, params, obj, watchdog, dt)
+        else:
+            w, i = wp.tid()
+            if wp.static(snapshot):
+                if i == 0:
+                    snapshot_step(w, watchdog)
+            if wp.static(guarded):
+                if watchdog.fail_step[w] != NO_FAILURE:
+                    return
+            one_segment(w, i, grid, params, obj, watchdog, dt)
+
+    return lattice_forces_masked
+
+
+def lattice_gather_func(scalar, masked: bool = False):
+    """The force of the cells on point p: the slots of the 4 columns that hold it, in a fixed order. ``masked``:
+    p is a point of a cell-masked lattice, at grid point ``grid.point_grid[p]`` (slots of the segments that were
+    not launched hold 0)."""
+    return _masked_gather_func(scalar) if masked else _lattice_gather_func(scalar)
+
+
 @functools.cache
-def lattice_gather_func(scalar):
-    """The force of the cells on point p: the slots of the 4 columns that hold it, in a fixed order."""
+def _masked_gather_func(scalar):
+    gather = _lattice_gather_func(scalar)
+    ro = roles(scalar)
+
+    @wp.func(inline=True)
+    def gather_masked_point(w: int, p: int, grid: ro.Grid):
+        return gather(w, grid.point_grid[p], grid)
+
+    return gather_masked_point
+
+
+@functools.cache
+def _lattice_gather_func(scalar):
     _, vec3 = types(scalar)
     ro = roles(scalar)
 

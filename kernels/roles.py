@@ -236,6 +236,14 @@ def roles(scalar) -> SimpleNamespace:
         rest: wp.array2d(dtype=scalar)  # [G, REST_COUNT] rest constant of each element class
         cell_forces: wp.array3d(dtype=vec3)  # [W, 4, nz ny 2 row_width] a column's forces on its layer-z corners
         segment_forces: wp.array3d(dtype=vec3)  # [W, 4, segments ny 2 row_width] on a segment's top layer
+        # a cell-masked lattice (a mesh object; unset for the box): kernels/lattice.py mask_tables
+        grid_point: wp.array(dtype=wp.int32)  # [nx ny nz] compact point of each grid point, -1 absent
+        point_grid: wp.array(dtype=wp.int32)  # [N] grid point of each point
+        segments: wp.array(dtype=wp.int32)  # [A] the active column segments, (s ny + y) nx + x
+        cell_table: wp.array2d(dtype=wp.int32)  # [7, segment A] each cell slot's edge ids and active-cell index
+        edge_rest: wp.array2d(dtype=scalar)  # [G, E] Rest.edge_rest_voigt_length
+        tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_volume
+        tet_rest_grad: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_grad
 
     @wp.struct
     class RkState:
@@ -260,9 +268,12 @@ def roles(scalar) -> SimpleNamespace:
 
 
 # fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture: the active
-# flags and limits; Features.materials: the per-object materials and the elements' objects)
+# flags and limits; Features.materials: the per-object materials and the elements' objects; the Grid of the box
+# lattice: the cell-masked lattice's tables)
 OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
-                   "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object")}
+                   "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object"),
+                   "Grid": ("grid_point", "point_grid", "segments", "cell_table", "edge_rest", "tet_rest_volume",
+                            "tet_rest_grad")}
 
 
 def fill(struct, **fields):

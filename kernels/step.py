@@ -137,12 +137,13 @@ def forces_kernel(features, *, watchdog: bool, serial: bool, elements: bool = Tr
 
 
 @functools.cache
-def update_kernel(features, *, watchdog: bool, last_substep: bool, serial: bool, lattice: bool,
+def update_kernel(features, *, watchdog: bool, last_substep: bool, serial: bool, lattice: bool | str,
                   scattered: bool = True, part: str = "all"):
     """Points and spheres of a step in one launch: thread k < N of a world integrates point k (on the lattice
     path after gathering its cell slots, and reading the force accumulator only where ``step_forces`` scattered
     into it: surface triangles or contacts), thread N integrates the world's spheres and, on a step's last
-    substep, records them and advances the step counter.
+    substep, records them and advances the step counter. ``lattice = "masked"``: the lattice path of a cell-masked
+    lattice (kernels/lattice.py), whose points gather the slots of their grid points.
 
     ``part`` splits the launch in two (CUDA): ``"points"`` (threads k < N only) and ``"spheres"`` (one thread a
     world, launched after it). A kernel's register count is that of its largest branch: the sphere thread's
@@ -161,7 +162,9 @@ def update_kernel(features, *, watchdog: bool, last_substep: bool, serial: bool,
     points = point_kernel(features, watchdog=watchdog, snapshot=True)
     point_el, advance_point, advance_accumulated = points.element, points.advance, points.advance_accumulated
     sphere_el = sphere_kernel(features, watchdog=watchdog, records=last_substep, snapshot=True).element
-    gather_point = lattice_gather_func(scalar)
+    # lattice="masked": a cell-masked lattice's points (their grid points through grid.point_grid)
+    gather_point = lattice_gather_func(scalar, masked=lattice == "masked")
+    lattice = bool(lattice)
 
     @wp.func(inline=True)
     def finish(w: int, params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog, dt: scalar):

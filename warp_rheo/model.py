@@ -139,7 +139,8 @@ class Model:
     def lattice_rest_table(self) -> tuple[wp.array | None, str | None]:
         """(``lattice_rest`` [G, REST_COUNT], None): the rest constant of each element class of the box lattice
         (axis and diagonal edges, the 5 tets of an even and an odd cell) for the lattice path, in closed form
-        from each geometry row; or (None, the reason it does not apply).
+        from each geometry row; or (None, the reason it does not apply). A cell-masked lattice
+        (:attr:`lattice_masked`) passes with the nominal rows: its kernel reads the per-element rest arrays.
 
         The lattice path reads one constant per class instead of one per element, which is exact where every
         element's rest constant equals its class's: checked once here against the per-element arrays (float32
@@ -155,17 +156,26 @@ class Model:
             return None, "the scene has several objects ([[objects]])"
         if self.features.fracture:
             return None, "the scene has fracture or a blade (docs/cutting.md)"
-        mask = getattr(self.lattice, "cell_mask", None)
-        if mask is not None and not mask.all():
-            return None, "the object is not a box (a mesh object's cells: docs/shapes.md)"
         rows = np.array([cell_rest_constants(spacing, a0) for spacing, _, _, a0 in self.geometry_rows])
         assert rows.shape[1] == REST_COUNT
+        if self.lattice_masked:
+            # the masked cell kernel reads every element's own rest data (a snapped surface is not a regular
+            # lattice): the nominal rows are there for the Grid struct only
+            self._lattice_rest = wp.array(rows, dtype=self.scalar, device=self.device)
+            return self._lattice_rest, None
         dev = self._lattice_rest_deviation(rows)
         tol = 1e-12 if self.scalar == wp.float64 else 1e-4
         if dev > tol:
             return None, f"its rest state is not a uniform lattice (relative deviation {dev:.1e} > {tol:.0e})"
         self._lattice_rest = wp.array(rows, dtype=self.scalar, device=self.device)
         return self._lattice_rest, None
+
+    @property
+    def lattice_masked(self) -> bool:
+        """Whether the lattice path takes the cell-masked kernel: one mesh object whose cells do not fill its
+        bounding grid (docs/shapes.md; a box given as a mesh fills it and takes the box's kernel)."""
+        mask = getattr(self.lattice, "cell_mask", None)
+        return mask is not None and not mask.all() and getattr(self.lattice, "point_object", None) is None
 
     def _lattice_rest_deviation(self, rows: np.ndarray) -> float:
         """Largest relative difference of an element's rest constant from its class's (rows of lattice_rest)."""

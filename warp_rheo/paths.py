@@ -286,7 +286,10 @@ class FusedPath(StepPath):
 
 class LatticePath(FusedPath):
     """The box lattice by index arithmetic: a thread per column segment of cells takes the edges and tets into
-    cell slots (no atomics); ``step_forces`` keeps the surface triangles and contacts."""
+    cell slots (no atomics); ``step_forces`` keeps the surface triangles and contacts.
+
+    A mesh object (``model.lattice_masked``) takes the masked kernel: a thread per active column segment of its
+    bounding grid, its elements and points by the tables of ``kernels.lattice.mask_tables`` (docs/shapes.md)."""
 
     name = "lattice"
     lattice = True
@@ -299,14 +302,35 @@ class LatticePath(FusedPath):
             raise ValueError(f"the lattice step does not apply: {why_not}; use path='fused'")
         nx, ny, nz = m.lattice.dims
         self.segment = min(lattice_segment, nz)
+        self.masked = m.lattice_masked
         row = 2 * ((nx + 1) // 2) * ny  # a row's columns grouped by the parity of x, each half padded
         segments = -(-nz // self.segment)
         vec3 = wp.types.vector(3, m.scalar)
-        # every slot a point reads is written by its column earlier in the same step: no clearing needed
+        extra = {}
+        # every slot a point reads is written by its column earlier in the same step: no clearing needed; a masked
+        # lattice's segments without elements are never launched, their slots stay 0
+        alloc = wp.empty
+        if self.masked:
+            from .kernels.lattice import mask_tables
+
+            self.lattice = "masked"  # the point update's variant (FusedPath.update_launches)
+            t = mask_tables(m.lattice, self.segment)
+            self.mask_info = {k: t[k] for k in ("cells", "grid_cells", "slots")}
+            self.active_segments = len(t["segments"])
+            ints = {k: wp.array(t[k], dtype=wp.int32, device=sim.device)
+                    for k in ("grid_point", "point_grid", "segments", "cell_table")}
+            extra = dict(ints, edge_rest=m.edge_rest_voigt_length, tet_rest_volume=m.tet_rest_volume,
+                         tet_rest_grad=m.tet_rest_grad)
+            alloc = wp.zeros
         self.grid = fill(roles(m.scalar).Grid, nx=nx, ny=ny, nz=nz, row_width=(nx + 1) // 2, segment=self.segment,
                          rest=table,
-                         cell_forces=wp.empty((m.worlds, 4, row * nz), dtype=vec3, device=sim.device),
-                         segment_forces=wp.empty((m.worlds, 4, row * segments), dtype=vec3, device=sim.device))
+                         cell_forces=alloc((m.worlds, 4, row * nz), dtype=vec3, device=sim.device),
+                         segment_forces=alloc((m.worlds, 4, row * segments), dtype=vec3, device=sim.device),
+                         **extra)
+
+    def buffers(self):
+        own = [self.grid.grid_point, self.grid.point_grid, self.grid.segments, self.grid.cell_table]
+        return super().buffers() + (own if self.masked else [])
 
     def element_counts(self):
         return 0, (len(self.model.lattice.tris) if self.features.area else 0), 0
@@ -320,7 +344,15 @@ class LatticePath(FusedPath):
         segments = -(-nz // self.segment)
         snapshot = not (self.element_counts()[1] or f.spheres)  # no step_forces launch follows
         k = lattice_forces_kernel(f, watchdog=sim.watchdog, serial=self.serial, snapshot=snapshot,
-                                  max_registers=sim.LATTICE_MAX_REGISTERS, fast_math=sim.LATTICE_FAST_MATH)
+                                  max_registers=sim.LATTICE_MAX_REGISTERS, fast_math=sim.LATTICE_FAST_MATH,
+                                  masked=self.masked)
+        if self.masked:
+            info = self.mask_info
+            cells = launch(f"lattice_forces[masked,cells={info['cells']},grid_cells={info['grid_cells']},"
+                           f"segments={self.active_segments},segment={self.segment}]", k,
+                           (m.worlds,) if self.serial else (m.worlds, max(1, self.active_segments)), env,
+                           grid=self.grid)
+            return [cells] + super().force_launches(env)
         cells = launch(f"lattice_forces[cells={m.lattice.point_count},segment={self.segment}]", k,
                        (m.worlds,) if self.serial else (m.worlds, 2, row_width * ny * segments), env, grid=self.grid)
         return [cells] + super().force_launches(env)
