@@ -93,10 +93,43 @@ def cell_rest_constants(spacing: float, a0: float) -> list[float]:
 # rows of the masked lattice's cell table ``Grid.cell_table`` [MASK_ROWS, segment x active segments]
 MASK_EDGE = 0  # 6 rows: the compact edge id of each edge the cell owns (axis +x +y +z, diagonals x y z), -1 absent
 MASK_CELL = 6  # the cell's index among the active cells (its tets are 5 c .. 5 c + 4), -1 inactive
-MASK_ROWS = 7
+MASK_REGULAR = 7  # 1: every element the cell owns has its class's rest constant (the row of ``Grid.rest``)
+MASK_ROWS = 8
 
 
-def mask_tables(lattice, segment: int) -> dict:
+def regular_cells(lattice, own, cell_index, rest: dict, tol: float):
+    """[nx ny nz] bool: the (possibly virtual) cells every element of which (the edges they own, their tets) has
+    its class's rest constant in every geometry row to relative ``tol``, so that the kernel reads the row of
+    ``Grid.rest`` instead of the per-element arrays (a snapped surface's cells read their own)."""
+    import numpy as np
+
+    nx, ny, nz = (int(d) for d in lattice.dims)
+    rows = np.asarray(rest["rows"], dtype=np.float64)
+    er, tv, tg = (np.asarray(rest[k], dtype=np.float64) for k in ("edge_rest", "tet_rest_volume", "tet_rest_grad"))
+    ok = np.ones(own.shape[1], dtype=bool)
+
+    def close(values, expected):
+        return np.abs(values - expected) <= tol * np.maximum(np.abs(expected), 1e-300)
+
+    cells = np.flatnonzero(cell_index >= 0)
+    c = cell_index[cells]
+    x, y, z = cells % nx, cells // nx % ny, cells // (nx * ny)
+    odd = (x + y + z) & 1
+    for g in range(max(len(rows), len(er), len(tv), len(tg))):
+        r = rows[min(g, len(rows) - 1)]
+        for k in range(6):
+            has = own[k] >= 0
+            expected = r[REST_AXIS] if k < 3 else r[REST_DIAG]
+            ok[has] &= close(er[min(g, len(er) - 1), own[k][has]], expected)
+        tet = 5 * c[:, None] + np.arange(5)[None, :]
+        v0 = r[REST_TET_V0:REST_TET_V0 + 10].reshape(2, 5)[odd]
+        g0 = r[REST_TET_G0:REST_TET_G0 + 10].reshape(2, 5)[odd]
+        good = close(tv[min(g, len(tv) - 1), tet], v0).all(1) & close(tg[min(g, len(tg) - 1), tet], g0).all(1)
+        ok[cells] &= good
+    return ok
+
+
+def mask_tables(lattice, segment: int, rest: dict | None = None, tol: float = 1e-12) -> dict:
     """The host tables of the masked lattice path (a :class:`warp_rheo.shapes.MeshLattice`, ``segment`` cells a
     thread), numpy int32, checked against the lattice's own elements:
 
@@ -106,7 +139,9 @@ def mask_tables(lattice, segment: int) -> dict:
       first cell (then by s, y, x): a segment is active when a (possibly virtual) cell of it owns an element, an
       active cell's tets or an edge of any active cell (an edge's owner, by the box's rule, may be inactive);
     - ``cell_table`` [MASK_ROWS, segment A]: per cell slot ``dz A + i`` (cell z0 + dz of active segment i) the
-      compact ids of the 6 edges it owns and its active-cell index (-1: absent; the bit test of the kernel).
+      compact ids of the 6 edges it owns and its active-cell index (-1: absent; the bit test of the kernel), and
+      whether its elements are regular (:func:`regular_cells`, given ``rest``: ``rows`` the class constants of
+      ``Grid.rest``, ``edge_rest``, ``tet_rest_volume``, ``tet_rest_grad`` the model's arrays; without, none is).
 
     Raises ValueError where the lattice's elements are not the box lattice's restricted to the mask (an edge
     other than the split's diagonal, a tet not in the cell order and split of ``lattice_from_mask``)."""
@@ -181,10 +216,12 @@ def mask_tables(lattice, segment: int) -> dict:
     for k in range(6):
         table[MASK_EDGE + k] = np.where(inside, own[k][g], -1)
     table[MASK_CELL] = np.where(inside, cell_index[g], -1)
+    regular = regular_cells(lattice, own, cell_index, rest, tol) if rest is not None else np.zeros(ng, dtype=bool)
+    table[MASK_REGULAR] = np.where(inside, regular[g], 0)
     return {"grid_point": grid_point, "point_grid": gi.astype(np.int32), "segments": codes,
             "cell_table": table.reshape(MASK_ROWS, segment * n_active), "segment": segment,
             "cells": int(len(cells)), "grid_cells": int((nx - 1) * (ny - 1) * (nz - 1)),
-            "slots": int(segment * n_active)}
+            "slots": int(segment * n_active), "regular_slots": int(table[MASK_REGULAR].sum())}
 
 
 def lattice_forces_kernel(features, *, watchdog: bool, serial: bool, snapshot: bool = False,
@@ -207,7 +244,8 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
 
     ``masked``: the kernel of a cell-masked lattice (a mesh object, docs/shapes.md): a thread per *active* column
     segment (``Grid.segments``), points through ``Grid.grid_point``, each cell's edges and tets by the ids of
-    ``Grid.cell_table`` (-1: absent, a bit test at run time) with their own rest data (``Grid.edge_rest``,
+    ``Grid.cell_table`` (-1: absent, a bit test at run time); a cell flagged regular there reads the class
+    constants of ``Grid.rest`` like the box, the others their elements' own rest data (``Grid.edge_rest``,
     ``Grid.tet_rest_volume``, ``Grid.tet_rest_grad``: the model's per-element arrays, so a snapped surface's
     irregular rest shape is exact). The box's kernel does not contain any of it."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
@@ -503,24 +541,37 @@ def _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, 
             E[k] = grid.cell_table[MASK_EDGE + k, slot]
             has[k] = E[k] >= 0
         c = grid.cell_table[MASK_CELL, slot]
+        regular = grid.cell_table[MASK_REGULAR, slot] != 0
         real = c >= 0
         odd = (x + y + z) & 1
         A = vec6()
         RE = vec6()
         RT = vec10()
+        rrow = param_row(grid.rest, w)
         if wp.static(edges_on):
+            if regular:
+                # the class constants (a cell away from the snapped surface): no per-element rest traffic
+                ra = grid.rest[rrow, REST_AXIS]
+                rd = grid.rest[rrow, REST_DIAG]
+                RE = vec6(ra, ra, ra, rd, rd, rd)
             er = param_row(grid.edge_rest, w)
             for k in range(6):
                 if has[k]:
                     A[k] = obj.edge_voigt_fraction[w, E[k]]
-                    RE[k] = grid.edge_rest[er, E[k]]
+                    if not regular:
+                        RE[k] = grid.edge_rest[er, E[k]]
         if wp.static(volume_on):
             if real:
-                tr = param_row(grid.tet_rest_volume, w)
-                gr = param_row(grid.tet_rest_grad, w)
-                for k in range(5):
-                    RT[k] = grid.tet_rest_volume[tr, 5 * c + k]
-                    RT[5 + k] = grid.tet_rest_grad[gr, 5 * c + k]
+                if regular:
+                    for k in range(5):
+                        RT[k] = grid.rest[rrow, REST_TET_V0 + 5 * odd + k]
+                        RT[5 + k] = grid.rest[rrow, REST_TET_G0 + 5 * odd + k]
+                else:
+                    tr = param_row(grid.tet_rest_volume, w)
+                    gr = param_row(grid.tet_rest_grad, w)
+                    for k in range(5):
+                        RT[k] = grid.tet_rest_volume[tr, 5 * c + k]
+                        RT[5 + k] = grid.tet_rest_grad[gr, 5 * c + k]
         if wp.static(edges_on):
             if has[0]:
                 F, a_new = add_edge(X, V, F, 0, 1, w, A[0], RE[0], kv, cv, cd, dt, wd)

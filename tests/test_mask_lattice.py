@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import ROOT
-from warp_rheo.kernels.lattice import MASK_CELL, MASK_EDGE, mask_tables
+from warp_rheo.kernels.lattice import MASK_CELL, MASK_EDGE, MASK_REGULAR, MASK_ROWS, mask_tables
 
 import warp_rheo as wr
 from warp_rheo.paper import PAPER_SCENE
@@ -48,7 +48,7 @@ def _check_tables(lat, segment):
     nx, ny, nz = lat.dims
     table, codes, seg = t["cell_table"], t["segments"], t["segment"]
     A = len(codes)
-    assert table.shape == (7, seg * A)
+    assert table.shape == (MASK_ROWS, seg * A)
     # every edge of the lattice is owned by exactly one cell slot, every active cell appears once
     ids = table[MASK_EDGE:MASK_EDGE + 6]
     assert np.array_equal(np.sort(ids[ids >= 0]), np.arange(len(lat.edges)))
@@ -108,6 +108,27 @@ def test_mask_tables_of_the_example_shapes(name):
         t = _check_tables(lat, segment)
         if segment == 1:  # segments without an element are never launched
             assert len(t["segments"]) < lat.dims[0] * lat.dims[1] * lat.dims[2]
+
+
+@pytest.mark.parametrize("snap", [True, False])
+def test_regular_cells_are_those_off_the_snapped_surface(snap):
+    """A cell reads the class constants only where each of its elements has them: the snapped surface's cells
+    read their own (some, not all, cells); a staircase (snap = false) is regular throughout."""
+    sim = wr.Simulator(_scene("organ_drop", {"object.snap_surface": snap, "object.spacing": 0.3}), device="cpu",
+                       path="lattice", lattice_segment=2)
+    info = sim.step_path.mask_info
+    table = sim.step_path.grid.cell_table.numpy()
+    owns = (table[MASK_EDGE:MASK_CELL + 1] >= 0).any(0)
+    regular = table[MASK_REGULAR] != 0
+    if snap:
+        assert 0 < info["regular_slots"] < owns.sum()
+        # every tet of a regular cell has the class's rest volume (the closed form of kernels/lattice.py)
+        rows = sim.step_path.grid.rest.numpy()[0]
+        x = table[MASK_CELL][regular & (table[MASK_CELL] >= 0)]
+        v0 = sim.model.tet_rest_volume.numpy()[0].reshape(-1, 5)[x]
+        assert np.all(np.isin(np.round(v0 / rows[2:12].min(), 9), np.round(rows[2:12] / rows[2:12].min(), 9)))
+    else:
+        assert regular[owns].all()
 
 
 def test_mask_tables_refuse_a_lattice_that_is_not_the_masked_box():

@@ -314,8 +314,12 @@ class LatticePath(FusedPath):
             from .kernels.lattice import mask_tables
 
             self.lattice = "masked"  # the point update's variant (FusedPath.update_launches)
-            t = mask_tables(m.lattice, self.segment)
-            self.mask_info = {k: t[k] for k in ("cells", "grid_cells", "slots")}
+            # cells whose elements all have their class's rest constants read those (docs/shapes.md)
+            rest = {"rows": table.numpy(), "edge_rest": m.edge_rest_voigt_length.numpy(),
+                    "tet_rest_volume": m.tet_rest_volume.numpy(), "tet_rest_grad": m.tet_rest_grad.numpy()}
+            tol = 1e-12 if m.scalar == wp.float64 else 1e-4
+            t = mask_tables(m.lattice, self.segment, rest, tol)
+            self.mask_info = {k: t[k] for k in ("cells", "grid_cells", "slots", "regular_slots")}
             self.active_segments = len(t["segments"])
             ints = {k: wp.array(t[k], dtype=wp.int32, device=sim.device)
                     for k in ("grid_point", "point_grid", "segments", "cell_table")}
