@@ -149,48 +149,46 @@ def mask_tables(lattice, segment: int, rest: dict | None = None, tol: float = 1e
 
     nx, ny, nz = (int(d) for d in lattice.dims)
     ng = nx * ny * nz
-    gi = np.asarray(lattice.grid_index, dtype=np.int64)
+    it = np.int32 if ng < 2**31 else np.int64  # grid indices (int32 halves the host's memory traffic)
+    gi = np.asarray(lattice.grid_index).astype(it)
     npts = len(gi)
     grid_point = np.full(ng, -1, dtype=np.int32)
     grid_point[gi] = np.arange(npts, dtype=np.int32)
 
-    def coords(g):
-        return g % nx, g // nx % ny, g // (nx * ny)
-
     # ---- the owner cell and kind of every edge (the box's rule: axis edges from the origin, face diagonals of
-    # the faces through it)
-    edges = np.asarray(lattice.edges, dtype=np.int64)
+    # the faces through it); 1-D arrays per axis (a 2 M-cell lattice has 13 M edges)
+    edges = np.asarray(lattice.edges)
     ga, gb = gi[edges[:, 0]], gi[edges[:, 1]]
-    ca, cb = np.stack(coords(ga)), np.stack(coords(gb))
-    d = np.abs(cb - ca)
-    if d.max(initial=0) > 1:
+    xa, xb = ga % nx, gb % nx
+    ya, yb = ga // nx % ny, gb // nx % ny
+    za, zb = ga // (nx * ny), gb // (nx * ny)
+    dx, dy, dz = np.abs(xb - xa), np.abs(yb - ya), np.abs(zb - za)
+    if max(dx.max(initial=0), dy.max(initial=0), dz.max(initial=0)) > 1:
         raise ValueError("an edge joins points that are not neighbours in the grid")
-    n_diff = d.sum(0)
-    axis_of = np.argmax(d, 0)  # axis edges: the axis along which they run
-    normal_of = np.argmin(d, 0)  # face diagonals: the face's normal
-    kind = np.where(n_diff == 1, axis_of, 3 + normal_of)
+    n_diff = dx + dy + dz
     if np.any((n_diff < 1) | (n_diff > 2)):
         raise ValueError("an edge is neither an axis edge nor a face diagonal of a cell")
-    o = np.minimum(ca, cb)
-    owner = (o[2] * ny + o[1]) * nx + o[0]
-    diag = n_diff == 2
+    # axis edges: the axis along which they run; face diagonals: 3 + the face's normal
+    kind = np.where(n_diff == 1, dy + 2 * dz, 3 + np.where(dx == 0, 0, np.where(dy == 0, 1, 2)))
+    ox, oy, oz = np.minimum(xa, xb), np.minimum(ya, yb), np.minimum(za, zb)
+    owner = (oz * ny + oy) * nx + ox
     # a face's diagonal joins its two even points: through the owner where the owner is even
-    even_owner = ((o[0] + o[1] + o[2]) & 1) == 0
-    through_owner = np.minimum(ga, gb) == owner
-    if np.any(diag & (even_owner != through_owner)):
+    bad = (n_diff == 2) & ((((ox + oy + oz) & 1) == 0) != (np.minimum(ga, gb) == owner))
+    if np.any(bad):
         raise ValueError("a face diagonal is not the one the 5-tet split puts on that face")
+    del xa, xb, ya, yb, za, zb, dx, dy, dz, ox, oy, oz
     own = np.full((6, ng), -1, dtype=np.int32)
     own[kind, owner] = np.arange(len(edges), dtype=np.int32)
     if np.count_nonzero(own >= 0) != len(edges):
         raise ValueError("two edges of the lattice have the same owner and kind")
     # ---- active cells: index in the mask's order (x fastest), tets 5 c .. 5 c + 4 in the split's order
     mask = np.asarray(lattice.cell_mask, dtype=bool)
-    cz, cy, cx = np.nonzero(mask)
+    cz, cy, cx = (a.astype(it) for a in np.nonzero(mask))
     cells = (cz * ny + cy) * nx + cx
     cell_index = np.full(ng, -1, dtype=np.int32)
     cell_index[cells] = np.arange(len(cells), dtype=np.int32)
     odd = ((cx + cy + cz) & 1).astype(bool)
-    corner_off = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in CORNERS], dtype=np.int64)
+    corner_off = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in CORNERS], dtype=it)
     expect = np.where(odd[:, None, None], corner_off[np.array(ODD_SPLIT)], corner_off[np.array(EVEN_SPLIT)])
     expect = grid_point[expect + cells[:, None, None]].reshape(-1, 4)
     if np.asarray(lattice.tets).shape != expect.shape or not np.array_equal(np.asarray(lattice.tets), expect):
@@ -202,9 +200,9 @@ def mask_tables(lattice, segment: int, rest: dict | None = None, tol: float = 1e
     pad = np.zeros((nseg * segment, ny, nx), dtype=bool)
     pad[:nz] = owns.reshape(nz, ny, nx)
     seg_active = pad.reshape(nseg, segment, ny, nx).any(1)  # [s, y, x]
-    s, y, x = np.nonzero(seg_active)
+    s, y, x = (a.astype(it) for a in np.nonzero(seg_active))  # in (s, y, x) order; then by parity, stable
     parity = (x + y + s * segment) & 1
-    order = np.lexsort((x, y, s, parity))
+    order = np.concatenate([np.flatnonzero(parity == 0), np.flatnonzero(parity == 1)])
     s, y, x = s[order], y[order], x[order]
     codes = ((s * ny + y) * nx + x).astype(np.int32)
     # ---- the cell table, slot dz A + i
