@@ -231,3 +231,28 @@ def test_auto_path_takes_the_masked_lattice_where_the_rule_says_lattice():
     assert wr.Simulator(stack, device="cpu").path == "fused"
     with pytest.raises(ValueError, match="several objects"):
         wr.Simulator(stack, device="cpu", path="lattice")
+
+
+@pytest.mark.parametrize("serial", [True, False])
+def test_masked_lattice_watchdog_freezes_the_failed_world_like_the_fused_step(serial):
+    """A world whose springs explode fails as on the fused path and is frozen (its Voigt fractions too); the
+    healthy world beside it runs on, equal to the fused path's."""
+    base = _scene("pudding_drop")
+    worlds = [base, base.with_overrides({"material.kv": 1e8})]
+    runs = {}
+    for path in ("fused", "lattice"):
+        sim = wr.Simulator(worlds, device="cpu", path=path, lattice_segment=2)
+        sim.serial = serial
+        res = sim.run(300)
+        assert [f["world"] for f in res.failures] == [1]
+        frozen = sim.save_state()
+        sim.run(20)
+        after = sim.save_state()
+        for k in ("particle_q", "particle_qd", "edge_voigt_fraction", "sphere_q"):
+            np.testing.assert_array_equal(after[k][1], frozen[k][1], err_msg=k)
+        runs[path] = (res.failures[0], after["particle_q"][0])
+    assert runs["lattice"][0]["kind"] == runs["fused"][0]["kind"]
+    # kv = 1e8 grows a difference ~500x a step: the order of sums (1e-14 m after one step in float64) shows in
+    # the step the runaway crosses the watchdog's limit
+    assert abs(runs["lattice"][0]["step"] - runs["fused"][0]["step"]) <= 3
+    np.testing.assert_allclose(runs["lattice"][1], runs["fused"][1], atol=1e-9)
