@@ -140,11 +140,15 @@ def mask_tables(lattice, segment: int, rest: dict | None = None, tol: float = 1e
 
     - ``grid_point`` [nx ny nz]: the compact point of each grid point, -1 where absent;
     - ``point_grid`` [N]: the grid point of each compact point (``lattice.grid_index``);
-    - ``segments`` [A]: the active column segments, each ``(s ny + y) nx + x``, grouped by the parity of their
-      first cell (then by s, y, x): a segment is active when a (possibly virtual) cell of it owns an element, an
+    - ``columns`` [2, nx ny]: each column's first cell that owns an element and one past its last (0, 0: none):
+      the column's segments are ``start + k segment ..``, the last ending at ``end`` (not at a multiple of the
+      segment: nothing above the object is launched);
+    - ``segments`` [A]: the active column segments, each ``(k ny + y) nx + x``, grouped by the parity of their
+      first cell (then by k, y, x): a segment is active when a (possibly virtual) cell of it owns an element, an
       active cell's tets or an edge of any active cell (an edge's owner, by the box's rule, may be inactive);
     - ``cell_table`` [MASK_ROWS, segment A]: per cell slot ``dz A + i`` (cell z0 + dz of active segment i) the
-      compact ids of the 6 edges it owns and its active-cell index (-1: absent; the bit test of the kernel), and
+      compact ids of the 6 edges it owns and its active-cell index (-1: absent, and past the segment's end; the
+      bit test of the kernel), and
       whether its elements are regular (:func:`regular_cells`, given ``rest``: ``rows`` the class constants of
       ``Grid.rest``, ``edge_rest``, ``tet_rest_volume``, ``tet_rest_grad`` the model's arrays; without, none is).
 
@@ -198,33 +202,42 @@ def mask_tables(lattice, segment: int, rest: dict | None = None, tol: float = 1e
     expect = grid_point[expect + cells[:, None, None]].reshape(-1, 4)
     if np.asarray(lattice.tets).shape != expect.shape or not np.array_equal(np.asarray(lattice.tets), expect):
         raise ValueError("the tets are not the active cells' 5-tet split in cell order")
-    # ---- the active column segments
+    # ---- the active column segments: a column's segments start at its lowest owner cell and the last ends
+    # after its highest (``columns``), so that a segment is never launched above or below the object
     segment = max(1, min(int(segment), nz))
     nseg = -(-nz // segment)
-    owns = (own >= 0).any(0) | (cell_index >= 0)
-    pad = np.zeros((nseg * segment, ny, nx), dtype=bool)
-    pad[:nz] = owns.reshape(nz, ny, nx)
-    seg_active = pad.reshape(nseg, segment, ny, nx).any(1)  # [s, y, x]
-    s, y, x = (a.astype(it) for a in np.nonzero(seg_active))  # in (s, y, x) order; then by parity, stable
-    parity = (x + y + s * segment) & 1
+    owns = ((own >= 0).any(0) | (cell_index >= 0)).reshape(nz, ny, nx)
+    any_col = owns.any(0)  # [y, x]
+    start = np.where(any_col, np.argmax(owns, 0), 0).astype(it)
+    end = np.where(any_col, nz - np.argmax(owns[::-1], 0), 0).astype(it)  # one past the highest owner
+    zk = start[None, None] + (np.arange(nseg, dtype=it)[:, None] * segment + np.arange(segment, dtype=it))[
+        :, :, None, None]  # [k, dz, y, x]
+    within = zk < end[None, None]
+    yy, xx = np.arange(ny, dtype=it)[:, None], np.arange(nx, dtype=it)[None, :]
+    seg_active = (within & owns[np.minimum(zk, nz - 1), yy, xx]).any(1)  # [k, y, x]
+    del zk, within
+    k, y, x = (a.astype(it) for a in np.nonzero(seg_active))  # in (k, y, x) order; then by parity, stable
+    z0 = start[y, x] + k * segment
+    parity = (x + y + z0) & 1
     order = np.concatenate([np.flatnonzero(parity == 0), np.flatnonzero(parity == 1)])
-    s, y, x = s[order], y[order], x[order]
-    codes = ((s * ny + y) * nx + x).astype(np.int32)
+    k, y, x, z0 = k[order], y[order], x[order], z0[order]
+    codes = ((k * ny + y) * nx + x).astype(np.int32)
     # ---- the cell table, slot dz A + i
     n_active = len(codes)
-    z = s[None, :] * segment + np.arange(segment)[:, None]  # [segment, A]
-    inside = z < nz
+    z = z0[None, :] + np.arange(segment, dtype=it)[:, None]  # [segment, A]
+    inside = z < end[y, x][None, :]
     g = np.where(inside, (z * ny + y[None, :]) * nx + x[None, :], 0)
     table = np.full((MASK_ROWS, segment, n_active), -1, dtype=np.int32)
-    for k in range(6):
-        table[MASK_EDGE + k] = np.where(inside, own[k][g], -1)
+    for e in range(6):
+        table[MASK_EDGE + e] = np.where(inside, own[e][g], -1)
     table[MASK_CELL] = np.where(inside, cell_index[g], -1)
     regular = regular_cells(lattice, own, cell_index, rest, tol) if rest is not None else np.zeros(ng, dtype=bool)
     table[MASK_REGULAR] = np.where(inside, regular[g], 0)
-    return {"grid_point": grid_point, "point_grid": gi.astype(np.int32), "segments": codes,
+    columns = np.stack([start.ravel(), end.ravel()]).astype(np.int32)
+    return {"grid_point": grid_point, "point_grid": gi.astype(np.int32), "segments": codes, "columns": columns,
             "cell_table": table.reshape(MASK_ROWS, segment * n_active), "segment": segment,
             "cells": int(len(cells)), "grid_cells": int((nx - 1) * (ny - 1) * (nz - 1)),
-            "slots": int(segment * n_active), "regular_slots": int(table[MASK_REGULAR].sum())}
+            "slots": int(inside.sum()), "regular_slots": int(table[MASK_REGULAR].sum())}
 
 
 def lattice_forces_kernel(features, *, watchdog: bool, serial: bool, snapshot: bool = False,
@@ -622,7 +635,8 @@ def _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, 
     @wp.func(inline=True)
     def one_segment(w: int, i: int, grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog,
                     dt: scalar):
-        """Active segment i (``grid.segments``): the box's column walk, cell slots dz A + i."""
+        """Active segment i (``grid.segments``): the box's column walk from the column's first owner cell
+        (``grid.columns``), cell slots dz A + i."""
         world = world_of(params, w)
         kv = world.kv
         cv = world.cv
@@ -636,8 +650,10 @@ def _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, 
         x = code % nx
         y = (code / nx) % ny
         s = code / (nx * ny)
-        z0 = s * grid.segment
-        z1 = wp.min(z0 + grid.segment, nz)
+        col = y * nx + x
+        z0 = grid.columns[0, col] + s * grid.segment
+        end = grid.columns[1, col]  # one past the column's last cell that owns an element
+        z1 = wp.min(z0 + grid.segment, end)
         X = mat83()
         V = mat83()
         F = mat83()
@@ -655,8 +671,13 @@ def _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, 
                 V[c] = V[4 + c]
                 F[c] = F[4 + c]
         if z1 < nz:
-            for c in range(4):
-                grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
+            if z1 == end:
+                # the column's top: no cell of it starts at layer z1, whose slot takes the forces on it instead
+                for c in range(4):
+                    grid.cell_forces[w, c, column_slot(z1, y, x, ny, grid.row_width)] = F[c]
+            else:
+                for c in range(4):
+                    grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
 
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
                module_options={"fast_math": fast_math})
@@ -694,12 +715,30 @@ def lattice_gather_func(scalar, masked: bool = False):
 
 @functools.cache
 def _masked_gather_func(scalar):
-    gather = _lattice_gather_func(scalar)
+    _, vec3 = types(scalar)
     ro = roles(scalar)
 
     @wp.func(inline=True)
     def gather_masked_point(w: int, p: int, grid: ro.Grid):
-        return gather(w, grid.point_grid[p], grid)
+        """The box's gather at point p's grid point, each column's seams where its own segments begin."""
+        g = grid.point_grid[p]
+        nx = grid.nx
+        ny = grid.ny
+        row_width = grid.row_width
+        segment = grid.segment
+        x = g % nx
+        y = (g / nx) % ny
+        z = g / (nx * ny)
+        f = vec3(scalar(0.0))
+        for c in range(4):
+            ox = x - (c & 1)
+            oy = y - ((c >> 1) & 1)
+            if ox >= 0 and oy >= 0:
+                f = f + grid.cell_forces[w, c, column_slot(z, oy, ox, ny, row_width)]
+                dz = z - grid.columns[0, oy * nx + ox]
+                if dz > 0 and dz % segment == 0:
+                    f = f + grid.segment_forces[w, c, column_slot(dz / segment - 1, oy, ox, ny, row_width)]
+        return f
 
     return gather_masked_point
 

@@ -239,7 +239,8 @@ def roles(scalar) -> SimpleNamespace:
         # a cell-masked lattice (a mesh object; unset for the box): kernels/lattice.py mask_tables
         grid_point: wp.array(dtype=wp.int32)  # [nx ny nz] compact point of each grid point, -1 absent
         point_grid: wp.array(dtype=wp.int32)  # [N] grid point of each point
-        segments: wp.array(dtype=wp.int32)  # [A] the active column segments, (s ny + y) nx + x
+        segments: wp.array(dtype=wp.int32)  # [A] the active column segments, (k ny + y) nx + x
+        columns: wp.array2d(dtype=wp.int32)  # [2, nx ny] each column's first owner cell and one past its last
         cell_table: wp.array2d(dtype=wp.int32)  # [7, segment A] each cell slot's edge ids and active-cell index
         edge_rest: wp.array2d(dtype=scalar)  # [G, E] Rest.edge_rest_voigt_length
         tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_volume
@@ -272,8 +273,8 @@ def roles(scalar) -> SimpleNamespace:
 # lattice: the cell-masked lattice's tables)
 OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
                    "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object"),
-                   "Grid": ("grid_point", "point_grid", "segments", "cell_table", "edge_rest", "tet_rest_volume",
-                            "tet_rest_grad")}
+                   "Grid": ("grid_point", "point_grid", "segments", "columns", "cell_table", "edge_rest",
+                            "tet_rest_volume", "tet_rest_grad")}
 
 
 def fill(struct, **fields):

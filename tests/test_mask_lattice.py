@@ -58,7 +58,11 @@ def _check_tables(lat, segment):
     slot = np.arange(seg * A)
     i, dz = slot % A, slot // A
     x, y, s = codes[i] % nx, codes[i] // nx % ny, codes[i] // (nx * ny)
-    z = s * seg + dz
+    start, end = t["columns"][0][y * nx + x], t["columns"][1][y * nx + x]
+    z = start + s * seg + dz
+    inside = z < end
+    assert np.all(table[:, ~inside][:MASK_REGULAR] == -1) and np.all(table[MASK_REGULAR, ~inside] == 0)
+    assert t["slots"] == inside.sum()
     g = (z * ny + y) * nx + x
     strides = (1, nx, nx * ny)
     gi = lat.grid_index
@@ -81,8 +85,17 @@ def _check_tables(lat, segment):
     # segments left out own nothing: every element of the lattice is in a launched segment (checked above), and
     # a launched segment owns something; a launch per parity group (the threads of a warp run one split)
     assert ((ids >= 0).any(0) | c).reshape(seg, A).any(0).all()
-    parity = (x + y + s * seg)[:A] & 1
+    parity = (x + y + z)[:A] & 1
     assert np.all(np.diff(parity) >= 0)
+    # a column's segments start at its lowest owner and end past its highest: every slot below / above is empty
+    own_any = np.zeros(nx * ny * nz, dtype=bool)
+    own_any[g[inside & ((ids >= 0).any(0) | c)]] = True
+    own_any = own_any.reshape(nz, ny, nx)
+    has_col = own_any.any(0).ravel()
+    lo = np.argmax(own_any, 0).ravel()
+    hi = nz - np.argmax(own_any[::-1], 0).ravel()
+    assert np.array_equal(t["columns"][0][has_col], lo[has_col])
+    assert np.array_equal(t["columns"][1][has_col], hi[has_col])
     # the grid <-> point maps
     assert np.array_equal(t["grid_point"][t["point_grid"]], np.arange(lat.point_count))
     return t

@@ -72,7 +72,7 @@ def box_scene(dims, bare=False):
     return scene_from_dict(tables, ROOT / "scenes" / f"bench_box_{nx}x{ny}x{nz}.toml")
 
 
-def bench(wp, scene, device, path, min_seconds, mass_per_point=True):
+def bench(wp, scene, device, path, min_seconds, mass_per_point=True, repeat=1):
     from warp_rheo.sim import Simulator
 
     t0 = time.perf_counter()
@@ -86,7 +86,8 @@ def bench(wp, scene, device, path, min_seconds, mass_per_point=True):
     build = time.perf_counter() - t0
     sim.step(1)
     fn = sim._step_fn(None, 1)
-    per_step, reps = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
+    # the least of `repeat` timings (a shared machine's load only slows a run down)
+    per_step, reps = min(time_steps(fn, lambda: wp.synchronize_device(device), min_seconds) for _ in range(repeat))
     lat = sim.model.lattice
     cells = len(lat.tets) // 5  # active cells: 5 tets each
     nx, ny, nz = lat.dims
@@ -130,6 +131,7 @@ def main(argv=None):
     p.add_argument("--device", default="cpu")
     p.add_argument("--organ-cells", type=int, default=40, help="cells along the organ's longest axis")
     p.add_argument("--min-seconds", type=float, default=0.5)
+    p.add_argument("--repeat", type=int, default=3, help="timings of each row; the least is kept")
     p.add_argument("--bare", action="store_true", help="no sphere and no area term: the cell kernel and the update")
     p.add_argument("--registers", type=int, default=None, metavar="ARCH",
                    help="only print the cell kernels' CUDA registers for sm_ARCH (compiled on this machine)")
@@ -137,6 +139,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.organ_cells < 2:
         p.error(f"--organ-cells must be at least 2, got {a.organ_cells}")
+    if a.repeat < 1:
+        p.error(f"--repeat must be at least 1, got {a.repeat}")
     import warp as wp
 
     wp.config.quiet = True
@@ -150,7 +154,7 @@ def main(argv=None):
     rows = []
     organ_scn = organ_scene(a.organ_cells, a.bare)
     for path in ("fused", "lattice"):
-        organ = bench(wp, organ_scn, a.device, path, a.min_seconds)
+        organ = bench(wp, organ_scn, a.device, path, a.min_seconds, repeat=a.repeat)
         organ["object"] = "organ"
         rows.append(organ)
         print(f"organ: {organ['cells']:,} cells of a {organ['grid_cells']:,}-cell grid, {organ['points']:,} points, "
@@ -161,7 +165,7 @@ def main(argv=None):
     n = round(rows[0]["cells"] ** (1 / 3)) + 1  # a box of about the organ's cell count
     boxes += [((n, n, n), "lattice"), ((n, n, n), "fused")]
     for d, path in boxes:
-        box = bench(wp, box_scene(d, a.bare), a.device, path, a.min_seconds, mass_per_point=False)
+        box = bench(wp, box_scene(d, a.bare), a.device, path, a.min_seconds, mass_per_point=False, repeat=a.repeat)
         box["object"] = "box " + "x".join(str(v) for v in d)
         box["bounding"] = list(d) == list(dims)
         rows.append(box)
@@ -178,7 +182,7 @@ def main(argv=None):
               f"{r['box_per_cell_over_this'] * 100:>6.0f}%")
     device = wp.get_device(a.device)
     out = {"device": a.device, "device_name": device.name, "warp": wp.config.version, "organ_cells": a.organ_cells,
-           "bare": a.bare, "rows": rows}
+           "bare": a.bare, "repeat": a.repeat, "min_seconds": a.min_seconds, "rows": rows}
     path = Path(a.out or f"tools/results/bench_shapes_{'cpu' if device.is_cpu else 'gpu'}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))

@@ -322,7 +322,7 @@ class LatticePath(FusedPath):
             self.mask_info = {k: t[k] for k in ("cells", "grid_cells", "slots", "regular_slots")}
             self.active_segments = len(t["segments"])
             ints = {k: wp.array(t[k], dtype=wp.int32, device=sim.device)
-                    for k in ("grid_point", "point_grid", "segments", "cell_table")}
+                    for k in ("grid_point", "point_grid", "segments", "columns", "cell_table")}
             extra = dict(ints, edge_rest=m.edge_rest_voigt_length, tet_rest_volume=m.tet_rest_volume,
                          tet_rest_grad=m.tet_rest_grad)
             alloc = wp.zeros
@@ -333,7 +333,7 @@ class LatticePath(FusedPath):
                          **extra)
 
     def buffers(self):
-        own = [self.grid.grid_point, self.grid.point_grid, self.grid.segments, self.grid.cell_table]
+        own = [self.grid.grid_point, self.grid.point_grid, self.grid.segments, self.grid.columns, self.grid.cell_table]
         return super().buffers() + (own if self.masked else [])
 
     def element_counts(self):
