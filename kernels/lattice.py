@@ -210,12 +210,13 @@ def mask_tables(lattice, segment: int, rest: dict | None = None, tol: float = 1e
     any_col = owns.any(0)  # [y, x]
     start = np.where(any_col, np.argmax(owns, 0), 0).astype(it)
     end = np.where(any_col, nz - np.argmax(owns[::-1], 0), 0).astype(it)  # one past the highest owner
-    zk = start[None, None] + (np.arange(nseg, dtype=it)[:, None] * segment + np.arange(segment, dtype=it))[
-        :, :, None, None]  # [k, dz, y, x]
-    within = zk < end[None, None]
-    yy, xx = np.arange(ny, dtype=it)[:, None], np.arange(nx, dtype=it)[None, :]
-    seg_active = (within & owns[np.minimum(zk, nz - 1), yy, xx]).any(1)  # [k, y, x]
-    del zk, within
+    # owner cells below each layer, per column: segment k holds [a, b) = [start + k seg, min(a + seg, end))
+    below = np.zeros((nz + 1, ny, nx), dtype=it)
+    np.cumsum(owns, axis=0, dtype=it, out=below[1:])
+    a = np.minimum(start[None] + (np.arange(nseg, dtype=it) * segment)[:, None, None], end[None])  # [k, y, x]
+    b = np.minimum(a + segment, end[None])
+    seg_active = np.take_along_axis(below, b, 0) > np.take_along_axis(below, a, 0)
+    del below, a, b
     k, y, x = (a.astype(it) for a in np.nonzero(seg_active))  # in (k, y, x) order; then by parity, stable
     z0 = start[y, x] + k * segment
     parity = (x + y + z0) & 1
