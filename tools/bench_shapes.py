@@ -8,7 +8,8 @@ given cell count, on the fused path and on the masked lattice path, against boxe
 The organ is scaled to the paper's point mass (100 kg / 216 points a point) and spacing 0.6 m, so its dynamics
 are the paper's; the textured sphere falls on it (``--bare``: no sphere and no area term, the step is then the
 cell kernel and the point update). Build time: mesh read, voxelisation (winding numbers on the device), lattice,
-surface snap, model upload. Step time: a graph-captured step, synchronised (tools/bench_lattice.py's timer).
+surface snap, model upload. Step time: a graph-captured step, synchronised (tools/bench_lattice.py's timer),
+the least of ``--repeat`` rounds over all rows, the rows interleaved within each round.
 
 Rows: the organ on the fused and on the lattice path (the masked cell kernel: a thread per active column segment
 of its bounding grid), the box of the organ's bounding lattice (its grid's points per side) on the lattice path,
@@ -72,7 +73,8 @@ def box_scene(dims, bare=False):
     return scene_from_dict(tables, ROOT / "scenes" / f"bench_box_{nx}x{ny}x{nz}.toml")
 
 
-def bench(wp, scene, device, path, min_seconds, mass_per_point=True, repeat=1):
+def build(wp, scene, device, path, mass_per_point=True):
+    """(row, step function) of one object and path: built, compiled and graph-captured, not yet timed."""
     from warp_rheo.sim import Simulator
 
     t0 = time.perf_counter()
@@ -83,22 +85,32 @@ def bench(wp, scene, device, path, min_seconds, mass_per_point=True, repeat=1):
         scene = scene.with_overrides({"object.mass": PAPER_POINT_MASS * n})
     sim = Simulator(scene, device=device, path=path)
     wp.synchronize_device(device)
-    build = time.perf_counter() - t0
+    build_s = time.perf_counter() - t0
     sim.step(1)
     fn = sim._step_fn(None, 1)
-    # the least of `repeat` timings (a shared machine's load only slows a run down)
-    per_step, reps = min(time_steps(fn, lambda: wp.synchronize_device(device), min_seconds) for _ in range(repeat))
     lat = sim.model.lattice
     cells = len(lat.tets) // 5  # active cells: 5 tets each
     nx, ny, nz = lat.dims
     extra = {}
     if getattr(sim.step_path, "masked", False):
         extra = {"masked": True, "active_segments": sim.step_path.active_segments,
-                 "lattice_segment": sim.step_path.segment}
-    return {"path": sim.path, "build_seconds": build, "seconds_per_step": per_step, "steps_timed": reps,
-            "cells": cells, "grid_cells": (nx - 1) * (ny - 1) * (nz - 1), "grid_dims": [nx, ny, nz],
-            "seconds_per_cell_step": per_step / cells, "failures": len(sim.failures()), **extra,
-            **sim.model.counts}
+                 "lattice_segment": sim.step_path.segment, "launched_cells": sim.step_path.mask_info["slots"]}
+    row = {"path": sim.path, "build_seconds": build_s, "cells": cells, "grid_cells": (nx - 1) * (ny - 1) * (nz - 1),
+           "grid_dims": [nx, ny, nz], **extra, **sim.model.counts}
+    return row, sim, fn
+
+
+def time_rows(wp, device, built, min_seconds, repeat):
+    """Each row's step time: the least of ``repeat`` rounds, the rows interleaved within a round (a shared
+    machine's load then slows every row alike, and only slows a run down)."""
+    best = [None] * len(built)
+    for _ in range(repeat):
+        for i, (_, _, fn) in enumerate(built):
+            t = time_steps(fn, lambda: wp.synchronize_device(device), min_seconds)
+            best[i] = t if best[i] is None or t[0] < best[i][0] else best[i]
+    for (row, sim, _), (per_step, reps) in zip(built, best):
+        row.update(seconds_per_step=per_step, steps_timed=reps, seconds_per_cell_step=per_step / row["cells"],
+                   failures=len(sim.failures()))
 
 
 def registers(arch: int, organ_cells: int) -> list[dict]:
@@ -151,26 +163,27 @@ def main(argv=None):
             Path(a.out).write_text(json.dumps({"arch": a.registers, "organ_cells": a.organ_cells, "kernels": rows},
                                               indent=1))
         return
-    rows = []
     organ_scn = organ_scene(a.organ_cells, a.bare)
+    built = []
     for path in ("fused", "lattice"):
-        organ = bench(wp, organ_scn, a.device, path, a.min_seconds, repeat=a.repeat)
-        organ["object"] = "organ"
-        rows.append(organ)
-        print(f"organ: {organ['cells']:,} cells of a {organ['grid_cells']:,}-cell grid, {organ['points']:,} points, "
-              f"build {organ['build_seconds']:.2f} s, {organ['seconds_per_step'] * 1e3:.3f} ms a step "
-              f"({organ['path']})", flush=True)
-    dims = rows[0]["grid_dims"]
+        row, sim, fn = build(wp, organ_scn, a.device, path)
+        row["object"] = "organ"
+        built.append((row, sim, fn))
+        print(f"organ: {row['cells']:,} cells of a {row['grid_cells']:,}-cell grid, {row['points']:,} points, "
+              f"build {row['build_seconds']:.2f} s ({row['path']})", flush=True)
+    dims = built[0][0]["grid_dims"]
     boxes = [(tuple(dims), "lattice")]  # the organ's bounding lattice
-    n = round(rows[0]["cells"] ** (1 / 3)) + 1  # a box of about the organ's cell count
+    n = round(built[0][0]["cells"] ** (1 / 3)) + 1  # a box of about the organ's cell count
     boxes += [((n, n, n), "lattice"), ((n, n, n), "fused")]
     for d, path in boxes:
-        box = bench(wp, box_scene(d, a.bare), a.device, path, a.min_seconds, mass_per_point=False, repeat=a.repeat)
-        box["object"] = "box " + "x".join(str(v) for v in d)
-        box["bounding"] = list(d) == list(dims)
-        rows.append(box)
-        print(f"{box['object']}: {box['cells']:,} cells, build {box['build_seconds']:.2f} s, "
-              f"{box['seconds_per_step'] * 1e3:.3f} ms a step ({box['path']})", flush=True)
+        row, sim, fn = build(wp, box_scene(d, a.bare), a.device, path, mass_per_point=False)
+        row["object"] = "box " + "x".join(str(v) for v in d)
+        row["bounding"] = list(d) == list(dims)
+        built.append((row, sim, fn))
+        print(f"{row['object']}: {row['cells']:,} cells, build {row['build_seconds']:.2f} s ({row['path']})",
+              flush=True)
+    time_rows(wp, a.device, built, a.min_seconds, a.repeat)
+    rows = [row for row, _, _ in built]
     ref = next(r for r in rows if r.get("bounding"))["seconds_per_cell_step"]
     for r in rows:
         r["box_per_cell_over_this"] = ref / r["seconds_per_cell_step"]
