@@ -241,7 +241,7 @@ def roles(scalar) -> SimpleNamespace:
         point_grid: wp.array(dtype=wp.int32)  # [N] grid point of each point
         segments: wp.array(dtype=wp.int32)  # [A] the active column segments, (k ny + y) nx + x
         columns: wp.array2d(dtype=wp.int32)  # [2, nx ny] each column's first owner cell and one past its last
-        cell_table: wp.array2d(dtype=wp.int32)  # [7, segment A] each cell slot's edge ids and active-cell index
+        cell_table: wp.array2d(dtype=wp.int32)  # [8, segment A] each cell slot: edge ids, active cell, regular
         edge_rest: wp.array2d(dtype=scalar)  # [G, E] Rest.edge_rest_voigt_length
         tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_volume
         tet_rest_grad: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_grad
