@@ -160,6 +160,261 @@ def _capsule_ends_func(scalar):
     return capsule_ends
 
 
+# ---- box tools (docs/model.md §5.12): a core box swept by the sphere radius -------------------------------------
+
+BOX_FACE_CANDIDATES = 62  # the vertex candidates of box ∩ prism: 8 corners, 12 edges x 3 side planes, 3 x 6 face cuts
+
+
+@functools.cache
+def box_frame_func(scalar):
+    """``box_frame(params, sphere_count, w, s)``: (u, v, reach) of sphere s of world w, from its frame row (a box
+    scene's ``Params.sphere`` holds W * S rows, then one frame row each: u in (radius, inv_mass, gravity_on), v in
+    (k_coupling, c_coupling, half_x), the reach below the centre in half_y; docs/model.md §5.12)."""
+    _, vec3 = types(scalar)
+    R = roles(scalar)
+
+    @wp.func(inline=True)
+    def box_frame(params: R.Params, sphere_count: int, w: int, s: int):
+        fr = params.sphere[params.sphere.shape[0] // 2 + w * sphere_count + s]
+        return vec3(fr.radius, fr.inv_mass, fr.gravity_on), vec3(fr.k_coupling, fr.c_coupling, fr.half_x), fr.half_y
+
+    return box_frame
+
+
+def box_reach_func(scalar):
+    """``box_reach(params, sphere_count, w, s)``: [m] how far a box's core reaches below its centre."""
+    return _box_reach_func(scalar)
+
+
+@functools.cache
+def _box_reach_func(scalar):
+    R = roles(scalar)
+    box_frame = box_frame_func(scalar)
+
+    @wp.func(inline=True)
+    def box_reach(params: R.Params, sphere_count: int, w: int, s: int):
+        u, v, reach = box_frame(params, sphere_count, w, s)
+        return reach
+
+    return box_reach
+
+
+@functools.cache
+def box_funcs(scalar, tol: float):
+    """The point of a core box (centre c, unit axes u, v, w, half extents h >= 0) that counts for each kind of
+    contact feature (docs/model.md §5.12): a rounded box is the union of the spheres of its radius centred in the
+    core box, and against one feature the sphere that counts is the one centred at the core point these return.
+    ``tol`` [m]: the tolerance of the prism and box tests and of ties (the coincidence tolerance of §11). A core of
+    size 0 returns c itself, so the sphere is the special case (bitwise)."""
+    _, vec3 = types(scalar)
+    zero = scalar(0.0)
+    one = scalar(1.0)
+    eps = scalar(tol)
+    # golden-section and bisection steps: the interval shrinks to ~1e-12 (float64) or ~1e-6 (float32) of the edge
+    golden_steps = 58 if scalar == wp.float64 else 30
+    bisect_steps = 40 if scalar == wp.float64 else 20
+
+    @wp.func(inline=True)
+    def closest_to_point(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, x: vec3):
+        """The point of the core box nearest x (a vertex contact)."""
+        d = x - c
+        return (c + wp.clamp(wp.dot(d, u), -h[0], h[0]) * u + wp.clamp(wp.dot(d, v), -h[1], h[1]) * v
+                + wp.clamp(wp.dot(d, w), -h[2], h[2]) * w)
+
+    @wp.func
+    def seg_gap(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, a: vec3, d: vec3, t: scalar):
+        """|q - box| for the point q = a + t d."""
+        q = a + t * d
+        return wp.length(q - closest_to_point(c, u, v, w, h, q))
+
+    @wp.func
+    def closest_to_segment(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, a: vec3, b: vec3):
+        """The core box's point nearest the segment [a, b] (an edge contact): the box point nearest the middle of
+        the segment's points within ``tol`` of the least distance g* (so that a box face or edge parallel to the
+        segment presses at the middle of the overlap). The distance g(t) from a + t (b - a) to the box is convex:
+        g* by golden-section search (and the two ends), the interval's ends by bisection."""
+        d = b - a
+        ratio = scalar(0.6180339887498949)
+        lo = scalar(0.0)
+        hi = scalar(1.0)
+        t1 = hi - ratio * (hi - lo)
+        t2 = lo + ratio * (hi - lo)
+        g1 = seg_gap(c, u, v, w, h, a, d, t1)
+        g2 = seg_gap(c, u, v, w, h, a, d, t2)
+        for _ in range(golden_steps):
+            if g1 <= g2:
+                hi = t2
+                t2 = t1
+                g2 = g1
+                t1 = hi - ratio * (hi - lo)
+                g1 = seg_gap(c, u, v, w, h, a, d, t1)
+            else:
+                lo = t1
+                t1 = t2
+                g1 = g2
+                t2 = lo + ratio * (hi - lo)
+                g2 = seg_gap(c, u, v, w, h, a, d, t2)
+        ts = scalar(0.5) * (lo + hi)
+        gs = seg_gap(c, u, v, w, h, a, d, ts)
+        g_a = seg_gap(c, u, v, w, h, a, d, zero)
+        g_b = seg_gap(c, u, v, w, h, a, d, one)
+        if g_a < gs:
+            ts = zero
+            gs = g_a
+        if g_b < gs:
+            ts = one
+            gs = g_b
+        level = gs + eps
+        t_lo = zero
+        if g_a > level:  # the first t in [0, ts] with g <= level
+            x_out = scalar(0.0)
+            x_in = scalar(ts)
+            for _ in range(bisect_steps):
+                mid = scalar(0.5) * (x_out + x_in)
+                if seg_gap(c, u, v, w, h, a, d, mid) <= level:
+                    x_in = mid
+                else:
+                    x_out = mid
+            t_lo = x_in
+        t_hi = one
+        if g_b > level:  # the last t in [ts, 1] with g <= level
+            x_out = scalar(1.0)
+            x_in = scalar(ts)
+            for _ in range(bisect_steps):
+                mid = scalar(0.5) * (x_out + x_in)
+                if seg_gap(c, u, v, w, h, a, d, mid) <= level:
+                    x_in = mid
+                else:
+                    x_out = mid
+            t_hi = x_in
+        return closest_to_point(c, u, v, w, h, a + (scalar(0.5) * (t_lo + t_hi)) * d)
+
+    @wp.func(inline=True)
+    def axis_of(u: vec3, v: vec3, w: vec3, i: int):
+        r = u
+        if i == 1:
+            r = v
+        if i == 2:
+            r = w
+        return r
+
+    @wp.func(inline=True)
+    def sign_of(bit: int):
+        return scalar(float(2 * bit - 1))
+
+    @wp.func(inline=True)
+    def corner(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, s0: scalar, s1: scalar, s2: scalar):
+        return c + (s0 * h[0]) * u + (s1 * h[1]) * v + (s2 * h[2]) * w
+
+    @wp.func(inline=True)
+    def in_prism(p: vec3, x0: vec3, x1: vec3, x2: vec3, m0: vec3, m1: vec3, m2: vec3):
+        return wp.dot(p - x0, m0) >= -eps and wp.dot(p - x1, m1) >= -eps and wp.dot(p - x2, m2) >= -eps
+
+    @wp.func(inline=True)
+    def in_box(p: vec3, c: vec3, u: vec3, v: vec3, w: vec3, h: vec3):
+        d = p - c
+        return (wp.abs(wp.dot(d, u)) <= h[0] + eps and wp.abs(wp.dot(d, v)) <= h[1] + eps
+                and wp.abs(wp.dot(d, w)) <= h[2] + eps)
+
+    @wp.func
+    def face_candidate(k: int, c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, x0: vec3, x1: vec3, x2: vec3, n: vec3,
+                       m0: vec3, m1: vec3, m2: vec3):
+        """(ok, point): vertex candidate k of the polytope core box ∩ prism of triangle (x0, x1, x2) (unit normal
+        n, unit inward side normals m_i of its sides (x_i, x_i+1)): k < 8 a box corner inside the prism; k < 44 a
+        box edge cut by a side plane (inside the prism); else a vertical edge of the prism (x_i + lambda n) cut by a
+        box face (inside the box)."""
+        ok = False
+        pt = c
+        if k < 8:
+            pt = corner(c, u, v, w, h, sign_of(k % 2), sign_of((k // 2) % 2), sign_of(k // 4))
+            ok = in_prism(pt, x0, x1, x2, m0, m1, m2)
+        elif k < 44:
+            j = k - 8
+            e = j // 3
+            side = j % 3
+            i = e // 4  # the edge runs along axis i; the other two axes' signs from e % 4
+            sa = sign_of(e % 2)
+            sb = sign_of((e // 2) % 2)
+            end_a = corner(c, u, v, w, h, -one, sa, sb)
+            end_b = corner(c, u, v, w, h, one, sa, sb)
+            if i == 1:
+                end_a = corner(c, u, v, w, h, sa, -one, sb)
+                end_b = corner(c, u, v, w, h, sa, one, sb)
+            if i == 2:
+                end_a = corner(c, u, v, w, h, sa, sb, -one)
+                end_b = corner(c, u, v, w, h, sa, sb, one)
+            xs = x0
+            ms = m0
+            if side == 1:
+                xs = x1
+                ms = m1
+            if side == 2:
+                xs = x2
+                ms = m2
+            ga = wp.dot(end_a - xs, ms)
+            gb = wp.dot(end_b - xs, ms)
+            if (ga < zero) != (gb < zero):
+                pt = end_a + (ga / (ga - gb)) * (end_b - end_a)
+                ok = in_prism(pt, x0, x1, x2, m0, m1, m2)
+        else:
+            j = k - 44
+            vert = j // 6
+            f = j % 6
+            i = f // 2
+            xk = x0
+            if vert == 1:
+                xk = x1
+            if vert == 2:
+                xk = x2
+            ui = axis_of(u, v, w, i)
+            den = wp.dot(n, ui)
+            if den != zero:
+                lam = (sign_of(f % 2) * h[i] - wp.dot(xk - c, ui)) / den
+                pt = xk + lam * n
+                ok = in_box(pt, c, u, v, w, h)
+        return ok, pt
+
+    @wp.func(inline=True)
+    def side_normals(x0: vec3, x1: vec3, x2: vec3, n: vec3):
+        return (wp.normalize(wp.cross(n, x1 - x0)), wp.normalize(wp.cross(n, x2 - x1)),
+                wp.normalize(wp.cross(n, x0 - x2)))
+
+    @wp.func
+    def deepest_over_face(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, x0: vec3, x1: vec3, x2: vec3):
+        """The core point over triangle (x0, x1, x2) nearest its plane on the outer side (an untextured face
+        contact): the least (p - x0) . n over the polytope core box ∩ prism, an exact LP by its vertex candidates;
+        of the candidates within ``tol`` of the least, their mean (a face of the box parallel to the triangle
+        presses at the middle of its part over it). Where the polytope crosses the plane, that mean's plane point
+        moved ``tol`` out. Where the prism misses the box, c (whose face test then fails)."""
+        n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+        m0, m1, m2 = side_normals(x0, x1, x2, n)
+        least = scalar(1.0e30)
+        most = scalar(-1.0e30)
+        for k in range(BOX_FACE_CANDIDATES):
+            ok, pt = face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+            if ok:
+                dist = wp.dot(pt - x0, n)
+                least = wp.min(least, dist)
+                most = wp.max(most, dist)
+        p = c
+        if least < scalar(1.0e30):
+            offset = vec3(scalar(0.0))
+            count = scalar(0.0)
+            for k in range(BOX_FACE_CANDIDATES):
+                ok, pt = face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+                if ok and wp.dot(pt - x0, n) <= least + eps:
+                    offset = offset + (pt - c)
+                    count = count + one
+            p = c + offset / count
+            if least <= zero and most > zero:  # the core crosses the plane: just outside it, over the deepest part
+                p = p + (eps - wp.dot(p - x0, n)) * n
+        return p
+
+    return SimpleNamespace(closest_to_point=closest_to_point, closest_to_segment=closest_to_segment,
+                           face_candidate=face_candidate, side_normals=side_normals,
+                           deepest_over_face=deepest_over_face)
+
+
 @functools.cache
 def contact_funcs(scalar, textured: bool, bary_tol: float):
     """Shared pieces of the face contact: the candidate test and the texture-lowered contact point."""
@@ -234,19 +489,20 @@ def face_contact_kernel(features, *, watchdog: bool):
     """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
     bary_tol, coincide_tol = contact_tolerances(features.scalar)
     return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog,
-                                features.hunt_crossley, features.nearest, features.capsules)
+                                features.hunt_crossley, features.nearest, features.capsules, features.boxes)
 
 
 def feature_contact_kernels(features, *, watchdog: bool):
     """The edge- and vertex-contact kernels of a feature set: one thread per (world, sphere, feature)."""
     return _feature_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
                                     features.feature_test == "pseudo_normal", features.hunt_crossley,
-                                    features.nearest, features.capsules)
+                                    features.nearest, features.capsules, features.boxes)
 
 
 @functools.cache
 def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool,
-                         hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False):
+                         hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False,
+                         boxes: bool = False):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in, ``hunt_crossley``
     the damping ramp of docs/model.md §5.8, ``nearest`` the inside gate of textured_contact = "nearest"
     (docs/model.md §5.7: a textured face contact from behind its plane needs the centre inside)."""
@@ -262,6 +518,8 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     capsule = capsule_funcs(scalar, coincide_tol)
     deepest_over_face, clip_over_face = capsule.deepest_over_face, capsule.clip_over_face
     capsule_ends = capsule_ends_func(scalar)
+    box = box_funcs(scalar, coincide_tol)
+    box_frame = box_frame_func(scalar)
 
     @wp.func(inline=True)
     def textured_phi(p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, radius: scalar,
@@ -297,6 +555,49 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
             p = deepest_over_face(a, b, x0, x1, x2)
         return p
 
+    @wp.func
+    def textured_phi_call(p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, radius: scalar,
+                          world: R.WorldParams, surface: R.Surface):
+        """textured_phi as a function of its own (an inline one's constants cannot change inside a loop)."""
+        return textured_phi(p, x0, x1, x2, uv0, uv1, uv2, radius, world, surface)
+
+    @wp.func
+    def box_face_point(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, t: int, x0: vec3, x1: vec3, x2: vec3,
+                       tex_on: bool, radius: scalar, world: R.WorldParams, surface: R.Surface):
+        """The centre of the box's sphere that counts against face t (docs/model.md §5.12): untextured, the core
+        point of box ∩ prism nearest the plane; textured, of the polytope's vertex candidates the one of the
+        largest textured penetration (the mean of those within the tolerance of it)."""
+        p = c
+        if wp.static(textured) and tex_on:
+            n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+            m0, m1, m2 = box.side_normals(x0, x1, x2, n)
+            uv0 = surface.tri_uv[t, 0]
+            uv1 = surface.tri_uv[t, 1]
+            uv2 = surface.tri_uv[t, 2]
+            best = scalar(-1.0e30)
+            found = bool(False)  # noqa: UP018 (a Warp loop variable needs its type)
+            for k in range(BOX_FACE_CANDIDATES):
+                ok, pt = box.face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+                if ok:
+                    if not found:
+                        p = pt
+                        found = True
+                    best = wp.max(best, textured_phi_call(pt, x0, x1, x2, uv0, uv1, uv2, radius, world, surface))
+            if best > scalar(-1.0e30):
+                offset = vec3(scalar(0.0))
+                count = scalar(0.0)
+                for k in range(BOX_FACE_CANDIDATES):
+                    ok, pt = box.face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+                    if ok:
+                        if (textured_phi_call(pt, x0, x1, x2, uv0, uv1, uv2, radius, world, surface)
+                                >= best - scalar(coincide_tol)):
+                            offset = offset + (pt - c)
+                            count = count + scalar(1.0)
+                p = c + offset / count
+        else:
+            p = box.deepest_over_face(c, u, v, w, h, x0, x1, x2)
+        return p
+
     @wp.func(inline=True)
     def face_contacts_element(w: int, s: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
                               obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
@@ -320,6 +621,19 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         if wp.static(capsules):  # the capsule's sphere that counts against this face (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
             p = capsule_face_point(end_a, end_b, t, x0, x1, x2, tex_on, radius, world, surface)
+        if wp.static(boxes):  # the box's sphere that counts against this face (docs/model.md §5.12)
+            box_u, box_v, box_reach = box_frame(params, sphere_count, w, s)
+            box_w = wp.cross(box_u, box_v)
+            box_h = vec3(sp.half_x, sp.half_y, sp.half_z)
+            box_c = p
+            # no core point within r (+ h_max, textured) of the triangle: |c - x0| <= |h| + r + h_max + max side
+            bound = wp.length(box_h) + radius + wp.sqrt(wp.max(wp.length_sq(x1 - x0), wp.length_sq(x2 - x0)))
+            if wp.static(textured):
+                if tex_on:
+                    bound = bound + height_scale
+            if wp.length_sq(box_c - x0) > bound * bound:
+                return
+            p = box_face_point(box_c, box_u, box_v, box_w, box_h, t, x0, x1, x2, tex_on, radius, world, surface)
         reach = scalar(0.0)
         if wp.static(textured):
             if tex_on:
@@ -356,6 +670,9 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
             if wp.static(capsules):
                 p_o = capsule_face_point(end_a, end_b, o, y0, y1, y2, surface.tri_textured[o] != 0, radius, world,
                                          surface)
+            if wp.static(boxes):
+                p_o = box_face_point(box_c, box_u, box_v, box_w, box_h, o, y0, y1, y2, surface.tri_textured[o] != 0,
+                                     radius, world, surface)
             ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(
                 p_o,
                 y0,
@@ -403,7 +720,8 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
 
 @functools.cache
 def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool,
-                             hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False):
+                             hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False,
+                             boxes: bool = False):
     """Edge and vertex contacts, each computed once per feature. ``pseudo_normal``: the outer-side test by the
     feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the ``every_face`` rule (the
     centre on the outer side of every triangle around the feature). ``nearest``: a textured feature (every
@@ -423,6 +741,8 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     capsule = capsule_funcs(scalar, 0.0)
     closest_to_point, closest_to_segment = capsule.closest_to_point, capsule.closest_to_segment
     capsule_ends = capsule_ends_func(scalar)
+    box = box_funcs(scalar, contact_tolerances(scalar)[1])
+    box_frame = box_frame_func(scalar)
 
     @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
@@ -516,6 +836,13 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         if wp.static(capsules):  # the capsule's sphere nearest this edge (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
             p = closest_to_segment(end_a, end_b, xi, xj)
+        if wp.static(boxes):  # the box's sphere nearest this edge (docs/model.md §5.12)
+            box_u, box_v, box_reach = box_frame(params, sphere_count, w, s)
+            box_h = vec3(sp.half_x, sp.half_y, sp.half_z)
+            bound = wp.length(box_h) + radius + wp.length(xj - xi)  # no core point within r of the edge
+            if wp.length_sq(p - xi) > bound * bound:
+                return
+            p = box.closest_to_segment(p, box_u, box_v, wp.cross(box_u, box_v), box_h, xi, xj)
         tex_feature = False
         reach = radius  # how far from the edge a contact can be: r, or 2 r + h_max for a textured edge
         if wp.static(nearest):
@@ -587,6 +914,10 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         if wp.static(capsules):  # the capsule's sphere nearest this point (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
             p = closest_to_point(end_a, end_b, xv)
+        if wp.static(boxes):  # the box's sphere nearest this point (docs/model.md §5.12)
+            box_u, box_v, box_reach = box_frame(params, sphere_count, w, s)
+            p = box.closest_to_point(p, box_u, box_v, wp.cross(box_u, box_v), vec3(sp.half_x, sp.half_y, sp.half_z),
+                                     xv)
         dv = p - xv
         tex_feature = False
         reach = radius

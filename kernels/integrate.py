@@ -9,6 +9,7 @@ import functools
 import warp as wp
 
 from .common import FAIL_POINT, FAIL_SPHERE, NO_FAILURE, helpers, penalty_func, types
+from .contact import box_reach_func
 from .features import PointUpdate
 from .roles import roles
 
@@ -52,7 +53,7 @@ def point_kernel(features, *, watchdog: bool, update: PointUpdate = PointUpdate.
 def sphere_kernel(features, *, watchdog: bool, records: bool, snapshot: bool = False):
     """The sphere update of a feature set: one thread per (world, sphere); ``records``: write the history."""
     return _sphere_kernel(features.scalar, features.floor, features.friction, watchdog, records, snapshot,
-                          features.hunt_crossley, features.capsules)
+                          features.hunt_crossley, features.capsules, features.boxes)
 
 
 @functools.cache
@@ -143,15 +144,18 @@ def _point_kernel(scalar, floor: bool, friction: bool, watchdog: bool, mode: int
 
 
 @functools.cache
-def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool = False, capsules: bool = False):
+def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool = False, capsules: bool = False,
+                       boxes: bool = False):
     """The motion of a rigid sphere without rotation (the dropped sphere, the haptic proxy): its contact force
     (``sphere_f``, cleared here for the next step), the floor, the virtual coupling to its target and gravity.
-    ``capsules``: a sphere may be a capsule, whose lowest point lies |half_y| below its centre's sphere."""
+    ``capsules``: a sphere may be a capsule, whose lowest point lies |half_y| below its centre's sphere; ``boxes``:
+    a rounded box, whose lowest point lies its frame row's reach below it (docs/model.md §5.12)."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)
     world_of, sphere_of = h.world_of, h.sphere_of
     floor_force = floor_func(scalar, friction, hunt_crossley)
+    box_reach = box_reach_func(scalar)
 
     @wp.func(inline=True)
     def sphere_motion(w: int, s: int, params: R.Params, bodies: R.Bodies, dt: scalar):
@@ -166,6 +170,8 @@ def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool 
             lowest = x[1] - sp.radius
             if wp.static(capsules):
                 lowest = lowest - wp.abs(sp.half_y)
+            if wp.static(boxes):
+                lowest = lowest - box_reach(params, bodies.sphere_q.shape[1], w, s)
             f = f + floor_force(world.floor_y - lowest, v, world.k_floor, world.c_floor,
                                 world.floor_damping_depth, world.mu_floor, dt, inv_m)
         f = (f + sp.k_coupling * (bodies.sphere_target_q[w, s] - x)
@@ -194,7 +200,7 @@ def record_func(scalar):
 
 @functools.cache
 def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records: bool, snapshot: bool = False,
-                   hunt_crossley: bool = False, capsules: bool = False):
+                   hunt_crossley: bool = False, capsules: bool = False, boxes: bool = False):
     """Rigid spheres without rotation (the dropped sphere and the haptic proxy): contact force from
     ``sphere_f``, gravity (per sphere), floor, and the virtual coupling to a target pose.
 
@@ -206,7 +212,7 @@ def _sphere_kernel(scalar, floor: bool, friction: bool, watchdog: bool, records:
     R = roles(scalar)
     bad_vec = h.bad_vec
     record_failure = h.record_failure_now if snapshot else h.record_failure
-    sphere_motion = sphere_motion_func(scalar, floor, friction, hunt_crossley, capsules)
+    sphere_motion = sphere_motion_func(scalar, floor, friction, hunt_crossley, capsules, boxes)
     record_state = record_func(scalar)
 
     @wp.func(inline=True)

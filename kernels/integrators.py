@@ -23,7 +23,7 @@ from .roles import roles
 
 @functools.cache
 def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
-                hunt_crossley: bool = False, capsules: bool = False):
+                hunt_crossley: bool = False, capsules: bool = False, boxes: bool = False):
     """The per-element stage updates of points, edges and spheres, as ``@wp.func``."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
@@ -32,7 +32,7 @@ def stage_funcs(scalar, floor: bool, friction: bool, watchdog: bool, first: bool
     param_row, world_of, bad_vec, record_failure = h.param_row, h.world_of, h.bad_vec, h.record_failure
     floor_force = floor_func(scalar, friction, hunt_crossley)
     # the spheres' floor without friction here (the semi-implicit step gives them the scene's friction)
-    sphere_motion = sphere_motion_func(scalar, floor, False, hunt_crossley, capsules)
+    sphere_motion = sphere_motion_func(scalar, floor, False, hunt_crossley, capsules, boxes)
     record_state = record_func(scalar)
 
     @wp.func
@@ -122,12 +122,13 @@ def rk_stage_kernel(features, *, watchdog: bool, first: bool, last: bool, record
     """The Runge-Kutta stage update of a feature set (see :func:`_rk_stage_kernel`)."""
     f = features
     return _rk_stage_kernel(f.scalar, f.floor, f.friction, watchdog, first, last, records, serial, f.edges,
-                            f.spheres > 0, f.hunt_crossley, f.capsules)
+                            f.spheres > 0, f.hunt_crossley, f.capsules, f.boxes)
 
 
 @functools.cache
 def _rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first: bool, last: bool, records: bool,
-                     serial: bool, edges: bool, spheres: bool, hunt_crossley: bool = False, capsules: bool = False):
+                     serial: bool, edges: bool, spheres: bool, hunt_crossley: bool = False, capsules: bool = False,
+                     boxes: bool = False):
     """One stage update of every point, edge and sphere.
 
     ``serial``: one thread per world, launch dim (W,). Otherwise one thread per (world, item) over
@@ -137,7 +138,7 @@ def _rk_stage_kernel(scalar, floor: bool, friction: bool, watchdog: bool, first:
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     R = roles(scalar)
     point_stage, edge_stage, sphere_stage = stage_funcs(scalar, floor, friction, watchdog, first, last, records,
-                                                        hunt_crossley, capsules)
+                                                        hunt_crossley, capsules, boxes)
 
     @wp.kernel(module="unique", enable_backward=False)
     def rk_stage(rest: R.Rest, params: R.Params, obj: R.ObjectState, bodies: R.Bodies, record: R.Record,

@@ -63,8 +63,11 @@ def roles(scalar) -> SimpleNamespace:
         gravity_on: scalar  # 1: gravity acts on it (the proxy hangs on its coupling instead)
         k_coupling: scalar  # virtual coupling to its target [N/m]
         c_coupling: scalar  # [N s/m]
-        # a capsule's half axis [m]: its segment runs from centre - half to centre + half (0 0 0: a sphere);
-        # three scalars, not a vec3, so that host code fills the struct from one row of numbers
+        # a capsule's half axis [m]: its segment runs from centre - half to centre + half (0 0 0: a sphere); a
+        # box's half extents along its axes (a box scene's Params.sphere has W * S rows, then a frame row per
+        # sphere: u, v and its reach below the centre, kernels/contact.py box_frame_func; the struct stays these
+        # eight numbers, which a sphere scene's contact registers depend on); three scalars, not a vec3, so that
+        # host code fills the struct from one row of numbers
         half_x: scalar
         half_y: scalar
         half_z: scalar

@@ -10,6 +10,7 @@ MODEL.md.
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from pathlib import Path
@@ -950,6 +951,257 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     return f_points, f_caps, contacts
 
 
+def box_frame(half_extents, rotate_deg):
+    """(R, h): a box's rotation matrix (columns: its axes in world space) from ``rotate`` = (rx, ry, rz) degrees
+    about X, then Y, then Z (fixed axes: R = Rz Ry Rx), and its half extents."""
+    rx, ry, rz = np.radians(np.asarray(rotate_deg, dtype=np.float64))
+    mx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(rx), -np.sin(rx)], [0.0, np.sin(rx), np.cos(rx)]])
+    my = np.array([[np.cos(ry), 0.0, np.sin(ry)], [0.0, 1.0, 0.0], [-np.sin(ry), 0.0, np.cos(ry)]])
+    mz = np.array([[np.cos(rz), -np.sin(rz), 0.0], [np.sin(rz), np.cos(rz), 0.0], [0.0, 0.0, 1.0]])
+    return mz @ my @ mx, np.asarray(half_extents, dtype=np.float64)
+
+
+def box_closest_to_point(c, rot, h, x):
+    """The point of the box (centre c, axes the columns of rot, half extents h) nearest x: clamped in its frame."""
+    return c + rot @ np.clip(rot.T @ (np.asarray(x, dtype=np.float64) - c), -h, h)
+
+
+def box_distance(c, rot, h, x):
+    """|x - box|, per axis in the box's frame: sqrt(sum max(0, |x_i| - h_i)^2)."""
+    return float(np.linalg.norm(np.maximum(np.abs(rot.T @ (np.asarray(x, dtype=np.float64) - c)) - h, 0.0)))
+
+
+def box_closest_to_segment(c, rot, h, a, b, tol):
+    """The box's point nearest the segment [a, b] by docs/model.md §5.12's rule: of the segment's points within
+    ``tol`` of the least distance g* to the box, the middle one's nearest box point. In the box's frame
+    g(t)^2 = sum_i max(0, |A_i + t D_i| - h_i)^2 is a convex piecewise quadratic with breakpoints where
+    |A_i + t D_i| = h_i: g* and the interval {g <= g* + tol} in closed form piece by piece."""
+    A = rot.T @ (np.asarray(a, dtype=np.float64) - c)
+    D = rot.T @ (np.asarray(b, dtype=np.float64) - np.asarray(a, dtype=np.float64))
+    cuts = {0.0, 1.0}
+    for i in range(3):
+        if D[i] != 0.0:
+            cuts |= {t for t in ((h[i] - A[i]) / D[i], (-h[i] - A[i]) / D[i]) if 0.0 < t < 1.0}
+    knots = sorted(cuts)
+    pieces = []  # (t0, t1, alpha, beta, gamma): g^2 = alpha t^2 + beta t + gamma on [t0, t1]
+    for t0, t1 in zip(knots[:-1], knots[1:], strict=True):
+        mid = 0.5 * (t0 + t1)
+        alpha = beta = gamma = 0.0
+        for i in range(3):
+            y = A[i] + mid * D[i]
+            if abs(y) > h[i]:
+                off = A[i] - np.sign(y) * h[i]
+                alpha, beta, gamma = alpha + D[i] ** 2, beta + 2.0 * D[i] * off, gamma + off ** 2
+        pieces.append((t0, t1, alpha, beta, gamma))
+
+    def value(pc, t):
+        return pc[2] * t * t + pc[3] * t + pc[4]
+
+    least = np.inf
+    for pc in pieces:
+        ts = [pc[0], pc[1]]
+        if pc[2] > 0.0:
+            ts.append(min(max(-pc[3] / (2.0 * pc[2]), pc[0]), pc[1]))
+        least = min(least, *(value(pc, t) for t in ts))
+    level = (np.sqrt(max(least, 0.0)) + tol) ** 2
+
+    def below(pc):
+        """The part [lo, hi] of piece pc where g^2 <= level, or None."""
+        t0, t1, al, be, ga = pc
+        if al > 0.0:
+            disc = be * be - 4.0 * al * (ga - level)
+            if disc < 0.0:
+                return None
+            q = -0.5 * (be + np.copysign(np.sqrt(disc), be))
+            r = sorted((q / al, (ga - level) / q if q != 0.0 else q / al))
+            lo, hi = max(t0, r[0]), min(t1, r[1])
+        elif be != 0.0:
+            root = (level - ga) / be
+            lo, hi = (max(t0, root), t1) if be < 0.0 else (t0, min(t1, root))
+        else:
+            lo, hi = (t0, t1) if ga <= level else (1.0, 0.0)
+        return (lo, hi) if lo <= hi else None
+
+    parts = [z for z in (below(pc) for pc in pieces) if z is not None]
+    t_mid = 0.5 * (min(z[0] for z in parts) + max(z[1] for z in parts))
+    return box_closest_to_point(c, rot, h, np.asarray(a, dtype=np.float64) + t_mid * D @ rot.T)
+
+
+def box_prism_vertices(c, rot, h, p0, p1, p2, tol):
+    """The vertices of the polytope box ∩ prism of triangle (p0, p1, p2) (the three half-spaces
+    (x - p_i) . (n x (p_j - p_i)) >= 0): every point where three of its nine bounding planes meet (the six box
+    faces, the three side planes) and that satisfies all nine within ``tol``, duplicates (within tol) once."""
+    n = np.cross(p1 - p0, p2 - p0)
+    n = n / np.linalg.norm(n)
+    planes = []  # (normal, offset): inside where normal . x >= offset
+    for i in range(3):
+        axis = rot[:, i]
+        planes.append((axis, float(axis @ c) - h[i]))
+        planes.append((-axis, -float(axis @ c) - h[i]))
+    for xi, xj in ((p0, p1), (p1, p2), (p2, p0)):
+        m = np.cross(n, xj - xi)
+        m = m / np.linalg.norm(m)
+        planes.append((m, float(m @ xi)))
+    out = []
+    for trio in itertools.combinations(range(9), 3):
+        mat = np.array([planes[k][0] for k in trio])
+        if abs(np.linalg.det(mat)) < 1e-12:
+            continue
+        pt = np.linalg.solve(mat, np.array([planes[k][1] for k in trio]))
+        if all(float(nrm @ pt) >= off - tol for nrm, off in planes):
+            if not any(np.linalg.norm(pt - q) <= tol for q in out):
+                out.append(pt)
+    return out
+
+
+def box_contact(x, v, lattice, c, rot, h, u, radius, k_contact, c_contact, tri_textured, height_img=None,
+                normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
+                feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT):
+    """A rounded box (the box of centre c, axes the columns of ``rot``, half extents h, swept by ``radius``,
+    translating at velocity u) vs. the object: docs/model.md §5.12, written from its text. Against each feature (a
+    face, a surface edge, a surface point) the box acts as the sphere of its radius centred at the core point that
+    counts for that feature, with that sphere's face, edge and vertex rules of MODEL.md §5
+    (``textured_contact = "face_region"``):
+
+    - a face: the vertices of box ∩ prism (:func:`box_prism_vertices`); untextured, the mean of those within
+      ``coincide_tol`` of the least (p - p0) . n, moved onto the plane plus ``coincide_tol`` where the polytope
+      crosses the plane (least <= 0 < most); textured, the mean of those within ``coincide_tol`` of the largest
+      textured penetration; the box's centre where there is none;
+    - a surface edge: :func:`box_closest_to_segment`; a surface point: :func:`box_closest_to_point`.
+
+    Returns (f_points (N, 3), f_box (3,), contacts) as :func:`sphere_contact`; each contact also has ``centre``,
+    the sphere centre used.
+    """
+    if feature_test not in FEATURE_TESTS:
+        raise ValueError(f"unknown feature_test {feature_test!r} (expected one of {FEATURE_TESTS})")
+    x, v = np.asarray(x, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    c, u, h = (np.asarray(z, dtype=np.float64) for z in (c, u, h))
+    rot = np.asarray(rot, dtype=np.float64)
+    tris = np.asarray(lattice["tris"])
+    tri_uv = np.asarray(lattice["tri_uv"])
+    topo = lattice.get("topology") or surface_topology(tris)
+    tri_textured = np.asarray(tri_textured, dtype=bool)
+    use_h = use_height and height_img is not None
+    use_n = use_normal and normal_img is not None
+    f_points, f_box, contacts = np.zeros_like(x), np.zeros(3), []
+
+    def apply(kind, tri, normal, phi, pts, weights, v_feature, textured, centre):
+        vn = float((u - v_feature) @ normal)
+        fs = float(penalty_magnitude(k_contact, c_contact, phi, vn, contact_damping, damping_depth)) * normal
+        np.add.at(f_points, pts, -np.outer(weights, fs))
+        f_box[:] += fs
+        contacts.append({"kind": kind, "textured": bool(textured), "tri": int(tri), "normal": normal,
+                         "phi": float(phi), "points": np.asarray(pts), "weights": np.asarray(weights),
+                         "force": fs, "centre": centre})
+
+    def contact_normal(f, n, uv):
+        if not (use_n and tri_textured[f]):
+            return n
+        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        tangent, bitangent = tangent_frame(*x[tris[f]], tri_uv[f], n)
+        nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n
+        return nc / np.linalg.norm(nc)
+
+    def geometry(f, p):
+        p0, p1, p2 = x[tris[f]]
+        n = np.cross(p1 - p0, p2 - p0)
+        n = n / np.linalg.norm(n)
+        dist = float((p - p0) @ n)
+        cp = p - dist * n
+        bary = _plane_barycentric(p, p0[None], p1[None], p2[None])[0]
+        inside = bool(np.all(bary >= -BARY_TOL))
+        uv = bary @ tri_uv[f]
+        delta = 0.0
+        if use_h and inside and tri_textured[f]:
+            delta = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0
+        ok = inside and dist + delta > 0.0
+        phi = radius - float((p - (cp - delta * n)) @ contact_normal(f, n, uv)) if ok else -1e30
+        return {"p": p, "n": n, "c": cp, "bary": bary, "ok": ok, "uv": uv, "delta": delta, "phi": phi}
+
+    def face_point(f):
+        p0, p1, p2 = x[tris[f]]
+        verts = box_prism_vertices(c, rot, h, p0, p1, p2, coincide_tol)
+        if not verts:
+            return c.copy()
+        if tri_textured[f] and (use_h or use_n):
+            phis = [geometry(f, q)["phi"] for q in verts]
+            best = max(phis)
+            if best <= -1e30:
+                return verts[0]
+            return np.mean([q for q, ph in zip(verts, phis, strict=True) if ph >= best - coincide_tol], axis=0)
+        n = np.cross(p1 - p0, p2 - p0)
+        n = n / np.linalg.norm(n)
+        dists = [float((q - p0) @ n) for q in verts]
+        least, most = min(dists), max(dists)
+        p = np.mean([q for q, d in zip(verts, dists, strict=True) if d <= least + coincide_tol], axis=0)
+        if least <= 0.0 < most:
+            p = p + (coincide_tol - float((p - p0) @ n)) * n
+        return p
+
+    # pruning only: a feature within the radius (+ h_max) of the box has a corner within that plus the longest
+    # triangle side of it
+    d_pt = np.array([box_distance(c, rot, h, q) for q in x])
+    sides = np.linalg.norm(x[tris] - x[np.roll(tris, 1, axis=1)], axis=2)
+    near = d_pt < radius + h_max + float(sides.max())
+    faces = {f: geometry(f, face_point(f)) for f in np.flatnonzero(near[tris].any(axis=1))}
+    candidates = [f for f in sorted(faces) if faces[f]["ok"]]
+    for rank, f in enumerate(candidates):
+        g = faces[f]
+        if any(np.linalg.norm(faces[o]["c"] - g["c"]) <= coincide_tol for o in candidates[:rank]):
+            continue
+        if g["phi"] > 0.0:
+            apply("face", f, contact_normal(f, g["n"], g["uv"]), g["phi"], tris[f], g["bary"],
+                  g["bary"] @ v[tris[f]], tri_textured[f] and (use_h or use_n), g["p"])
+
+    def reports(p, f, feature):
+        """Triangle f's closest point to p lies on ``feature`` (and p's plane point is not inside f)."""
+        p0, p1, p2 = x[tris[f]]
+        if np.all(_plane_barycentric(p, p0[None], p1[None], p2[None])[0] >= -BARY_TOL):
+            return False
+        _, _, region = closest_points_triangles(p, p0[None], p1[None], p2[None])
+        reg = int(region[0])
+        if feature[0] == "vertex":
+            return 1 <= reg <= 3 and int(tris[f, reg - 1]) == feature[1]
+        if reg < 4:
+            return False
+        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
+        return (min(i, j), max(i, j)) == feature[1]
+
+    features = [("edge", e) for e in sorted(topo["edge_tris"])] + [("vertex", i) for i in sorted(topo["vertex_tris"])]
+    for feature in features:
+        kind, ident = feature
+        if kind == "edge":
+            i, j = ident
+            if min(d_pt[i], d_pt[j]) >= radius + float(np.linalg.norm(x[j] - x[i])):
+                continue
+            p = box_closest_to_segment(c, rot, h, x[i], x[j], coincide_tol)
+            seg = x[j] - x[i]
+            t = float((p - x[i]) @ seg) / float(seg @ seg)
+            if not 0.0 < t < 1.0:
+                continue
+            q, pts, weights = x[i] + t * seg, np.array([i, j]), np.array([1.0 - t, t])
+        else:
+            if d_pt[ident] >= radius:
+                continue
+            p = box_closest_to_point(c, rot, h, x[ident])
+            q, pts, weights = x[ident], np.array([ident]), np.array([1.0])
+        around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
+        gap = p - q
+        dist_q = float(np.linalg.norm(gap))
+        if dist_q >= radius or dist_q == 0.0:
+            continue
+        if not all(reports(p, f, feature) for f in around):
+            continue
+        if feature_test == "pseudo_normal":
+            if float(gap @ pseudo_normal(x, tris, around, feature)) <= 0.0:
+                continue
+        elif any(float(gap @ np.cross(*(x[tris[f, 1:]] - x[tris[f, 0]]))) < 0.0 for f in around):
+            continue
+        apply(kind, min(around), gap / dist_q, radius - dist_q, pts, weights, weights @ v[pts], False, p)
+
+    return f_points, f_box, contacts
+
+
 def object_contact(x, v, lattice, k_contact, c_contact, contact_damping="linear",
                    damping_depth=DAMPING_DEPTH_CONTACT):
     """Object-object contact of several objects (docs/model.md §5.12), written from its text: every surface point
@@ -1019,7 +1271,8 @@ SCENE_DEFAULTS = {
                 "textured_contact": "face_region", "damping_model": "linear",
                 "damping_depth": DAMPING_DEPTH_CONTACT},
     "sphere": {"enabled": True, "radius": 0.5, "mass": 1.0, "position": [-1.7, 2.5, 0.0],
-               "velocity": [0.0, 0.0, 0.0], "shape": "sphere", "half_length": 0.0, "axis": [1.0, 0.0, 0.0]},
+               "velocity": [0.0, 0.0, 0.0], "shape": "sphere", "half_length": 0.0, "axis": [1.0, 0.0, 0.0],
+               "half_extents": [0.0, 0.0, 0.0], "rotate": [0.0, 0.0, 0.0]},
     "texture": {"enabled": True, "faces": ["+y"], "height_map": "../textures/paper_slope_height.png",
                 "normal_map": "../textures/paper_slope_normal.png", "height_scale": 0.3, "use_height": True,
                 "use_normal": True},
@@ -1191,6 +1444,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     capsule = sph["shape"] == "capsule"
     half = (float(sph["half_length"]) * np.asarray(sph["axis"], dtype=np.float64)
             / np.linalg.norm(sph["axis"])) if capsule else np.zeros(3)
+    box = sph["shape"] == "box"
+    box_rot, box_h = box_frame(sph["half_extents"], sph["rotate"])
+    reach = float(np.abs(box_rot[1]) @ box_h) if box else abs(float(half[1]))  # the core below the centre
     mu = float(flo["friction"])
     damping_model = con["damping_model"]
     history = np.full((steps + 1, 6), np.nan)
@@ -1241,6 +1497,12 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                               float(tex["height_scale"]), bool(tex["use_height"]),
                                               bool(tex["use_normal"]), feature_test=con["feature_test"],
                                               contact_damping=damping_model, damping_depth=con["damping_depth"])
+            elif sphere_on and box:
+                fp, fsph, _ = box_contact(x, vel, lat, ps, box_rot, box_h, us, radius, con["stiffness"],
+                                          con["damping"], textured, height_img, normal_img,
+                                          float(tex["height_scale"]), bool(tex["use_height"]),
+                                          bool(tex["use_normal"]), feature_test=con["feature_test"],
+                                          contact_damping=damping_model, damping_depth=con["damping_depth"])
             elif sphere_on:
                 fp, fsph, _ = sphere_contact(x, vel, lat, ps, us, radius, con["stiffness"], con["damping"],
                                              textured, height_img, normal_img, float(tex["height_scale"]),
@@ -1252,7 +1514,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                 f += fp
                 fs += fsph
                 if flo["enabled"]:
-                    fn_s = floor_force(ps[1] - radius - abs(half[1]), us[1], flo["y"], flo["stiffness"], flo["damping"],
+                    fn_s = floor_force(ps[1] - radius - reach, us[1], flo["y"], flo["stiffness"], flo["damping"],
                                        damping_model, flo["damping_depth"])
                     fs[1] += fn_s
                     if mu > 0.0:

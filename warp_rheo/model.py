@@ -8,6 +8,7 @@ between worlds and [1, ...] (broadcast) when every world shares them. A single r
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,11 +83,14 @@ class Model:
     normal_map: wp.array  # [H, W] vec3 raw RGB 0..255
     # constants by name (kernels/roles.py WorldParams, SphereParams)
     world_params: wp.array  # [W or 1] WorldParams
-    sphere_params: wp.array  # [(W or 1) * S] SphereParams (one placeholder row where S = 0)
+    sphere_params: wp.array  # [(W or 1) * S] SphereParams (one placeholder row where S = 0; [2 W S] with a box)
     world_params_np: np.ndarray  # the same on the host, a structured array [W or 1]
     sphere_params_np: np.ndarray  # [W or 1, S, 8] float64, columns SPHERE_PARAM_NAMES
     geometry_rows: list[tuple]  # [G] (spacing [m], centre [m], mass [kg], a0) of each rest-state row
     edge_limits: wp.array | None = None  # [G, E] vec4 fracture limits of each edge (Features.fracture; else None)
+    # [W or 1, S, 8] the box frame rows (Features.boxes, docs/model.md §5.12: sphere_params then holds [W * S]
+    # rows and these after them); None without a box
+    sphere_frames_np: np.ndarray | None = None
 
     def __post_init__(self):
         R = roles(self.scalar)
@@ -283,22 +287,68 @@ def half_axis(body) -> np.ndarray:
     return body.half_length * axis / np.linalg.norm(axis)
 
 
-def _sphere_rows(s: Scene) -> tuple[list[np.ndarray], list[tuple], list[tuple], list[str]]:
-    rows, q, qd, names = [], [], [], []
+def tool_row(body) -> np.ndarray:
+    """The shape columns half_x, half_y, half_z of a sphere's SphereParams row: a capsule's half axis, a box's
+    half extents along its own axes (docs/model.md §5.11, §5.12); zeros for a sphere."""
+    if body.shape == "box":
+        return np.asarray(body.half_extents, dtype=np.float64)
+    return half_axis(body)
+
+
+def box_rotation(body) -> np.ndarray:
+    """A box's rotation matrix (columns: its axes u, v, u x v in world space) from ``rotate`` = (rx, ry, rz)
+    degrees about X, then Y, then Z (fixed axes; the convention of ``object.rotate``); the identity otherwise."""
+    if body.shape != "box":
+        return np.eye(3)
+    from .shapes.mesh import rotation_matrix
+
+    return rotation_matrix(*(math.radians(float(a)) for a in body.rotate))
+
+
+def tool_reach(body) -> float:
+    """[m] how far the core of a sphere, capsule or box reaches below its centre (its lowest point lies this
+    plus the radius below the centre: docs/model.md §5.9)."""
+    if body.shape == "box":
+        return float(np.abs(box_rotation(body)[1]) @ np.asarray(body.half_extents, dtype=np.float64))
+    return float(abs(half_axis(body)[1]))
+
+
+def box_frame_row(body) -> np.ndarray:
+    """A box's frame row (docs/model.md §5.12): its axes u, v and its reach below the centre (:func:`tool_reach`),
+    in the columns ``BOX_FRAME_NAMES`` of a SphereParams element; zeros for a sphere or a capsule."""
+    if body.shape != "box":
+        return np.zeros(len(SPHERE_PARAM_NAMES))
+    rot = box_rotation(body)
+    return np.array([*rot[:, 0], *rot[:, 1], tool_reach(body), 0.0])
+
+
+def sphere_reach(model, world: int, k: int) -> float:
+    """[m] :func:`tool_reach` of sphere k of a model's world (from its parameter rows)."""
+    if model.sphere_frames_np is not None:
+        frame = model.sphere_frames_np[world % model.sphere_frames_np.shape[0], k]
+        if frame[:6].any():
+            return float(frame[6])
+    return float(abs(model.sphere_params_np[world % model.sphere_params_np.shape[0], k, 6]))
+
+
+def _sphere_rows(s: Scene) -> tuple[list[np.ndarray], list[tuple], list[tuple], list[str], list[np.ndarray]]:
+    rows, q, qd, names, frames = [], [], [], [], []
     if s.sphere.enabled:
-        rows.append(np.array([s.sphere.radius, 1.0 / s.sphere.mass, 1.0, 0.0, 0.0, *half_axis(s.sphere)]))
+        rows.append(np.array([s.sphere.radius, 1.0 / s.sphere.mass, 1.0, 0.0, 0.0, *tool_row(s.sphere)]))
+        frames.append(box_frame_row(s.sphere))
         q.append(s.sphere.position)
         qd.append(s.sphere.velocity)
         names.append("sphere")
     if s.pointer.enabled:
         p = s.pointer
         rows.append(np.array([p.radius, 1.0 / p.mass, 0.0, p.coupling_stiffness, p.coupling_damping,
-                              *half_axis(p)]))
+                              *tool_row(p)]))
+        frames.append(box_frame_row(p))
         q.append(p.position)
         qd.append((0.0, 0.0, 0.0))
         names.append("pointer")
     assert all(len(r) == len(SPHERE_PARAM_NAMES) for r in rows)
-    return rows, q, qd, names
+    return rows, q, qd, names, frames
 
 
 def _struct_rows(struct, names: tuple, rows: np.ndarray) -> np.ndarray:
@@ -518,6 +568,8 @@ def features_of(scenes: list[Scene]) -> Features:
         objects=len(s.objects),
         capsules=any_(lambda x: (x.sphere.enabled and x.sphere.shape == "capsule")
                       or (x.pointer.enabled and x.pointer.shape == "capsule")),
+        boxes=any_(lambda x: (x.sphere.enabled and x.sphere.shape == "box")
+                   or (x.pointer.enabled and x.pointer.shape == "box")),
         textured=spheres > 0 and any_(lambda x: x.texture.enabled and (x.texture.use_height or x.texture.use_normal)),
         axial=s.material.voigt_damping == "axial",
         force_clamp=s.material.paper_force_clamp,
@@ -669,16 +721,22 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     names = sph[0][3]
     S = len(names)
     K = len(SPHERE_PARAM_NAMES)
+    frames_np = None
     if S:
         sparams = _stack([np.stack(r[0]) for r in sph])  # [W or 1, S, K]
-        put("sphere_params", _struct_rows(R.SphereParams, SPHERE_PARAM_NAMES, sparams.reshape(-1, K)),
-            R.SphereParams)
+        dev_rows = sparams.reshape(-1, K)
+        if feat.boxes:  # one row per world and sphere, then each one's box frame row (docs/model.md §5.12)
+            frames_np = _stack([np.stack(r[4]) for r in sph])
+            dev_rows = np.concatenate([np.broadcast_to(sparams, (W, S, K)).reshape(-1, K),
+                                       np.broadcast_to(frames_np, (W, S, K)).reshape(-1, K)])
+        put("sphere_params", _struct_rows(R.SphereParams, SPHERE_PARAM_NAMES, dev_rows), R.SphereParams)
     else:
         sparams = np.zeros((1, 0, K))
         put("sphere_params", _struct_rows(R.SphereParams, SPHERE_PARAM_NAMES, np.zeros((1, K))), R.SphereParams)
 
     model = Model(device=device, features=feat, worlds=W, lattice=lat, scenes=scenes, dt=s0.dt,
-                  sphere_names=names, world_params_np=wparams, sphere_params_np=sparams, geometry_rows=rows, **arr)
+                  sphere_names=names, world_params_np=wparams, sphere_params_np=sparams, geometry_rows=rows,
+                  sphere_frames_np=frames_np, **arr)
     if feat.fracture:  # the edges' breaking limits, in the Rest struct the edge kernel reads (docs/cutting.md)
         from .fracture import edge_limits
 

@@ -99,10 +99,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "mass": Field("float", 1.0, "positive", doc="[kg]"),
         "position": Field("vec3", (-1.7, 2.5, 0.0), doc="[m]"),
         "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s]"),
-        "shape": Field("str", "sphere", choices=("sphere", "capsule"),
-                       doc="the dropped body: a sphere, or a capsule (docs/model.md §5.11)"),
+        "shape": Field("str", "sphere", choices=("sphere", "capsule", "box"),
+                       doc="the dropped body: a sphere, a capsule (docs/model.md §5.11) or a box (§5.12)"),
         "half_length": Field("float", 0.0, "nonneg", doc="[m] a capsule's half axis length (radius excluded)"),
         "axis": Field("vec3", (1.0, 0.0, 0.0), doc="a capsule's axis direction (fixed: the body translates)"),
+        "half_extents": Field("vec3", (0.0, 0.0, 0.0), doc="[m] a box's core half extents (each > 0; the radius "
+                              "rounds its edges)"),
+        "rotate": Field("vec3", (0.0, 0.0, 0.0), doc="[deg] a box's orientation: about X, then Y, then Z (fixed: "
+                        "the body translates)"),
     },
     "pointer": {
         "enabled": Field("bool", False),
@@ -112,10 +116,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "coupling_stiffness": Field("float", 2000.0, "nonneg", doc="k_vc [N/m]"),
         "coupling_damping": Field("float", 5.0, "nonneg", doc="c_vc [N s/m]"),
         "max_force": Field("float", 9.0, "positive", doc="[N] device limit"),
-        "shape": Field("str", "sphere", choices=("sphere", "capsule"),
-                       doc="the proxy: a sphere, or a capsule (a probe or a finger, docs/model.md §5.11)"),
+        "shape": Field("str", "sphere", choices=("sphere", "capsule", "box"),
+                       doc="the proxy: a sphere, a capsule (a probe or a finger, docs/model.md §5.11) or a box "
+                       "(§5.12)"),
         "half_length": Field("float", 0.0, "nonneg", doc="[m] a capsule proxy's half axis length"),
         "axis": Field("vec3", (0.0, 1.0, 0.0), doc="a capsule proxy's axis direction (fixed)"),
+        "half_extents": Field("vec3", (0.0, 0.0, 0.0), doc="[m] a box proxy's core half extents (each > 0)"),
+        "rotate": Field("vec3", (0.0, 0.0, 0.0), doc="[deg] a box proxy's orientation, about X, then Y, then Z"),
     },
     "texture": {
         "enabled": Field("bool", False),
@@ -434,6 +441,21 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
                                  "(its inside test needs one centre); use \"face_region\" with a capsule")
         elif b["half_length"] != 0:
             raise SceneError(f"{body}.half_length: only a capsule has one (set {body}.shape = \"capsule\")")
+        if b["shape"] == "box":
+            if not min(b["half_extents"]) > 0:
+                raise SceneError(f"{body}.half_extents: a box needs three half extents > 0, got "
+                                 f"{list(b['half_extents'])}")
+            if b["enabled"] and v["contact"]["textured_contact"] == "nearest":
+                raise SceneError(f"{body}.shape: contact.textured_contact = \"nearest\" supports spheres only "
+                                 "(its inside test needs one centre); use \"face_region\" with a box")
+        else:
+            for key in ("half_extents", "rotate"):
+                if any(b[key]):
+                    raise SceneError(f"{body}.{key}: only a box has one (set {body}.shape = \"box\")")
+    shapes = {v[body]["shape"] for body in ("sphere", "pointer") if v[body]["enabled"]}
+    if {"capsule", "box"} <= shapes:
+        raise SceneError("sphere.shape, pointer.shape: a capsule and a box in one scene are not supported (the tool "
+                         "kind is compiled per scene); make one of them a sphere")
     fr, bl = v["fracture"], v["blade"]
     if fr["enabled"] and fr["max_strain"] == 0 and fr["max_plastic"] == 0:
         raise SceneError("fracture.enabled: set fracture.max_strain or fracture.max_plastic above 0 (0 is off)")
