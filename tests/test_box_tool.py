@@ -7,6 +7,8 @@ vertex enumeration and closed-form segment distance), against closed forms (flat
 object's top face), against the sphere it reduces to, and CPU against CUDA.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import reference as ref
@@ -19,6 +21,7 @@ from warp_rheo.scene import SceneError, scene_from_dict
 from warp_rheo.textures import save_png
 
 CONTACT_NAMES = {"face_contacts", "face_contacts_textured", "edge_contacts", "vertex_contacts"}
+BOX_SCENE = Path(__file__).resolve().parent.parent / "scenes" / "box_drop.toml"
 RADIUS = 0.1  # the rounding of the test boxes [m]
 # box poses (centre, half extents, rotate [deg]) about the tiny scene's object (x, y in [-0.5, 0.5],
 # z in [-0.75, 0.75], spacing 0.5)
@@ -221,3 +224,53 @@ def test_bad_box_settings_are_one_line(over, message):
     with pytest.raises(SceneError, match=message) as err:
         scene_from_dict(tables)
     assert "\n" not in str(err.value)
+
+
+def test_box_stage_is_a_scaled_cube(tmp_path):
+    """USD: the box is a Cube (size 2) with a fixed orient and scale (its outside, half extents + radius) under
+    the time-sampled translate; the stage re-reads as the same scene."""
+    pxr = pytest.importorskip("pxr")
+    from warp_rheo.runner import run_scene
+    from warp_rheo.usd_io import scene_from_stage
+
+    scene = wr.load_scene(BOX_SCENE, {"simulation.steps": 30, "pointer.enabled": True, "pointer.shape": "box",
+                                      "pointer.half_extents": [0.05, 0.02, 0.04], "pointer.position": [3.0, 3.0, 3.0]})
+    stage_path = tmp_path / "box.usda"
+    run_scene(scene, tmp_path, device="cpu", usd_path=stage_path, usd_every=10)
+    stage = pxr.Usd.Stage.Open(str(stage_path))
+    for name, body in (("Sphere", scene.sphere), ("Pointer", scene.pointer)):
+        cube = pxr.UsdGeom.Cube(stage.GetPrimAtPath(f"/World/{name}"))
+        assert cube and cube.GetSizeAttr().Get() == 2.0
+        ops = cube.GetOrderedXformOps()
+        assert [op.GetOpName() for op in ops] == ["xformOp:translate", "xformOp:orient", "xformOp:scale"]
+        assert ops[0].GetTimeSamples() == [0.0, 1.0, 2.0, 3.0]
+        m = cube.ComputeLocalToWorldTransform(pxr.Usd.TimeCode(0.0))
+        rot, h = ref.box_frame(body.half_extents, body.rotate)
+        corner = np.array(m.Transform(pxr.Gf.Vec3d(1.0, 1.0, 1.0))) - np.array(m.ExtractTranslation())
+        np.testing.assert_allclose(corner, rot @ (h + body.radius), atol=1e-6)
+    again = scene_from_stage(stage_path)
+    assert again.sphere.shape == "box" and again.sphere.half_extents == scene.sphere.half_extents
+    assert again.sphere.rotate == scene.sphere.rotate
+
+
+def test_box_drop_scene_runs_from_the_cli(tmp_path):
+    """``warp-rheo run scenes/box_drop.toml``: the box lands on the textured top face and stays on it."""
+    from warp_rheo.cli import main
+    from warp_rheo.io import read_sphere_csv
+
+    assert main(["run", str(BOX_SCENE), "--device", "cpu", "--steps", "700", "--out", str(tmp_path), "--quiet"]) == 0
+    q = read_sphere_csv(tmp_path / "sphere.csv")
+    scene = wr.load_scene(BOX_SCENE)
+    rot, h = ref.box_frame(scene.sphere.half_extents, scene.sphere.rotate)
+    lowest = q[:, 3] - scene.sphere.radius - float(np.abs(rot[1]) @ h)
+    top = 1.0  # the object's top face (centre -0.5, 3 m tall) at rest
+    assert lowest[0] > top + 0.9 and lowest.min() < top and lowest[-1] > top - 0.3 - 0.1  # on it, in the texture
+    assert np.isfinite(q).all()
+
+
+def test_bad_box_settings_exit_2_with_one_line(capsys):
+    from warp_rheo.cli import main
+
+    assert main(["run", str(BOX_SCENE), "--steps", "1", "--set", "sphere.half_extents=[0.1, -1, 0.1]"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "sphere.half_extents" in err

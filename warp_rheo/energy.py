@@ -67,6 +67,10 @@ class EnergyMonitor:
         self.sphere_names = list(m.sphere_names)
         self.sphere_params = (m.sphere_params_np[self.world % m.sphere_params_np.shape[0]]
                               if self.sphere_names else np.zeros((0, len(SPHERE_PARAM_NAMES))))
+        from .model import sphere_reach
+
+        # how far each body's core reaches below its centre (a capsule's |h_y|, a box's support; 0: a sphere)
+        self.sphere_reach = [sphere_reach(m, self.world, k) for k in range(len(self.sphere_names))]
         x = sim.points(self.world)
         heights = [-(x @ self.g)]
         if self.sphere_names:
@@ -142,7 +146,7 @@ class EnergyMonitor:
                 out["kinetic"] += 0.5 * ms * float(sqd[k] @ sqd[k])
                 out["gravity"] += grav_on * ms * (-float(sq[k] @ self.g) - self.gravity_ref)
                 if fl.enabled:
-                    out["floor"] += 0.5 * fl.stiffness * max(fl.y - (sq[k, 1] - r - abs(p[6])), 0.0) ** 2
+                    out["floor"] += 0.5 * fl.stiffness * max(fl.y - (sq[k, 1] - r - self.sphere_reach[k]), 0.0) ** 2
                 if k_couple > 0:
                     d = sq[k] - target[k]
                     out["coupling"] += 0.5 * k_couple * float(d @ d)

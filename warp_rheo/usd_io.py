@@ -7,7 +7,8 @@ A stage written by ``warp-rheo run SCENE --usd FILE --usd-every K`` holds::
     /World/Object/Surface          Mesh: the surface triangles (topology once), points and extent every K steps,
                                    ``st`` (faceVarying), and per-point primvars (see below)
     /World/Object/Volume           TetMesh on the same points (invisible by default: it hides the surface)
-    /World/Sphere, /World/Pointer  Sphere (or Capsule) with a time-sampled ``xformOp:translate``
+    /World/Sphere, /World/Pointer  Sphere (or Capsule, or a scaled Cube for a box) with a time-sampled
+                                   ``xformOp:translate``
     /World/Floor                   Mesh quad at ``floor.y``
     /World/Looks/*                 UsdPreviewSurface materials: the textured faces read the normal map (``normal``)
                                    and the height map (``displacement``), copied next to the stage
@@ -973,7 +974,8 @@ def _author_materials(stage, scene: Scene, tex: dict[str, str | None], sphere_na
 
 def _author_spheres(stage, names: list[str], scene: Scene, looks: dict) -> list:
     """The sphere and the pointer, each a Sphere (or a Capsule along its axis: a Y capsule and a fixed
-    ``xformOp:orient``) with a time-sampled ``xformOp:translate``; returns those attributes."""
+    ``xformOp:orient``; or a box: a Cube with a fixed orient and scale) with a time-sampled ``xformOp:translate``;
+    returns those attributes."""
     from pxr import Gf, UsdGeom, UsdShade, Vt
 
     out = []
@@ -991,6 +993,18 @@ def _author_spheres(stage, names: list[str], scene: Scene, looks: dict) -> list:
             translate = prim.AddTranslateOp().GetAttr()
             axis = Gf.Vec3d(*body.axis).GetNormalized()
             prim.AddOrientOp().Set(Gf.Quatf(Gf.Rotation(Gf.Vec3d(0, 1, 0), axis).GetQuat()))
+        elif body.shape == "box":  # a Cube (size 2) scaled to the rounded box's outside; its rounding not drawn
+            from .model import box_rotation
+
+            size = np.asarray(body.half_extents, dtype=np.float64) + r
+            prim = UsdGeom.Cube.Define(stage, path)
+            prim.CreateSizeAttr(2.0)
+            prim.CreateExtentAttr(Vt.Vec3fArray([(-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)]))
+            translate = prim.AddTranslateOp().GetAttr()
+            rot = box_rotation(body)  # columns: the box's axes; USD's row vectors take its transpose
+            quat = Gf.Matrix3d(*rot.T.flatten().tolist()).ExtractRotation().GetQuat()
+            prim.AddOrientOp().Set(Gf.Quatf(quat))
+            prim.AddScaleOp().Set(Gf.Vec3f(*size.tolist()))
         else:
             prim = UsdGeom.Sphere.Define(stage, path)
             prim.CreateRadiusAttr(r)

@@ -109,9 +109,12 @@ def surface_gap(scene, textured: bool = True) -> float:
     """[m] world distance from the proxy's bottom down to the object's top face (+Y) at rest, right under
     the proxy; with ``textured`` the face is the rendered one, lowered by the height map there (MODEL.md
     5.3: ``h_max (255 - x) / 255``, bilinear, ``uv = (0, 0)`` at the image's bottom-left)."""
+    from warp_rheo.model import tool_reach
+
     o, p = scene.object, scene.pointer
+    bottom = p.position[1] - p.radius - tool_reach(p)  # a capsule or box proxy: its lowest point
     if o.mesh is not None or len(scene.objects) > 1:  # any shape: the highest rest point under the proxy
-        return p.position[1] - p.radius - _top_under(scene)
+        return bottom - _top_under(scene)
     nx, ny, nz = o.points_per_side
     top = o.center[1] + (ny - 1) * o.spacing / 2
     tex = scene.texture
@@ -124,7 +127,7 @@ def surface_gap(scene, textured: bool = True) -> float:
         u = min(max((p.position[0] - xmin) / ((nx - 1) * o.spacing), 0.0), 1.0)
         v = min(max((p.position[2] - zmin) / ((nz - 1) * o.spacing), 0.0), 1.0)
         top -= tex.height_scale * (255.0 - float(_Bilinear(load_height_map(tex.height_map))(u, v))) / 255.0
-    return p.position[1] - p.radius - top
+    return bottom - top
 
 
 def _top_under(scene) -> float:
@@ -143,12 +146,15 @@ def _top_under(scene) -> float:
 def untextured_twin(scene):
     """The scene with its texture off and the pointer starting at the same gap above the (now flat) top face,
     so that a scripted press goes equally deep into the face it touches: the comparison run."""
+    from warp_rheo.model import tool_reach
+
     o, p = scene.object, scene.pointer
+    lift = p.radius + tool_reach(p)  # from the proxy's lowest point up to its centre
     if o.mesh is not None or len(scene.objects) > 1:
-        y = _top_under(scene) + p.radius + surface_gap(scene, textured=True)
+        y = _top_under(scene) + lift + surface_gap(scene, textured=True)
         return scene.with_overrides({"texture.enabled": False, "pointer.position": [p.position[0], y, p.position[2]]})
     top = o.center[1] + (o.points_per_side[1] - 1) * o.spacing / 2
-    y = top + p.radius + surface_gap(scene, textured=True)
+    y = top + lift + surface_gap(scene, textured=True)
     return scene.with_overrides({"texture.enabled": False, "pointer.position": [p.position[0], y, p.position[2]]})
 
 
