@@ -160,7 +160,7 @@ def _capsule_ends_func(scalar):
     return capsule_ends
 
 
-# ---- box tools (docs/model.md §5.12): a core box swept by the sphere radius -------------------------------------
+# ---- box tools (docs/model.md §5.11b): a core box swept by the sphere radius -------------------------------------
 
 BOX_FACE_CANDIDATES = 62  # the vertex candidates of box ∩ prism: 8 corners, 12 edges x 3 side planes, 3 x 6 face cuts
 
@@ -169,7 +169,7 @@ BOX_FACE_CANDIDATES = 62  # the vertex candidates of box ∩ prism: 8 corners, 1
 def box_frame_func(scalar):
     """``box_frame(params, sphere_count, w, s)``: (u, v, reach) of sphere s of world w, from its frame row (a box
     scene's ``Params.sphere`` holds W * S rows, then one frame row each: u in (radius, inv_mass, gravity_on), v in
-    (k_coupling, c_coupling, half_x), the reach below the centre in half_y; docs/model.md §5.12)."""
+    (k_coupling, c_coupling, half_x), the reach below the centre in half_y; docs/model.md §5.11b)."""
     _, vec3 = types(scalar)
     R = roles(scalar)
 
@@ -202,7 +202,7 @@ def _box_reach_func(scalar):
 @functools.cache
 def box_funcs(scalar, tol: float):
     """The point of a core box (centre c, unit axes u, v, w, half extents h >= 0) that counts for each kind of
-    contact feature (docs/model.md §5.12): a rounded box is the union of the spheres of its radius centred in the
+    contact feature (docs/model.md §5.11b): a rounded box is the union of the spheres of its radius centred in the
     core box, and against one feature the sphere that counts is the one centred at the core point these return.
     ``tol`` [m]: the tolerance of the prism and box tests and of ties (the coincidence tolerance of §11). A core of
     size 0 returns c itself, so the sphere is the special case (bitwise)."""
@@ -564,7 +564,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     @wp.func
     def box_face_point(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, t: int, x0: vec3, x1: vec3, x2: vec3,
                        tex_on: bool, radius: scalar, world: R.WorldParams, surface: R.Surface):
-        """The centre of the box's sphere that counts against face t (docs/model.md §5.12): untextured, the core
+        """The centre of the box's sphere that counts against face t (docs/model.md §5.11b): untextured, the core
         point of box ∩ prism nearest the plane; textured, of the polytope's vertex candidates the one of the
         largest textured penetration (the mean of those within the tolerance of it)."""
         p = c
@@ -621,7 +621,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         if wp.static(capsules):  # the capsule's sphere that counts against this face (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
             p = capsule_face_point(end_a, end_b, t, x0, x1, x2, tex_on, radius, world, surface)
-        if wp.static(boxes):  # the box's sphere that counts against this face (docs/model.md §5.12)
+        if wp.static(boxes):  # the box's sphere that counts against this face (docs/model.md §5.11b)
             box_u, box_v, box_reach = box_frame(params, sphere_count, w, s)
             box_w = wp.cross(box_u, box_v)
             box_h = vec3(sp.half_x, sp.half_y, sp.half_z)
@@ -836,7 +836,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         if wp.static(capsules):  # the capsule's sphere nearest this edge (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
             p = closest_to_segment(end_a, end_b, xi, xj)
-        if wp.static(boxes):  # the box's sphere nearest this edge (docs/model.md §5.12)
+        if wp.static(boxes):  # the box's sphere nearest this edge (docs/model.md §5.11b)
             box_u, box_v, box_reach = box_frame(params, sphere_count, w, s)
             box_h = vec3(sp.half_x, sp.half_y, sp.half_z)
             bound = wp.length(box_h) + radius + wp.length(xj - xi)  # no core point within r of the edge
@@ -914,7 +914,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         if wp.static(capsules):  # the capsule's sphere nearest this point (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
             p = closest_to_point(end_a, end_b, xv)
-        if wp.static(boxes):  # the box's sphere nearest this point (docs/model.md §5.12)
+        if wp.static(boxes):  # the box's sphere nearest this point (docs/model.md §5.11b)
             box_u, box_v, box_reach = box_frame(params, sphere_count, w, s)
             p = box.closest_to_point(p, box_u, box_v, wp.cross(box_u, box_v), vec3(sp.half_x, sp.half_y, sp.half_z),
                                      xv)

@@ -40,7 +40,7 @@ class Features:
     materials: bool = False  # the objects have materials of their own: elements read Rest.material by object
     capsules: bool = False  # a sphere is a capsule (a segment swept by its radius): the contacts find its
     #                         deepest point per feature (docs/model.md §5.11); off, a sphere scene compiles none of it
-    boxes: bool = False  # a sphere is a rounded box (a box swept by its radius, docs/model.md §5.12): likewise
+    boxes: bool = False  # a sphere is a rounded box (a box swept by its radius, docs/model.md §5.11b): likewise
     textured: bool = False  # a sphere meets a height or normal map
     axial: bool = False  # voigt_damping = "axial"
     force_clamp: bool = False  # paper_force_clamp

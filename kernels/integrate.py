@@ -149,7 +149,7 @@ def sphere_motion_func(scalar, floor: bool, friction: bool, hunt_crossley: bool 
     """The motion of a rigid sphere without rotation (the dropped sphere, the haptic proxy): its contact force
     (``sphere_f``, cleared here for the next step), the floor, the virtual coupling to its target and gravity.
     ``capsules``: a sphere may be a capsule, whose lowest point lies |half_y| below its centre's sphere; ``boxes``:
-    a rounded box, whose lowest point lies its frame row's reach below it (docs/model.md §5.12)."""
+    a rounded box, whose lowest point lies its frame row's reach below it (docs/model.md §5.11b)."""
     _, vec3 = types(scalar)
     h = helpers(scalar)
     R = roles(scalar)

@@ -972,7 +972,7 @@ def box_distance(c, rot, h, x):
 
 
 def box_closest_to_segment(c, rot, h, a, b, tol):
-    """The box's point nearest the segment [a, b] by docs/model.md §5.12's rule: of the segment's points within
+    """The box's point nearest the segment [a, b] by docs/model.md §5.11b's rule: of the segment's points within
     ``tol`` of the least distance g* to the box, the middle one's nearest box point. In the box's frame
     g(t)^2 = sum_i max(0, |A_i + t D_i| - h_i)^2 is a convex piecewise quadratic with breakpoints where
     |A_i + t D_i| = h_i: g* and the interval {g <= g* + tol} in closed form piece by piece."""
@@ -1058,7 +1058,7 @@ def box_contact(x, v, lattice, c, rot, h, u, radius, k_contact, c_contact, tri_t
                 normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
                 feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT):
     """A rounded box (the box of centre c, axes the columns of ``rot``, half extents h, swept by ``radius``,
-    translating at velocity u) vs. the object: docs/model.md §5.12, written from its text. Against each feature (a
+    translating at velocity u) vs. the object: docs/model.md §5.11b, written from its text. Against each feature (a
     face, a surface edge, a surface point) the box acts as the sphere of its radius centred at the core point that
     counts for that feature, with that sphere's face, edge and vertex rules of MODEL.md §5
     (``textured_contact = "face_region"``):

@@ -1,6 +1,6 @@
 """The rigid box tool (issue 18): ``sphere.shape = "box"`` and ``pointer.shape = "box"``.
 
-A rounded box is a core box (centre c, axes R, half extents h) swept by its radius (docs/model.md §5.12); against
+A rounded box is a core box (centre c, axes R, half extents h) swept by its radius (docs/model.md §5.11b); against
 each contact feature it acts as the sphere centred at the core point that counts for that feature. Checked against
 the float64 reference (tests/reference.py ``box_contact``, written from docs/model.md's text, with its own
 vertex enumeration and closed-form segment distance), against closed forms (flat on the floor, flat on the

@@ -88,7 +88,7 @@ class Model:
     sphere_params_np: np.ndarray  # [W or 1, S, 8] float64, columns SPHERE_PARAM_NAMES
     geometry_rows: list[tuple]  # [G] (spacing [m], centre [m], mass [kg], a0) of each rest-state row
     edge_limits: wp.array | None = None  # [G, E] vec4 fracture limits of each edge (Features.fracture; else None)
-    # [W or 1, S, 8] the box frame rows (Features.boxes, docs/model.md §5.12: sphere_params then holds [W * S]
+    # [W or 1, S, 8] the box frame rows (Features.boxes, docs/model.md §5.11b: sphere_params then holds [W * S]
     # rows and these after them); None without a box
     sphere_frames_np: np.ndarray | None = None
 
@@ -289,7 +289,7 @@ def half_axis(body) -> np.ndarray:
 
 def tool_row(body) -> np.ndarray:
     """The shape columns half_x, half_y, half_z of a sphere's SphereParams row: a capsule's half axis, a box's
-    half extents along its own axes (docs/model.md §5.11, §5.12); zeros for a sphere."""
+    half extents along its own axes (docs/model.md §5.11, §5.11b); zeros for a sphere."""
     if body.shape == "box":
         return np.asarray(body.half_extents, dtype=np.float64)
     return half_axis(body)
@@ -314,7 +314,7 @@ def tool_reach(body) -> float:
 
 
 def box_frame_row(body) -> np.ndarray:
-    """A box's frame row (docs/model.md §5.12): its axes u, v and its reach below the centre (:func:`tool_reach`),
+    """A box's frame row (docs/model.md §5.11b): its axes u, v and its reach below the centre (:func:`tool_reach`),
     in the columns ``BOX_FRAME_NAMES`` of a SphereParams element; zeros for a sphere or a capsule."""
     if body.shape != "box":
         return np.zeros(len(SPHERE_PARAM_NAMES))
@@ -725,7 +725,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     if S:
         sparams = _stack([np.stack(r[0]) for r in sph])  # [W or 1, S, K]
         dev_rows = sparams.reshape(-1, K)
-        if feat.boxes:  # one row per world and sphere, then each one's box frame row (docs/model.md §5.12)
+        if feat.boxes:  # one row per world and sphere, then each one's box frame row (docs/model.md §5.11b)
             frames_np = _stack([np.stack(r[4]) for r in sph])
             dev_rows = np.concatenate([np.broadcast_to(sparams, (W, S, K)).reshape(-1, K),
                                        np.broadcast_to(frames_np, (W, S, K)).reshape(-1, K)])

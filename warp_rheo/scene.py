@@ -100,7 +100,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "position": Field("vec3", (-1.7, 2.5, 0.0), doc="[m]"),
         "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s]"),
         "shape": Field("str", "sphere", choices=("sphere", "capsule", "box"),
-                       doc="the dropped body: a sphere, a capsule (docs/model.md §5.11) or a box (§5.12)"),
+                       doc="the dropped body: a sphere, a capsule (docs/model.md §5.11) or a box (§5.11b)"),
         "half_length": Field("float", 0.0, "nonneg", doc="[m] a capsule's half axis length (radius excluded)"),
         "axis": Field("vec3", (1.0, 0.0, 0.0), doc="a capsule's axis direction (fixed: the body translates)"),
         "half_extents": Field("vec3", (0.0, 0.0, 0.0), doc="[m] a box's core half extents (each > 0; the radius "
@@ -118,7 +118,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "max_force": Field("float", 9.0, "positive", doc="[N] device limit"),
         "shape": Field("str", "sphere", choices=("sphere", "capsule", "box"),
                        doc="the proxy: a sphere, a capsule (a probe or a finger, docs/model.md §5.11) or a box "
-                       "(§5.12)"),
+                       "(§5.11b)"),
         "half_length": Field("float", 0.0, "nonneg", doc="[m] a capsule proxy's half axis length"),
         "axis": Field("vec3", (0.0, 1.0, 0.0), doc="a capsule proxy's axis direction (fixed)"),
         "half_extents": Field("vec3", (0.0, 0.0, 0.0), doc="[m] a box proxy's core half extents (each > 0)"),
