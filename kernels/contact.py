@@ -290,44 +290,35 @@ def box_funcs(scalar, tol: float):
         return closest_to_point(c, u, v, w, h, a + (scalar(0.5) * (t_lo + t_hi)) * d)
 
     @wp.func(inline=True)
-    def axis_of(u: vec3, v: vec3, w: vec3, i: int):
-        r = u
-        if i == 1:
-            r = v
-        if i == 2:
-            r = w
-        return r
-
-    @wp.func(inline=True)
     def sign_of(bit: int):
         return scalar(float(2 * bit - 1))
 
     @wp.func(inline=True)
-    def corner(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, s0: scalar, s1: scalar, s2: scalar):
-        return c + (s0 * h[0]) * u + (s1 * h[1]) * v + (s2 * h[2]) * w
+    def to_local(c: vec3, u: vec3, v: vec3, w: vec3, x: vec3):
+        """x in the box's frame (origin c, axes u, v, w)."""
+        d = x - c
+        return vec3(wp.dot(d, u), wp.dot(d, v), wp.dot(d, w))
 
     @wp.func(inline=True)
-    def in_prism(p: vec3, x0: vec3, x1: vec3, x2: vec3, m0: vec3, m1: vec3, m2: vec3):
-        return wp.dot(p - x0, m0) >= -eps and wp.dot(p - x1, m1) >= -eps and wp.dot(p - x2, m2) >= -eps
+    def to_world(c: vec3, u: vec3, v: vec3, w: vec3, q: vec3):
+        """A point q of the box's frame in world space (c itself for q = 0, bitwise)."""
+        return c + (q[0] * u + q[1] * v + q[2] * w)
 
     @wp.func(inline=True)
-    def in_box(p: vec3, c: vec3, u: vec3, v: vec3, w: vec3, h: vec3):
-        d = p - c
-        return (wp.abs(wp.dot(d, u)) <= h[0] + eps and wp.abs(wp.dot(d, v)) <= h[1] + eps
-                and wp.abs(wp.dot(d, w)) <= h[2] + eps)
+    def in_prism(p: vec3, y0: vec3, y1: vec3, y2: vec3, m0: vec3, m1: vec3, m2: vec3):
+        return wp.dot(p - y0, m0) >= -eps and wp.dot(p - y1, m1) >= -eps and wp.dot(p - y2, m2) >= -eps
 
     @wp.func
-    def face_candidate(k: int, c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, x0: vec3, x1: vec3, x2: vec3, n: vec3,
-                       m0: vec3, m1: vec3, m2: vec3):
-        """(ok, point): vertex candidate k of the polytope core box ∩ prism of triangle (x0, x1, x2) (unit normal
-        n, unit inward side normals m_i of its sides (x_i, x_i+1)): k < 8 a box corner inside the prism; k < 44 a
-        box edge cut by a side plane (inside the prism); else a vertical edge of the prism (x_i + lambda n) cut by a
-        box face (inside the box)."""
+    def face_candidate(k: int, h: vec3, y0: vec3, y1: vec3, y2: vec3, n: vec3, m0: vec3, m1: vec3, m2: vec3):
+        """(ok, point): vertex candidate k of the polytope core box ∩ prism of triangle (y0, y1, y2), all in the
+        box's frame (the box is [-h, h]; n the triangle's unit normal, m_i the unit inward normals of its sides
+        (y_i, y_i+1)): k < 8 a box corner inside the prism; k < 44 a box edge cut by a side plane (inside the
+        prism); else a vertical edge of the prism (y_i + lambda n) cut by a box face (inside the box)."""
         ok = False
-        pt = c
+        pt = vec3(zero)
         if k < 8:
-            pt = corner(c, u, v, w, h, sign_of(k % 2), sign_of((k // 2) % 2), sign_of(k // 4))
-            ok = in_prism(pt, x0, x1, x2, m0, m1, m2)
+            pt = vec3(sign_of(k % 2) * h[0], sign_of((k // 2) % 2) * h[1], sign_of(k // 4) * h[2])
+            ok = in_prism(pt, y0, y1, y2, m0, m1, m2)
         elif k < 44:
             j = k - 8
             e = j // 3
@@ -335,43 +326,41 @@ def box_funcs(scalar, tol: float):
             i = e // 4  # the edge runs along axis i; the other two axes' signs from e % 4
             sa = sign_of(e % 2)
             sb = sign_of((e // 2) % 2)
-            end_a = corner(c, u, v, w, h, -one, sa, sb)
-            end_b = corner(c, u, v, w, h, one, sa, sb)
+            end_a = vec3(-h[0], sa * h[1], sb * h[2])
+            end_b = vec3(h[0], sa * h[1], sb * h[2])
             if i == 1:
-                end_a = corner(c, u, v, w, h, sa, -one, sb)
-                end_b = corner(c, u, v, w, h, sa, one, sb)
+                end_a = vec3(sa * h[0], -h[1], sb * h[2])
+                end_b = vec3(sa * h[0], h[1], sb * h[2])
             if i == 2:
-                end_a = corner(c, u, v, w, h, sa, sb, -one)
-                end_b = corner(c, u, v, w, h, sa, sb, one)
-            xs = x0
+                end_a = vec3(sa * h[0], sb * h[1], -h[2])
+                end_b = vec3(sa * h[0], sb * h[1], h[2])
+            ys = y0
             ms = m0
             if side == 1:
-                xs = x1
+                ys = y1
                 ms = m1
             if side == 2:
-                xs = x2
+                ys = y2
                 ms = m2
-            ga = wp.dot(end_a - xs, ms)
-            gb = wp.dot(end_b - xs, ms)
+            ga = wp.dot(end_a - ys, ms)
+            gb = wp.dot(end_b - ys, ms)
             if (ga < zero) != (gb < zero):
                 pt = end_a + (ga / (ga - gb)) * (end_b - end_a)
-                ok = in_prism(pt, x0, x1, x2, m0, m1, m2)
+                ok = in_prism(pt, y0, y1, y2, m0, m1, m2)
         else:
             j = k - 44
             vert = j // 6
             f = j % 6
             i = f // 2
-            xk = x0
+            yk = y0
             if vert == 1:
-                xk = x1
+                yk = y1
             if vert == 2:
-                xk = x2
-            ui = axis_of(u, v, w, i)
-            den = wp.dot(n, ui)
-            if den != zero:
-                lam = (sign_of(f % 2) * h[i] - wp.dot(xk - c, ui)) / den
-                pt = xk + lam * n
-                ok = in_box(pt, c, u, v, w, h)
+                yk = y2
+            if n[i] != zero:
+                pt = yk + ((sign_of(f % 2) * h[i] - yk[i]) / n[i]) * n
+                ok = (wp.abs(pt[0]) <= h[0] + eps and wp.abs(pt[1]) <= h[1] + eps
+                      and wp.abs(pt[2]) <= h[2] + eps)
         return ok, pt
 
     @wp.func(inline=True)
@@ -382,37 +371,40 @@ def box_funcs(scalar, tol: float):
     @wp.func
     def deepest_over_face(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, x0: vec3, x1: vec3, x2: vec3):
         """The core point over triangle (x0, x1, x2) nearest its plane on the outer side (an untextured face
-        contact): the least (p - x0) . n over the polytope core box ∩ prism, an exact LP by its vertex candidates;
-        of the candidates within ``tol`` of the least, their mean (a face of the box parallel to the triangle
-        presses at the middle of its part over it). Where the polytope crosses the plane, that mean's plane point
-        moved ``tol`` out. Where the prism misses the box, c (whose face test then fails)."""
-        n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
-        m0, m1, m2 = side_normals(x0, x1, x2, n)
+        contact): the least (p - x0) . n over the polytope core box ∩ prism, an exact LP by its vertex candidates
+        (in the box's frame); of the candidates within ``tol`` of the least, their mean (a face of the box parallel
+        to the triangle presses at the middle of its part over it). Where the polytope crosses the plane, that
+        mean's plane point moved ``tol`` out. Where the prism misses the box, c (whose face test then fails)."""
+        y0 = to_local(c, u, v, w, x0)
+        y1 = to_local(c, u, v, w, x1)
+        y2 = to_local(c, u, v, w, x2)
+        n = wp.normalize(wp.cross(y1 - y0, y2 - y0))
+        m0, m1, m2 = side_normals(y0, y1, y2, n)
         least = scalar(1.0e30)
         most = scalar(-1.0e30)
         for k in range(BOX_FACE_CANDIDATES):
-            ok, pt = face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+            ok, pt = face_candidate(k, h, y0, y1, y2, n, m0, m1, m2)
             if ok:
-                dist = wp.dot(pt - x0, n)
+                dist = wp.dot(pt - y0, n)
                 least = wp.min(least, dist)
                 most = wp.max(most, dist)
-        p = c
+        q = vec3(zero)
         if least < scalar(1.0e30):
             offset = vec3(scalar(0.0))
             count = scalar(0.0)
             for k in range(BOX_FACE_CANDIDATES):
-                ok, pt = face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
-                if ok and wp.dot(pt - x0, n) <= least + eps:
-                    offset = offset + (pt - c)
+                ok, pt = face_candidate(k, h, y0, y1, y2, n, m0, m1, m2)
+                if ok and wp.dot(pt - y0, n) <= least + eps:
+                    offset = offset + pt
                     count = count + one
-            p = c + offset / count
+            q = offset / count
             if least <= zero and most > zero:  # the core crosses the plane: just outside it, over the deepest part
-                p = p + (eps - wp.dot(p - x0, n)) * n
-        return p
+                q = q + (eps - wp.dot(q - y0, n)) * n
+        return to_world(c, u, v, w, q)
 
     return SimpleNamespace(closest_to_point=closest_to_point, closest_to_segment=closest_to_segment,
-                           face_candidate=face_candidate, side_normals=side_normals,
-                           deepest_over_face=deepest_over_face)
+                           face_candidate=face_candidate, side_normals=side_normals, to_local=to_local,
+                           to_world=to_world, deepest_over_face=deepest_over_face)
 
 
 @functools.cache
@@ -568,32 +560,37 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         point of box ∩ prism nearest the plane; textured, of the polytope's vertex candidates the one of the
         largest textured penetration (the mean of those within the tolerance of it)."""
         p = c
-        if wp.static(textured) and tex_on:
-            n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
-            m0, m1, m2 = box.side_normals(x0, x1, x2, n)
+        if wp.static(textured) and tex_on:  # in the box's frame (the textured penetration is rotation-invariant)
+            y0 = box.to_local(c, u, v, w, x0)
+            y1 = box.to_local(c, u, v, w, x1)
+            y2 = box.to_local(c, u, v, w, x2)
+            n = wp.normalize(wp.cross(y1 - y0, y2 - y0))
+            m0, m1, m2 = box.side_normals(y0, y1, y2, n)
             uv0 = surface.tri_uv[t, 0]
             uv1 = surface.tri_uv[t, 1]
             uv2 = surface.tri_uv[t, 2]
             best = scalar(-1.0e30)
+            q = vec3(scalar(0.0))
             found = bool(False)  # noqa: UP018 (a Warp loop variable needs its type)
             for k in range(BOX_FACE_CANDIDATES):
-                ok, pt = box.face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+                ok, pt = box.face_candidate(k, h, y0, y1, y2, n, m0, m1, m2)
                 if ok:
                     if not found:
-                        p = pt
+                        q = pt
                         found = True
-                    best = wp.max(best, textured_phi_call(pt, x0, x1, x2, uv0, uv1, uv2, radius, world, surface))
+                    best = wp.max(best, textured_phi_call(pt, y0, y1, y2, uv0, uv1, uv2, radius, world, surface))
             if best > scalar(-1.0e30):
                 offset = vec3(scalar(0.0))
                 count = scalar(0.0)
                 for k in range(BOX_FACE_CANDIDATES):
-                    ok, pt = box.face_candidate(k, c, u, v, w, h, x0, x1, x2, n, m0, m1, m2)
+                    ok, pt = box.face_candidate(k, h, y0, y1, y2, n, m0, m1, m2)
                     if ok:
-                        if (textured_phi_call(pt, x0, x1, x2, uv0, uv1, uv2, radius, world, surface)
+                        if (textured_phi_call(pt, y0, y1, y2, uv0, uv1, uv2, radius, world, surface)
                                 >= best - scalar(coincide_tol)):
-                            offset = offset + (pt - c)
+                            offset = offset + pt
                             count = count + scalar(1.0)
-                p = c + offset / count
+                q = offset / count
+            p = box.to_world(c, u, v, w, q)
         else:
             p = box.deepest_over_face(c, u, v, w, h, x0, x1, x2)
         return p

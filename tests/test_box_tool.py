@@ -7,6 +7,7 @@ vertex enumeration and closed-form segment distance), against closed forms (flat
 object's top face), against the sphere it reduces to, and CPU against CUDA.
 """
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -164,12 +165,17 @@ BOX_DROP = {"simulation.precision": "float64", "object.points_per_side": [4, 4, 
             "object.center": [-1.0, -0.65, 0.0]}
 
 
+@functools.cache
+def _reference_drop(textured: bool, steps: int = 300) -> dict:
+    return ref.simulate(PAPER_SCENE, {**BOX_DROP, "texture.enabled": textured}, steps=steps)
+
+
 @pytest.mark.parametrize("textured", [False, True])
 def test_box_drop_float64_matches_reference(textured):
     """The paper's drop with a tilted box, Warp float64 against the reference, through the impact."""
     over = {**BOX_DROP, "texture.enabled": textured}
     steps = 300
-    r = ref.simulate(PAPER_SCENE, over, steps=steps)
+    r = _reference_drop(textured, steps)
     for path in ("scatter", "fused"):
         sim = wr.Simulator(wr.load_scene(PAPER_SCENE, over), device="cpu", path=path)
         q = sim.run(steps).sphere_q[:, 0, 0]
@@ -182,8 +188,9 @@ def test_box_drop_float64_matches_reference(textured):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_box_drop_float32_near_float64(device):
-    r = ref.simulate(PAPER_SCENE, BOX_DROP, steps=300)
-    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {**BOX_DROP, "simulation.precision": "float32"}), device=device)
+    r = _reference_drop(True)  # the paper scene's texture
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {**BOX_DROP, "simulation.precision": "float32",
+                                                   "texture.enabled": True}), device=device)
     q = sim.run(300).sphere_q[:, 0, 0]
     assert np.abs(q - r["sphere"][:, :3]).max() < 1e-4
 
@@ -274,3 +281,38 @@ def test_bad_box_settings_exit_2_with_one_line(capsys):
     assert main(["run", str(BOX_SCENE), "--steps", "1", "--set", "sphere.half_extents=[0.1, -1, 0.1]"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "sphere.half_extents" in err
+
+
+def test_haptic_box_proxy_presses_the_object_in_lockstep():
+    """The haptic pointer as a box (scenes/haptic_poke.toml with a box proxy, lifted by its reach so that its
+    lowest point keeps the scene's gap): the scripted press touches the face and the device force stays safe."""
+    from warp_rheo.haptics.bridge import TRACE_COLUMNS
+    from warp_rheo.haptics.scripts import builtin_script
+    from warp_rheo.haptics.session import (
+        device_spec,
+        make_workspace,
+        run_session,
+        solver_factory,
+        surface_gap,
+        untextured_twin,
+    )
+
+    poke = Path(__file__).resolve().parent.parent / "scenes" / "haptic_poke.toml"
+    sphere = wr.load_scene(poke, {"contact.textured_contact": "face_region"})  # "nearest" is for spheres only
+    half, rotate = [0.06, 0.03, 0.05], [0.0, 20.0, 0.0]
+    rot, h = ref.box_frame(half, rotate)
+    reach = float(np.abs(rot[1]) @ h)
+    p = sphere.pointer.position
+    scene = sphere.with_overrides({"pointer.shape": "box", "pointer.half_extents": half, "pointer.rotate": rotate,
+                                   "pointer.position": [p[0], p[1] + reach, p[2]]})
+    # the gap is measured from the proxy's lowest point: the same as the sphere's
+    assert surface_gap(scene) == pytest.approx(surface_gap(sphere), abs=1e-12)
+    twin = untextured_twin(scene)
+    assert surface_gap(twin, textured=False) == pytest.approx(surface_gap(scene), abs=1e-12)
+    script = builtin_script("press_slide", approach=surface_gap(scene) / 2.0).stretched(1.2)
+    res = run_session(scene, device_spec("sim", script=script), 1.2, clock="lockstep",
+                      make_solver=solver_factory("cpu"), warmup=False, workspace=make_workspace(scene, 2.0))
+    s = res.summary
+    assert s["force_max_n"] <= 9.0 + 1e-9 and s["stale_force_violations"] == 0
+    raw = np.linalg.norm(res.trace[:, [TRACE_COLUMNS.index(n) for n in ("raw_fx", "raw_fy", "raw_fz")]], axis=1)
+    assert raw.max() > 5.0  # pressed into the object

@@ -314,10 +314,9 @@ def tool_reach(body) -> float:
 
 
 def box_frame_row(body) -> np.ndarray:
-    """A box's frame row (docs/model.md §5.11b): its axes u, v and its reach below the centre (:func:`tool_reach`),
-    in the columns ``BOX_FRAME_NAMES`` of a SphereParams element; zeros for a sphere or a capsule."""
-    if body.shape != "box":
-        return np.zeros(len(SPHERE_PARAM_NAMES))
+    """A box's frame row (docs/model.md §5.11b): its axes u, v and its reach below the centre (:func:`tool_reach`)
+    in the columns radius .. half_y of a SphereParams element; a sphere's: the identity axes, reach 0 (its core,
+    of size 0, is its centre)."""
     rot = box_rotation(body)
     return np.array([*rot[:, 0], *rot[:, 1], tool_reach(body), 0.0])
 
@@ -325,9 +324,7 @@ def box_frame_row(body) -> np.ndarray:
 def sphere_reach(model, world: int, k: int) -> float:
     """[m] :func:`tool_reach` of sphere k of a model's world (from its parameter rows)."""
     if model.sphere_frames_np is not None:
-        frame = model.sphere_frames_np[world % model.sphere_frames_np.shape[0], k]
-        if frame[:6].any():
-            return float(frame[6])
+        return float(model.sphere_frames_np[world % model.sphere_frames_np.shape[0], k, 6])
     return float(abs(model.sphere_params_np[world % model.sphere_params_np.shape[0], k, 6]))
 
 
