@@ -316,3 +316,18 @@ def test_haptic_box_proxy_presses_the_object_in_lockstep():
     assert s["force_max_n"] <= 9.0 + 1e-9 and s["stale_force_violations"] == 0
     raw = np.linalg.norm(res.trace[:, [TRACE_COLUMNS.index(n) for n in ("raw_fx", "raw_fy", "raw_fz")]], axis=1)
     assert raw.max() > 5.0  # pressed into the object
+
+
+def test_worlds_with_different_boxes_each_run_as_alone():
+    """A batch of worlds whose boxes differ in size and orientation (and a box pointer, far away): each world's
+    frame rows are its own, so each runs bitwise as it does alone."""
+    base = wr.load_scene(PAPER_SCENE, {**BOX_DROP, "texture.enabled": False, "pointer.enabled": True,
+                                       "pointer.position": [6.0, 6.0, 6.0], "pointer.shape": "box",
+                                       "pointer.half_extents": [0.1, 0.05, 0.1]})
+    other = base.with_overrides({"sphere.half_extents": [0.3, 0.25, 0.2], "sphere.rotate": [0.0, 40.0, 15.0],
+                                 "pointer.half_extents": [0.1, 0.1, 0.1]})
+    batch = wr.Simulator([base, other], device="cpu", path="scatter").run(250).sphere_q
+    assert not np.array_equal(batch[:, 0], batch[:, 1])  # the boxes landed differently
+    for w, scene in enumerate((base, other)):
+        alone = wr.Simulator(scene, device="cpu", path="scatter").run(250).sphere_q
+        assert np.array_equal(batch[:, w], alone[:, 0])
