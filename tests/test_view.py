@@ -592,3 +592,42 @@ def test_run_with_view_writes_the_same_outputs(tmp_path, capsys):
     io = capsys.readouterr()
     assert "warp-rheo view: http://" in io.err and "warp-rheo view" not in io.out
     assert (tmp_path / "a" / "sphere.csv").read_bytes() == (tmp_path / "b" / "sphere.csv").read_bytes()
+
+
+def test_tools_are_drawn_as_simulated():
+    """A capsule or box body is drawn as its own mesh: its axis and length, its rotation and outer size."""
+    from warp_rheo.model import box_rotation
+    from warp_rheo.view.sampler import tool_mesh
+
+    cap = wr.load_scene("paper_sphere_drop", {"sphere.shape": "capsule", "sphere.half_length": 0.4,
+                                              "sphere.axis": [1.0, 1.0, 0.0], "sphere.radius": 0.1}).sphere
+    v, f = tool_mesh(cap)
+    axis = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    along = v @ axis
+    np.testing.assert_allclose([along.min(), along.max()], [-0.5, 0.5], atol=1e-9)
+    assert np.abs(v - np.outer(along, axis)).max() <= 0.1 + 1e-9 and len(f)
+    box = wr.load_scene("paper_sphere_drop", {"sphere.shape": "box", "sphere.half_extents": [0.3, 0.2, 0.1],
+                                              "sphere.rotate": [10.0, 20.0, 30.0], "sphere.radius": 0.05}).sphere
+    v, f = tool_mesh(box)
+    local = v @ box_rotation(box)  # back into the box's frame
+    np.testing.assert_allclose(np.abs(local).max(axis=0), [0.35, 0.25, 0.15], atol=1e-9)
+    assert tool_mesh(wr.load_scene("paper_sphere_drop").sphere) is None
+
+
+def test_page_builds_with_a_box_and_a_capsule():
+    _viser()
+    from warp_rheo.view.server import ViewServer
+
+    for over in ({"sphere.shape": "box", "sphere.half_extents": [0.3, 0.2, 0.25]},
+                 {"sphere.shape": "capsule", "sphere.half_length": 0.3}):
+        live = LiveRun(_scene(**over), device="cpu", rate=15.0)
+        view = ViewServer(live=live, port=0)
+        try:
+            live.sim.run(5)
+            frame = live.sampler.take(live.sim)
+            view.show(frame, 1.0)
+            assert view.frames_drawn == 1
+            np.testing.assert_allclose(view._spheres["sphere"].position, frame.spheres["sphere"], rtol=1e-6)
+        finally:
+            live.stop()
+            view.stop()

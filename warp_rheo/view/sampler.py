@@ -96,6 +96,33 @@ def coupling_force(fr: Frame, name: str, scene) -> np.ndarray:
     return k * (fr.targets[name] - fr.spheres[name]) + c * (fr.target_velocities[name] - fr.velocities[name])
 
 
+def tool_mesh(body) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vertices [V, 3] about the body's centre, faces [F, 3]) of a capsule or box body as it is simulated (its
+    axis, its rotation, its outer size: the core grown by the radius); None for a sphere (drawn as one)."""
+    import trimesh
+
+    shape = getattr(body, "shape", "sphere")
+    r = float(body.radius)
+    if shape == "capsule":
+        axis = np.asarray(body.axis, np.float64)
+        axis = axis / np.linalg.norm(axis)
+        m = trimesh.creation.capsule(height=2.0 * float(body.half_length), radius=r, count=[16, 16])
+        z = np.array([0.0, 0.0, 1.0])
+        c, v = float(z @ axis), np.cross(z, axis)
+        if np.linalg.norm(v) < 1e-12:
+            rot = np.diag([1.0, 1.0, 1.0 if c > 0 else -1.0])
+        else:  # Rodrigues: z onto the axis
+            k = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+            rot = np.eye(3) + k + k @ k / (1.0 + c)
+        return np.asarray(m.vertices) @ rot.T, np.asarray(m.faces)
+    if shape == "box":
+        from ..model import box_rotation
+
+        m = trimesh.creation.box(extents=2.0 * (np.asarray(body.half_extents, np.float64) + r))
+        return np.asarray(m.vertices) @ box_rotation(body).T, np.asarray(m.faces)
+    return None
+
+
 class SurfaceInfo:
     """What the page needs of a scene besides the frames: triangles, per-triangle texture values, floor, spheres."""
 
@@ -129,6 +156,7 @@ class SurfaceInfo:
         self.floor_y = float(scene.floor.y) if scene.floor.enabled else None
         self.spheres = {n: float(getattr(scene, n).radius) for n in ("sphere", "pointer")
                         if getattr(scene, n).enabled}
+        self.tools = {n: tool_mesh(getattr(scene, n)) for n in self.spheres}  # None: drawn as a sphere
         self.spacing = float(scene.object.spacing)
 
     @classmethod

@@ -101,14 +101,21 @@ class ViewServer:
                           [c[0] + half, y, c[2] + half], [c[0] + half, y, c[2] - half]], np.float32)
             sc.add_mesh_simple("/floor", v, np.array([[0, 1, 2], [0, 2, 3]]), color=(200, 200, 195),
                                side="double", receive_shadow=0.3)
-        self._spheres = {n: sc.add_icosphere(f"/{n}", radius=r, color=SPHERE_COLORS[n], subdivisions=3)
-                         for n, r in info.spheres.items()}
+        tools = getattr(info, "tools", {})
+
+        def body(name, path, r, **kw):  # a capsule or box as its mesh, else a sphere
+            mesh = tools.get(name)
+            if mesh is None:
+                return sc.add_icosphere(path, radius=r, subdivisions=kw.pop("subdivisions", 3), **kw)
+            kw.pop("subdivisions", None)
+            return sc.add_mesh_simple(path, mesh[0].astype(np.float32), mesh[1].astype(np.int32), **kw)
+
+        self._spheres = {n: body(n, f"/{n}", r, color=SPHERE_COLORS[n]) for n, r in info.spheres.items()}
         self._arrows = {}
         self._target = self._tether = None
         if "pointer" in info.spheres:  # the haptic device's pose (the coupling's target) and the tether to it
             r = info.spheres["pointer"]
-            self._target = sc.add_icosphere("/device_target", radius=r, color=TARGET_COLOR, subdivisions=2,
-                                            opacity=0.6)
+            self._target = body("pointer", "/device_target", r, color=TARGET_COLOR, subdivisions=2, opacity=0.6)
             self._tether = sc.add_line_segments("/device_tether", np.zeros((1, 2, 3), np.float32), TARGET_COLOR,
                                                 thickness=0.25 * r)
         c = np.asarray(info.center, np.float64)
