@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import warp as wp
 
 from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, types
+from .cut_surface import active_funcs
 from .roles import roles
 
 
@@ -234,19 +235,20 @@ def face_contact_kernel(features, *, watchdog: bool):
     """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
     bary_tol, coincide_tol = contact_tolerances(features.scalar)
     return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog,
-                                features.hunt_crossley, features.nearest, features.capsules)
+                                features.hunt_crossley, features.nearest, features.capsules, features.fracture)
 
 
 def feature_contact_kernels(features, *, watchdog: bool):
     """The edge- and vertex-contact kernels of a feature set: one thread per (world, sphere, feature)."""
     return _feature_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
                                     features.feature_test == "pseudo_normal", features.hunt_crossley,
-                                    features.nearest, features.capsules)
+                                    features.nearest, features.capsules, features.fracture)
 
 
 @functools.cache
 def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool,
-                         hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False):
+                         hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False,
+                         fracture: bool = False):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in, ``hunt_crossley``
     the damping ramp of docs/model.md §5.8, ``nearest`` the inside gate of textured_contact = "nearest"
     (docs/model.md §5.7: a textured face contact from behind its plane needs the centre inside)."""
@@ -262,6 +264,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     capsule = capsule_funcs(scalar, coincide_tol)
     deepest_over_face, clip_over_face = capsule.deepest_over_face, capsule.clip_over_face
     capsule_ends = capsule_ends_func(scalar)
+    cut = active_funcs(scalar) if fracture else None  # the active surface (docs/cutting.md §4)
 
     @wp.func(inline=True)
     def textured_phi(p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, radius: scalar,
@@ -298,6 +301,69 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         return p
 
     @wp.func(inline=True)
+    def textured_phi_active(p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, radius: scalar,
+                            height_scale: scalar, normal_on: scalar, cut_tex: bool, surface: R.Surface):
+        """textured_phi on the active surface: a cut face's own maps and scale where it carries the cut texture."""
+        ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, True, height_scale,
+                                                cut.maps_height(surface, cut_tex))
+        phi = scalar(-1.0e30)
+        if ok:
+            nc = n
+            if normal_on > scalar(0.0):
+                nc = mapped_normal(cut.maps_normal(surface, cut_tex), uv, x0, x1, x2, uv0, uv1, uv2, n)
+            phi = radius - wp.dot(p - (c - delta * n), nc)
+        return phi
+
+    @wp.func(inline=True)
+    def capsule_face_point_active(a: vec3, b: vec3, w: int, t: int, x0: vec3, x1: vec3, x2: vec3, tex_on: bool,
+                                  radius: scalar, height_scale: scalar, normal_on: scalar, surface: R.Surface):
+        """capsule_face_point on the active surface (face t wound by its side in world w)."""
+        p = a
+        if wp.static(textured) and tex_on:
+            ok, pa, pb = clip_over_face(a, b, x0, x1, x2)
+            if ok:
+                p = pa
+                uv0, uv1, uv2 = cut.uvs(surface, w, t)
+                cut_tex = surface.tri_textured[t] == 2
+                if (textured_phi_active(pb, x0, x1, x2, uv0, uv1, uv2, radius, height_scale, normal_on, cut_tex,
+                                        surface)
+                        > textured_phi_active(pa, x0, x1, x2, uv0, uv1, uv2, radius, height_scale, normal_on,
+                                              cut_tex, surface)):
+                    p = pb
+        else:
+            p = deepest_over_face(a, b, x0, x1, x2)
+        return p
+
+    @wp.func(inline=True)
+    def one_contact_active(w: int, p: vec3, c: vec3, end_a: vec3, end_b: vec3, t: int, radius: scalar,
+                           world: R.WorldParams, surface: R.Surface, obj: R.ObjectState):
+        """The coincidence rule on the active surface: False where an active lower-index face sharing a point with
+        face t has a face contact whose plane point is c (within the tolerance): one contact, the lower index's."""
+        unique = bool(True)
+        for k in range(surface.tri_nbr_offsets[t], surface.tri_nbr_offsets[t + 1]):
+            o = surface.tri_nbr[k]
+            if surface.face_side[w, o] != 0 and unique:
+                y0, y1, y2 = cut.points(surface, obj, w, o)
+                tex_o = surface.tri_textured[o] != 0
+                hs = world.height_scale
+                no = world.normal_on
+                cut_o = False
+                if wp.static(textured):
+                    cut_o = surface.tri_textured[o] == 2
+                    if cut_o:
+                        hs = surface.cut_height_scale
+                        no = surface.cut_normal_on
+                p_o = p
+                if wp.static(capsules):
+                    p_o = capsule_face_point_active(end_a, end_b, w, o, y0, y1, y2, tex_o, radius, hs, no, surface)
+                u0, u1, u2 = cut.uvs(surface, w, o)
+                ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(p_o, y0, y1, y2, u0, u1, u2, tex_o, hs,
+                                                                    cut.maps_height(surface, cut_o))
+                if ok_o and wp.length(c_o - c) <= scalar(coincide_tol):
+                    unique = False
+        return unique
+
+    @wp.func(inline=True)
     def face_contacts_element(w: int, s: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
                               obj: R.ObjectState, bodies: R.Bodies, watchdog: R.Watchdog):
         """Sphere s of world w against surface triangle t (docs/model.md §5): a face contact, textured where the
@@ -306,20 +372,37 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         sp = sphere_of(params, sphere_count, w, s)
         radius = sp.radius
         p = bodies.sphere_q[w, s]
-        i0 = elements.tri_indices[t, 0]
-        i1 = elements.tri_indices[t, 1]
-        i2 = elements.tri_indices[t, 2]
+        if wp.static(fracture):  # a declared tet face: on the active surface, wound by its side (docs/cutting.md)
+            if surface.face_side[w, t] == 0:
+                return
+            i0, i1, i2 = cut.corners(surface, w, t)
+        else:
+            i0 = elements.tri_indices[t, 0]
+            i1 = elements.tri_indices[t, 1]
+            i2 = elements.tri_indices[t, 2]
         x0 = obj.particle_q[w, i0]
         x1 = obj.particle_q[w, i1]
         x2 = obj.particle_q[w, i2]
         world = world_of(params, w)
         height_scale = world.height_scale
         tex_on = surface.tri_textured[t] != 0
+        if wp.static(fracture):
+            normal_on = world.normal_on
+            cut_tex = False
+            if wp.static(textured):  # a cut face with the cut texture: its own maps and scale
+                cut_tex = surface.tri_textured[t] == 2
+                if cut_tex:
+                    height_scale = surface.cut_height_scale
+                    normal_on = surface.cut_normal_on
         end_a = p
         end_b = p
         if wp.static(capsules):  # the capsule's sphere that counts against this face (docs/model.md §5.11)
             end_a, end_b = capsule_ends(sp, p)
-            p = capsule_face_point(end_a, end_b, t, x0, x1, x2, tex_on, radius, world, surface)
+            if wp.static(fracture):
+                p = capsule_face_point_active(end_a, end_b, w, t, x0, x1, x2, tex_on, radius, height_scale,
+                                              normal_on, surface)
+            else:
+                p = capsule_face_point(end_a, end_b, t, x0, x1, x2, tex_on, radius, world, surface)
         reach = scalar(0.0)
         if wp.static(textured):
             if tex_on:
@@ -339,15 +422,26 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
             return
         if dist_quick >= radius and not (wp.static(textured) and tex_on):
             return
-        uv0 = surface.tri_uv[t, 0]
-        uv1 = surface.tri_uv[t, 1]
-        uv2 = surface.tri_uv[t, 2]
-        ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, tex_on, height_scale,
-                                                surface.height_map)
-        if not ok:
-            return
+        if wp.static(fracture):
+            uv0, uv1, uv2 = cut.uvs(surface, w, t)
+            ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, tex_on, height_scale,
+                                                    cut.maps_height(surface, cut_tex))
+            if not ok:
+                return
+            if not one_contact_active(w, p, c, end_a, end_b, t, radius, world, surface, obj):
+                return
+        else:
+            uv0 = surface.tri_uv[t, 0]
+            uv1 = surface.tri_uv[t, 1]
+            uv2 = surface.tri_uv[t, 2]
+            ok, c, b, n, uv, delta = face_candidate(p, x0, x1, x2, uv0, uv1, uv2, tex_on, height_scale,
+                                                    surface.height_map)
+            if not ok:
+                return
         # a contact point shared with a lower-index triangle (flat face, centre over a shared edge) is one contact
         for k in range(surface.tri_nbr_offsets[t], surface.tri_nbr_offsets[t + 1]):
+            if wp.static(fracture):
+                break  # one_contact_active above
             o = surface.tri_nbr[k]
             y0 = obj.particle_q[w, elements.tri_indices[o, 0]]
             y1 = obj.particle_q[w, elements.tri_indices[o, 1]]
@@ -377,8 +471,12 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         c_low = c - delta * n
         nc = n
         if wp.static(textured):
-            if tex_on and world.normal_on > scalar(0.0):
-                nc = mapped_normal(surface.normal_map, uv, x0, x1, x2, uv0, uv1, uv2, n)
+            if wp.static(fracture):
+                if tex_on and normal_on > scalar(0.0):
+                    nc = mapped_normal(cut.maps_normal(surface, cut_tex), uv, x0, x1, x2, uv0, uv1, uv2, n)
+            else:
+                if tex_on and world.normal_on > scalar(0.0):
+                    nc = mapped_normal(surface.normal_map, uv, x0, x1, x2, uv0, uv1, uv2, n)
         phi = radius - wp.dot(p - c_low, nc)
         if phi <= scalar(0.0):
             return
@@ -403,7 +501,8 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
 
 @functools.cache
 def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_normal: bool,
-                             hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False):
+                             hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False,
+                             fracture: bool = False):
     """Edge and vertex contacts, each computed once per feature. ``pseudo_normal``: the outer-side test by the
     feature's angle-weighted pseudo-normal (docs/model.md §5.6, the default), else the ``every_face`` rule (the
     centre on the outer side of every triangle around the feature). ``nearest``: a textured feature (every
@@ -423,6 +522,8 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     capsule = capsule_funcs(scalar, 0.0)
     closest_to_point, closest_to_segment = capsule.closest_to_point, capsule.closest_to_segment
     capsule_ends = capsule_ends_func(scalar)
+    # the active surface (docs/cutting.md §4): every lattice edge and point, over the active declared faces
+    cut = active_funcs(scalar) if fracture else None
 
     @wp.func(inline=True)
     def counts_as_face(p: vec3, x0: vec3, x1: vec3, x2: vec3):
@@ -534,10 +635,20 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         q = xi + t_seg * seg
         if wp.length(p - q) >= reach:
             return
+        if wp.static(fracture):  # an edge of the active surface: in exactly two active faces (else none)
+            count, tri_a, tri_b = cut.edge_pair(surface, w, e)
+            if count != 2:
+                return
         pseudo = vec3(scalar(0.0))  # n_A + n_B, the edge's angle-weighted pseudo-normal (up to a factor pi)
         for side in range(2):
-            tri = surface.sedge_tris[e, side]
-            x0, x1, x2 = triangle(elements, obj, w, tri)
+            if wp.static(fracture):
+                tri = tri_a
+                if side == 1:
+                    tri = tri_b
+                x0, x1, x2 = cut.points(surface, obj, w, tri)
+            else:
+                tri = surface.sedge_tris[e, side]
+                x0, x1, x2 = triangle(elements, obj, w, tri)
             n = wp.cross(x1 - x0, x2 - x0)
             if wp.static(pseudo_always):
                 pseudo = pseudo + unit(n)
@@ -547,8 +658,12 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
             if counts_as_face(p, x0, x1, x2):
                 return
             b, region = closest_point_region(p, x0, x1, x2)
-            if not edge_region_of(tri, elements.tri_indices, i, j, region):
-                return
+            if wp.static(fracture):
+                if not cut.edge_region(surface, w, tri, i, j, region):
+                    return
+            else:
+                if not edge_region_of(tri, elements.tri_indices, i, j, region):
+                    return
         vq = obj.particle_qd[w, i] * (scalar(1.0) - t_seg) + obj.particle_qd[w, j] * t_seg
         force = vec3(scalar(0.0))
         if tex_feature:
@@ -601,11 +716,20 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
         if wp.dot(dv, dv) >= reach * reach:
             return
         pseudo = vec3(scalar(0.0))  # sum of alpha_k n_k, the vertex's angle-weighted pseudo-normal
+        if wp.static(fracture):
+            active = int(0)  # noqa: UP018 (a Warp loop variable needs its type)
         for m in range(surface.svert_offsets[k], surface.svert_offsets[k + 1]):
             tri = surface.svert_tris[m]
-            b = elements.tri_indices[tri, 1]
-            c = elements.tri_indices[tri, 2]
-            x0, x1, x2 = triangle(elements, obj, w, tri)
+            if wp.static(fracture):  # the point's active faces only, wound by their side
+                if surface.face_side[w, tri] == 0:
+                    continue
+                active += 1
+                a_, b, c = cut.corners(surface, w, tri)
+                x0, x1, x2 = cut.points(surface, obj, w, tri)
+            else:
+                b = elements.tri_indices[tri, 1]
+                c = elements.tri_indices[tri, 2]
+                x0, x1, x2 = triangle(elements, obj, w, tri)
             n = wp.cross(x1 - x0, x2 - x0)
             expected = 1
             e_a = x1 - x0  # the triangle's two edges leaving v
@@ -629,6 +753,9 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
             bary, region = closest_point_region(p, x0, x1, x2)
             if region != expected:
                 return
+        if wp.static(fracture):
+            if active == 0:
+                return  # no point of the active surface
         force = vec3(scalar(0.0))
         if tex_feature:
             tri_f = surface.svert_tris[surface.svert_offsets[k]]  # the lowest index (each ring is sorted)

@@ -15,6 +15,7 @@ import warp as wp
 
 from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, types
 from .contact import closest_feature_func, contact_tolerances
+from .cut_surface import active_funcs, closest_feature_active_func
 from .roles import roles
 
 
@@ -22,11 +23,12 @@ def object_contact_kernels(features, *, watchdog: bool):
     """``object_nearest_distance``, ``object_nearest_triangle`` (a thread per (world, surface point, triangle))
     and ``object_contacts`` (a thread per (world, surface point)) of a feature set."""
     return _object_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
-                                   features.hunt_crossley)
+                                   features.hunt_crossley, features.fracture)
 
 
 @functools.cache
-def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool):
+def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool, fracture: bool = False):
+    # fracture (docs/cutting.md §4): every point against every active declared face of the other objects
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)
@@ -36,15 +38,23 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
     closest_feature = closest_feature_func(scalar, bary_tol)
     penalty = penalty_func(scalar, hunt_crossley)
     tie = 1e-6 if scalar == wp.float32 else 1e-12  # as the sphere's nearest-triangle pass
+    cut = active_funcs(scalar) if fracture else None
+    closest_feature_active = closest_feature_active_func(scalar, bary_tol) if fracture else None
 
     @wp.func(inline=True)
     def candidate(w: int, k: int, t: int, elements: R.Elements, surface: R.Surface, obj: R.ObjectState):
         """|x - q|^2 of surface point k to triangle t of another object; -1 where t is its own object's or too
         far to matter (more than about three triangle sizes: a point that deep inside is a failed run anyway)."""
         d2 = scalar(-1.0)
-        if surface.tri_object[t] != surface.svert_object[k]:
+        other = surface.tri_object[t] != surface.svert_object[k]
+        if wp.static(fracture):
+            other = other and surface.face_side[w, t] != 0
+        if other:
             p = obj.particle_q[w, surface.svert[k]]
-            x0, x1, x2 = triangle(elements, obj, w, t)
+            if wp.static(fracture):
+                x0, x1, x2 = cut.points(surface, obj, w, t)
+            else:
+                x0, x1, x2 = triangle(elements, obj, w, t)
             d0 = p - x0
             e1 = x1 - x0
             e2 = x2 - x0
@@ -82,7 +92,12 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
             return
         i = surface.svert[k]
         p = obj.particle_q[w, i]
-        q, b, axis = closest_feature(p, t, w, elements, surface, obj)
+        if wp.static(fracture):
+            if not cut.on_surface(surface, w, i):
+                return  # a point of the active surface only
+            q, b, axis = closest_feature_active(p, t, w, surface, obj)
+        else:
+            q, b, axis = closest_feature(p, t, w, elements, surface, obj)
         if wp.dot(p - q, axis) >= scalar(0.0):
             return  # outside the other object
         way_out = q - p
@@ -90,9 +105,12 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
         if depth <= scalar(0.0):
             return
         n = way_out / depth
-        i0 = elements.tri_indices[t, 0]
-        i1 = elements.tri_indices[t, 1]
-        i2 = elements.tri_indices[t, 2]
+        if wp.static(fracture):
+            i0, i1, i2 = cut.corners(surface, w, t)
+        else:
+            i0 = elements.tri_indices[t, 0]
+            i1 = elements.tri_indices[t, 1]
+            i2 = elements.tri_indices[t, 2]
         vq = obj.particle_qd[w, i0] * b[0] + obj.particle_qd[w, i1] * b[1] + obj.particle_qd[w, i2] * b[2]
         world = world_of(params, w)
         vn = wp.dot(obj.particle_qd[w, i] - vq, n)  # separating (along the way out) > 0

@@ -135,6 +135,17 @@ def roles(scalar) -> SimpleNamespace:
         svert_object: wp.array(dtype=wp.int32)  # [SV] the object of each surface point (else [1])
         height_map: wp.array2d(dtype=scalar)  # [H, W] raw 0..255
         normal_map: wp.array2d(dtype=vec3)  # [H, W] raw RGB 0..255
+        # the active surface (Features.fracture, docs/cutting.md §4; unset without): the contacts take every
+        # declared tet face (tri_uv, tri_textured, tri_nbr, tri_sedge over them, tri_textured 2 on a cut face with
+        # the cut texture), every lattice edge (sedge) and every point (svert, its CSR of declared faces)
+        face_indices: wp.array2d(dtype=wp.int32)  # [FF, 3] the declared tet faces, wound outward of their first tet
+        face_side: wp.array2d(dtype=wp.int32)  # [W, FF] State.face_side: 1 as declared, -1 reversed, 0 off
+        edge_face_offsets: wp.array(dtype=wp.int32)  # [E + 1] CSR of the declared faces of each lattice edge
+        edge_faces: wp.array(dtype=wp.int32)
+        cut_height_map: wp.array2d(dtype=scalar)  # [H, W] fracture.cut_height_map (raw 0..255)
+        cut_normal_map: wp.array2d(dtype=vec3)  # [H, W] fracture.cut_normal_map (raw RGB 0..255)
+        cut_height_scale: scalar  # h_max of the cut faces' height map [m] (0: none)
+        cut_normal_on: scalar  # 1 where the cut normal map tilts a cut face's contact normal
 
     @wp.struct
     class ObjectState:
@@ -262,7 +273,9 @@ def roles(scalar) -> SimpleNamespace:
 # fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture: the active
 # flags and limits; Features.materials: the per-object materials and the elements' objects)
 OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
-                   "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object")}
+                   "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object"),
+                   "Surface": ("face_indices", "face_side", "edge_face_offsets", "edge_faces", "cut_height_map",
+                               "cut_normal_map", "cut_height_scale", "cut_normal_on")}
 
 
 def fill(struct, **fields):

@@ -577,7 +577,7 @@ def pseudo_normal(x, tris, around, feature):
 def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textured, height_img=None,
                    normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
                    feature_test="pseudo_normal", textured_contact="face_region", contact_damping="linear",
-                   damping_depth=DAMPING_DEPTH_CONTACT):
+                   damping_depth=DAMPING_DEPTH_CONTACT, manifold_edges=False, cut=None):
     """Sphere (or haptic pointer) vs. object contact, MODEL.md section 5 (face, edge and vertex contacts).
 
     Args:
@@ -600,6 +600,10 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
             a centre behind a convex crease (the wedge) keeps one continuous contact.
         contact_damping, damping_depth: ``"linear"`` (default) or ``"hunt_crossley"`` with its reference
             depth [m], see :func:`penalty_magnitude`.
+        manifold_edges: an edge contact only at an edge of exactly two triangles (a cut surface, where two
+            pieces meeting along an edge put it in four: docs/cutting.md §4).
+        cut: the cut faces' own texture (docs/cutting.md §4), a dict of ``mask`` (F,) bool (the cut faces, which
+            take these instead of the object's), ``height_img``, ``normal_img``, ``h_max``; None: no cut texture.
 
     Returns:
         (f_points (N, 3) reactions [N], f_sphere (3,) [N], contacts): one dict per contact with
@@ -623,6 +627,15 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     use_h = use_height and height_img is not None
     use_n = use_normal and normal_img is not None
     tex_features = textured_contact == "nearest" and (use_h or use_n)
+    cut_mask = np.zeros(len(tris), dtype=bool) if cut is None else np.asarray(cut["mask"], dtype=bool)
+    if cut is not None and tex_features:
+        raise ValueError("a cut texture with textured_contact = 'nearest' is not implemented")
+
+    def images(f):
+        """(height image or None, normal image or None, h_max) of triangle f: the cut texture's on a cut face."""
+        if cut_mask[f]:
+            return cut["height_img"], cut["normal_img"], float(cut["h_max"])
+        return height_img if use_h else None, normal_img if use_n else None, h_max
 
     p0, p1, p2 = (x[tris[:, k]] for k in range(3))
     n = _unit(np.cross(p1 - p0, p2 - p0))
@@ -634,9 +647,13 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     delta = np.zeros(len(tris))
     uv_c = np.einsum("fk,fkd->fd", bary, tri_uv)
     if use_h:
-        sel = inside & tri_textured
+        sel = inside & tri_textured & ~cut_mask
         if sel.any():
             delta[sel] = h_max * (255.0 - sample_bilinear(height_img, uv_c[sel, 0], uv_c[sel, 1])) / 255.0
+    for f in np.flatnonzero(inside & tri_textured & cut_mask):
+        img, _, hm = images(f)
+        if img is not None and hm > 0.0:
+            delta[f] = hm * (255.0 - float(sample_bilinear(img, uv_c[f, 0], uv_c[f, 1]))) / 255.0
     c_low = c - delta[:, None] * n
     candidates = np.flatnonzero(inside & (dist + delta > 0.0))  # (p - c') . n > 0
 
@@ -684,7 +701,7 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
 
     def mapped_normal(f, uv, base):
         """Normal-mapped contact normal at uv in triangle f's tangent frame, orthonormalised against base."""
-        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        nt = decode_normal(sample_bilinear(images(f)[1], uv[0], uv[1]))
         tangent, bitangent = tangent_frame(p0[f], p1[f], p2[f], tri_uv[f], base)
         nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * base
         return nc / np.linalg.norm(nc)
@@ -697,11 +714,12 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
         if tex_features and dist[f] < 0.0 and not centre_inside:
             continue  # from behind a textured plane, but outside the object (an acute textured edge)
         nc = n[f]
-        if use_n and tri_textured[f]:
+        if tri_textured[f] and images(f)[1] is not None:
             nc = mapped_normal(f, uv_c[f], n[f])
         phi = radius - float((p - c_low[f]) @ nc)
         if phi > 0.0:
-            apply("face", f, nc, phi, tris[f], bary[f], bary[f] @ v[tris[f]], tri_textured[f] and (use_h or use_n))
+            apply("face", f, nc, phi, tris[f], bary[f], bary[f] @ v[tris[f]],
+                  tri_textured[f] and (images(f)[0] is not None or images(f)[1] is not None))
 
     # Edge and vertex contacts: a feature counts when every triangle around it reports it.
     # Pruning only: an untextured feature contact needs |p - q| < r; a textured one (nearest) |p - q| < h_max
@@ -712,6 +730,8 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     for feature in sorted({k for k in keys.values()}):
         kind, ident = feature
         around = around_of(feature)
+        if manifold_edges and kind == "edge" and len(around) != 2:
+            continue
         if any(feature_of(f) != feature for f in around):
             continue
         first = min(around)
@@ -817,7 +837,8 @@ def segment_deepest_over_face(a, b, p0, p1, p2, nudge):
 
 def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_textured, height_img=None,
                     normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
-                    feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT):
+                    feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT,
+                    manifold_edges=False, cut=None):
     """A capsule (the segment [a, b] swept by ``radius``, translating at velocity u) vs. the object: docs/model.md
     §5.11, written from its text. Against each feature (a face, a surface edge, a surface point) the capsule acts
     as the sphere of its radius centred at the segment's point that counts for that feature (the deepest over a
@@ -825,7 +846,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     (``textured_contact = "face_region"``). A segment of length 0 is :func:`sphere_contact`.
 
     Returns (f_points (N, 3), f_capsule (3,), contacts) as :func:`sphere_contact`; each contact also has
-    ``centre``, the sphere centre used.
+    ``centre``, the sphere centre used. ``manifold_edges`` and ``cut`` as :func:`sphere_contact`.
     """
     if feature_test not in FEATURE_TESTS:
         raise ValueError(f"unknown feature_test {feature_test!r} (expected one of {FEATURE_TESTS})")
@@ -838,6 +859,15 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     use_h = use_height and height_img is not None
     use_n = use_normal and normal_img is not None
     f_points, f_caps, contacts = np.zeros_like(x), np.zeros(3), []
+    cut_mask = np.zeros(len(tris), dtype=bool) if cut is None else np.asarray(cut["mask"], dtype=bool)
+
+    def images(f):
+        if cut_mask[f]:
+            return cut["height_img"], cut["normal_img"], float(cut["h_max"])
+        return height_img if use_h else None, normal_img if use_n else None, h_max
+
+    def textured_face(f):
+        return bool(tri_textured[f]) and (images(f)[0] is not None or images(f)[1] is not None)
 
     def apply(kind, tri, normal, phi, pts, weights, v_feature, textured, centre):
         vn = float((u - v_feature) @ normal)
@@ -849,9 +879,9 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
                          "force": fs, "centre": centre})
 
     def contact_normal(f, n, uv):
-        if not (use_n and tri_textured[f]):
+        if not (tri_textured[f] and images(f)[1] is not None):
             return n
-        nt = decode_normal(sample_bilinear(normal_img, uv[0], uv[1]))
+        nt = decode_normal(sample_bilinear(images(f)[1], uv[0], uv[1]))
         tangent, bitangent = tangent_frame(*x[tris[f]], tri_uv[f], n)
         nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n
         return nc / np.linalg.norm(nc)
@@ -862,7 +892,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
 
     def face_geometry(f, p=None):
         p0, p1, p2 = x[tris[f]]
-        if p is None and tri_textured[f] and (use_h or use_n):
+        if p is None and textured_face(f):
             # textured: of the clipped segment's two ends, the one of the larger penetration
             clipped = segment_clip_over_face(a, b, p0, p1, p2)
             if clipped is None:
@@ -880,8 +910,9 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         inside = bool(np.all(bary >= -BARY_TOL))
         uv = bary @ tri_uv[f]
         delta = 0.0
-        if use_h and inside and tri_textured[f]:
-            delta = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0
+        img, _, hm = images(f)
+        if img is not None and inside and tri_textured[f] and hm > 0.0:
+            delta = hm * (255.0 - float(sample_bilinear(img, uv[0], uv[1]))) / 255.0
         return p, n, dist, c, bary, inside and dist + delta > 0.0, uv, delta
 
     # pruning only: a feature within the radius of the segment has a corner within the radius plus the longest
@@ -901,7 +932,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         nc = contact_normal(f, n, uv)
         phi = radius - float((p - (c - delta * n)) @ nc)
         if phi > 0.0:
-            apply("face", f, nc, phi, tris[f], bary, bary @ v[tris[f]], tri_textured[f] and (use_h or use_n), p)
+            apply("face", f, nc, phi, tris[f], bary, bary @ v[tris[f]], textured_face(f), p)
 
     def reports(p, f, feature):
         """Triangle f's closest point to p lies on ``feature`` (and p's plane point is not inside f)."""
@@ -923,6 +954,8 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         if not near[list(ident) if kind == "edge" else ident].any():
             continue
         around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
+        if manifold_edges and kind == "edge" and len(around) != 2:
+            continue
         if kind == "edge":
             i, j = ident
             p = segment_closest_to_segment(a, b, x[i], x[j])
@@ -1024,7 +1057,8 @@ SCENE_DEFAULTS = {
                 "normal_map": "../textures/paper_slope_normal.png", "height_scale": 0.3, "use_height": True,
                 "use_normal": True},
     # fracture and cutting (issue 21; docs/cutting.md)
-    "fracture": {"enabled": False, "max_strain": 0.0, "max_plastic": 0.0},
+    "fracture": {"enabled": False, "max_strain": 0.0, "max_plastic": 0.0, "cut_height_map": None,
+                 "cut_normal_map": None, "cut_height_scale": 0.05},
     "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
               "start": 0.0, "stop": 0.0},
 }
@@ -1073,6 +1107,60 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
                 broken[e] = True
     edge_on &= ~broken
+
+
+def declared_faces(points, tets, tris):
+    """Every tet face once, as docs/cutting.md §3 declares them: (faces (FF, 3) wound outward of their first tet,
+    the lowest-index tet that has them (its corners in MODEL.md's face order, then reversed where they wind inward),
+    face_tets (FF, 2) (-1: none), face_tri (FF,) the boundary triangle of each (-1: interior)), in increasing order
+    of their sorted corner triples."""
+    found = {}
+    for n, t in enumerate(np.asarray(tets)):
+        for face, opp in _TET_FACES:
+            corners = [int(t[k]) for k in face]
+            key = tuple(sorted(corners))
+            if key in found:
+                found[key][2] = n
+                continue
+            a, b, c = (points[k] for k in corners)
+            if float(np.cross(b - a, c - a) @ (points[int(t[opp])] - a)) > 0.0:
+                corners = [corners[0], corners[2], corners[1]]
+            found[key] = [corners, n, -1]
+    keys = sorted(found)
+    tri_of = {tuple(sorted(int(v) for v in tri)): k for k, tri in enumerate(np.asarray(tris))}
+    faces = np.array([found[k][0] for k in keys], dtype=np.int64)
+    face_tets = np.array([found[k][1:] for k in keys], dtype=np.int64)
+    face_tri = np.array([tri_of.get(k, -1) for k in keys], dtype=np.int64)
+    return faces, face_tets, face_tri
+
+
+def box_projection_uv(points, faces):
+    """(FF, 3, 2) a cut face's uv (docs/cutting.md §4): the rest corners' two coordinates across the dominant axis
+    of the face's rest normal (x: (z, y), y: (x, z), z: (x, y); the first of equal ones), over the rest bounding box."""
+    lo, hi = points.min(0), points.max(0)
+    size = np.where(hi - lo > 0.0, hi - lo, 1.0)
+    axes = {0: (2, 1), 1: (0, 2), 2: (0, 1)}
+    out = np.empty((len(faces), 3, 2))
+    for f, corners in enumerate(faces):
+        a, b, c = (points[k] for k in corners)
+        n = np.abs(np.cross(b - a, c - a))
+        k = int(np.flatnonzero(n >= n.max() * (1.0 - 1e-9))[0])
+        ua, va = axes[k]
+        for j, v in enumerate(corners):
+            out[f, j] = ((points[v, ua] - lo[ua]) / size[ua], (points[v, va] - lo[va]) / size[va])
+    return out
+
+
+def active_surface(faces, face_tets, tet_on):
+    """(tris (K, 3) wound outward, ids (K,) their declared face, in increasing order): the faces with exactly one
+    active tet, wound outward from it (docs/cutting.md §3)."""
+    on0 = tet_on[face_tets[:, 0]]
+    on1 = np.where(face_tets[:, 1] >= 0, tet_on[np.maximum(face_tets[:, 1], 0)], False)
+    ids = np.flatnonzero(on0 != on1)
+    tris = faces[ids].copy()
+    flip = on1[ids]
+    tris[flip] = tris[flip][:, [0, 2, 1]]
+    return tris, ids, flip
 
 
 def load_scene(scene_path, overrides=None):
@@ -1208,12 +1296,44 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     tri_tet = np.array([face_tet[tuple(sorted(int(v) for v in tri))] for tri in tris], dtype=np.int64)
     rest_x0 = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     rest_d0 = (1.0 - a) * rest_x0
+    # the contacts on the active surface (docs/cutting.md §4): the declared tet faces, a boundary face with its
+    # triangle's uv and texture flag, a cut face with its box-projected uv and the cut texture
+    cut_tex = None
+    if fracturing and sphere_on:
+        if "tri_object" in lat:
+            raise NotImplementedError("the reference has no object-object contact on a cut surface")
+        d_faces, d_face_tets, d_face_tri = declared_faces(x, tets, tris)
+        d_uv = box_projection_uv(x, d_faces)
+        d_textured = np.zeros(len(d_faces), dtype=bool)
+        for f in np.flatnonzero(d_face_tri >= 0):
+            tri = tris[d_face_tri[f]]
+            d_uv[f] = lat["tri_uv"][d_face_tri[f]][[int(np.flatnonzero(tri == v)[0]) for v in d_faces[f]]]
+            d_textured[f] = textured[d_face_tri[f]]
+        if fra["cut_height_map"] or fra["cut_normal_map"]:
+            import cv2
+
+            base = Path(scene_path).resolve().parent
+            hm = cv2.imread(str(base / fra["cut_height_map"]), cv2.IMREAD_GRAYSCALE) if fra["cut_height_map"] else None
+            nm = (cv2.cvtColor(cv2.imread(str(base / fra["cut_normal_map"]), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+                  if fra["cut_normal_map"] else None)
+            cut_tex = {"height_img": hm, "normal_img": nm,
+                       "h_max": float(fra["cut_height_scale"]) if hm is not None else 0.0}
+            d_textured[d_face_tri < 0] = True
 
     for step in range(steps):
         if fracturing:
             poses = (*blade_at(bla, step * dt), *blade_at(bla, (step + 1) * dt)) if bla["enabled"] else None
             fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
         tri_on = tet_on[tri_tet]
+        contact_lat, contact_textured, contact_cut, manifold = lat, textured, None, False
+        if fracturing and sphere_on:
+            act, ids, flip = active_surface(d_faces, d_face_tets, tet_on)
+            uv_act = d_uv[ids].copy()
+            uv_act[flip] = uv_act[flip][:, [0, 2, 1]]
+            contact_lat = {"tris": act, "tri_uv": uv_act, "topology": surface_topology(act)}
+            contact_textured, manifold = d_textured[ids], True
+            if cut_tex is not None:
+                contact_cut = {**cut_tex, "mask": d_face_tri[ids] < 0}
         for _ in range(substeps):
             f = np.zeros_like(x)
             da = np.zeros(len(edges))
@@ -1236,18 +1356,20 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                 if mu > 0.0:
                     f += floor_friction(vel, fn, mu, m, h)
             if sphere_on and capsule:
-                fp, fsph, _ = capsule_contact(x, vel, lat, ps - half, ps + half, us, radius, con["stiffness"],
-                                              con["damping"], textured, height_img, normal_img,
+                fp, fsph, _ = capsule_contact(x, vel, contact_lat, ps - half, ps + half, us, radius, con["stiffness"],
+                                              con["damping"], contact_textured, height_img, normal_img,
                                               float(tex["height_scale"]), bool(tex["use_height"]),
                                               bool(tex["use_normal"]), feature_test=con["feature_test"],
-                                              contact_damping=damping_model, damping_depth=con["damping_depth"])
+                                              contact_damping=damping_model, damping_depth=con["damping_depth"],
+                                              manifold_edges=manifold, cut=contact_cut)
             elif sphere_on:
-                fp, fsph, _ = sphere_contact(x, vel, lat, ps, us, radius, con["stiffness"], con["damping"],
-                                             textured, height_img, normal_img, float(tex["height_scale"]),
+                fp, fsph, _ = sphere_contact(x, vel, contact_lat, ps, us, radius, con["stiffness"], con["damping"],
+                                             contact_textured, height_img, normal_img, float(tex["height_scale"]),
                                              bool(tex["use_height"]), bool(tex["use_normal"]),
                                              feature_test=con["feature_test"],
                                              textured_contact=con["textured_contact"],
-                                             contact_damping=damping_model, damping_depth=con["damping_depth"])
+                                             contact_damping=damping_model, damping_depth=con["damping_depth"],
+                                             manifold_edges=manifold, cut=contact_cut)
             if sphere_on:
                 f += fp
                 fs += fsph

@@ -14,7 +14,8 @@ from .kernels.roles import fill, roles, types
 from .launch import launch
 
 __all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "initial_fracture_state",
-           "cutting_struct", "fracture_launches", "active_surface", "components"]
+           "cutting_struct", "fracture_launches", "active_surface", "components", "contact_surface",
+           "contact_sizes", "cut_face_uv", "surface_topology_arrays"]
 
 # the faces of a tet (a, b, c, d), each with its opposite vertex (MODEL.md's order)
 _TET_FACES = (((1, 2, 3), 0), ((0, 2, 3), 1), ((0, 1, 3), 2), ((0, 1, 2), 3))
@@ -216,3 +217,161 @@ def components(tets: np.ndarray, active: np.ndarray, n: int) -> np.ndarray:
     _, inv = np.unique(roots[used], return_inverse=True)
     labels[used] = inv
     return labels
+
+
+# ---- the active surface for the contacts (docs/cutting.md §4) -------------------------------------------------
+_CUT_UV_AXES = {0: (2, 1), 1: (0, 2), 2: (0, 1)}  # a cut face's (u, v) rest axes by its normal's dominant axis
+
+
+def _csr(keys: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets [n + 1], values sorted by key then value) of a key -> values relation."""
+    order = np.lexsort((values, keys))
+    offsets = np.zeros(n + 1, np.int64)
+    np.add.at(offsets, keys + 1, 1)
+    return np.cumsum(offsets).astype(np.int32), values[order].astype(np.int32)
+
+
+def cut_face_uv(points: np.ndarray, faces: np.ndarray, point_object: np.ndarray | None = None) -> np.ndarray:
+    """[FF, 3, 2] the box (triplanar) projection of each face's rest corners: the two rest coordinates across the
+    dominant axis of its rest normal (x: (z, y), y: (x, z), z: (x, y); the first of equal ones), each scaled to
+    0..1 over its object's rest bounding box (docs/cutting.md §4)."""
+    p = np.asarray(points, np.float64)
+    a, b, c = p[faces[:, 0]], p[faces[:, 1]], p[faces[:, 2]]
+    n = np.abs(np.cross(b - a, c - a))
+    axis = np.argmax(n >= n.max(axis=1, keepdims=True) * (1.0 - 1e-9), axis=1)
+    obj = np.zeros(len(p), np.int64) if point_object is None else np.asarray(point_object, np.int64)
+    lo = np.stack([p[obj == o].min(0) for o in range(obj.max() + 1)])
+    hi = np.stack([p[obj == o].max(0) for o in range(obj.max() + 1)])
+    size = np.where(hi - lo > 0.0, hi - lo, 1.0)
+    uv = np.empty((len(faces), 3, 2))
+    for k, (ua, va) in _CUT_UV_AXES.items():
+        sel = axis == k
+        for j in range(3):
+            q = p[faces[sel, j]]
+            o = obj[faces[sel, j]]
+            uv[sel, j, 0] = (q[:, ua] - lo[o, ua]) / size[o, ua]
+            uv[sel, j, 1] = (q[:, va] - lo[o, va]) / size[o, va]
+    return uv
+
+
+def surface_topology_arrays(lat, tri_uv: np.ndarray, tri_textured: np.ndarray, cut_textured: bool) -> dict:
+    """The host arrays of the contacts' active surface (cached on the lattice per texture flags): the declared faces,
+    their uv (a boundary face its triangle's, permuted to the face's corner order; a cut face the box projection),
+    tri_textured (a boundary face its triangle's; a cut face 2 with the cut texture, else 0), the lower-index
+    faces sharing a point (tri_nbr), the lattice edge of each face side (tri_sedge), and the faces of each lattice
+    edge and of each point (CSR, increasing)."""
+    top = topology(lat)
+    faces, face_tri = top["faces"].astype(np.int64), top["face_tri"]
+    FF, N, E = len(faces), lat.point_count, len(lat.edges)
+    boundary = face_tri >= 0
+    uv = cut_face_uv(lat.points, faces, getattr(lat, "point_object", None))
+    tris = np.asarray(lat.tris, np.int64)
+    for f in np.flatnonzero(boundary):  # the triangle's corner uv, in the face's corner order
+        tri = tris[face_tri[f]]
+        uv[f] = tri_uv[face_tri[f]][[int(np.flatnonzero(tri == v)[0]) for v in faces[f]]]
+    textured = np.where(boundary, np.asarray(tri_textured)[np.maximum(face_tri, 0)], 2 if cut_textured else 0)
+    # the faces of each point and each edge
+    pf_keys = faces.ravel()
+    pf_vals = np.repeat(np.arange(FF), 3)
+    svert_offsets, svert_tris = _csr(pf_keys, pf_vals, N)
+    e = np.asarray(lat.edges, np.int64)
+    ekey = np.minimum(e[:, 0], e[:, 1]) * N + np.maximum(e[:, 0], e[:, 1])
+    order = np.argsort(ekey)
+    tri_sedge = np.empty((FF, 3), np.int64)
+    for k in range(3):
+        i, j = faces[:, k], faces[:, (k + 1) % 3]
+        key = np.minimum(i, j) * N + np.maximum(i, j)
+        pos = order[np.searchsorted(ekey[order], key)]
+        assert np.all(ekey[pos] == key), "a tet face side missing from the edge list"
+        tri_sedge[:, k] = pos
+    edge_face_offsets, edge_faces = _csr(tri_sedge.ravel(), np.repeat(np.arange(FF), 3), E)
+    # the lower-index faces sharing a point with each face (the coincidence rule of the face contact)
+    starts, counts = svert_offsets[:-1].astype(np.int64), np.diff(svert_offsets).astype(np.int64)
+    nbr_a, nbr_b = [], []
+    for v in range(N):
+        ring = svert_tris[starts[v]:starts[v] + counts[v]].astype(np.int64)
+        if len(ring) > 1:
+            aa, bb = np.meshgrid(ring, ring, indexing="ij")
+            keep = bb < aa
+            nbr_a.append(aa[keep])
+            nbr_b.append(bb[keep])
+    pairs = np.unique(np.stack([np.concatenate(nbr_a), np.concatenate(nbr_b)], 1), axis=0) if nbr_a else \
+        np.zeros((0, 2), np.int64)
+    tri_nbr_offsets, tri_nbr = _csr(pairs[:, 0], pairs[:, 1], FF)
+    return {"faces": faces.astype(np.int32), "tri_uv": uv, "tri_textured": textured.astype(np.int32),
+            "svert_offsets": svert_offsets, "svert_tris": svert_tris, "tri_sedge": tri_sedge.astype(np.int32),
+            "edge_face_offsets": edge_face_offsets, "edge_faces": edge_faces, "tri_nbr_offsets": tri_nbr_offsets,
+            "tri_nbr": tri_nbr}
+
+
+def contact_sizes(model) -> tuple[int, int, int]:
+    """(declared faces, lattice edges, points): what the contacts run over with fracture."""
+    lat = model.lattice
+    return len(topology(lat)["faces"]), len(lat.edges), lat.point_count
+
+
+def _cut_images(scene, scalar_np):
+    """The cut faces' height and normal maps (placeholders where not given) and (height scale, normal on)."""
+    from .textures import load_height_map, load_normal_map
+
+    fr = scene.fracture
+    height = load_height_map(fr.cut_height_map) if fr.cut_height_map is not None else np.full((1, 1), 255, np.uint8)
+    normal = (load_normal_map(fr.cut_normal_map) if fr.cut_normal_map is not None
+              else np.full((1, 1, 3), (128, 128, 255), np.uint8))
+    scale = float(fr.cut_height_scale) if fr.cut_height_map is not None else 0.0
+    return height.astype(scalar_np), normal.astype(scalar_np), scale, 1.0 if fr.cut_normal_map is not None else 0.0
+
+
+def cut_textured(scene) -> bool:
+    fr = scene.fracture
+    return fracture_enabled(scene) and (fr.cut_height_map is not None or fr.cut_normal_map is not None)
+
+
+def contact_arrays(model) -> dict:
+    """The device arrays of the contacts' active surface, built once per Model (cut images loaded here: a bad
+    file is one line, TextureError)."""
+    cache = getattr(model, "_contact_surface_arrays", None)
+    if cache is not None:
+        return cache
+    lat, dev, sc = model.lattice, model.device, model.scalar
+    vec2, vec3 = types(sc)
+    np_sc = np.float64 if sc == wp.float64 else np.float32
+    host = surface_topology_arrays(lat, np.asarray(lat.tri_uv), model.tri_textured.numpy(),
+                                   cut_textured(model.scene) and model.features.textured)
+    top = topology(lat)
+    po = getattr(lat, "point_object", None)
+    tet_object = getattr(lat, "tet_object", None)
+    height, normal, scale, normal_on = _cut_images(model.scene, np_sc)
+
+    def arr(v, dtype):
+        return wp.array(v, dtype=dtype, device=dev)
+
+    N = lat.point_count
+    cache = {
+        "face_indices": arr(host["faces"], wp.int32), "tri_uv": arr(host["tri_uv"].astype(np_sc), vec2),
+        "tri_textured": arr(host["tri_textured"], wp.int32),
+        "tri_nbr_offsets": arr(host["tri_nbr_offsets"], wp.int32),
+        "tri_nbr": arr(host["tri_nbr"] if len(host["tri_nbr"]) else np.zeros(1, np.int32), wp.int32),
+        "sedge": arr(np.asarray(lat.edges, np.int32), wp.int32), "sedge_tris": arr(np.zeros((1, 2), np.int32), wp.int32),
+        "tri_sedge": arr(host["tri_sedge"], wp.int32), "svert": arr(np.arange(N, dtype=np.int32), wp.int32),
+        "svert_offsets": arr(host["svert_offsets"], wp.int32), "svert_tris": arr(host["svert_tris"], wp.int32),
+        "point_svert": arr(np.arange(N, dtype=np.int32), wp.int32),
+        "edge_face_offsets": arr(host["edge_face_offsets"], wp.int32), "edge_faces": arr(host["edge_faces"], wp.int32),
+        "tri_object": arr(np.asarray(tet_object)[top["face_tets"][:, 0]].astype(np.int32) if po is not None
+                          else np.zeros(1, np.int32), wp.int32),
+        "svert_object": arr(np.asarray(po, np.int32) if po is not None else np.zeros(1, np.int32), wp.int32),
+        "cut_height_map": arr(height, sc), "cut_normal_map": arr(normal, vec3),
+        "cut_height_scale": sc(scale), "cut_normal_on": sc(normal_on),
+    }
+    model._contact_surface_arrays = cache
+    return cache
+
+
+def contact_surface(model, state):
+    """The ``Surface`` role struct the contacts take: the Model's (the original boundary) without fracture; with it
+    the active surface over every declared tet face, lattice edge and point, reading ``state.face_side``."""
+    if not model.features.fracture:
+        return model.surface
+    R = roles(model.scalar)
+    return fill(R.Surface, **contact_arrays(model), face_side=state.face_side, height_map=model.height_map,
+                normal_map=model.normal_map)

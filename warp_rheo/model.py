@@ -31,7 +31,8 @@ STRUCTURAL_KEYS = (
     "object.translate", "object.rotate", "object.scale", "object.cells", "object.snap_surface",
     "texture.height_map", "texture.normal_map",
     "fracture.enabled", "fracture.max_strain", "fracture.max_plastic", "blade.enabled", "blade.a", "blade.b",
-    "blade.velocity", "blade.start", "blade.stop",
+    "blade.velocity", "blade.start", "blade.stop", "fracture.cut_height_map", "fracture.cut_normal_map",
+    "fracture.cut_height_scale",
 )
 
 
@@ -135,6 +136,15 @@ class Model:
     @property
     def scalar(self):
         return self.features.scalar
+
+    def contact_sizes(self) -> tuple[int, int, int]:
+        """(faces, edges, points) the contacts run over: the surface triangles, edges and points; with fracture
+        every declared tet face, lattice edge and point (the active surface, docs/cutting.md §4)."""
+        if self.features.fracture:
+            from .fracture import contact_sizes
+
+            return contact_sizes(self)
+        return len(self.lattice.tris), self.sedge.shape[0], self.svert.shape[0]
 
     def lattice_rest_table(self) -> tuple[wp.array | None, str | None]:
         """(``lattice_rest`` [G, REST_COUNT], None): the rest constant of each element class of the box lattice
@@ -518,7 +528,8 @@ def features_of(scenes: list[Scene]) -> Features:
         objects=len(s.objects),
         capsules=any_(lambda x: (x.sphere.enabled and x.sphere.shape == "capsule")
                       or (x.pointer.enabled and x.pointer.shape == "capsule")),
-        textured=spheres > 0 and any_(lambda x: x.texture.enabled and (x.texture.use_height or x.texture.use_normal)),
+        textured=spheres > 0 and (any_(lambda x: x.texture.enabled and (x.texture.use_height or x.texture.use_normal))
+                                  or _cut_textured(s)),
         axial=s.material.voigt_damping == "axial",
         force_clamp=s.material.paper_force_clamp,
         gradient=s.material.shape_forces == "gradient",
@@ -529,6 +540,17 @@ def features_of(scenes: list[Scene]) -> Features:
         textured_contact=s.contact.textured_contact,
         fracture=_fracture_on(s),
     )
+
+
+def _cut_textured(scene: Scene) -> bool:
+    """The cut faces carry a texture of their own (fracture.cut_height_map or cut_normal_map, docs/cutting.md)."""
+    fr = scene.fracture
+    return _fracture_on(scene) and (fr.cut_height_map is not None or fr.cut_normal_map is not None)
+
+
+def _object_textured(scene: Scene) -> bool:
+    tex = scene.texture
+    return bool(tex.enabled and (tex.use_height or tex.use_normal))
 
 
 def _fracture_on(scene: Scene) -> bool:
@@ -554,9 +576,12 @@ def _initial_values(scenes: list[Scene], lat: Lattice):
     return q0, a0, sq, sqd
 
 
-def _proximity_count(lat: Lattice) -> int:
-    """Surface points the object-object contact tracks: all of them with several objects, else 1 (unused)."""
-    return len(surface_adjacency(lat)["svert"]) if getattr(lat, "point_object", None) is not None else 1
+def _proximity_count(lat: Lattice, fracture: bool = False) -> int:
+    """Surface points the object-object contact tracks: all of them with several objects, else 1 (unused); with
+    fracture every point (the active surface's points change, docs/cutting.md §4)."""
+    if getattr(lat, "point_object", None) is None:
+        return 1
+    return lat.point_count if fracture else len(surface_adjacency(lat)["svert"])
 
 
 def initial_state(model: Model) -> dict[str, np.ndarray]:
@@ -565,6 +590,7 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
     q0, a0, sq, sqd = _initial_values(model.scenes, model.lattice)
     W, N, S = q0.shape[0], q0.shape[1], sq.shape[1]
     np_scalar = np.float64 if model.scalar == wp.float64 else np.float32
+    proximity = _proximity_count(model.lattice, model.features.fracture)
     zeros = lambda *shape: np.zeros(shape, dtype=np_scalar)  # noqa: E731
     return {"particle_q": q0.astype(np_scalar), "particle_qd": zeros(W, N, 3), "particle_f": zeros(W, N, 3),
             "edge_voigt_fraction": a0.astype(np_scalar), "sphere_q": sq.astype(np_scalar),
@@ -573,8 +599,8 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
             "sphere_nearest_d2": np.full((W, S), NEAREST_NONE_D2, np_scalar),
             "sphere_nearest_tri": np.full((W, S), NEAREST_NONE_TRI, np.int32),
             "sphere_inside": np.zeros((W, S), np.int32),
-            "svert_nearest_d2": np.full((W, _proximity_count(model.lattice)), NEAREST_NONE_D2, np_scalar),
-            "svert_nearest_tri": np.full((W, _proximity_count(model.lattice)), NEAREST_NONE_TRI, np.int32),
+            "svert_nearest_d2": np.full((W, proximity), NEAREST_NONE_D2, np_scalar),
+            "svert_nearest_tri": np.full((W, proximity), NEAREST_NONE_TRI, np.int32),
             "world_step": np.zeros(W, np.int32), "step_now": np.zeros(W, np.int32),
             "fail_step": np.full(W, NO_FAILURE, np.int32), "fail_kind": np.zeros(W, np.int32),
             **{k: (v.astype(np_scalar) if v.dtype.kind == "f" else v)
@@ -637,7 +663,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     tri_sedge, point_svert = _feature_maps(lat, surf)
     put("tri_sedge", tri_sedge, wp.int32)
     put("point_svert", point_svert, wp.int32)
-    faces = set(s0.texture.faces) if feat.textured else set()
+    faces = set(s0.texture.faces) if feat.textured and _object_textured(s0) else set()
     from .builder import FACE_NAMES
 
     textured_ids = [i for i, name in enumerate(FACE_NAMES) if name in faces]
@@ -658,7 +684,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         table[name] = mat[..., j]
     put("material_params", table, R.MaterialParams)
     put("svert_object", objects[surf["svert"]] if objects is not None else np.zeros(1, np.int32), wp.int32)
-    if feat.textured:
+    if feat.textured and _object_textured(s0):
         height, normal = _load_images(s0.texture, scalar)
     else:
         height, normal = np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0))
@@ -685,6 +711,9 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         model.edge_limits = wp.array(edge_limits(model).astype(np_scalar), dtype=wp.types.vector(4, scalar),
                                      device=device)
         model.rest.edge_limits = model.edge_limits
+        from .fracture import contact_arrays
+
+        contact_arrays(model)  # the contacts' active surface, the cut faces' images loaded (a bad file: one line)
 
     N = lat.point_count
     q0, a0, sq, sqd = _initial_values(scenes, lat)
@@ -702,8 +731,10 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         sphere_nearest_d2=wp.full((W, S), NEAREST_NONE_D2, dtype=scalar, device=device),
         sphere_nearest_tri=wp.full((W, S), NEAREST_NONE_TRI, dtype=wp.int32, device=device),
         sphere_inside=wp.zeros((W, S), dtype=wp.int32, device=device),
-        svert_nearest_d2=wp.full((W, _proximity_count(lat)), NEAREST_NONE_D2, dtype=scalar, device=device),
-        svert_nearest_tri=wp.full((W, _proximity_count(lat)), NEAREST_NONE_TRI, dtype=wp.int32, device=device),
+        svert_nearest_d2=wp.full((W, _proximity_count(lat, feat.fracture)), NEAREST_NONE_D2, dtype=scalar,
+                                 device=device),
+        svert_nearest_tri=wp.full((W, _proximity_count(lat, feat.fracture)), NEAREST_NONE_TRI, dtype=wp.int32,
+                                  device=device),
         world_step=wp.zeros(W, dtype=wp.int32, device=device),
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),

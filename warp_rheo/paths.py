@@ -135,7 +135,8 @@ class StepPath:
         from .kernels.objects import object_contact_kernels
 
         kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
-        W, SV, F = m.worlds, m.svert.shape[0], len(m.lattice.tris)
+        F, _, SV = m.contact_sizes()
+        W = m.worlds
         return [launch("object_nearest_distance", kd, (W, SV, F), env),
                 launch("object_nearest_triangle", kt, (W, SV, F), env), launch("object_contacts", kc, (W, SV), env)]
 
@@ -171,10 +172,11 @@ class ScatterPath(StepPath):
         if S:
             out += self.nearest_launches(env)
             name = "face_contacts_textured" if f.textured else "face_contacts"
-            out.append(launch(name, face_contact_kernel(f, watchdog=wd), (W, S, len(m.lattice.tris)), env))
+            CF, CE, CV = m.contact_sizes()
+            out.append(launch(name, face_contact_kernel(f, watchdog=wd), (W, S, CF), env))
             ek, vk = feature_contact_kernels(f, watchdog=wd)
-            out.append(launch("edge_contacts", ek, (W, S, m.sedge.shape[0]), env))
-            out.append(launch("vertex_contacts", vk, (W, S, m.svert.shape[0]), env))
+            out.append(launch("edge_contacts", ek, (W, S, CE), env))
+            out.append(launch("vertex_contacts", vk, (W, S, CV), env))
         return out
 
     def update_launches(self, env, last):
@@ -228,8 +230,9 @@ class FusedPath(StepPath):
     def _counts(self, edges=0, tris=0, tets=0, contacts=False):
         m = self.model
         R = roles(m.scalar)
-        return fill(R.Counts, edges=edges, tris=tris, tets=tets, faces=len(m.lattice.tris) if contacts else 0,
-                    sedges=m.sedge.shape[0] if contacts else 0, sverts=m.svert.shape[0] if contacts else 0)
+        CF, CE, CV = m.contact_sizes()
+        return fill(R.Counts, edges=edges, tris=tris, tets=tets, faces=CF if contacts else 0,
+                    sedges=CE if contacts else 0, sverts=CV if contacts else 0)
 
     def element_counts(self) -> tuple[int, int, int]:
         """(edges, triangles, tets) that ``step_forces`` takes (the lattice path leaves it the triangles)."""
@@ -246,7 +249,8 @@ class FusedPath(StepPath):
         out = []
         if not (n_el or S or not self.lattice):
             return out  # the lattice path's cell kernel takes the step snapshot
-        n_feat = len(m.lattice.tris) + m.sedge.shape[0] + m.svert.shape[0]
+        CF, CE, CV = m.contact_sizes()
+        n_feat = CF + CE + CV
         # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set the
         # registers (and halve the resident warps) of every element thread
         split = not self.serial and n_el and S and W * N >= sim.SPLIT_MIN_POINTS
@@ -257,8 +261,7 @@ class FusedPath(StepPath):
             cn = counts if el else (0, 0, 0)
             parts = ["edges={},triangles={},tets={}".format(*cn)] if el else []
             if ct:
-                parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={len(m.lattice.tris)},"
-                             f"edges={m.sedge.shape[0]},vertices={m.svert.shape[0]})")
+                parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={CF},edges={CE},vertices={CV})")
             threads = sum(cn) + (S * n_feat if ct else 0)
             out.append(launch(f"step_forces[{';'.join(parts)}]", k, (W,) if self.serial else (W, max(1, threads)),
                               env, counts=self._counts(*cn, contacts=ct)))

@@ -133,6 +133,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "max_plastic": Field("float", 0.0, "nonneg",
                              doc="|(1 - a) X - (1 - a0) X0| / X0, the series damper's permanent elongation at "
                              "which an edge breaks (0: off)"),
+        # the cut faces' own texture (docs/cutting.md §4): a cross-section image in their box-projected uv
+        "cut_height_map": Field("path", None, doc="8-bit grey height map of the cut faces (none: untextured)"),
+        "cut_normal_map": Field("path", None, doc="8-bit RGB tangent-space normal map of the cut faces"),
+        "cut_height_scale": Field("float", 0.05, "nonneg", doc="h_max [m] of the cut faces' height map"),
     },
     "blade": {
         "enabled": Field("bool", False, doc="a cutting blade: the segment a-b severs the edges it sweeps across"),
@@ -437,6 +441,14 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
     fr, bl = v["fracture"], v["blade"]
     if fr["enabled"] and fr["max_strain"] == 0 and fr["max_plastic"] == 0:
         raise SceneError("fracture.enabled: set fracture.max_strain or fracture.max_plastic above 0 (0 is off)")
+    cutting_on = fr["enabled"] or bl["enabled"]
+    for key in ("cut_height_map", "cut_normal_map"):
+        if fr[key] is not None and not cutting_on:
+            raise SceneError(f"fracture.{key}: cut faces need [fracture] or [blade] enabled")
+    if cutting_on and v["contact"]["textured_contact"] == "nearest" and (v["sphere"]["enabled"]
+                                                                        or v["pointer"]["enabled"]):
+        raise SceneError("contact.textured_contact: \"nearest\" is not implemented on a cut surface ([fracture] or "
+                         "[blade], docs/cutting.md §4); use \"face_region\"")
     if bl["enabled"]:
         if bl["a"] == bl["b"]:
             raise SceneError("blade.a, blade.b: the blade's two ends must differ")

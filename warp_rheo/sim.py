@@ -165,8 +165,10 @@ class Simulator:
                         fail_kind=s.fail_kind, force_limit=sc(self.force_limit),
                         position_limit=sc(self.position_limit), velocity_limit=sc(self.velocity_limit))
         record = fill(R.Record, origin=self._record_origin, history_q=hq, history_qd=hqd)
-        return {"elements": m.elements, "rest": m.rest, "surface": m.surface, "params": m.params, "obj": s.obj,
-                "bodies": s.bodies, "proximity": s.proximity, "watchdog": watchdog, "record": record,
+        from .fracture import contact_surface
+
+        return {"elements": m.elements, "rest": m.rest, "surface": contact_surface(m, s), "params": m.params,
+                "obj": s.obj, "bodies": s.bodies, "proximity": s.proximity, "watchdog": watchdog, "record": record,
                 "dt": sc(m.dt / m.features.substeps)}
 
     def launches(self, history=None) -> list[Launch]:
