@@ -339,7 +339,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
                            world: R.WorldParams, surface: R.Surface, obj: R.ObjectState):
         """The coincidence rule on the active surface: False where an active lower-index face sharing a point with
         face t has a face contact whose plane point is c (within the tolerance): one contact, the lower index's."""
-        unique = bool(True)
+        unique = bool(True)  # noqa: UP018 (a Warp loop variable needs its type)
         for k in range(surface.tri_nbr_offsets[t], surface.tri_nbr_offsets[t + 1]):
             o = surface.tri_nbr[k]
             if surface.face_side[w, o] != 0 and unique:
