@@ -1208,7 +1208,8 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
         steps, dt: override simulation.steps / simulation.dt.
         textures: optional (height uint8 (H, W), normal uint8 (H, W, 3) RGB) used instead of the files.
         on_step: optional observer called after every step as on_step(step, state) with state a dict of
-            ``points``, ``velocities``, ``voigt_fraction``, ``sphere`` (6,) and ``masses``; it must not modify them.
+            ``points``, ``velocities``, ``voigt_fraction``, ``sphere`` (6,), ``masses`` and ``tet_active`` (the tets
+            acting in that step); it must not modify them.
         lattice: the object's lattice instead of the box of ``object.points_per_side`` (a mesh object, issue 18):
             a dict of ``points`` (N, 3) rest positions, ``edges``, ``tets`` (MODEL.md's vertex order), ``tris``
             (outward), ``tri_face`` (F,) labels "+y" ..., ``tri_uv`` (F, 3, 2); required with ``object.mesh``.
@@ -1396,7 +1397,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
             history[step + 1] = np.concatenate([ps, us])
         if on_step is not None:
             on_step(step + 1, {"points": x, "velocities": vel, "voigt_fraction": a, "sphere": history[step + 1],
-                               "masses": m})
+                               "masses": m, "tet_active": tet_on})
 
     return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
             "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on}
