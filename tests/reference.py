@@ -984,7 +984,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
 
 
 def object_contact(x, v, lattice, k_contact, c_contact, contact_damping="linear",
-                   damping_depth=DAMPING_DEPTH_CONTACT):
+                   damping_depth=DAMPING_DEPTH_CONTACT, manifold_edges=False):
     """Object-object contact of several objects (docs/model.md §5.12), written from its text: every surface point
     of one object, against the surface triangles of the others not farther from it than sqrt(8) times their
     longest side from their first corner: the nearest (lowest index within a relative 1e-12 of the least squared
@@ -992,7 +992,9 @@ def object_contact(x, v, lattice, k_contact, c_contact, contact_damping="linear"
     closest feature's pseudo-normal; then the penalty of depth |q - p| along (q - p) / |q - p| on the point and its
     reaction on the triangle's points by q's weights.
 
-    ``lattice`` needs ``tris`` and ``tri_object`` (F,), ``point_object`` (N,). Returns the forces (N, 3)."""
+    ``lattice`` needs ``tris`` and ``tri_object`` (F,), ``point_object`` (N,). ``manifold_edges`` (a cut surface,
+    docs/cutting.md §4): an edge in other than two triangles takes the triangle's own normal as its axis.
+    Returns the forces (N, 3)."""
     tris = np.asarray(lattice["tris"])
     tri_object, point_object = np.asarray(lattice["tri_object"]), np.asarray(lattice["point_object"])
     topo = lattice.get("topology") or surface_topology(tris)
@@ -1014,6 +1016,8 @@ def object_contact(x, v, lattice, k_contact, c_contact, contact_damping="linear"
             a, b = (int(tris[t, k]) for k in _REGION_EDGES[reg])
             edge = (min(a, b), max(a, b))
             axis = pseudo_normal(x, tris, topo["edge_tris"][edge], ("edge", edge))
+            if manifold_edges and len(topo["edge_tris"][edge]) != 2:
+                axis = np.cross(p1[t] - p0[t], p2[t] - p0[t])
         else:
             vert = int(tris[t, reg - 1])
             axis = pseudo_normal(x, tris, topo["vertex_tris"][vert], ("vertex", vert))
@@ -1300,9 +1304,8 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     # the contacts on the active surface (docs/cutting.md §4): the declared tet faces, a boundary face with its
     # triangle's uv and texture flag, a cut face with its box-projected uv and the cut texture
     cut_tex = None
-    if fracturing and sphere_on:
-        if "tri_object" in lat:
-            raise NotImplementedError("the reference has no object-object contact on a cut surface")
+    active_contacts = fracturing and (sphere_on or "tri_object" in lat)
+    if active_contacts:
         d_faces, d_face_tets, d_face_tri = declared_faces(x, tets, tris)
         d_uv = box_projection_uv(x, d_faces)
         d_textured = np.zeros(len(d_faces), dtype=bool)
@@ -1327,11 +1330,14 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
             fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
         tri_on = tet_on[tri_tet]
         contact_lat, contact_textured, contact_cut, manifold = lat, textured, None, False
-        if fracturing and sphere_on:
+        if active_contacts:
             act, ids, flip = active_surface(d_faces, d_face_tets, tet_on)
             uv_act = d_uv[ids].copy()
             uv_act[flip] = uv_act[flip][:, [0, 2, 1]]
             contact_lat = {"tris": act, "tri_uv": uv_act, "topology": surface_topology(act)}
+            if "tri_object" in lat:
+                contact_lat.update(tri_object=np.asarray(lat["tet_object"])[d_face_tets[ids, 0]],
+                                   point_object=lat["point_object"])
             contact_textured, manifold = d_textured[ids], True
             if cut_tex is not None:
                 contact_cut = {**cut_tex, "mask": d_face_tri[ids] < 0}
@@ -1348,7 +1354,8 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                 f += volume_forces(x, tets[vs], rest_vol[vs], mo["k_volume"], mode,
                                    rest_g0=None if g0_vol is None else g0_vol[vs])
             if "tri_object" in lat:
-                f += object_contact(x, vel, lat, con["stiffness"], con["damping"], damping_model, con["damping_depth"])
+                f += object_contact(x, vel, contact_lat, con["stiffness"], con["damping"], damping_model,
+                                    con["damping_depth"], manifold_edges=manifold)
             fs = np.zeros(3)
             if flo["enabled"]:
                 fn = floor_force(x[:, 1], vel[:, 1], flo["y"], flo["stiffness"], flo["damping"], damping_model,

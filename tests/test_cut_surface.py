@@ -48,7 +48,8 @@ stop = 0.04
 {fracture}
 """
 CAPSULE = 'shape = "capsule"\nhalf_length = 0.1\naxis = [0.0, 0.2, 1.0]'
-CUT_TEXTURE = '[fracture]\ncut_height_map = "cut_height.png"\ncut_normal_map = "cut_normal.png"\ncut_height_scale = 0.06'
+CUT_TEXTURE = ('[fracture]\ncut_height_map = "cut_height.png"\ncut_normal_map = "cut_normal.png"\n'
+               'cut_height_scale = 0.06')
 STEPS = 300
 
 
@@ -241,3 +242,56 @@ def test_bad_cut_textures_are_one_line(tmp_path):
                          "contact": {"textured_contact": "nearest"}})
     with pytest.raises(SceneError, match="cut_height_scale"):
         scene_from_dict({"blade": {"enabled": True}, "fracture": {"cut_height_scale": -1.0}})
+
+
+# ---- object-object contact on the active surface --------------------------------------------------------------
+TWO_OBJECTS = """
+[simulation]
+precision = "float64"
+gravity = [0.0, -40.0, 0.0]
+[sphere]
+enabled = false
+[texture]
+enabled = false
+[blade]
+enabled = true
+a = [0.03, -0.42, -2.0]
+b = [-0.04, -0.42, 2.0]
+velocity = [0.0, -50.0, 0.0]
+start = 0.0
+stop = 0.008
+[[objects]]
+points_per_side = [4, 4, 4]
+spacing = 0.5
+center = [0.0, -1.2, 0.0]
+mass = 20.0
+[[objects]]
+points_per_side = [2, 2, 2]
+spacing = 0.2
+center = [0.0, -0.30, 0.1]
+mass = 1.0
+"""
+
+
+@functools.cache
+def two_objects_reference():
+    from test_objects import reference_objects
+
+    path = Path(tempfile.mkdtemp(prefix="cut_objects_")) / "two.toml"
+    path.write_text(TWO_OBJECTS)
+    sim = wr.Simulator(wr.load_scene(path), device="cpu", path="fused")
+    return path, ref.simulate(path, steps=250, lattice=reference_objects(sim.model.lattice, sim.model.scene))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_an_object_falls_into_a_cut_notch_and_meets_its_cut_faces(device):
+    """A small box falls into the notch a blade cut in a big one (past the big box's old top face, y -0.45) and is
+    stopped by the notch's cut faces through the object-object contact: Warp = the float64 reference."""
+    path, r = two_objects_reference()
+    sim = wr.Simulator(wr.load_scene(path), device=device, path="fused")
+    small = sim.model.lattice.point_object == 1
+    assert r["points"][small, 1].min() < -0.6  # in the notch
+    assert r["velocities"][small, 1].mean() > -40.0 * 0.25 + 5.0  # stopped (free fall: -10 m/s)
+    sim.step(250)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(sim.velocities(), r["velocities"], atol=1e-9, rtol=0)
