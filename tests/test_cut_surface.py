@@ -295,3 +295,40 @@ def test_an_object_falls_into_a_cut_notch_and_meets_its_cut_faces(device):
     sim.step(250)
     np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
     np.testing.assert_allclose(sim.velocities(), r["velocities"], atol=1e-9, rtol=0)
+
+
+# ---- USD ------------------------------------------------------------------------------------------------------
+def test_usd_time_samples_the_uv_with_the_topology(tmp_path):
+    """A cut recorded to USD: primvars:st (face-varying) has a sample wherever faceVertexIndices has one, as many
+    values as face vertices, the boundary faces' own uv and the cut faces' box projection."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    from warp_rheo.fracture import declared_face_uv
+    from warp_rheo.usd_io import UsdRecorder
+
+    sim = wr.Simulator(wr.load_scene(scene_file()), device="cpu")
+    rec = UsdRecorder(sim, tmp_path / "cut.usda", every=10)
+    sim.run(80, on_chunk=rec.on_chunk, chunk=10)
+    stage = Usd.Stage.Open(str(rec.finish()))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Object/Surface"))
+    st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
+    assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying
+    times = mesh.GetFaceVertexIndicesAttr().GetTimeSamples()
+    assert len(times) > 1 and st.GetAttr().GetTimeSamples() == times
+    lat = sim.model.lattice
+    first = np.array(st.Get(times[0])).reshape(-1, 3, 2)
+    tris0 = np.array(mesh.GetFaceVertexIndicesAttr().Get(times[0])).reshape(-1, 3)
+    # at the start: the boundary triangles with their own uv (per corner, whatever the corner order)
+    key = {tuple(sorted(t)): (t, uv) for t, uv in zip(lat.tris.tolist(), lat.tri_uv)}
+    for t, uv in zip(tris0.tolist(), first):
+        tri, tri_uv = key[tuple(sorted(t))]
+        np.testing.assert_allclose(uv, tri_uv[[tri.index(v) for v in t]], atol=1e-6)
+    last = np.array(st.Get(times[-1])).reshape(-1, 3, 2)
+    tris = np.array(mesh.GetFaceVertexIndicesAttr().Get(times[-1])).reshape(-1, 3)
+    assert len(last) == len(tris) == len(sim.surface_triangles())
+    side = sim.state.face_side.numpy()[0]
+    uv = declared_face_uv(lat)[side != 0]
+    flip = side[side != 0] < 0
+    uv[flip] = uv[flip][:, [0, 2, 1]]
+    np.testing.assert_allclose(last, uv, atol=1e-6)

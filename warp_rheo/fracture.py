@@ -15,7 +15,7 @@ from .launch import launch
 
 __all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "initial_fracture_state",
            "cutting_struct", "fracture_launches", "active_surface", "components", "contact_surface",
-           "contact_sizes", "cut_face_uv", "surface_topology_arrays"]
+           "contact_sizes", "cut_face_uv", "declared_face_uv", "surface_topology_arrays"]
 
 # the faces of a tet (a, b, c, d), each with its opposite vertex (MODEL.md's order)
 _TET_FACES = (((1, 2, 3), 0), ((0, 2, 3), 1), ((0, 1, 3), 2), ((0, 1, 2), 3))
@@ -254,6 +254,20 @@ def cut_face_uv(points: np.ndarray, faces: np.ndarray, point_object: np.ndarray 
     return uv
 
 
+def declared_face_uv(lat, tri_uv: np.ndarray | None = None) -> np.ndarray:
+    """[FF, 3, 2] the uv of every declared face at its corners: a boundary face its triangle's (permuted to the
+    face's corner order), a cut face the box projection of its rest corners (:func:`cut_face_uv`)."""
+    top = topology(lat)
+    faces, face_tri = top["faces"].astype(np.int64), top["face_tri"]
+    tri_uv = np.asarray(lat.tri_uv if tri_uv is None else tri_uv)
+    uv = cut_face_uv(lat.points, faces, getattr(lat, "point_object", None))
+    tris = np.asarray(lat.tris, np.int64)
+    b = np.flatnonzero(face_tri >= 0)
+    corner = np.argmax(tris[face_tri[b]][:, None, :] == faces[b][:, :, None], axis=2)  # [B, 3]: the tri's corner
+    uv[b] = np.take_along_axis(tri_uv[face_tri[b]], corner[:, :, None], axis=1)
+    return uv
+
+
 def surface_topology_arrays(lat, tri_uv: np.ndarray, tri_textured: np.ndarray, cut_textured: bool) -> dict:
     """The host arrays of the contacts' active surface (cached on the lattice per texture flags): the declared faces,
     their uv (a boundary face its triangle's, permuted to the face's corner order; a cut face the box projection),
@@ -264,11 +278,7 @@ def surface_topology_arrays(lat, tri_uv: np.ndarray, tri_textured: np.ndarray, c
     faces, face_tri = top["faces"].astype(np.int64), top["face_tri"]
     FF, N, E = len(faces), lat.point_count, len(lat.edges)
     boundary = face_tri >= 0
-    uv = cut_face_uv(lat.points, faces, getattr(lat, "point_object", None))
-    tris = np.asarray(lat.tris, np.int64)
-    for f in np.flatnonzero(boundary):  # the triangle's corner uv, in the face's corner order
-        tri = tris[face_tri[f]]
-        uv[f] = tri_uv[face_tri[f]][[int(np.flatnonzero(tri == v)[0]) for v in faces[f]]]
+    uv = declared_face_uv(lat, tri_uv)
     textured = np.where(boundary, np.asarray(tri_textured)[np.maximum(face_tri, 0)], 2 if cut_textured else 0)
     # the faces of each point and each edge
     pf_keys = faces.ravel()

@@ -234,9 +234,10 @@ def _stage_spec(sim, path: Path, every: int, world: int, split: bool) -> dict:
             "lattice": {"edges": lat.edges, "tris": lat.tris, "tets": lat.tets, "tri_uv": lat.tri_uv,
                         "tri_face": lat.tri_face}}
     if sim.model.features.fracture:  # every tet face, for the surface of the active tets (docs/cutting.md)
-        from .fracture import topology
+        from .fracture import declared_face_uv, topology
 
         spec["lattice"]["faces"] = topology(lat)["faces"]
+        spec["lattice"]["face_uv"] = declared_face_uv(lat)  # the uv of each, time-sampled with the topology
     return spec
 
 
@@ -690,6 +691,10 @@ class _StageWriter:
         layer.SetTimeSample(paths["faceVertexIndices"], t, Vt.IntArray.FromNumpy(tris.ravel()))
         layer.SetTimeSample(paths["tetVertexIndices"], t, Vt.Vec4iArray.FromNumpy(tets.reshape(-1, 4)))
         layer.SetTimeSample(paths["surfaceFaceVertexIndices"], t, Vt.Vec3iArray.FromNumpy(tris.reshape(-1, 3)))
+        if "st" in paths:  # the faces' uv, face-varying in the order of faceVertexIndices (docs/cutting.md §5)
+            uv = self.spec["lattice"]["face_uv"][on].astype(np.float32)
+            uv[flip] = uv[flip][:, [0, 2, 1]]
+            layer.SetTimeSample(paths["st"], t, Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(uv.reshape(-1, 2))))
 
     def finish(self, run: dict) -> None:
         """displayColor (it needs the run's largest deformation), the run record, the time range; write the files."""
@@ -855,8 +860,8 @@ def _author_object(stage, lattice: dict, scene: Scene, looks: dict) -> dict:
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)  # MODEL.md winds the surface outwards
     mesh.CreateDoubleSidedAttr(False)
     api = UsdGeom.PrimvarsAPI(mesh)
-    if not fracture:  # per-face data would not follow a changing topology: a cut object is plain
-        st = api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st = api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    if not fracture:
         st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(lattice["tri_uv"].reshape(-1, 2), np.float32)))
     textured = _textured_faces(scene, lattice["tri_face"])
     binding = UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim())
@@ -893,7 +898,7 @@ def _author_object(stage, lattice: dict, scene: Scene, looks: dict) -> dict:
     sampled.update(volume_points=vol.CreatePointsAttr(), volume_extent=vol.CreateExtentAttr())
     if fracture:
         sampled.update(faceVertexCounts=counts, faceVertexIndices=indices, tetVertexIndices=tet_indices,
-                       surfaceFaceVertexIndices=surface_indices)
+                       surfaceFaceVertexIndices=surface_indices, st=st.GetAttr())
     return sampled
 
 
