@@ -335,32 +335,44 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         return p
 
     @wp.func(inline=True)
-    def one_contact_active(w: int, p: vec3, c: vec3, end_a: vec3, end_b: vec3, t: int, radius: scalar,
-                           world: R.WorldParams, surface: R.Surface, obj: R.ObjectState):
+    def coincides_active(w: int, p: vec3, c: vec3, end_a: vec3, end_b: vec3, o: int, radius: scalar,
+                         world: R.WorldParams, surface: R.Surface, obj: R.ObjectState):
+        """Active face o has a face contact whose plane point is c (within the tolerance)."""
+        y0, y1, y2 = cut.points(surface, obj, w, o)
+        tex_o = surface.tri_textured[o] != 0
+        hs = world.height_scale
+        no = world.normal_on
+        cut_o = False
+        if wp.static(textured):
+            cut_o = surface.tri_textured[o] == 2
+            if cut_o:
+                hs = surface.cut_height_scale
+                no = surface.cut_normal_on
+        p_o = p
+        if wp.static(capsules):
+            p_o = capsule_face_point_active(end_a, end_b, w, o, y0, y1, y2, tex_o, radius, hs, no, surface)
+        u0, u1, u2 = cut.uvs(surface, w, o)
+        ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(p_o, y0, y1, y2, u0, u1, u2, tex_o, hs,
+                                                            cut.maps_height(surface, cut_o))
+        return ok_o and wp.length(c_o - c) <= scalar(coincide_tol)
+
+    @wp.func(inline=True)
+    def one_contact_active(w: int, p: vec3, c: vec3, end_a: vec3, end_b: vec3, t: int, i0: int, i1: int, i2: int,
+                           radius: scalar, world: R.WorldParams, surface: R.Surface, obj: R.ObjectState):
         """The coincidence rule on the active surface: False where an active lower-index face sharing a point with
-        face t has a face contact whose plane point is c (within the tolerance): one contact, the lower index's."""
+        face t (corners i0, i1, i2; the faces around each from the points' CSR, a face sharing an edge met twice) has
+        a face contact whose plane point is c (within the tolerance): one contact, the lower index's."""
         unique = bool(True)  # noqa: UP018 (a Warp loop variable needs its type)
-        for k in range(surface.tri_nbr_offsets[t], surface.tri_nbr_offsets[t + 1]):
-            o = surface.tri_nbr[k]
-            if surface.face_side[w, o] != 0 and unique:
-                y0, y1, y2 = cut.points(surface, obj, w, o)
-                tex_o = surface.tri_textured[o] != 0
-                hs = world.height_scale
-                no = world.normal_on
-                cut_o = False
-                if wp.static(textured):
-                    cut_o = surface.tri_textured[o] == 2
-                    if cut_o:
-                        hs = surface.cut_height_scale
-                        no = surface.cut_normal_on
-                p_o = p
-                if wp.static(capsules):
-                    p_o = capsule_face_point_active(end_a, end_b, w, o, y0, y1, y2, tex_o, radius, hs, no, surface)
-                u0, u1, u2 = cut.uvs(surface, w, o)
-                ok_o, c_o, b_o, n_o, uv_o, delta_o = face_candidate(p_o, y0, y1, y2, u0, u1, u2, tex_o, hs,
-                                                                    cut.maps_height(surface, cut_o))
-                if ok_o and wp.length(c_o - c) <= scalar(coincide_tol):
-                    unique = False
+        for corner in range(3):
+            v = i0
+            if corner == 1:
+                v = i1
+            if corner == 2:
+                v = i2
+            for k in range(surface.svert_offsets[v], surface.svert_offsets[v + 1]):
+                o = surface.svert_tris[k]
+                if o < t and unique and surface.face_side[w, o] != 0:
+                    unique = not coincides_active(w, p, c, end_a, end_b, o, radius, world, surface, obj)
         return unique
 
     @wp.func(inline=True)
@@ -428,7 +440,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
                                                     cut.maps_height(surface, cut_tex))
             if not ok:
                 return
-            if not one_contact_active(w, p, c, end_a, end_b, t, radius, world, surface, obj):
+            if not one_contact_active(w, p, c, end_a, end_b, t, i0, i1, i2, radius, world, surface, obj):
                 return
         else:
             uv0 = surface.tri_uv[t, 0]

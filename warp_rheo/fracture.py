@@ -271,9 +271,9 @@ def declared_face_uv(lat, tri_uv: np.ndarray | None = None) -> np.ndarray:
 def surface_topology_arrays(lat, tri_uv: np.ndarray, tri_textured: np.ndarray, cut_textured: bool) -> dict:
     """The host arrays of the contacts' active surface (cached on the lattice per texture flags): the declared faces,
     their uv (a boundary face its triangle's, permuted to the face's corner order; a cut face the box projection),
-    tri_textured (a boundary face its triangle's; a cut face 2 with the cut texture, else 0), the lower-index
-    faces sharing a point (tri_nbr), the lattice edge of each face side (tri_sedge), and the faces of each lattice
-    edge and of each point (CSR, increasing)."""
+    tri_textured (a boundary face its triangle's; a cut face 2 with the cut texture, else 0), the lattice edge of
+    each face side (tri_sedge), and the faces of each lattice edge and of each point (CSR, increasing: the face
+    contact's coincidence rule walks its corners' faces, no list of neighbours per face)."""
     top = topology(lat)
     faces, face_tri = top["faces"].astype(np.int64), top["face_tri"]
     FF, N, E = len(faces), lat.point_count, len(lat.edges)
@@ -295,23 +295,9 @@ def surface_topology_arrays(lat, tri_uv: np.ndarray, tri_textured: np.ndarray, c
         assert np.all(ekey[pos] == key), "a tet face side missing from the edge list"
         tri_sedge[:, k] = pos
     edge_face_offsets, edge_faces = _csr(tri_sedge.ravel(), np.repeat(np.arange(FF), 3), E)
-    # the lower-index faces sharing a point with each face (the coincidence rule of the face contact)
-    starts, counts = svert_offsets[:-1].astype(np.int64), np.diff(svert_offsets).astype(np.int64)
-    nbr_a, nbr_b = [], []
-    for v in range(N):
-        ring = svert_tris[starts[v]:starts[v] + counts[v]].astype(np.int64)
-        if len(ring) > 1:
-            aa, bb = np.meshgrid(ring, ring, indexing="ij")
-            keep = bb < aa
-            nbr_a.append(aa[keep])
-            nbr_b.append(bb[keep])
-    pairs = np.unique(np.stack([np.concatenate(nbr_a), np.concatenate(nbr_b)], 1), axis=0) if nbr_a else \
-        np.zeros((0, 2), np.int64)
-    tri_nbr_offsets, tri_nbr = _csr(pairs[:, 0], pairs[:, 1], FF)
     return {"faces": faces.astype(np.int32), "tri_uv": uv, "tri_textured": textured.astype(np.int32),
             "svert_offsets": svert_offsets, "svert_tris": svert_tris, "tri_sedge": tri_sedge.astype(np.int32),
-            "edge_face_offsets": edge_face_offsets, "edge_faces": edge_faces, "tri_nbr_offsets": tri_nbr_offsets,
-            "tri_nbr": tri_nbr}
+            "edge_face_offsets": edge_face_offsets, "edge_faces": edge_faces}
 
 
 def contact_sizes(model) -> tuple[int, int, int]:
@@ -360,8 +346,8 @@ def contact_arrays(model) -> dict:
     cache = {
         "face_indices": arr(host["faces"], wp.int32), "tri_uv": arr(host["tri_uv"].astype(np_sc), vec2),
         "tri_textured": arr(host["tri_textured"], wp.int32),
-        "tri_nbr_offsets": arr(host["tri_nbr_offsets"], wp.int32),
-        "tri_nbr": arr(host["tri_nbr"] if len(host["tri_nbr"]) else np.zeros(1, np.int32), wp.int32),
+        "tri_nbr_offsets": arr(np.zeros(len(host["faces"]) + 1, np.int32), wp.int32),  # unused (the points' CSR)
+        "tri_nbr": arr(np.zeros(1, np.int32), wp.int32),
         "sedge": arr(np.asarray(lat.edges, np.int32), wp.int32),
         "sedge_tris": arr(np.zeros((1, 2), np.int32), wp.int32),
         "tri_sedge": arr(host["tri_sedge"], wp.int32), "svert": arr(np.arange(N, dtype=np.int32), wp.int32),
