@@ -130,6 +130,18 @@ def test_sphere_in_a_notch_matches_the_float64_reference(device, step_path):
     np.testing.assert_array_equal(sim.state.tet_active.numpy()[0].astype(bool), r["tet_active"])
 
 
+def test_gpu_layout_on_the_cpu_matches_the_float64_reference():
+    """The contacts' parallel layout (a thread a (sphere, face / edge / point), the GPU's) run on the CPU, on the
+    fused path: the notch run = the float64 reference as the serial layout."""
+    r, _ = reference_run()
+    sim = wr.Simulator(wr.load_scene(scene_file()), device="cpu", path="fused")
+    sim.serial = False
+    assert any(ln.name == "break_tets" for ln in sim.launches())
+    sim.step(STEPS)
+    np.testing.assert_allclose(sim.sphere_state()[0], r["sphere"][-1, :3], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_capsule_in_a_notch_matches_the_float64_reference(device):
     r, _ = reference_run(CAPSULE)
