@@ -235,7 +235,8 @@ def face_contact_kernel(features, *, watchdog: bool):
     """The face-contact kernel of a feature set: one thread per (world, sphere, surface triangle)."""
     bary_tol, coincide_tol = contact_tolerances(features.scalar)
     return _face_contact_kernel(features.scalar, features.textured, bary_tol, coincide_tol, watchdog,
-                                features.hunt_crossley, features.nearest, features.capsules, features.fracture)
+                                features.hunt_crossley, features.nearest, features.capsules, features.fracture,
+                                features.fracture and features.cut_textured)
 
 
 def feature_contact_kernels(features, *, watchdog: bool):
@@ -248,7 +249,7 @@ def feature_contact_kernels(features, *, watchdog: bool):
 @functools.cache
 def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: float, watchdog: bool,
                          hunt_crossley: bool = False, nearest: bool = False, capsules: bool = False,
-                         fracture: bool = False):
+                         fracture: bool = False, cut_textured: bool = False):
     """Build the face-contact kernel; ``textured`` compiles the height/normal-map lookups in, ``hunt_crossley``
     the damping ramp of docs/model.md §5.8, ``nearest`` the inside gate of textured_contact = "nearest"
     (docs/model.md §5.7: a textured face contact from behind its plane needs the centre inside)."""
@@ -264,7 +265,9 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
     capsule = capsule_funcs(scalar, coincide_tol)
     deepest_over_face, clip_over_face = capsule.deepest_over_face, capsule.clip_over_face
     capsule_ends = capsule_ends_func(scalar)
-    cut = active_funcs(scalar) if fracture else None  # the active surface (docs/cutting.md §4)
+    # the active surface (docs/cutting.md §4); cut_textured: the cut faces' own maps (else never picked: no registers
+    # spent on choosing between two images)
+    cut = active_funcs(scalar, cut_textured) if fracture else None
 
     @wp.func(inline=True)
     def textured_phi(p: vec3, x0: vec3, x1: vec3, x2: vec3, uv0: vec2, uv1: vec2, uv2: vec2, radius: scalar,
@@ -343,7 +346,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         hs = world.height_scale
         no = world.normal_on
         cut_o = False
-        if wp.static(textured):
+        if wp.static(cut_textured):
             cut_o = surface.tri_textured[o] == 2
             if cut_o:
                 hs = surface.cut_height_scale
@@ -401,7 +404,7 @@ def _face_contact_kernel(scalar, textured: bool, bary_tol: float, coincide_tol: 
         if wp.static(fracture):
             normal_on = world.normal_on
             cut_tex = False
-            if wp.static(textured):  # a cut face with the cut texture: its own maps and scale
+            if wp.static(cut_textured):  # a cut face with the cut texture: its own maps and scale
                 cut_tex = surface.tri_textured[t] == 2
                 if cut_tex:
                     height_scale = surface.cut_height_scale

@@ -18,8 +18,9 @@ from .roles import roles
 
 
 @functools.cache
-def active_funcs(scalar):
-    """The device functions of the active surface of one scalar type (a namespace)."""
+def active_funcs(scalar, cut_textured: bool = False):
+    """The device functions of the active surface of one scalar type (a namespace); ``cut_textured``: the cut
+    faces carry their own maps (``maps_height``, ``maps_normal`` pick them; else they give the object's)."""
     from types import SimpleNamespace
 
     vec2, vec3 = types(scalar)
@@ -125,15 +126,17 @@ def active_funcs(scalar):
     def maps_height(surface: R.Surface, cut: bool):
         """The height map of a face: the cut faces' (tri_textured 2) or the object's."""
         m = surface.height_map
-        if cut:
-            m = surface.cut_height_map
+        if wp.static(cut_textured):
+            if cut:
+                m = surface.cut_height_map
         return m
 
     @wp.func(inline=True)
     def maps_normal(surface: R.Surface, cut: bool):
         m = surface.normal_map
-        if cut:
-            m = surface.cut_normal_map
+        if wp.static(cut_textured):
+            if cut:
+                m = surface.cut_normal_map
         return m
 
     return SimpleNamespace(corners=corners, uvs=uvs, points=points, edge_pair=edge_pair, edge_region=edge_region,

@@ -48,6 +48,8 @@ class Features:
     substeps: int = 1
     fracture: bool = False  # edges break ([fracture] limits or a [blade] cut): the edge, area and volume
     #                         kernels skip gone elements, a fracture pass runs at each step's start (docs/cutting.md)
+    cut_textured: bool = False  # with fracture, the cut faces carry a texture of their own (fracture.cut_height_map
+    #                             or cut_normal_map): the face contact picks their maps (docs/cutting.md §4)
     feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
     damping_model: str = DAMPING_MODELS[0]  # penalty damping of the sphere, pointer and floor contacts
     textured_contact: str = TEXTURED_CONTACTS[0]  # the textured contact rule (docs/model.md §5.7)

@@ -333,7 +333,7 @@ def contact_arrays(model) -> dict:
     vec2, vec3 = types(sc)
     np_sc = np.float64 if sc == wp.float64 else np.float32
     host = surface_topology_arrays(lat, np.asarray(lat.tri_uv), model.tri_textured.numpy(),
-                                   cut_textured(model.scene) and model.features.textured)
+                                   model.features.cut_textured)
     top = topology(lat)
     po = getattr(lat, "point_object", None)
     tet_object = getattr(lat, "tet_object", None)

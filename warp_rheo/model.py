@@ -539,6 +539,7 @@ def features_of(scenes: list[Scene]) -> Features:
         damping_model=s.contact.damping_model,
         textured_contact=s.contact.textured_contact,
         fracture=_fracture_on(s),
+        cut_textured=spheres > 0 and _cut_textured(s),
     )
 
 
