@@ -136,8 +136,8 @@ def roles(scalar) -> SimpleNamespace:
         height_map: wp.array2d(dtype=scalar)  # [H, W] raw 0..255
         normal_map: wp.array2d(dtype=vec3)  # [H, W] raw RGB 0..255
         # the active surface (Features.fracture, docs/cutting.md §4; unset without): the contacts take every
-        # declared tet face (tri_uv, tri_textured, tri_nbr, tri_sedge over them, tri_textured 2 on a cut face with
-        # the cut texture), every lattice edge (sedge) and every point (svert, its CSR of declared faces)
+        # declared tet face (tri_uv, tri_textured, tri_sedge over them, tri_textured 2 on a cut face with the cut
+        # texture; tri_nbr unused), every lattice edge (sedge) and every point (svert, its CSR of declared faces)
         face_indices: wp.array2d(dtype=wp.int32)  # [FF, 3] the declared tet faces, wound outward of their first tet
         face_side: wp.array2d(dtype=wp.int32)  # [W, FF] State.face_side: 1 as declared, -1 reversed, 0 off
         edge_face_offsets: wp.array(dtype=wp.int32)  # [E + 1] CSR of the declared faces of each lattice edge
