@@ -171,7 +171,7 @@ def roles(scalar) -> SimpleNamespace:
         face_tets: wp.array2d(dtype=wp.int32)  # [FF, 2] the one or two tets of each tet face (-1: none)
         face_tri: wp.array(dtype=wp.int32)  # [FF] the boundary surface triangle of each tet face (-1: interior)
         face_side: wp.array2d(dtype=wp.int32)  # [W, FF] 1: on the active surface, wound as declared; -1: reversed
-        blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses
+        blade_mode: wp.array(dtype=wp.int32)  # [1] 0: no blade, 1: scripted ([blade]), 2: set_blade poses, 3: keyed
         blade_set: wp.array2d(dtype=vec3)  # [W, 2] the pose set_blade gave (a, b) [m]
         blade_last: wp.array2d(dtype=vec3)  # [W, 2] the pose at the start of the current step [m]
         blade_used: wp.array2d(dtype=vec3)  # [W, 2] the pose at its end (the next step's blade_last) [m]
@@ -181,6 +181,8 @@ def roles(scalar) -> SimpleNamespace:
         blade_start: scalar  # [s] the blade moves from here ...
         blade_stop: scalar  # [s] ... to here (stop <= start: for ever)
         step_dt: scalar  # [s] one step (all substeps)
+        blade_keys: wp.array2d(dtype=scalar)  # [K, 7] a keyed blade's (t, a, b) rows [s, m] (blade_mode 3; else [1, 7])
+        cut_energy: wp.array2d(dtype=scalar)  # [W, 2] energy of the elements cut in step n, in slot n % 2 [J]
 
     @wp.struct
     class Bodies:
@@ -247,6 +249,15 @@ def roles(scalar) -> SimpleNamespace:
         rest: wp.array2d(dtype=scalar)  # [G, REST_COUNT] rest constant of each element class
         cell_forces: wp.array3d(dtype=vec3)  # [W, 4, nz ny 2 row_width] a column's forces on its layer-z corners
         segment_forces: wp.array3d(dtype=vec3)  # [W, 4, segments ny 2 row_width] on a segment's top layer
+        # a cell-masked lattice (a mesh object; unset for the box): kernels/lattice.py mask_tables
+        grid_point: wp.array(dtype=wp.int32)  # [nx ny nz] compact point of each grid point, -1 absent
+        point_grid: wp.array(dtype=wp.int32)  # [N] grid point of each point
+        segments: wp.array(dtype=wp.int32)  # [A] the active column segments, (k ny + y) nx + x
+        columns: wp.array2d(dtype=wp.int32)  # [2, nx ny] each column's first owner cell and one past its last
+        cell_table: wp.array2d(dtype=wp.int32)  # [8, segment A] each cell slot: edge ids, active cell, regular
+        edge_rest: wp.array2d(dtype=scalar)  # [G, E] Rest.edge_rest_voigt_length
+        tet_rest_volume: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_volume
+        tet_rest_grad: wp.array2d(dtype=scalar)  # [G, T] Rest.tet_rest_grad
 
     @wp.struct
     class RkState:
@@ -271,11 +282,14 @@ def roles(scalar) -> SimpleNamespace:
 
 
 # fields a role struct may leave unset (null): those only a feature's kernels read (Features.fracture: the active
-# flags and limits; Features.materials: the per-object materials and the elements' objects)
+# flags and limits; Features.materials: the per-object materials and the elements' objects; the Grid of the box
+# lattice: the cell-masked lattice's tables)
 OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
                    "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object"),
                    "Surface": ("face_indices", "face_side", "edge_face_offsets", "edge_faces", "cut_height_map",
-                               "cut_normal_map", "cut_height_scale", "cut_normal_on")}
+                               "cut_normal_map", "cut_height_scale", "cut_normal_on"),
+                   "Grid": ("grid_point", "point_grid", "segments", "columns", "cell_table", "edge_rest",
+                            "tet_rest_volume", "tet_rest_grad")}
 
 
 def fill(struct, **fields):

@@ -411,6 +411,33 @@ def sample_bilinear(img, u, v):
     return top * (1.0 - fi) + bottom * fi
 
 
+
+class FaceImages:
+    """One image per face: ``images[tri_image[f]]`` for face f (objects with their own texture images)."""
+
+    def __init__(self, images, tri_image):
+        self.images = list(images)
+        self.tri_image = np.asarray(tri_image, dtype=np.int64)
+
+
+def sample_face(img, f, u, v):
+    """:func:`sample_bilinear` of face f's image (f an index, or an index array matching u and v)."""
+    if not isinstance(img, FaceImages):
+        return sample_bilinear(img, u, v)
+    f = np.asarray(f)
+    if f.ndim == 0:
+        return sample_bilinear(img.images[img.tri_image[f]], u, v)
+    u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    which = img.tri_image[f]
+    out = None
+    for k in np.unique(which):
+        sel = which == k
+        val = sample_bilinear(img.images[k], u[sel], v[sel])
+        if out is None:
+            out = np.empty(u.shape + val.shape[1:])
+        out[sel] = val
+    return out
+
 def decode_normal(rgb):
     """Tangent-space normal from (bilinearly filtered) raw RGB: normalize((rgb - 128) / 127)."""
     return _unit((np.asarray(rgb, dtype=np.float64) - 128.0) / 127.0)
@@ -649,7 +676,8 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
     if use_h:
         sel = inside & tri_textured & ~cut_mask
         if sel.any():
-            delta[sel] = h_max * (255.0 - sample_bilinear(height_img, uv_c[sel, 0], uv_c[sel, 1])) / 255.0
+            delta[sel] = h_max * (255.0 - sample_face(height_img, np.flatnonzero(sel), uv_c[sel, 0],
+                                                         uv_c[sel, 1])) / 255.0
     for f in np.flatnonzero(inside & tri_textured & cut_mask):
         img, _, hm = images(f)
         if img is not None and hm > 0.0:
@@ -701,7 +729,7 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
 
     def mapped_normal(f, uv, base):
         """Normal-mapped contact normal at uv in triangle f's tangent frame, orthonormalised against base."""
-        nt = decode_normal(sample_bilinear(images(f)[1], uv[0], uv[1]))
+        nt = decode_normal(sample_face(images(f)[1], f, uv[0], uv[1]))  # a cut face's image: one plain image
         tangent, bitangent = tangent_frame(p0[f], p1[f], p2[f], tri_uv[f], base)
         nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * base
         return nc / np.linalg.norm(nc)
@@ -754,7 +782,7 @@ def sphere_contact(x, v, lattice, p, u, radius, k_contact, c_contact, tri_textur
             else:
                 base, s = pnormal / np.linalg.norm(pnormal), 0.0
             uv = w_all[first] @ tri_uv[first]
-            d_low = h_max * (255.0 - float(sample_bilinear(height_img, uv[0], uv[1]))) / 255.0 if use_h else 0.0
+            d_low = h_max * (255.0 - float(sample_face(height_img, first, uv[0], uv[1]))) / 255.0 if use_h else 0.0
             if s + d_low <= 0.0 or (s < 0.0 and not centre_inside):
                 continue  # behind the lowered surface, or behind the surface but outside the object
             nc = mapped_normal(first, uv, base) if use_n else base
@@ -881,7 +909,7 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     def contact_normal(f, n, uv):
         if not (tri_textured[f] and images(f)[1] is not None):
             return n
-        nt = decode_normal(sample_bilinear(images(f)[1], uv[0], uv[1]))
+        nt = decode_normal(sample_face(images(f)[1], f, uv[0], uv[1]))  # a cut face's image: one plain image
         tangent, bitangent = tangent_frame(*x[tris[f]], tri_uv[f], n)
         nc = nt[0] * tangent + nt[1] * bitangent + nt[2] * n
         return nc / np.linalg.norm(nc)
@@ -911,8 +939,8 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         uv = bary @ tri_uv[f]
         delta = 0.0
         img, _, hm = images(f)
-        if img is not None and inside and tri_textured[f] and hm > 0.0:
-            delta = hm * (255.0 - float(sample_bilinear(img, uv[0], uv[1]))) / 255.0
+        if img is not None and inside and tri_textured[f]:
+            delta = hm * (255.0 - float(sample_face(img, f, uv[0], uv[1]))) / 255.0
         return p, n, dist, c, bary, inside and dist + delta > 0.0, uv, delta
 
     # pruning only: a feature within the radius of the segment has a corner within the radius plus the longest
@@ -1066,6 +1094,8 @@ SCENE_DEFAULTS = {
     "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
               "start": 0.0, "stop": 0.0},
 }
+SCENE_DEFAULTS["blade"]["keys"] = []  # a keyed blade (docs/cutting.md §1)
+SCENE_DEFAULTS["haptic"] = {"tool": "pointer", "cut_window": 0.01}  # haptic cutting (docs/haptics.md)
 
 
 def segment_crosses_triangle(p, q, a, b, c):
@@ -1085,7 +1115,21 @@ def segment_crosses_triangle(p, q, a, b, c):
 
 
 def blade_at(blade, t):
-    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped)."""
+    """The scripted blade's ends (a, b) at time t: a + v clamp(t - start, 0, stop - start) (no stop: unclamped).
+    A keyed blade (``keys``: rows t, ax, ay, az, bx, by, bz): the first key's pose before it, the last's after it,
+    linear in between."""
+    keys = blade.get("keys") or []
+    if len(keys):
+        k = np.asarray(keys, dtype=np.float64)
+        if t <= k[0, 0]:
+            row = k[0, 1:]
+        elif t >= k[-1, 0]:
+            row = k[-1, 1:]
+        else:
+            j = int(np.nonzero(k[:, 0] <= t)[0][-1])
+            s = (t - k[j, 0]) / (k[j + 1, 0] - k[j, 0])
+            row = k[j, 1:] + s * (k[j + 1, 1:] - k[j, 1:])
+        return row[:3].copy(), row[3:].copy()
     tau = max(t - float(blade["start"]), 0.0)
     if float(blade["stop"]) > float(blade["start"]):
         tau = min(tau, float(blade["stop"]) - float(blade["start"]))
@@ -1093,10 +1137,39 @@ def blade_at(blade, t):
     return np.asarray(blade["a"], dtype=np.float64) + v * tau, np.asarray(blade["b"], dtype=np.float64) + v * tau
 
 
-def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None):
+def cut_energy_context(x, tets, tris, rest_len, rest_vol, rest_area, material):
+    """What :func:`cut_energy` needs of an object at rest ``x`` (one material): its rest lengths, volumes, areas and
+    their mean rest gradients, the tet of each surface triangle, and ``log``, the energy of each step's cut."""
+    face_tet = {tuple(sorted(int(t[k]) for k in face)): n for n, t in enumerate(tets) for face, _ in _TET_FACES}
+    return {"rest_len": rest_len, "rest_vol": rest_vol, "rest_area": rest_area, "tets": tets, "tris": tris,
+            "g0_vol": rest_gradient_scale_volume(x, tets), "g0_area": rest_gradient_scale_area(x, tris),
+            "tri_tet": np.array([face_tet[tuple(sorted(int(v) for v in tri))] for tri in tris], dtype=np.int64),
+            "kv": float(material["kv"]), "k_area": float(material["k_area"]),
+            "k_volume": float(material["k_volume"]), "log": []}
+
+
+def cut_energy(x, a, edges, cut, tets_gone, ctx):
+    """The energy of what a step cut (docs/cutting.md §7), in the state ``x``, ``a`` it was removed from: the Voigt
+    springs kv (a X - L)^2 / 2 of the edges the blade severed (``cut``), the volume terms
+    k_volume (V - V0)^2 / (2 |V0| g0) of the tets that went and the area terms k_area (A - A0)^2 / (2 |A0| g0) of
+    the surface triangles that went with them (``ctx``: :func:`cut_energy_context`)."""
+    length = _norm(x[edges[cut, 1]] - x[edges[cut, 0]])
+    e = 0.5 * ctx["kv"] * np.sum((a[cut] * length - ctx["rest_len"][cut]) ** 2)
+    v0, g0 = ctx["rest_vol"][tets_gone], ctx["g0_vol"][tets_gone]
+    e += 0.5 * ctx["k_volume"] * np.sum((tet_volumes(x, ctx["tets"][tets_gone]) - v0) ** 2 / (np.abs(v0) * g0))
+    tris_gone = tets_gone[ctx["tri_tet"]]
+    a0, g0 = ctx["rest_area"][tris_gone], ctx["g0_area"][tris_gone]
+    e += 0.5 * ctx["k_area"] * np.sum((tri_areas(x, ctx["tris"][tris_gone]) - a0) ** 2 / (np.abs(a0) * g0))
+    return float(e)
+
+
+def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fracture, blade_poses=None,
+                  energy=None):
     """One step's start of docs/cutting.md, in place: first a tet with an edge broken in an earlier step goes; then
     the edges reaching the strain or plastic limit, or crossing the blade's swept quad (``blade_poses``: (a0, b0,
-    a1, b1)), break (they act no more from this step; their tets go at the next step's start)."""
+    a1, b1)), break (they act no more from this step; their tets go at the next step's start). ``energy``
+    (:func:`cut_energy_context`): the energy of what this step cut is appended to its ``log``."""
+    tets_before = tet_on.copy()
     tet_on &= edge_on[tet_edge_ids].all(axis=1)
     length = _norm(x[edges[:, 1]] - x[edges[:, 0]])
     broken = np.zeros(len(edges), dtype=bool)
@@ -1104,12 +1177,15 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
         broken |= np.abs(length - rest_x0) >= float(fracture["max_strain"]) * rest_x0
     if fracture["enabled"] and float(fracture["max_plastic"]) > 0.0:
         broken |= np.abs((1.0 - a) * length - rest_d0) >= float(fracture["max_plastic"]) * rest_x0
+    cut = np.zeros(len(edges), dtype=bool)  # the blade's (an edge at its limit too counts: the kernels cut first)
     if blade_poses is not None:
         a0, b0, a1, b1 = blade_poses
-        for e in np.nonzero(edge_on & ~broken)[0]:
+        for e in np.nonzero(edge_on)[0]:
             p, q = x[edges[e, 0]], x[edges[e, 1]]
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
-                broken[e] = True
+                broken[e] = cut[e] = True
+    if energy is not None:
+        energy["log"].append(cut_energy(x, a, edges, cut, tets_before & ~tet_on, energy))
     edge_on &= ~broken
 
 
@@ -1198,6 +1274,38 @@ def _load_textures(scene, scene_path):
     return height, cv2.cvtColor(normal, cv2.COLOR_BGR2RGB)
 
 
+def _object_entries(scene_path) -> list[dict]:
+    with open(scene_path, "rb") as fh:
+        return list(tomllib.load(fh).get("objects", []))
+
+
+def _object_textures(scene, scene_path, entries, lat):
+    """FaceImages of each kind: a face reads its object's own image (the entry's ``texture`` table) or the
+    scene's."""
+    import cv2
+
+    base = Path(scene_path).resolve().parent
+    tex = scene["texture"]
+    tri_object = np.asarray(lat["tri_object"])
+    out = []
+    for key, flag in (("height_map", cv2.IMREAD_GRAYSCALE), ("normal_map", cv2.IMREAD_COLOR)):
+        images, cache = [], {}
+        for e in entries:
+            path = (e.get("texture") or {}).get(key) or tex[key]
+            if path is None:
+                images.append(None)
+                continue
+            path = str(base / path)
+            if path not in cache:
+                img = cv2.imread(path, flag)
+                if img is None:
+                    raise FileNotFoundError(path)
+                cache[path] = img if flag == cv2.IMREAD_GRAYSCALE else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            images.append(cache[path])
+        out.append(FaceImages(images, tri_object) if any(im is not None for im in images) else None)
+    return tuple(out)
+
+
 def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_step=None, lattice=None):
     """Run a scene in float64 with the semi-implicit Euler of MODEL.md section 6.
 
@@ -1275,7 +1383,14 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
         if unknown:
             raise ValueError(f"unknown texture faces {sorted(unknown)}")
         textured = np.isin(lat["tri_face"], list(tex["faces"]))
-        height_img, normal_img = textures if textures is not None else _load_textures(scene, scene_path)
+        entries = _object_entries(scene_path)
+        if entries and "tri_object" in lat:  # [[objects]]: each its own texture switch and, maybe, images
+            on = np.array([bool(e.get("textured", True)) for e in entries])
+            textured &= on[np.asarray(lat["tri_object"])]
+        if entries and any(e.get("texture") for e in entries):
+            height_img, normal_img = _object_textures(scene, scene_path, entries, lat)
+        else:
+            height_img, normal_img = textures if textures is not None else _load_textures(scene, scene_path)
 
     sphere_on = bool(sph["enabled"])
     ps = np.asarray(sph["position"], dtype=np.float64).copy()
@@ -1293,6 +1408,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     # fracture and cutting (docs/cutting.md): every element's on/off flag, its tet's edges, a triangle's tet
     fra, bla = scene["fracture"], scene["blade"]
     fracturing = bool(fra["enabled"] or bla["enabled"])
+    cut_ctx = cut_energy_context(x, tets, tris, rest_len, rest_vol, rest_area, mat) if fracturing else {"log": []}
     edge_on, tet_on = np.ones(len(edges), dtype=bool), np.ones(len(tets), dtype=bool)
     edge_id = {(int(min(i, j)), int(max(i, j))): k for k, (i, j) in enumerate(edges)}
     tet_edge_ids = np.array([[edge_id[(int(min(t[i], t[j])), int(max(t[i], t[j])))]
@@ -1327,9 +1443,10 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     for step in range(steps):
         if fracturing:
             poses = (*blade_at(bla, step * dt), *blade_at(bla, (step + 1) * dt)) if bla["enabled"] else None
-            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses)
+            fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, fra, poses, cut_ctx)
         tri_on = tet_on[tri_tet]
         contact_lat, contact_textured, contact_cut, manifold = lat, textured, None, False
+        contact_images = (height_img, normal_img)
         if active_contacts:
             act, ids, flip = active_surface(d_faces, d_face_tets, tet_on)
             uv_act = d_uv[ids].copy()
@@ -1341,6 +1458,9 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
             contact_textured, manifold = d_textured[ids], True
             if cut_tex is not None:
                 contact_cut = {**cut_tex, "mask": d_face_tri[ids] < 0}
+            # objects with their own images: each active face reads its object's (FaceImages by face)
+            contact_images = tuple(FaceImages(im.images, np.asarray(lat["tet_object"])[d_face_tets[ids, 0]])
+                                   if isinstance(im, FaceImages) else im for im in (height_img, normal_img))
         for _ in range(substeps):
             f = np.zeros_like(x)
             da = np.zeros(len(edges))
@@ -1365,14 +1485,14 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                     f += floor_friction(vel, fn, mu, m, h)
             if sphere_on and capsule:
                 fp, fsph, _ = capsule_contact(x, vel, contact_lat, ps - half, ps + half, us, radius, con["stiffness"],
-                                              con["damping"], contact_textured, height_img, normal_img,
+                                              con["damping"], contact_textured, *contact_images,
                                               float(tex["height_scale"]), bool(tex["use_height"]),
                                               bool(tex["use_normal"]), feature_test=con["feature_test"],
                                               contact_damping=damping_model, damping_depth=con["damping_depth"],
                                               manifold_edges=manifold, cut=contact_cut)
             elif sphere_on:
                 fp, fsph, _ = sphere_contact(x, vel, contact_lat, ps, us, radius, con["stiffness"], con["damping"],
-                                             contact_textured, height_img, normal_img, float(tex["height_scale"]),
+                                             contact_textured, *contact_images, float(tex["height_scale"]),
                                              bool(tex["use_height"]), bool(tex["use_normal"]),
                                              feature_test=con["feature_test"],
                                              textured_contact=con["textured_contact"],
@@ -1407,4 +1527,5 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                "masses": m, "tet_active": tet_on})
 
     return {"sphere": history, "points": x, "velocities": vel, "voigt_fraction": a, "lattice": lat,
-            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on}
+            "masses": m, "scene": scene, "edge_active": edge_on, "tet_active": tet_on,
+            "cut_energy": np.array(cut_ctx["log"])}

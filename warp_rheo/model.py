@@ -8,6 +8,7 @@ between worlds and [1, ...] (broadcast) when every world shares them. A single r
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,7 @@ from .builder import Lattice, build_lattice, row_edge_a0, surface_adjacency, wor
 from .kernels.common import NEAREST_NONE_D2, NEAREST_NONE_TRI, NO_FAILURE, types
 from .kernels.features import Features
 from .kernels.roles import SPHERE_PARAM_NAMES, WORLD_PARAM_NAMES, fill, roles
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, object_images
 
 __all__ = ["Model", "State", "Features", "build_model", "STRUCTURAL_KEYS"]
 
@@ -29,7 +30,7 @@ STRUCTURAL_KEYS = (
     "sphere.enabled", "pointer.enabled", "sphere.shape", "pointer.shape", "contact.feature_test",
     "contact.damping_model", "contact.textured_contact", "texture.faces", "object.mesh", "object.prim",
     "object.translate", "object.rotate", "object.scale", "object.cells", "object.snap_surface",
-    "texture.height_map", "texture.normal_map",
+    "texture.height_map", "texture.normal_map", "blade.keys",
     "fracture.enabled", "fracture.max_strain", "fracture.max_plastic", "blade.enabled", "blade.a", "blade.b",
     "blade.velocity", "blade.start", "blade.stop", "fracture.cut_height_map", "fracture.cut_normal_map",
     "fracture.cut_height_scale",
@@ -149,7 +150,8 @@ class Model:
     def lattice_rest_table(self) -> tuple[wp.array | None, str | None]:
         """(``lattice_rest`` [G, REST_COUNT], None): the rest constant of each element class of the box lattice
         (axis and diagonal edges, the 5 tets of an even and an odd cell) for the lattice path, in closed form
-        from each geometry row; or (None, the reason it does not apply).
+        from each geometry row; or (None, the reason it does not apply). A cell-masked lattice
+        (:attr:`lattice_masked`) passes with the nominal rows: its kernel reads the per-element rest arrays.
 
         The lattice path reads one constant per class instead of one per element, which is exact where every
         element's rest constant equals its class's: checked once here against the per-element arrays (float32
@@ -165,17 +167,26 @@ class Model:
             return None, "the scene has several objects ([[objects]])"
         if self.features.fracture:
             return None, "the scene has fracture or a blade (docs/cutting.md)"
-        mask = getattr(self.lattice, "cell_mask", None)
-        if mask is not None and not mask.all():
-            return None, "the object is not a box (a mesh object's cells: docs/shapes.md)"
         rows = np.array([cell_rest_constants(spacing, a0) for spacing, _, _, a0 in self.geometry_rows])
         assert rows.shape[1] == REST_COUNT
+        if self.lattice_masked:
+            # the masked cell kernel reads every element's own rest data (a snapped surface is not a regular
+            # lattice): the nominal rows are there for the Grid struct only
+            self._lattice_rest = wp.array(rows, dtype=self.scalar, device=self.device)
+            return self._lattice_rest, None
         dev = self._lattice_rest_deviation(rows)
         tol = 1e-12 if self.scalar == wp.float64 else 1e-4
         if dev > tol:
             return None, f"its rest state is not a uniform lattice (relative deviation {dev:.1e} > {tol:.0e})"
         self._lattice_rest = wp.array(rows, dtype=self.scalar, device=self.device)
         return self._lattice_rest, None
+
+    @property
+    def lattice_masked(self) -> bool:
+        """Whether the lattice path takes the cell-masked kernel: one mesh object whose cells do not fill its
+        bounding grid (docs/shapes.md; a box given as a mesh fills it and takes the box's kernel)."""
+        mask = getattr(self.lattice, "cell_mask", None)
+        return mask is not None and not mask.all() and getattr(self.lattice, "point_object", None) is None
 
     def _lattice_rest_deviation(self, rows: np.ndarray) -> float:
         """Largest relative difference of an element's rest constant from its class's (rows of lattice_rest)."""
@@ -238,10 +249,11 @@ class State:
     tet_active: wp.array  # [W, T] int32 1 while the tet's volume term acts
     face_side: wp.array  # [W, FF] int32 each tet face on the active surface: 1 wound as declared, -1 reversed, 0 off
     last_break: wp.array  # [W] int32 the step in which an edge last broke (-1: none yet)
-    blade_mode: wp.array  # [1] int32 0 no blade, 1 scripted, 2 set_blade
+    blade_mode: wp.array  # [1] int32 0 no blade, 1 scripted, 2 set_blade, 3 keyed
     blade_set: wp.array  # [W, 2] vec3 the pose set_blade gave [m]
     blade_last: wp.array  # [W, 2] vec3 the blade's pose at the start of the step [m]
     blade_used: wp.array  # [W, 2] vec3 its pose at the end of the last step [m]
+    cut_energy: wp.array  # [W, 2] the energy of the elements cut in step n, in slot n % 2 [J] (docs/cutting.md)
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)
@@ -328,13 +340,85 @@ def _stack(rows: list[np.ndarray]) -> np.ndarray:
     return np.stack(rows)
 
 
-def _load_images(tex, scalar):
+def _load_images(tex, scalar=None):
     from .textures import load_height_map, load_normal_map
 
     height = load_height_map(tex.height_map) if tex.use_height and tex.height_map else np.full((1, 1), 255, np.uint8)
     normal = (load_normal_map(tex.normal_map) if tex.use_normal and tex.normal_map
               else np.full((1, 1, 3), (128, 128, 255), np.uint8))
     return height.astype(np.float64), normal.astype(np.float64)
+
+
+def image_bands(scene: Scene) -> list[tuple]:
+    """The distinct (height map, normal map) pairs of the textured objects, in order: one band each in the
+    atlas of :func:`texture_atlas` (one pair: no atlas)."""
+    per_object = object_images(scene)
+    textured = [o.as_dict().get("textured", True) for o in scene.objects]
+    return list(dict.fromkeys(p for p, t in zip(per_object, textured) if t)) or [per_object[0]]
+
+
+def texture_atlas(scene: Scene, lat: Lattice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(height, normal, tri_uv) for the device: where the objects bring their own images, one atlas image of each
+    kind holding every distinct image pair as a band of rows, and each face's uv moved into its object's band.
+
+    The kernels then sample one image as before (docs/model.md §5.12). A band is its image with ``g`` rows above
+    and below repeating its edge rows, ``g`` chosen so that a band is the same fraction of both atlases
+    (``g_h / H_h = g_n / H_n``): one uv then addresses both, and a lookup anywhere in ``[0, 1]`` of the object's
+    uv reads only its own image, clamped to its edge texels exactly as the image alone would be. Every height
+    map must have one size and every normal map one size. Without images per object: the scene's images and uv,
+    unchanged."""
+    from .textures import TextureError, load_height_map, load_normal_map
+
+    per_object = object_images(scene)
+    textured = [o.as_dict().get("textured", True) for o in scene.objects]
+    pairs = image_bands(scene)
+    uv = lat.tri_uv.astype(np.float64)
+    loaders = (load_height_map, load_normal_map)
+    blank = (np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0)))
+    if len(pairs) == 1:
+        return (*(loaders[k](pairs[0][k]).astype(np.float64) if pairs[0][k] is not None else blank[k]
+                  for k in (0, 1)), uv)
+    # a map kind is on for every textured object or for none (scene.py checks each has its images)
+    images = [[loaders[k](p[k]) if p[k] is not None else None for k in (0, 1)] for p in pairs]
+    sizes = []
+    for k, what in ((0, "height"), (1, "normal")):
+        shapes = {im[k].shape[:2] for im in images if im[k] is not None}
+        if len(shapes) > 1:
+            listed = ", ".join(f"{w}x{h}" for h, w in sorted(shapes))
+            raise TextureError(f"the objects' {what} maps differ in size ({listed}): textures per object need one "
+                               "size of each kind")
+        sizes.append(shapes.pop()[0] if shapes else None)
+    rows = [h for h in sizes if h is not None]
+    d = math.gcd(*rows)
+    bands = len(pairs)
+
+    def atlas(k):
+        if sizes[k] is None:
+            return blank[k]
+        g = sizes[k] // d
+        out = []
+        for im in images:
+            out += [np.repeat(im[k][:1], g, 0), im[k], np.repeat(im[k][-1:], g, 0)]
+        return np.concatenate(out).astype(np.float64)
+
+    height, normal = atlas(0), atlas(1)
+    # band b's image starts at row b (H + 2 g) + g of (H + 2 g) bands rows: as fractions of the atlas, with
+    # g / H = 1 / d, the same in both
+    ref = rows[0]
+    g = ref // d
+    tri_object = getattr(lat, "tri_object", None)
+    tri_object = np.zeros(len(lat.tris), np.int64) if tri_object is None else np.asarray(tri_object)
+    band_of_object = np.array([pairs.index(p) if t else 0 for p, t in zip(per_object, textured)])
+    band = band_of_object[tri_object]
+    v = uv[..., 1]
+    outside = np.any((v < -1e-9) | (v > 1.0 + 1e-9), axis=1) & np.asarray(textured)[tri_object]
+    if outside.any():
+        bad = int(tri_object[np.flatnonzero(outside)[0]])
+        raise TextureError(f"objects[{bad}]: texture coordinates outside [0, 1] (textures per object need each "
+                           f"object's uv inside its image)")
+    top = (band[:, None] * (ref + 2 * g) + g + (1.0 - v) * ref) / (bands * (ref + 2 * g))
+    uv[..., 1] = 1.0 - top
+    return height, normal, uv
 
 
 def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar, device) -> dict:
@@ -653,7 +737,14 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     arr.update({k: rest[k] for k in ("edge_indices", "edge_rest_voigt_length", "tri_indices", "tri_rest_area",
                                      "tri_rest_grad", "tet_indices", "tet_rest_volume", "tet_rest_grad",
                                      "particle_inv_mass")})
-    put("tri_uv", lat.tri_uv.astype(np_scalar), vec2)
+    # the object's own texture (a scene's textured kernel may serve only the cut faces' texture, docs/cutting.md §4)
+    object_textured = feat.textured and any(_object_textured(x) for x in scenes)
+    if object_textured:
+        height, normal, tri_uv = texture_atlas(s0, lat)
+    else:
+        height, normal = np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0))
+        tri_uv = lat.tri_uv
+    put("tri_uv", tri_uv.astype(np_scalar), vec2)
     R = roles(scalar)
     world_rows = [_world_param_row(x) for x in scenes]
     wparams = _struct_rows(R.WorldParams, WORLD_PARAM_NAMES,
@@ -664,7 +755,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     tri_sedge, point_svert = _feature_maps(lat, surf)
     put("tri_sedge", tri_sedge, wp.int32)
     put("point_svert", point_svert, wp.int32)
-    faces = set(s0.texture.faces) if feat.textured and _object_textured(s0) else set()
+    faces = set(s0.texture.faces) if object_textured else set()
     from .builder import FACE_NAMES
 
     textured_ids = [i for i, name in enumerate(FACE_NAMES) if name in faces]
@@ -685,10 +776,6 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         table[name] = mat[..., j]
     put("material_params", table, R.MaterialParams)
     put("svert_object", objects[surf["svert"]] if objects is not None else np.zeros(1, np.int32), wp.int32)
-    if feat.textured and _object_textured(s0):
-        height, normal = _load_images(s0.texture, scalar)
-    else:
-        height, normal = np.full((1, 1), 255.0), np.full((1, 1, 3), (128.0, 128.0, 255.0))
     put("height_map", height.astype(np_scalar), scalar)
     put("normal_map", normal.astype(np_scalar), vec3)
 
@@ -740,7 +827,8 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),
         fail_kind=wp.zeros(W, dtype=wp.int32, device=device),
-        **{k: wp.array(v.astype(np_scalar) if v.dtype.kind == "f" else v, dtype=vec3 if v.dtype.kind == "f"
-                       else wp.int32, device=device) for k, v in _fracture_initial(scenes, lat).items()},
+        **{k: wp.array(v.astype(np_scalar) if v.dtype.kind == "f" else v, dtype=vec3 if v.ndim == 3 else
+                       (scalar if v.dtype.kind == "f" else wp.int32), device=device)
+           for k, v in _fracture_initial(scenes, lat).items()},
     )
     return model, state

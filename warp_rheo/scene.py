@@ -145,6 +145,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "velocity": Field("vec3", (0.0, 0.0, 0.0), doc="[m/s] (0 0 0: a blade moved by Simulator.set_blade)"),
         "start": Field("float", 0.0, "nonneg", doc="[s] the blade moves from this time ..."),
         "stop": Field("float", 0.0, "nonneg", doc="[s] ... to this one (0: never stops)"),
+        "keys": Field("keys", (), doc="[[t, ax, ay, az, bx, by, bz], ...] [s, m]: the blade's pose at increasing "
+                      "times, linear in between, held outside (instead of a, b, velocity, start, stop)"),
+    },
+    # a haptic device moving the blade (docs/haptics.md, "Cutting")
+    "haptic": {
+        "tool": Field("str", "pointer", choices=("pointer", "blade"),
+                      doc="what the device moves: the [pointer] proxy, or the [blade] (with a cutting force)"),
+        "cut_window": Field("float", 0.01, "positive",
+                            doc="[s] the cutting force is the energy cut over the blade's travel in this window"),
     },
 }
 
@@ -206,13 +215,9 @@ class Scene:
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Every value, defaults filled in, paths as strings: what USD stages and summaries record."""
-        def plain(table):
-            return {k: (str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v))
-                    for k, v in table.items()}
-
-        out = {name: plain(table) for name, table in self._values.items()}
+        out = {name: _plain_table(table) for name, table in self._values.items()}
         if self._objects is not None:
-            out["objects"] = [plain(t) for t in self._objects]
+            out["objects"] = [_plain_table(t) for t in self._objects]
         return out
 
     def flat(self) -> dict[str, Any]:
@@ -227,11 +232,29 @@ class Scene:
         return _validate(raw, self.path)
 
 
+def _plain(v):
+    """A value as TOML/JSON writes it: paths as strings, tuples as lists, tables (an object's own material or
+    images) value by value."""
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, tuple):
+        return list(v)
+    if isinstance(v, dict):
+        return _plain_table(v)
+    return v
+
+
+def _plain_table(table: dict) -> dict:
+    return {k: _plain(v) for k, v in table.items()}
+
+
 def plain_items(table: dict):
-    return [(k, str(v) if isinstance(v, Path) else (list(v) if isinstance(v, tuple) else v)) for k, v in table.items()]
+    return list(_plain_table(table).items())
 
 
-OBJECT_ENTRY_KEYS = ("textured", "material")  # keys an [[objects]] entry has beyond [object]'s
+OBJECT_ENTRY_KEYS = ("textured", "material", "texture")  # keys an [[objects]] entry has beyond [object]'s
+# the [texture] keys an [[objects]] entry may set for itself (its own images; the rest of [texture] is shared)
+OBJECT_TEXTURE_KEYS = ("height_map", "normal_map")
 # the [material] keys an [[objects]] entry may set for itself (the others fix the kernels: one for all objects)
 OBJECT_MATERIAL_KEYS = ("kv", "cv", "cd", "a0", "k_area", "k_volume")
 
@@ -248,6 +271,7 @@ def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] 
         table = dict(values["object"])
         table["textured"] = True
         table["material"] = {k: values["material"][k] for k in OBJECT_MATERIAL_KEYS}
+        table["texture"] = {k: None for k in OBJECT_TEXTURE_KEYS}  # None: the scene's [texture] image
         for key, value in entry.items():
             where = f"objects[{i}].{key}"
             if key == "textured":
@@ -265,6 +289,16 @@ def _validate_objects(raw: dict, values: dict, base: Path | None) -> list[dict] 
                     table["material"][mk] = _check_field(f"{where}.{mk}", SCHEMA["material"][mk], mv, base)
                 if table["material"]["kv"] == 0 and table["material"]["cv"] == 0:
                     raise SceneError(f"{where}.kv, {where}.cv: an edge needs kv > 0 or cv > 0")
+                continue
+            if key == "texture":
+                if not isinstance(value, dict):
+                    raise SceneError(f"{where}: expected a table of {', '.join(OBJECT_TEXTURE_KEYS)}")
+                for tk, tv in value.items():
+                    if tk not in OBJECT_TEXTURE_KEYS:
+                        raise SceneError(f"unknown scene key '{where}.{tk}' (an object's own images: "
+                                         f"{', '.join(OBJECT_TEXTURE_KEYS)}; the rest of [texture] is shared)")
+                    if tv is not None:  # (a stage's record of an entry writes the scene's as null)
+                        table["texture"][tk] = _check_field(f"{where}.{tk}", SCHEMA["texture"][tk], tv, base)
                 continue
             if key not in SCHEMA["object"]:
                 raise SceneError(f"unknown scene key '{where}' (keys of an [[objects]] entry: "
@@ -365,6 +399,8 @@ def _check_field(where: str, f: Field, value: Any, base: Path | None) -> Any:
         if min(v) <= 0:
             raise SceneError(f"{where}: must be positive, got {list(v)}")
         return v
+    if f.kind == "keys":
+        return _blade_keys(where, value)
     if f.kind == "faces":
         if isinstance(value, str):
             value = [value]
@@ -381,6 +417,26 @@ def _check_field(where: str, f: Field, value: Any, base: Path | None) -> Any:
             p = base / p
         return p.resolve()
     raise AssertionError(f.kind)
+
+
+def _blade_keys(where: str, value: Any) -> tuple:
+    """A keyed blade's rows (t, ax, ay, az, bx, by, bz): at least two, times strictly increasing, ends apart (an
+    empty list: no keys, the default)."""
+    if isinstance(value, list | tuple) and len(value) == 0:
+        return ()
+    if not isinstance(value, list | tuple) or len(value) < 2:
+        raise SceneError(f"{where}: expected a list of at least two [t, ax, ay, az, bx, by, bz], got {value!r}")
+    rows = []
+    for i, row in enumerate(value):
+        if not isinstance(row, list | tuple) or len(row) != 7:
+            raise SceneError(f"{where}[{i}]: expected [t, ax, ay, az, bx, by, bz] (7 numbers), got {row!r}")
+        r = tuple(_number(f"{where}[{i}][{k}]", x, False) for k, x in enumerate(row))
+        if r[1:4] == r[4:7]:
+            raise SceneError(f"{where}[{i}]: the blade's two ends must differ, got {list(r[1:4])} twice")
+        if rows and not r[0] > rows[-1][0]:
+            raise SceneError(f"{where}[{i}]: times must be strictly increasing, got {r[0]!r} after {rows[-1][0]!r}")
+        rows.append(r)
+    return tuple(rows)
 
 
 def _validate(raw: dict, path: Path | None) -> Scene:
@@ -403,22 +459,66 @@ def _validate(raw: dict, path: Path | None) -> Scene:
         for key, f in fields.items():
             table[key] = _check_field(f"{section}.{key}", f, given[key], base) if key in given else f.default
         values[section] = table
-    # textures given in a scene file default to enabled, as a user would expect
-    if "texture" in raw and "enabled" not in raw["texture"]:
-        values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"])
-    _cross_checks(values)
+    # textures given in a scene file default to enabled, as a user would expect (an object's own images too)
+    own_images = _objects_with_images(raw)
+    if "enabled" not in raw.get("texture", {}) and ("texture" in raw or own_images):
+        values["texture"]["enabled"] = bool(values["texture"]["height_map"] or values["texture"]["normal_map"]
+                                            or own_images)
+    _cross_checks(values, images_per_object=bool(own_images))
     objects = _validate_objects(raw, values, base)
+    if own_images:
+        _check_object_images(values["texture"], objects)
     if objects is None:  # (with [[objects]], [object] is only the entries' defaults)
         _check_object("object", values["object"], set())
     return Scene(values, path, raw, objects)
 
 
-def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
+def object_images(scene: Scene) -> list[tuple]:
+    """Each object's (height map, normal map) paths as its textured faces use them: its own
+    (``[[objects]] texture``) over the scene's ``[texture]`` ones, None for a map that is off."""
+    tex = scene.texture
+    out = []
+    for o in scene.objects:
+        own = o.as_dict().get("texture") or {}
+        out.append(tuple((own.get(k) or getattr(tex, k)) if getattr(tex, "use_" + k.split("_")[0]) else None
+                         for k in ("height_map", "normal_map")))
+    return out
+
+
+def _objects_with_images(raw: dict) -> list[int]:
+    """The [[objects]] entries that give their own texture images."""
+    entries = raw.get("objects")
+    if not isinstance(entries, list):
+        return []
+    return [i for i, e in enumerate(entries) if isinstance(e, dict) and isinstance(e.get("texture"), dict)
+            and any(e["texture"].get(k) is not None for k in OBJECT_TEXTURE_KEYS)]
+
+
+def _check_object_images(tex: dict, objects: list[dict]) -> None:
+    """Every textured object has the images the scene uses, its own or [texture]'s (docs/model.md §5.12)."""
+    if not tex["enabled"]:
+        return
+    for i, o in enumerate(objects):
+        if not o["textured"]:
+            continue
+        for key in OBJECT_TEXTURE_KEYS:
+            if not tex["use_" + key.split("_")[0]]:
+                continue
+            p = o["texture"][key] or tex[key]
+            if p is None:
+                raise SceneError(f"objects[{i}].texture.{key}: required (the object is textured and [texture] has "
+                                 f"no {key}); or set objects[{i}].textured = false")
+            if not p.is_file():
+                where = f"objects[{i}].texture.{key}" if o["texture"][key] else f"texture.{key}"
+                raise SceneError(f"{where}: file not found: {p}")
+
+
+def _cross_checks(v: dict[str, dict[str, Any]], images_per_object: bool = False) -> None:
     tex = v["texture"]
     if tex["enabled"]:
-        if tex["use_height"] and tex["height_map"] is None:
+        if tex["use_height"] and tex["height_map"] is None and not images_per_object:
             raise SceneError("texture.height_map: required when texture.enabled and texture.use_height are true")
-        if tex["use_normal"] and tex["normal_map"] is None:
+        if tex["use_normal"] and tex["normal_map"] is None and not images_per_object:
             raise SceneError("texture.normal_map: required when texture.enabled and texture.use_normal are true")
         for key in ("height_map", "normal_map"):
             p = tex[key]
@@ -454,6 +554,20 @@ def _cross_checks(v: dict[str, dict[str, Any]]) -> None:
             raise SceneError("blade.a, blade.b: the blade's two ends must differ")
         if bl["stop"] and bl["stop"] <= bl["start"]:
             raise SceneError(f"blade.stop: must come after blade.start ({bl['start']!r}), got {bl['stop']!r}")
+    # a keyed blade's pose is its keys: the scripted motion's keys keep their defaults (so a USD stage, which writes
+    # every key, reads back the same)
+    both = [k for k in ("a", "b", "velocity", "start", "stop") if bl[k] != SCHEMA["blade"][k].default]
+    if bl["keys"] and both:
+        raise SceneError(f"blade.keys: give either keys or {', '.join(f'blade.{k}' for k in both)}, not both "
+                         "(a keyed blade's pose is its keys)")
+    if v["haptic"]["tool"] == "blade":
+        if not bl["enabled"]:
+            raise SceneError("haptic.tool = \"blade\": the device moves the [blade]; set blade.enabled = true")
+        if bl["keys"] or any(bl["velocity"]):
+            raise SceneError("haptic.tool = \"blade\": the device moves the blade; drop blade.velocity and blade.keys")
+        if v["pointer"]["enabled"]:
+            raise SceneError("haptic.tool = \"blade\": the blade has no contact body; set pointer.enabled = false "
+                             "([pointer] max_force stays the device's force limit)")
     if v["material"]["kv"] == 0 and v["material"]["cv"] == 0:
         raise SceneError("material.kv, material.cv: an edge needs kv > 0 or cv > 0")
 

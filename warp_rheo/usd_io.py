@@ -233,11 +233,20 @@ def _stage_spec(sim, path: Path, every: int, world: int, split: bool) -> dict:
             "sphere_names": list(sim.model.sphere_names), "rest": _rest_points(sim, world),
             "lattice": {"edges": lat.edges, "tris": lat.tris, "tets": lat.tets, "tri_uv": lat.tri_uv,
                         "tri_face": lat.tri_face}}
+    from .model import image_bands, texture_atlas
+
+    if sim.model.features.textured and len(image_bands(scene)) > 1:
+        # objects with their own images: the material shows the kernels' atlas of them, at the atlas uv
+        height, normal, uv = texture_atlas(scene, lat)
+        spec["atlas"] = {"height": height.astype(np.uint8), "normal": normal.astype(np.uint8)}
+        spec["lattice"]["tri_uv"] = uv
     if sim.model.features.fracture:  # every tet face, for the surface of the active tets (docs/cutting.md)
         from .fracture import declared_face_uv, topology
 
         spec["lattice"]["faces"] = topology(lat)["faces"]
-        spec["lattice"]["face_uv"] = declared_face_uv(lat)  # the uv of each, time-sampled with the topology
+        # the uv of each (a boundary face its triangle's, the atlas uv where there is one), time-sampled with the
+        # topology
+        spec["lattice"]["face_uv"] = declared_face_uv(lat, spec["lattice"]["tri_uv"])
     return spec
 
 
@@ -607,6 +616,15 @@ class _StageWriter:
         self.rows = int(np.clip(_BLOCK_BYTES // max(64 * len(self.edges), 1), 1, _AUTHOR_ROWS))
         self.rate = 1.0 / (self.every * scene.dt)
         self.tex = _copy_textures(scene, path)
+        shown = dict(self.tex)
+        if spec.get("atlas"):  # textures per object: the images the material shows (the scene keeps its own)
+            from .textures import save_png
+
+            for key, role in (("height_map", "height"), ("normal_map", "normal")):
+                if getattr(scene.texture, f"use_{role}"):
+                    dst = path.parent / f"{path.stem}_atlas_{role}.png"
+                    save_png(dst, spec["atlas"][role])
+                    shown[key] = f"./{dst.name}"
 
         self.root = Sdf.Layer.CreateAnonymous(path.suffix)  # held here: it outlives the stages opened on it
         stage = Usd.Stage.Open(self.root)
@@ -618,7 +636,7 @@ class _StageWriter:
         root = UsdGeom.Xform.Define(stage, WORLD)
         stage.SetDefaultPrim(root.GetPrim())
         _author_scene(root.GetPrim(), scene, self.tex)
-        looks = _author_materials(stage, scene, self.tex, spec["sphere_names"])
+        looks = _author_materials(stage, scene, shown, spec["sphere_names"])
         sampled = _author_object(stage, spec["lattice"], scene, looks)
         for k, op in enumerate(_author_spheres(stage, spec["sphere_names"], scene, looks)):
             sampled[f"sphere{k}"] = op
@@ -786,7 +804,8 @@ def _author_scene(prim, scene: Scene, tex: dict[str, str | None]) -> None:
              "scale": (Sdf.ValueTypeNames.Double3, lambda v: Gf.Vec3d(*v)),
              "text": (Sdf.ValueTypeNames.String, str),
              "faces": (Sdf.ValueTypeNames.TokenArray, lambda v: Vt.TokenArray(list(v))),
-             "path": (Sdf.ValueTypeNames.Asset, Sdf.AssetPath)}
+             "path": (Sdf.ValueTypeNames.Asset, Sdf.AssetPath),
+             "keys": (Sdf.ValueTypeNames.String, lambda v: json.dumps([list(r) for r in v]))}  # blade.keys, JSON
     tables = scene.to_dict()
     tables["texture"].update(tex)
     objects = tables.pop("objects", None)
@@ -1070,7 +1089,9 @@ def read_stage_tables(path: str | Path) -> tuple[dict[str, dict], dict]:
             tables["objects"] = json.loads(value)
         elif name.startswith(SCENE_PREFIX):
             section, _, key = name[len(SCENE_PREFIX):].partition(":")
-            tables.setdefault(section, {})[key] = _plain(value, path.resolve().parent)
+            f = SCHEMA.get(section, {}).get(key)
+            plain = json.loads(value) if f is not None and f.kind == "keys" else _plain(value, path.resolve().parent)
+            tables.setdefault(section, {})[key] = plain
         elif name.startswith(RUN_PREFIX):
             run[name[len(RUN_PREFIX):]] = value
     if not tables:
