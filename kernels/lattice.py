@@ -264,14 +264,22 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
     ``Grid.cell_table`` (-1: absent, a bit test at run time); a cell flagged regular there reads the class
     constants of ``Grid.rest`` like the box, the others their elements' own rest data (``Grid.edge_rest``,
     ``Grid.tet_rest_volume``, ``Grid.tet_rest_grad``: the model's per-element arrays, so a snapped surface's
-    irregular rest shape is exact). The box's kernel does not contain any of it."""
+    irregular rest shape is exact). The two share one source: what differs is under ``wp.static(masked)``, a
+    branch the box's kernel does not compile (its code is the one it had before the masked path)."""
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     mat83 = wp.types.matrix(shape=(8, 3), dtype=scalar)
     vec6 = wp.types.vector(length=6, dtype=scalar)
-    vec12 = wp.types.vector(length=12, dtype=scalar)
     vec6i = wp.types.vector(length=6, dtype=wp.int32)
     vec6b = wp.types.vector(length=6, dtype=wp.bool)
+    # a cell's rest data R: the box's [axis, diagonal, 5 tet volumes, 5 tet gradients] (the class constants),
+    # a masked cell's [its 6 edges' rests, 5 volumes, 5 gradients]; the entry of each element in R:
+    if masked:
+        vec_rest = wp.types.vector(length=16, dtype=scalar)
+        r_edge, r_v0, r_g0 = (0, 1, 2, 3, 4, 5), 6, 11
+    else:
+        vec_rest = wp.types.vector(length=12, dtype=scalar)
+        r_edge, r_v0, r_g0 = (0, 0, 0, 1, 1, 1), 2, 7
     h = helpers(scalar)
     ro = roles(scalar)
     bad_vec, record_failure, snapshot_step = h.bad_vec, h.record_failure, h.snapshot_step
@@ -318,7 +326,7 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
 
         @wp.func(module="unique", inline=True)
         def elements(
-            X: mat83, V: mat83, F: mat83, A: vec6, R: vec12, has: vec6b, real: bool, w: int, kvol: scalar,
+            X: mat83, V: mat83, F: mat83, A: vec6, R: vec_rest, has: vec6b, real: bool, w: int, kvol: scalar,
             kv: scalar, cv: scalar, cd: scalar, dt: scalar, wd: ro.Watchdog,
         ):
             if wp.static(volume_on):
@@ -326,17 +334,20 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
                     for k in range(5):
                         # k is unrolled; the slots of tet k are constants
                         F = add_tet(X, F, wp.static(tet_slots)[k, 0], wp.static(tet_slots)[k, 1],
-                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w, R[2 + k], kvol,
-                                    R[7 + k], wd)
+                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w,
+                                    R[wp.static(r_v0) + k], kvol, R[wp.static(r_g0) + k], wd)
             if wp.static(edges_on):
                 if has[3]:
-                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3], R[1], kv, cv, cd, dt, wd)
+                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3],
+                                        R[wp.static(r_edge[3])], kv, cv, cd, dt, wd)
                     A[3] = a_new
                 if has[4]:
-                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4], R[1], kv, cv, cd, dt, wd)
+                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4],
+                                        R[wp.static(r_edge[4])], kv, cv, cd, dt, wd)
                     A[4] = a_new
                 if has[5]:
-                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5], R[1], kv, cv, cd, dt, wd)
+                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5],
+                                        R[wp.static(r_edge[5])], kv, cv, cd, dt, wd)
                     A[5] = a_new
             return F, A
 
@@ -347,55 +358,100 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
 
     @wp.func(inline=True)
     def cell_elements(
-        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, grid: ro.Grid, rrow: int, kvol: scalar,
+        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, grid: ro.Grid, at: int, kvol: scalar,
         kv: scalar, cv: scalar, cd: scalar, dt: scalar, obj: ro.ObjectState, wd: ro.Watchdog,
     ):
-        """The elements the (possibly virtual) cell with origin (x, y, z) owns, added into F.
+        """The elements the (possibly virtual) cell with origin (x, y, z) owns, added into F. ``at``: the box's
+        row of ``grid.rest``; a masked lattice's cell slot (the column of ``grid.cell_table`` with the ids of its
+        elements, -1 absent; its rest rows are looked up here).
 
         Every load of the cell (its edges' Voigt fractions, the rest constants) is issued before any of its
         stores: a store may alias a later load for the compiler, which would chain one round trip to memory
         per edge."""
-        nx = grid.nx
-        ny = grid.ny
-        nz = grid.nz
-        p = (z * ny + y) * nx + x
-        hx = x < nx - 1
-        hy = y < ny - 1
-        hz = z < nz - 1
-        n_x = (nx - 1) * ny * nz
-        n_y = nx * (ny - 1) * nz
-        # edge ids: the axis edges from the origin, then the diagonals of the faces through it (normal x, y, z)
-        base = n_x + n_y + nx * ny * (nz - 1)
-        n_xn = nx * (ny - 1) * (nz - 1)
-        n_yn = (nx - 1) * ny * (nz - 1)
-        E = vec6i((z * ny + y) * (nx - 1) + x, n_x + (z * (ny - 1) + y) * nx + x, n_x + n_y + p,
-                  base + (z * (ny - 1) + y) * nx + x, base + n_xn + (z * ny + y) * (nx - 1) + x,
-                  base + n_xn + n_yn + (z * (ny - 1) + y) * (nx - 1) + x)
-        has = vec6b(hx, hy, hz, hy and hz, hx and hz, hx and hy)
+        if wp.static(masked):
+            E = vec6i()
+            has = vec6b()
+            for k in range(6):
+                E[k] = grid.cell_table[MASK_EDGE + k, at]
+                has[k] = E[k] >= 0
+            c = grid.cell_table[MASK_CELL, at]
+            regular = grid.cell_table[MASK_REGULAR, at] != 0
+            real = c >= 0
+            hx = has[0]
+            hy = has[1]
+            hz = has[2]
+        else:
+            nx = grid.nx
+            ny = grid.ny
+            nz = grid.nz
+            p = (z * ny + y) * nx + x
+            hx = x < nx - 1
+            hy = y < ny - 1
+            hz = z < nz - 1
+            n_x = (nx - 1) * ny * nz
+            n_y = nx * (ny - 1) * nz
+            # edge ids: the axis edges from the origin, then the diagonals of the faces through it (normal x, y, z)
+            base = n_x + n_y + nx * ny * (nz - 1)
+            n_xn = nx * (ny - 1) * (nz - 1)
+            n_yn = (nx - 1) * ny * (nz - 1)
+            E = vec6i((z * ny + y) * (nx - 1) + x, n_x + (z * (ny - 1) + y) * nx + x, n_x + n_y + p,
+                      base + (z * (ny - 1) + y) * nx + x, base + n_xn + (z * ny + y) * (nx - 1) + x,
+                      base + n_xn + n_yn + (z * (ny - 1) + y) * (nx - 1) + x)
+            has = vec6b(hx, hy, hz, hy and hz, hx and hz, hx and hy)
         odd = (x + y + z) & 1
         A = vec6()
-        R = vec12()
-        if wp.static(edges_on):
-            for k in range(6):
-                if has[k]:
-                    A[k] = obj.edge_voigt_fraction[w, E[k]]
-            R[0] = grid.rest[rrow, REST_AXIS]
-            R[1] = grid.rest[rrow, REST_DIAG]
-        if wp.static(volume_on):
-            for k in range(5):
-                R[2 + k] = grid.rest[rrow, REST_TET_V0 + 5 * odd + k]
-                R[7 + k] = grid.rest[rrow, REST_TET_G0 + 5 * odd + k]
+        R = vec_rest()
+        if wp.static(masked):
+            rrow = param_row(grid.rest, w)
+            if wp.static(edges_on):
+                if regular:
+                    # the class constants (a cell away from the snapped surface): no per-element rest traffic
+                    ra = grid.rest[rrow, REST_AXIS]
+                    rd = grid.rest[rrow, REST_DIAG]
+                    for k in range(3):
+                        R[k] = ra
+                        R[3 + k] = rd
+                er = param_row(grid.edge_rest, w)
+                for k in range(6):
+                    if has[k]:
+                        A[k] = obj.edge_voigt_fraction[w, E[k]]
+                        if not regular:
+                            R[k] = grid.edge_rest[er, E[k]]
+            if wp.static(volume_on):
+                if real:
+                    if regular:
+                        for k in range(5):
+                            R[wp.static(r_v0) + k] = grid.rest[rrow, REST_TET_V0 + 5 * odd + k]
+                            R[wp.static(r_g0) + k] = grid.rest[rrow, REST_TET_G0 + 5 * odd + k]
+                    else:
+                        tr = param_row(grid.tet_rest_volume, w)
+                        gr = param_row(grid.tet_rest_grad, w)
+                        for k in range(5):
+                            R[wp.static(r_v0) + k] = grid.tet_rest_volume[tr, 5 * c + k]
+                            R[wp.static(r_g0) + k] = grid.tet_rest_grad[gr, 5 * c + k]
+        else:
+            if wp.static(edges_on):
+                for k in range(6):
+                    if has[k]:
+                        A[k] = obj.edge_voigt_fraction[w, E[k]]
+                R[0] = grid.rest[at, REST_AXIS]
+                R[1] = grid.rest[at, REST_DIAG]
+            if wp.static(volume_on):
+                for k in range(5):
+                    R[wp.static(r_v0) + k] = grid.rest[at, REST_TET_V0 + 5 * odd + k]
+                    R[wp.static(r_g0) + k] = grid.rest[at, REST_TET_G0 + 5 * odd + k]
         if wp.static(edges_on):
             if hx:
-                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], R[0], kv, cv, cd, dt, wd)
+                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], R[wp.static(r_edge[0])], kv, cv, cd, dt, wd)
                 A[0] = a_new
             if hy:
-                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], R[0], kv, cv, cd, dt, wd)
+                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], R[wp.static(r_edge[1])], kv, cv, cd, dt, wd)
                 A[1] = a_new
             if hz:
-                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], R[0], kv, cv, cd, dt, wd)
+                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], R[wp.static(r_edge[2])], kv, cv, cd, dt, wd)
                 A[2] = a_new
-        real = hx and hy and hz
+        if wp.static(not masked):
+            real = hx and hy and hz
         if odd == 0:
             F, A = even_elements(X, V, F, A, R, has, real, w, kvol, kv, cv, cd, dt, wd)
         else:
@@ -407,31 +463,60 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
                     obj.edge_voigt_fraction[w, E[k]] = A[k]
         return F
 
-    @wp.func(inline=True)
-    def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, nx: int, ny: int,
-                   obj: ro.ObjectState):
-        """Corners top .. top + 3 of a cell (0: its bottom layer, 4: its top) from lattice layer z; a corner past
-        the lattice's end is never used."""
-        p = (z * ny + y) * nx + x
-        hx = x < nx - 1
-        hy = y < ny - 1
-        for c in range(4):
-            idx = p
-            if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
-                idx = p + (c & 1) + ((c >> 1) & 1) * nx
-            X[top + c] = obj.particle_q[w, idx]
-            if wp.static(edges_on):
-                V[top + c] = obj.particle_qd[w, idx]
-        return X, V
+    if masked:
+        @wp.func(inline=True)
+        def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, grid: ro.Grid,
+                       obj: ro.ObjectState):
+            """Corners top .. top + 3 from lattice layer z through ``grid.grid_point``; an absent point reads as 0
+            (no element of the cell uses it)."""
+            nx = grid.nx
+            p = (z * grid.ny + y) * nx + x
+            hx = x < nx - 1
+            hy = y < grid.ny - 1
+            for c in range(4):
+                g = p
+                if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
+                    g = p + (c & 1) + ((c >> 1) & 1) * nx
+                idx = grid.grid_point[g]
+                if idx >= 0:
+                    X[top + c] = obj.particle_q[w, idx]
+                    if wp.static(edges_on):
+                        V[top + c] = obj.particle_qd[w, idx]
+                else:
+                    X[top + c] = vec3(scalar(0.0))
+                    if wp.static(edges_on):
+                        V[top + c] = vec3(scalar(0.0))
+            return X, V
+    else:
+        @wp.func(inline=True)
+        def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, nx: int, ny: int,
+                       obj: ro.ObjectState):
+            """Corners top .. top + 3 of a cell (0: its bottom layer, 4: its top) from lattice layer z; a corner
+            past the lattice's end is never used."""
+            p = (z * ny + y) * nx + x
+            hx = x < nx - 1
+            hy = y < ny - 1
+            for c in range(4):
+                idx = p
+                if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
+                    idx = p + (c & 1) + ((c >> 1) & 1) * nx
+                X[top + c] = obj.particle_q[w, idx]
+                if wp.static(edges_on):
+                    V[top + c] = obj.particle_qd[w, idx]
+            return X, V
 
     @wp.func(inline=True)
     def one_column(w: int, x: int, y: int, s: int, grid: ro.Grid, params: ro.Params, obj: ro.ObjectState,
                    watchdog: ro.Watchdog, dt: scalar):
         """Segment s of column (x, y): the cells with origins z0 <= z < z1, walked upwards. A layer's 4 corners are
         loaded once and the forces on them summed in registers: the bottom layer of each cell is complete once the
-        cell is done and goes to ``cell_forces``; the segment's top layer goes to ``segment_forces``."""
+        cell is done and goes to ``cell_forces``; the segment's top layer goes to ``segment_forces``.
+
+        Masked: s is the thread's active segment (``grid.segments[s]``, the k-th of its column), whose cells
+        start at the column's first owner cell (``grid.columns``) and whose cell slots are dz A + s."""
         world = world_of(params, w)
-        rrow = param_row(grid.rest, w)
+        if wp.static(not masked):
+            at = param_row(grid.rest, w)  # the cell's key: the row of grid.rest
         kv = world.kv
         cv = world.cv
         cd = world.cd
@@ -439,36 +524,59 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
         nx = grid.nx
         ny = grid.ny
         nz = grid.nz
-        z0 = s * grid.segment
-        z1 = wp.min(z0 + grid.segment, nz)
+        if wp.static(masked):
+            n_active = grid.segments.shape[0]
+            k = grid.segments[s] / (nx * ny)
+            col = y * nx + x
+            z0 = grid.columns[0, col] + k * grid.segment
+            end = grid.columns[1, col]  # one past the column's last cell that owns an element
+            z1 = wp.min(z0 + grid.segment, end)
+        else:
+            z0 = s * grid.segment
+            z1 = wp.min(z0 + grid.segment, nz)
         X = mat83()
         V = mat83()
         F = mat83()
-        X, V = load_layer(X, V, 0, w, x, y, z0, nx, ny, obj)
+        if wp.static(masked):
+            X, V = load_layer(X, V, 0, w, x, y, z0, grid, obj)
+        else:
+            X, V = load_layer(X, V, 0, w, x, y, z0, nx, ny, obj)
         for z in range(z0, z1):
             if z < nz - 1:
-                X, V = load_layer(X, V, 4, w, x, y, z + 1, nx, ny, obj)
+                if wp.static(masked):
+                    X, V = load_layer(X, V, 4, w, x, y, z + 1, grid, obj)
+                else:
+                    X, V = load_layer(X, V, 4, w, x, y, z + 1, nx, ny, obj)
             for c in range(4):
                 F[4 + c] = vec3(scalar(0.0))
-            F = cell_elements(X, V, F, w, x, y, z, grid, rrow, kvol, kv, cv, cd, dt, obj, watchdog)
+            if wp.static(masked):
+                at = (z - z0) * n_active + s  # the cell's key: its slot in grid.cell_table
+            F = cell_elements(X, V, F, w, x, y, z, grid, at, kvol, kv, cv, cd, dt, obj, watchdog)
             for c in range(4):
                 grid.cell_forces[w, c, column_slot(z, y, x, ny, grid.row_width)] = F[c]
                 X[c] = X[4 + c]
                 V[c] = V[4 + c]
                 F[c] = F[4 + c]
         if z1 < nz:
-            for c in range(4):
-                grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
-
-    if masked:
-        return _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, edges_on, volume_on, guarded,
-                              serial, snapshot, max_registers, fast_math)
+            if wp.static(masked):
+                if z1 == end:
+                    # the column's top: no cell of it starts at layer z1, whose slot takes the forces on it instead
+                    for c in range(4):
+                        grid.cell_forces[w, c, column_slot(z1, y, x, ny, grid.row_width)] = F[c]
+                else:
+                    for c in range(4):
+                        grid.segment_forces[w, c, column_slot(k, y, x, ny, grid.row_width)] = F[c]
+            else:
+                for c in range(4):
+                    grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
 
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
                module_options={"fast_math": fast_math})
     def lattice_forces(grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog, dt: scalar):
-        """The edges and tets of every cell into the cell slots; the edges' Voigt fractions advanced in place."""
-        segments = (grid.nz + grid.segment - 1) / grid.segment
+        """The edges and tets of every cell into the cell slots; the edges' Voigt fractions advanced in place.
+        Masked: of the active column segments (``grid.segments``; the others' slots stay 0)."""
+        if wp.static(not masked):
+            segments = (grid.nz + grid.segment - 1) / grid.segment
         if wp.static(serial):
             w = wp.tid()
             if wp.static(snapshot):
@@ -476,235 +584,43 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
             if wp.static(guarded):
                 if watchdog.fail_step[w] != NO_FAILURE:
                     return  # a failed world is frozen where it failed
-            for s in range(segments):
-                for y in range(grid.ny):
-                    for x in range(grid.nx):
-                        one_column(w, x, y, s, grid, params, obj, watchdog, dt)
+            if wp.static(masked):
+                for i in range(grid.segments.shape[0]):
+                    code = grid.segments[i]
+                    one_column(w, code % grid.nx, (code / grid.nx) % grid.ny, i, grid, params, obj, watchdog, dt)
+            else:
+                for s in range(segments):
+                    for y in range(grid.ny):
+                        for x in range(grid.nx):
+                            one_column(w, x, y, s, grid, params, obj, watchdog, dt)
         else:
-            w, par, k = wp.tid()
-            if wp.static(snapshot):
-                if par == 0 and k == 0:
-                    snapshot_step(w, watchdog)
+            if wp.static(masked):
+                w, i = wp.tid()
+                if wp.static(snapshot):
+                    if i == 0:
+                        snapshot_step(w, watchdog)
+            else:
+                w, par, k = wp.tid()
+                if wp.static(snapshot):
+                    if par == 0 and k == 0:
+                        snapshot_step(w, watchdog)
             if wp.static(guarded):
                 if watchdog.fail_step[w] != NO_FAILURE:
                     return
-            j = k % grid.row_width
-            ys = k / grid.row_width
-            y = ys % grid.ny
-            s = ys / grid.ny
-            # the threads of group par start on cells of parity par and flip together as they walk
-            x = 2 * j + ((par + y + s * grid.segment) & 1)
-            if s < segments and x < grid.nx:
-                one_column(w, x, y, s, grid, params, obj, watchdog, dt)
+            if wp.static(masked):
+                code = grid.segments[i]
+                one_column(w, code % grid.nx, (code / grid.nx) % grid.ny, i, grid, params, obj, watchdog, dt)
+            else:
+                j = k % grid.row_width
+                ys = k / grid.row_width
+                y = ys % grid.ny
+                s = ys / grid.ny
+                # the threads of group par start on cells of parity par and flip together as they walk
+                x = 2 * j + ((par + y + s * grid.segment) & 1)
+                if s < segments and x < grid.nx:
+                    one_column(w, x, y, s, grid, params, obj, watchdog, dt)
 
     return lattice_forces
-
-
-def _masked_kernel(scalar, mat83, vec6, vec6i, vec6b, ro, h, add_edge, add_tet, edges_on, volume_on, guarded, serial,
-                   snapshot, max_registers, fast_math):
-    """The cell kernel of a cell-masked lattice (see :func:`_lattice_forces_kernel`)."""
-    _, vec3 = types(scalar)
-    vec10 = wp.types.vector(length=10, dtype=scalar)
-    snapshot_step, param_row, world_of = h.snapshot_step, h.param_row, h.world_of
-
-    def parity_elements(even: bool):
-        t = cell_tets(even)
-        dx_a, dx_b = (0, 6) if even else (2, 4)
-        dy_a, dy_b = (0, 5) if even else (1, 4)
-        dz_a, dz_b = (0, 3) if even else (1, 2)
-        tet_slots = wp.types.matrix(shape=(5, 4), dtype=wp.int32)(*[s for tet in t for s in tet])
-
-        @wp.func(module="unique", inline=True)
-        def elements(
-            X: mat83, V: mat83, F: mat83, A: vec6, RE: vec6, RT: vec10, has: vec6b, real: bool, w: int,
-            kvol: scalar, kv: scalar, cv: scalar, cd: scalar, dt: scalar, wd: ro.Watchdog,
-        ):
-            if wp.static(volume_on):
-                if real:
-                    for k in range(5):
-                        F = add_tet(X, F, wp.static(tet_slots)[k, 0], wp.static(tet_slots)[k, 1],
-                                    wp.static(tet_slots)[k, 2], wp.static(tet_slots)[k, 3], w, RT[k], kvol,
-                                    RT[5 + k], wd)
-            if wp.static(edges_on):
-                if has[3]:
-                    F, a_new = add_edge(X, V, F, wp.static(dx_a), wp.static(dx_b), w, A[3], RE[3], kv, cv, cd, dt,
-                                        wd)
-                    A[3] = a_new
-                if has[4]:
-                    F, a_new = add_edge(X, V, F, wp.static(dy_a), wp.static(dy_b), w, A[4], RE[4], kv, cv, cd, dt,
-                                        wd)
-                    A[4] = a_new
-                if has[5]:
-                    F, a_new = add_edge(X, V, F, wp.static(dz_a), wp.static(dz_b), w, A[5], RE[5], kv, cv, cd, dt,
-                                        wd)
-                    A[5] = a_new
-            return F, A
-
-        return elements
-
-    even_elements = parity_elements(True)
-    odd_elements = parity_elements(False)
-
-    @wp.func(inline=True)
-    def cell_elements(
-        X: mat83, V: mat83, F: mat83, w: int, x: int, y: int, z: int, slot: int, grid: ro.Grid, kvol: scalar,
-        kv: scalar, cv: scalar, cd: scalar, dt: scalar, obj: ro.ObjectState, wd: ro.Watchdog,
-    ):
-        """The elements the cell slot owns (ids from ``grid.cell_table``, -1 absent), added into F; every load
-        before any store, as the box's."""
-        E = vec6i()
-        has = vec6b()
-        for k in range(6):
-            E[k] = grid.cell_table[MASK_EDGE + k, slot]
-            has[k] = E[k] >= 0
-        c = grid.cell_table[MASK_CELL, slot]
-        regular = grid.cell_table[MASK_REGULAR, slot] != 0
-        real = c >= 0
-        odd = (x + y + z) & 1
-        A = vec6()
-        RE = vec6()
-        RT = vec10()
-        rrow = param_row(grid.rest, w)
-        if wp.static(edges_on):
-            if regular:
-                # the class constants (a cell away from the snapped surface): no per-element rest traffic
-                ra = grid.rest[rrow, REST_AXIS]
-                rd = grid.rest[rrow, REST_DIAG]
-                RE = vec6(ra, ra, ra, rd, rd, rd)
-            er = param_row(grid.edge_rest, w)
-            for k in range(6):
-                if has[k]:
-                    A[k] = obj.edge_voigt_fraction[w, E[k]]
-                    if not regular:
-                        RE[k] = grid.edge_rest[er, E[k]]
-        if wp.static(volume_on):
-            if real:
-                if regular:
-                    for k in range(5):
-                        RT[k] = grid.rest[rrow, REST_TET_V0 + 5 * odd + k]
-                        RT[5 + k] = grid.rest[rrow, REST_TET_G0 + 5 * odd + k]
-                else:
-                    tr = param_row(grid.tet_rest_volume, w)
-                    gr = param_row(grid.tet_rest_grad, w)
-                    for k in range(5):
-                        RT[k] = grid.tet_rest_volume[tr, 5 * c + k]
-                        RT[5 + k] = grid.tet_rest_grad[gr, 5 * c + k]
-        if wp.static(edges_on):
-            if has[0]:
-                F, a_new = add_edge(X, V, F, 0, 1, w, A[0], RE[0], kv, cv, cd, dt, wd)
-                A[0] = a_new
-            if has[1]:
-                F, a_new = add_edge(X, V, F, 0, 2, w, A[1], RE[1], kv, cv, cd, dt, wd)
-                A[1] = a_new
-            if has[2]:
-                F, a_new = add_edge(X, V, F, 0, 4, w, A[2], RE[2], kv, cv, cd, dt, wd)
-                A[2] = a_new
-        if odd == 0:
-            F, A = even_elements(X, V, F, A, RE, RT, has, real, w, kvol, kv, cv, cd, dt, wd)
-        else:
-            F, A = odd_elements(X, V, F, A, RE, RT, has, real, w, kvol, kv, cv, cd, dt, wd)
-        if wp.static(edges_on):
-            for k in range(6):
-                if has[k]:
-                    obj.edge_voigt_fraction[w, E[k]] = A[k]
-        return F
-
-    @wp.func(inline=True)
-    def load_layer(X: mat83, V: mat83, top: int, w: int, x: int, y: int, z: int, grid: ro.Grid,
-                   obj: ro.ObjectState):
-        """Corners top .. top + 3 from lattice layer z through ``grid.grid_point``; an absent point reads as 0
-        (no element of the cell uses it)."""
-        nx = grid.nx
-        p = (z * grid.ny + y) * nx + x
-        hx = x < nx - 1
-        hy = y < grid.ny - 1
-        for c in range(4):
-            g = p
-            if (c & 1 == 0 or hx) and (c & 2 == 0 or hy):
-                g = p + (c & 1) + ((c >> 1) & 1) * nx
-            idx = grid.grid_point[g]
-            if idx >= 0:
-                X[top + c] = obj.particle_q[w, idx]
-                if wp.static(edges_on):
-                    V[top + c] = obj.particle_qd[w, idx]
-            else:
-                X[top + c] = vec3(scalar(0.0))
-                if wp.static(edges_on):
-                    V[top + c] = vec3(scalar(0.0))
-        return X, V
-
-    @wp.func(inline=True)
-    def one_segment(w: int, i: int, grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog,
-                    dt: scalar):
-        """Active segment i (``grid.segments``): the box's column walk from the column's first owner cell
-        (``grid.columns``), cell slots dz A + i."""
-        world = world_of(params, w)
-        kv = world.kv
-        cv = world.cv
-        cd = world.cd
-        kvol = world.k_volume
-        nx = grid.nx
-        ny = grid.ny
-        nz = grid.nz
-        n_active = grid.segments.shape[0]
-        code = grid.segments[i]
-        x = code % nx
-        y = (code / nx) % ny
-        s = code / (nx * ny)
-        col = y * nx + x
-        z0 = grid.columns[0, col] + s * grid.segment
-        end = grid.columns[1, col]  # one past the column's last cell that owns an element
-        z1 = wp.min(z0 + grid.segment, end)
-        X = mat83()
-        V = mat83()
-        F = mat83()
-        X, V = load_layer(X, V, 0, w, x, y, z0, grid, obj)
-        for z in range(z0, z1):
-            if z < nz - 1:
-                X, V = load_layer(X, V, 4, w, x, y, z + 1, grid, obj)
-            for c in range(4):
-                F[4 + c] = vec3(scalar(0.0))
-            F = cell_elements(X, V, F, w, x, y, z, (z - z0) * n_active + i, grid, kvol, kv, cv, cd, dt, obj,
-                              watchdog)
-            for c in range(4):
-                grid.cell_forces[w, c, column_slot(z, y, x, ny, grid.row_width)] = F[c]
-                X[c] = X[4 + c]
-                V[c] = V[4 + c]
-                F[c] = F[4 + c]
-        if z1 < nz:
-            if z1 == end:
-                # the column's top: no cell of it starts at layer z1, whose slot takes the forces on it instead
-                for c in range(4):
-                    grid.cell_forces[w, c, column_slot(z1, y, x, ny, grid.row_width)] = F[c]
-            else:
-                for c in range(4):
-                    grid.segment_forces[w, c, column_slot(s, y, x, ny, grid.row_width)] = F[c]
-
-    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers,
-               module_options={"fast_math": fast_math})
-    def lattice_forces_masked(grid: ro.Grid, params: ro.Params, obj: ro.ObjectState, watchdog: ro.Watchdog,
-                              dt: scalar):
-        """The edges and tets of the active column segments into the cell slots (the others' stay 0)."""
-        if wp.static(serial):
-            w = wp.tid()
-            if wp.static(snapshot):
-                snapshot_step(w, watchdog)
-            if wp.static(guarded):
-                if watchdog.fail_step[w] != NO_FAILURE:
-                    return
-            for i in range(grid.segments.shape[0]):
-                one_segment(w, i, grid, params, obj, watchdog, dt)
-        else:
-            w, i = wp.tid()
-            if wp.static(snapshot):
-                if i == 0:
-                    snapshot_step(w, watchdog)
-            if wp.static(guarded):
-                if watchdog.fail_step[w] != NO_FAILURE:
-                    return
-            one_segment(w, i, grid, params, obj, watchdog, dt)
-
-    return lattice_forces_masked
 
 
 def lattice_gather_func(scalar, masked: bool = False):
