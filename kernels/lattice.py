@@ -627,46 +627,19 @@ def lattice_gather_func(scalar, masked: bool = False):
     """The force of the cells on point p: the slots of the 4 columns that hold it, in a fixed order. ``masked``:
     p is a point of a cell-masked lattice, at grid point ``grid.point_grid[p]`` (slots of the segments that were
     not launched hold 0)."""
-    return _masked_gather_func(scalar) if masked else _lattice_gather_func(scalar)
+    return _lattice_gather_func(scalar, masked=True) if masked else _lattice_gather_func(scalar)
 
 
 @functools.cache
-def _masked_gather_func(scalar):
-    _, vec3 = types(scalar)
-    ro = roles(scalar)
-
-    @wp.func(inline=True)
-    def gather_masked_point(w: int, p: int, grid: ro.Grid):
-        """The box's gather at point p's grid point, each column's seams where its own segments begin."""
-        g = grid.point_grid[p]
-        nx = grid.nx
-        ny = grid.ny
-        row_width = grid.row_width
-        segment = grid.segment
-        x = g % nx
-        y = (g / nx) % ny
-        z = g / (nx * ny)
-        f = vec3(scalar(0.0))
-        for c in range(4):
-            ox = x - (c & 1)
-            oy = y - ((c >> 1) & 1)
-            if ox >= 0 and oy >= 0:
-                f = f + grid.cell_forces[w, c, column_slot(z, oy, ox, ny, row_width)]
-                dz = z - grid.columns[0, oy * nx + ox]
-                if dz > 0 and dz % segment == 0:
-                    f = f + grid.segment_forces[w, c, column_slot(dz / segment - 1, oy, ox, ny, row_width)]
-        return f
-
-    return gather_masked_point
-
-
-@functools.cache
-def _lattice_gather_func(scalar):
+def _lattice_gather_func(scalar, masked=False):
     _, vec3 = types(scalar)
     ro = roles(scalar)
 
     @wp.func(inline=True)
     def gather_point(w: int, p: int, grid: ro.Grid):
+        """Masked: the box's gather at point p's grid point, each column's seams where its own segments begin."""
+        if wp.static(masked):
+            p = grid.point_grid[p]
         nx = grid.nx
         ny = grid.ny
         row_width = grid.row_width
@@ -675,16 +648,22 @@ def _lattice_gather_func(scalar):
         y = (p / nx) % ny
         z = p / (nx * ny)
         f = vec3(scalar(0.0))
-        # a segment's first layer above the lattice's bottom also holds the top forces of the segment below it
-        seam = z > 0 and z % segment == 0
+        if wp.static(not masked):
+            # a segment's first layer above the lattice's bottom also holds the top forces of the segment below it
+            seam = z > 0 and z % segment == 0
         for c in range(4):
             ox = x - (c & 1)
             oy = y - ((c >> 1) & 1)
             if ox >= 0 and oy >= 0:
                 # column (ox, oy) holds this point as its corner c
                 f = f + grid.cell_forces[w, c, column_slot(z, oy, ox, ny, row_width)]
-                if seam:
-                    f = f + grid.segment_forces[w, c, column_slot(z / segment - 1, oy, ox, ny, row_width)]
+                if wp.static(masked):
+                    dz = z - grid.columns[0, oy * nx + ox]
+                    if dz > 0 and dz % segment == 0:
+                        f = f + grid.segment_forces[w, c, column_slot(dz / segment - 1, oy, ox, ny, row_width)]
+                else:
+                    if seam:
+                        f = f + grid.segment_forces[w, c, column_slot(z / segment - 1, oy, ox, ny, row_width)]
         return f
 
     return gather_point
