@@ -20,10 +20,11 @@ The point update gathers the slots of the 4 columns that hold it (and the seam s
 in a fixed order: deterministic on every device. A row's columns are grouped by the parity of x, threads and
 slots alike, so that the threads of a warp run the same tet split and write whole cache lines.
 
-A cell-masked lattice (one mesh object in its bounding grid, docs/shapes.md) takes a variant compiled apart
-(``masked``; the box's kernel is unchanged): a thread per active column segment (one whose cells own an element),
-each cell's edges and tets by their compact ids in a table built on the host (:func:`mask_tables`; -1 absent),
-points through a grid -> point map, and per-element rest data where the snapped surface moved a cell's points.
+A cell-masked lattice (one mesh object in its bounding grid, docs/shapes.md) takes the ``masked`` variant of the
+same source (its differences under ``wp.static(masked)``, which the box's kernel does not compile): a thread per
+active column segment (one whose cells own an element), each cell's edges and tets by their compact ids in a table
+built on the host (:func:`mask_tables`; -1 absent), points through a grid -> point map, and per-element rest data
+where the snapped surface moved a cell's points.
 """
 
 import functools
