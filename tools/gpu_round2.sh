@@ -26,7 +26,7 @@ bl() {  # version path sizes
   grep -v "^Module\|^Warp" /tmp/bl_$2_$1.txt | tail -3; save
 }
 NEWTESTS=$(ls tests/test_box_tool.py tests/test_mask_lattice.py tests/test_blade_keys.py tests/test_haptic_cut.py \
-  tests/test_cut_surface.py 2>/dev/null)
+  tests/test_cut_surface.py tests/test_persistent.py 2>/dev/null)
 t contact 150 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
   tests/test_shapes.py tests/test_cutting.py $NEWTESTS -k "cuda or CUDA or gpu"
 bl new lattice 65,129; bl base lattice 65,129
