@@ -25,6 +25,13 @@ bl() {  # version path sizes
      --min-seconds 0.3 --out $R/bl_$2_$1.json > /tmp/bl_$2_$1.txt 2>&1); echo "$1 $2 rc $?"
   grep -v "^Module\|^Warp" /tmp/bl_$2_$1.txt | tail -3; save
 }
+if [ -n "${QUICK:-}" ]; then  # a short call: what closes issues 16 and 14 first, then the other CUDA tests
+  t props 110 tests/test_contact_properties.py -k "cuda or CUDA or gpu"
+  bl new lattice 65,129; bl base lattice 65,129
+  t rest 150 tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py tests/test_cutting.py \
+    tests/test_cut_surface.py tests/test_box_tool.py tests/test_mask_lattice.py -k "cuda or CUDA or gpu"
+  exit 0
+fi
 NEWTESTS=$(ls tests/test_box_tool.py tests/test_mask_lattice.py tests/test_blade_keys.py tests/test_haptic_cut.py \
   tests/test_cut_surface.py tests/test_persistent.py 2>/dev/null)
 t contact 150 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
