@@ -229,6 +229,20 @@ def box_funcs(scalar, tol: float):
         return wp.length(q - closest_to_point(c, u, v, w, h, q))
 
     @wp.func
+    def level_crossing(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, a: vec3, d: vec3, t_out: scalar, t_in: scalar,
+                       level: scalar):
+        """Bisection between t_out (gap above ``level``) and t_in (at or below): the t where the gap crosses it."""
+        x_out = scalar(t_out)
+        x_in = scalar(t_in)
+        for _ in range(bisect_steps):
+            mid = scalar(0.5) * (x_out + x_in)
+            if seg_gap(c, u, v, w, h, a, d, mid) <= level:
+                x_in = mid
+            else:
+                x_out = mid
+        return x_in
+
+    @wp.func
     def closest_to_segment(c: vec3, u: vec3, v: vec3, w: vec3, h: vec3, a: vec3, b: vec3):
         """The core box's point nearest the segment [a, b] (an edge contact): the box point nearest the middle of
         the segment's points within ``tol`` of the least distance g* (so that a box face or edge parallel to the
@@ -268,26 +282,10 @@ def box_funcs(scalar, tol: float):
         level = gs + eps
         t_lo = zero
         if g_a > level:  # the first t in [0, ts] with g <= level
-            x_out = scalar(0.0)
-            x_in = scalar(ts)
-            for _ in range(bisect_steps):
-                mid = scalar(0.5) * (x_out + x_in)
-                if seg_gap(c, u, v, w, h, a, d, mid) <= level:
-                    x_in = mid
-                else:
-                    x_out = mid
-            t_lo = x_in
+            t_lo = level_crossing(c, u, v, w, h, a, d, zero, ts, level)
         t_hi = one
         if g_b > level:  # the last t in [ts, 1] with g <= level
-            x_out = scalar(1.0)
-            x_in = scalar(ts)
-            for _ in range(bisect_steps):
-                mid = scalar(0.5) * (x_out + x_in)
-                if seg_gap(c, u, v, w, h, a, d, mid) <= level:
-                    x_in = mid
-                else:
-                    x_out = mid
-            t_hi = x_in
+            t_hi = level_crossing(c, u, v, w, h, a, d, one, ts, level)
         return closest_to_point(c, u, v, w, h, a + (scalar(0.5) * (t_lo + t_hi)) * d)
 
     @wp.func(inline=True)
