@@ -213,3 +213,19 @@ def test_a_broken_subcommand_module_stops_the_cli(monkeypatch, exc):
     monkeypatch.setattr(cli, "SUBCOMMANDS", (*cli.SUBCOMMANDS, ("fake", _raising(exc))))
     with pytest.raises(ImportError, match=str(exc)):
         cli.build_parser()
+
+
+def test_scene_deepcopy_and_pickle_round_trip():
+    """A sweep script copies scenes (copy.deepcopy) and sends them to worker processes (pickle): both give an
+    equal, still immutable scene instead of recursing in Section.__getattr__."""
+    import copy
+    import pickle
+
+    s = load_scene(PAPER)
+    for c in (copy.deepcopy(s), pickle.loads(pickle.dumps(s))):
+        assert c.material.as_dict() == s.material.as_dict()
+        assert [o.as_dict() for o in c.objects] == [o.as_dict() for o in s.objects]
+        with pytest.raises(AttributeError, match="immutable"):
+            c.material.kv = 1.0
+        with pytest.raises(AttributeError, match="no key 'nope'"):
+            c.material.nope

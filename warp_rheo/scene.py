@@ -173,6 +173,8 @@ class Section:
         object.__setattr__(self, "_values", values)
 
     def __getattr__(self, key):
+        if key.startswith("__") or key in ("_name", "_values"):  # copy/pickle probe an instance not yet set up
+            raise AttributeError(key)
         try:
             return self._values[key]
         except KeyError:
@@ -180,6 +182,13 @@ class Section:
 
     def __setattr__(self, key, value):
         raise AttributeError("a Scene is immutable; use Scene.with_overrides()")
+
+    def __getstate__(self):
+        return {"_name": self._name, "_values": self._values}
+
+    def __setstate__(self, state):  # copy.deepcopy and pickle (multiprocessing sweeps) rebuild through here
+        object.__setattr__(self, "_name", state["_name"])
+        object.__setattr__(self, "_values", state["_values"])
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self._values)
