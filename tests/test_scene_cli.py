@@ -228,4 +228,4 @@ def test_scene_deepcopy_and_pickle_round_trip():
         with pytest.raises(AttributeError, match="immutable"):
             c.material.kv = 1.0
         with pytest.raises(AttributeError, match="no key 'nope'"):
-            c.material.nope
+            _ = c.material.nope
