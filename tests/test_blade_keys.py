@@ -2,6 +2,7 @@
 held outside them. It equals the velocity blade where the two describe the same motion, a two-segment cut matches
 the float64 reference (tests/reference.py ``blade_at``), and bad keys are one line."""
 
+import cut_scenes
 import numpy as np
 import pytest
 import reference as ref
@@ -11,28 +12,8 @@ import warp_rheo as wr
 from warp_rheo.fracture import blade_pose
 from warp_rheo.scene import SceneError, scene_from_dict
 
-BASE = """
-[simulation]
-precision = "float64"
-[object]
-points_per_side = [4, 4, 4]
-spacing = 0.5
-center = [0.0, -1.2, 0.0]
-mass = 20.0
-[sphere]
-enabled = false
-[texture]
-enabled = false
-"""
-VELOCITY = BASE + """
-[blade]
-enabled = true
-a = [0.03, 1.0, -2.0]
-b = [-0.04, 1.0, 2.0]
-velocity = [0.0, -8.0, 0.0]
-start = 0.02
-stop = 0.5
-"""
+BASE = cut_scenes.BOX + cut_scenes.NO_SPHERE + cut_scenes.NO_TEXTURE
+VELOCITY = cut_scenes.CUT_SCENE
 # the same motion as keys: at start the blade is at a, b; at stop it has moved velocity * (stop - start)
 SAME_AS_KEYS = BASE + """
 [blade]

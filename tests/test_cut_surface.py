@@ -8,6 +8,7 @@ import functools
 import tempfile
 from pathlib import Path
 
+import cut_scenes
 import numpy as np
 import pytest
 import reference as ref
@@ -21,32 +22,14 @@ from warp_rheo.textures import TextureError, normal_map_from_height, save_png
 # a blade cuts a notch down the middle of the box's top half in the first 40 steps (x = 0.03 .. -0.04, down to
 # y = -1.0; the box spans y -1.95 .. -0.45); the sphere, thrown down at 3 m/s, passes the old top face at ~0.1 s
 # and lands on the notch's cut faces
-NOTCH = """
-[simulation]
-precision = "float64"
-[object]
-points_per_side = [4, 4, 4]
-spacing = 0.5
-center = [0.0, -1.2, 0.0]
-mass = 20.0
-[sphere]
+NOTCH = cut_scenes.BOX + """[sphere]
 enabled = true
 radius = 0.15
 mass = 1.0
 position = [0.02, 0.0, 0.1]
 velocity = [0.0, -3.0, 0.0]
 {shape}
-[texture]
-enabled = false
-[blade]
-enabled = true
-a = [0.03, 1.0, -2.0]
-b = [-0.04, 1.0, 2.0]
-velocity = [0.0, -50.0, 0.0]
-start = 0.0
-stop = 0.04
-{fracture}
-"""
+""" + cut_scenes.NO_TEXTURE + cut_scenes.blade(50.0, 0.0, 0.04) + "{fracture}\n"
 CAPSULE = 'shape = "capsule"\nhalf_length = 0.1\naxis = [0.0, 0.2, 1.0]'
 CUT_TEXTURE = ('[fracture]\ncut_height_map = "cut_height.png"\ncut_normal_map = "cut_normal.png"\n'
                'cut_height_scale = 0.06')

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import reference as ref
 from conftest import DEVICES, ROOT
+from cut_scenes import CUT_SCENE
 
 import warp_rheo as wr
 from warp_rheo.fracture import components
@@ -224,26 +225,6 @@ def test_set_blade_places_then_sweeps():
 
 
 # ---- the float64 reference ------------------------------------------------------------------------------------
-CUT_SCENE = """
-[simulation]
-precision = "float64"
-[object]
-points_per_side = [4, 4, 4]
-spacing = 0.5
-center = [0.0, -1.2, 0.0]
-mass = 20.0
-[sphere]
-enabled = false
-[texture]
-enabled = false
-[blade]
-enabled = true
-a = [0.03, 1.0, -2.0]
-b = [-0.04, 1.0, 2.0]
-velocity = [0.0, -8.0, 0.0]
-start = 0.02
-stop = 0.5
-"""
 
 COLUMN_SCENE = """
 [simulation]

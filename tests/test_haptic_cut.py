@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cut_scenes
 import numpy as np
 import pytest
 import reference as ref
@@ -30,28 +31,7 @@ C = TRACE_COLUMNS.index
 ID = (1.0, 0.0, 0.0, 0.0)
 
 # a box falling onto the floor, cut while it lands (its edges hold energy), float64
-CUT_SCENE = """
-[simulation]
-precision = "float64"
-[object]
-points_per_side = [4, 4, 4]
-spacing = 0.5
-center = [0.0, -1.2, 0.0]
-mass = 20.0
-[material]
-kv = 300.0
-[sphere]
-enabled = false
-[texture]
-enabled = false
-[blade]
-enabled = true
-a = [0.03, 1.0, -2.0]
-b = [-0.04, 1.0, 2.0]
-velocity = [0.0, -8.0, 0.0]
-start = 0.02
-stop = 0.5
-"""
+CUT_SCENE = cut_scenes.CUT_SCENE + "[material]\nkv = 300.0\n"
 
 # a free box (no gravity, no floor), float64: for the cut by hand
 FREE = {"object": {"points_per_side": [4, 4, 4], "spacing": 0.5, "center": [0.0, 0.0, 0.0], "mass": 10.0},
