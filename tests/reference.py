@@ -864,6 +864,39 @@ def segment_deepest_over_face(a, b, p0, p1, p2, nudge):
     return p
 
 
+def _reports(x, tris, p, f, feature):
+    """Triangle f's closest point to p lies on ``feature`` (and p's plane point is not inside f)."""
+    p0, p1, p2 = x[tris[f]]
+    if np.all(_plane_barycentric(p, p0[None], p1[None], p2[None])[0] >= -BARY_TOL):
+        return False
+    _, _, region = closest_points_triangles(p, p0[None], p1[None], p2[None])
+    reg = int(region[0])
+    if feature[0] == "vertex":
+        return 1 <= reg <= 3 and int(tris[f, reg - 1]) == feature[1]
+    if reg < 4:
+        return False
+    i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
+    return (min(i, j), max(i, j)) == feature[1]
+
+
+def _feature_contact(x, tris, around, feature, p, q, radius, feature_test):
+    """A tool's core point p against an edge or vertex feature's point q (the capsule's and the box's rule):
+    ``(normal, depth)`` where |p - q| < radius, every triangle around the feature reports it, and the gap passes
+    the feature test (the pseudo-normal, or every face normal with ``feature_test = "every_face"``); else None."""
+    gap = p - q
+    dist_q = float(np.linalg.norm(gap))
+    if dist_q >= radius or dist_q == 0.0:
+        return None
+    if not all(_reports(x, tris, p, f, feature) for f in around):
+        return None
+    if feature_test == "pseudo_normal":
+        if float(gap @ pseudo_normal(x, tris, around, feature)) <= 0.0:
+            return None
+    elif any(float(gap @ np.cross(*(x[tris[f, 1:]] - x[tris[f, 0]]))) < 0.0 for f in around):
+        return None
+    return gap / dist_q, radius - dist_q
+
+
 def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_textured, height_img=None,
                     normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
                     feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT,
@@ -963,20 +996,6 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         if phi > 0.0:
             apply("face", f, nc, phi, tris[f], bary, bary @ v[tris[f]], textured_face(f), p)
 
-    def reports(p, f, feature):
-        """Triangle f's closest point to p lies on ``feature`` (and p's plane point is not inside f)."""
-        p0, p1, p2 = x[tris[f]]
-        if np.all(_plane_barycentric(p, p0[None], p1[None], p2[None])[0] >= -BARY_TOL):
-            return False
-        _, _, region = closest_points_triangles(p, p0[None], p1[None], p2[None])
-        reg = int(region[0])
-        if feature[0] == "vertex":
-            return 1 <= reg <= 3 and int(tris[f, reg - 1]) == feature[1]
-        if reg < 4:
-            return False
-        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
-        return (min(i, j), max(i, j)) == feature[1]
-
     features = [("edge", e) for e in sorted(topo["edge_tris"])] + [("vertex", i) for i in sorted(topo["vertex_tris"])]
     for feature in features:
         kind, ident = feature
@@ -996,18 +1015,9 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
         else:
             p = segment_closest_to_point(a, b, x[ident])
             q, pts, weights = x[ident], np.array([ident]), np.array([1.0])
-        gap = p - q
-        dist_q = float(np.linalg.norm(gap))
-        if dist_q >= radius or dist_q == 0.0:
-            continue
-        if not all(reports(p, f, feature) for f in around):
-            continue
-        if feature_test == "pseudo_normal":
-            if float(gap @ pseudo_normal(x, tris, around, feature)) <= 0.0:
-                continue
-        elif any(float(gap @ np.cross(*(x[tris[f, 1:]] - x[tris[f, 0]]))) < 0.0 for f in around):
-            continue
-        apply(kind, min(around), gap / dist_q, radius - dist_q, pts, weights, weights @ v[pts], False, p)
+        hit = _feature_contact(x, tris, around, feature, p, q, radius, feature_test)
+        if hit is not None:
+            apply(kind, min(around), hit[0], hit[1], pts, weights, weights @ v[pts], False, p)
 
     return f_points, f_caps, contacts
 
@@ -1214,20 +1224,6 @@ def box_contact(x, v, lattice, c, rot, h, u, radius, k_contact, c_contact, tri_t
             apply("face", f, contact_normal(f, g["n"], g["uv"]), g["phi"], tris[f], g["bary"],
                   g["bary"] @ v[tris[f]], tri_textured[f] and (use_h or use_n), g["p"])
 
-    def reports(p, f, feature):
-        """Triangle f's closest point to p lies on ``feature`` (and p's plane point is not inside f)."""
-        p0, p1, p2 = x[tris[f]]
-        if np.all(_plane_barycentric(p, p0[None], p1[None], p2[None])[0] >= -BARY_TOL):
-            return False
-        _, _, region = closest_points_triangles(p, p0[None], p1[None], p2[None])
-        reg = int(region[0])
-        if feature[0] == "vertex":
-            return 1 <= reg <= 3 and int(tris[f, reg - 1]) == feature[1]
-        if reg < 4:
-            return False
-        i, j = (int(tris[f, k]) for k in _REGION_EDGES[reg])
-        return (min(i, j), max(i, j)) == feature[1]
-
     features = [("edge", e) for e in sorted(topo["edge_tris"])] + [("vertex", i) for i in sorted(topo["vertex_tris"])]
     for feature in features:
         kind, ident = feature
@@ -1247,18 +1243,9 @@ def box_contact(x, v, lattice, c, rot, h, u, radius, k_contact, c_contact, tri_t
             p = box_closest_to_point(c, rot, h, x[ident])
             q, pts, weights = x[ident], np.array([ident]), np.array([1.0])
         around = topo["edge_tris"][ident] if kind == "edge" else topo["vertex_tris"][ident]
-        gap = p - q
-        dist_q = float(np.linalg.norm(gap))
-        if dist_q >= radius or dist_q == 0.0:
-            continue
-        if not all(reports(p, f, feature) for f in around):
-            continue
-        if feature_test == "pseudo_normal":
-            if float(gap @ pseudo_normal(x, tris, around, feature)) <= 0.0:
-                continue
-        elif any(float(gap @ np.cross(*(x[tris[f, 1:]] - x[tris[f, 0]]))) < 0.0 for f in around):
-            continue
-        apply(kind, min(around), gap / dist_q, radius - dist_q, pts, weights, weights @ v[pts], False, p)
+        hit = _feature_contact(x, tris, around, feature, p, q, radius, feature_test)
+        if hit is not None:
+            apply(kind, min(around), hit[0], hit[1], pts, weights, weights @ v[pts], False, p)
 
     return f_points, f_box, contacts
 
