@@ -40,6 +40,19 @@ NEAREST_NONE_D2 = 1.0e30  # [m^2], above any squared distance a float32 holds ne
 NEAREST_NONE_TRI = 2**31 - 1
 
 
+@wp.func(inline=True)
+def side_is_edge(a: int, b: int, c: int, i: int, j: int, region: int):
+    """Closest-point region 4, 5, 6 of the triangle with corners (a, b, c) (its sides (a, b), (b, c), (c, a)) is
+    the edge {i, j} (either direction)."""
+    ea = a
+    eb = b
+    if region == 5:
+        ea = b
+        eb = c
+    if region == 6:
+        ea = c
+        eb = a
+    return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
 
 
 @functools.cache

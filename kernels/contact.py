@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, types
+from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, side_is_edge, types
 from .cut_surface import active_funcs
 from .roles import roles
 
@@ -862,18 +862,7 @@ def _feature_contact_kernels(scalar, bary_tol: float, watchdog: bool, pseudo_nor
     @wp.func(inline=True)
     def edge_region_of(tri: int, tri_indices: wp.array2d(dtype=wp.int32), i: int, j: int, region: int):
         # region 4 = edge (v0, v1), 5 = (v1, v2), 6 = (v2, v0) -> is it the surface edge {i, j}?
-        a = tri_indices[tri, 0]
-        b = tri_indices[tri, 1]
-        c = tri_indices[tri, 2]
-        ea = a
-        eb = b
-        if region == 5:
-            ea = b
-            eb = c
-        if region == 6:
-            ea = c
-            eb = a
-        return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
+        return side_is_edge(tri_indices[tri, 0], tri_indices[tri, 1], tri_indices[tri, 2], i, j, region)
 
     @wp.func(inline=True)
     def corner_uv(tri: int, v: int, elements: R.Elements, surface: R.Surface):

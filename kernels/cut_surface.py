@@ -13,7 +13,7 @@ import functools
 
 import warp as wp
 
-from .common import helpers, types
+from .common import helpers, side_is_edge, types
 from .roles import roles
 
 
@@ -74,15 +74,7 @@ def active_funcs(scalar, cut_textured: bool = False):
     def edge_region(surface: R.Surface, w: int, tri: int, i: int, j: int, region: int):
         """Region 4, 5, 6 of face tri (its sides (c0, c1), (c1, c2), (c2, c0) wound by its side) is the edge {i, j}."""
         a, b, c = corners(surface, w, tri)
-        ea = a
-        eb = b
-        if region == 5:
-            ea = b
-            eb = c
-        if region == 6:
-            ea = c
-            eb = a
-        return region >= 4 and ((ea == i and eb == j) or (ea == j and eb == i))
+        return side_is_edge(a, b, c, i, j, region)
 
     @wp.func(inline=True)
     def on_surface(surface: R.Surface, w: int, v: int):
