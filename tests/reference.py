@@ -897,6 +897,25 @@ def _feature_contact(x, tris, around, feature, p, q, radius, feature_test):
     return gap / dist_q, radius - dist_q
 
 
+class _ToolContacts:
+    """The forces and contact records of a rigid tool (capsule, box) translating at velocity u: each contact's
+    penalty along its normal on the tool, and its reaction on the feature's points by their weights."""
+
+    def __init__(self, x, u, k_contact, c_contact, contact_damping, damping_depth):
+        self.u, self.k, self.c = u, k_contact, c_contact
+        self.damping, self.depth = contact_damping, damping_depth
+        self.f_points, self.f_tool, self.contacts = np.zeros_like(x), np.zeros(3), []
+
+    def apply(self, kind, tri, normal, phi, pts, weights, v_feature, textured, centre):
+        vn = float((self.u - v_feature) @ normal)
+        fs = float(penalty_magnitude(self.k, self.c, phi, vn, self.damping, self.depth)) * normal
+        np.add.at(self.f_points, pts, -np.outer(weights, fs))
+        self.f_tool[:] += fs
+        self.contacts.append({"kind": kind, "textured": bool(textured), "tri": int(tri), "normal": normal,
+                              "phi": float(phi), "points": np.asarray(pts), "weights": np.asarray(weights),
+                              "force": fs, "centre": centre})
+
+
 def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_textured, height_img=None,
                     normal_img=None, h_max=0.0, use_height=True, use_normal=True, coincide_tol=1e-9,
                     feature_test="pseudo_normal", contact_damping="linear", damping_depth=DAMPING_DEPTH_CONTACT,
@@ -920,7 +939,8 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
     tri_textured = np.asarray(tri_textured, dtype=bool)
     use_h = use_height and height_img is not None
     use_n = use_normal and normal_img is not None
-    f_points, f_caps, contacts = np.zeros_like(x), np.zeros(3), []
+    tool = _ToolContacts(x, u, k_contact, c_contact, contact_damping, damping_depth)
+    f_points, f_caps, contacts, apply = tool.f_points, tool.f_tool, tool.contacts, tool.apply
     cut_mask = np.zeros(len(tris), dtype=bool) if cut is None else np.asarray(cut["mask"], dtype=bool)
 
     def images(f):
@@ -930,15 +950,6 @@ def capsule_contact(x, v, lattice, a, b, u, radius, k_contact, c_contact, tri_te
 
     def textured_face(f):
         return bool(tri_textured[f]) and (images(f)[0] is not None or images(f)[1] is not None)
-
-    def apply(kind, tri, normal, phi, pts, weights, v_feature, textured, centre):
-        vn = float((u - v_feature) @ normal)
-        fs = float(penalty_magnitude(k_contact, c_contact, phi, vn, contact_damping, damping_depth)) * normal
-        np.add.at(f_points, pts, -np.outer(weights, fs))
-        f_caps[:] += fs
-        contacts.append({"kind": kind, "textured": bool(textured), "tri": int(tri), "normal": normal,
-                         "phi": float(phi), "points": np.asarray(pts), "weights": np.asarray(weights),
-                         "force": fs, "centre": centre})
 
     def contact_normal(f, n, uv):
         if not (tri_textured[f] and images(f)[1] is not None):
@@ -1154,16 +1165,8 @@ def box_contact(x, v, lattice, c, rot, h, u, radius, k_contact, c_contact, tri_t
     tri_textured = np.asarray(tri_textured, dtype=bool)
     use_h = use_height and height_img is not None
     use_n = use_normal and normal_img is not None
-    f_points, f_box, contacts = np.zeros_like(x), np.zeros(3), []
-
-    def apply(kind, tri, normal, phi, pts, weights, v_feature, textured, centre):
-        vn = float((u - v_feature) @ normal)
-        fs = float(penalty_magnitude(k_contact, c_contact, phi, vn, contact_damping, damping_depth)) * normal
-        np.add.at(f_points, pts, -np.outer(weights, fs))
-        f_box[:] += fs
-        contacts.append({"kind": kind, "textured": bool(textured), "tri": int(tri), "normal": normal,
-                         "phi": float(phi), "points": np.asarray(pts), "weights": np.asarray(weights),
-                         "force": fs, "centre": centre})
+    tool = _ToolContacts(x, u, k_contact, c_contact, contact_damping, damping_depth)
+    f_points, f_box, contacts, apply = tool.f_points, tool.f_tool, tool.contacts, tool.apply
 
     def contact_normal(f, n, uv):
         if not (use_n and tri_textured[f]):
