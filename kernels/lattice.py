@@ -621,6 +621,7 @@ def _lattice_forces_kernel(scalar, axial, force_clamp, gradient, edges_on, volum
                 if s < segments and x < grid.nx:
                     one_column(w, x, y, s, grid, params, obj, watchdog, dt)
 
+    lattice_forces.cell_elements = cell_elements  # the tile path's cells (kernels/tile_lattice.py) call it too
     return lattice_forces
 
 

@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--usd", help="also write a USD stage (.usda or .usdc)")
     r.add_argument("--usd-every", type=int, default=10, help="time-sample every K steps")
     r.add_argument("--explain", action="store_true", help="list the kernels one step launches, then exit")
-    r.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice", "persistent"),
+    r.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice", "persistent", "tile"),
                    help="step path (default auto: on the CPU the one measured fastest on this machine for this "
                         "scene shape, cached (WARP_RHEO_AUTOTUNE=0: lattice); on a GPU lattice from 20k points, "
                         "all worlds together, else fused; see warp_rheo.paths.auto_path)")

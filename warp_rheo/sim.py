@@ -25,6 +25,7 @@ from .model import Model, State, build_model
 from .paths import AUTO_LATTICE_MIN_POINTS, PATHS, TABLEAUS, LatticePath, RungeKuttaPath, StepPath, auto_path
 from .persistent import PersistentPath
 from .scene import Scene
+from .tile_path import TilePath
 
 __all__ = ["Simulator", "RunResult", "Launch", "replay_function", "create_simulator", "auto_path",
            "AUTO_LATTICE_MIN_POINTS"]
@@ -66,7 +67,8 @@ class Simulator:
             element forces and contacts, then points and spheres; one thread per element, or one per world on the CPU),
             "lattice" (the box lattice by index arithmetic: a thread per column segment of cells, no atomics for
             the volume's elements), "persistent" (a chunk of steps in one launch, a thread block per world:
-            :mod:`warp_rheo.persistent`), or "auto": see :func:`~warp_rheo.paths.auto_path` (the measured
+            :mod:`warp_rheo.persistent`), "tile" (the box lattice by thread blocks of bricks, the point update fused
+            in: :mod:`warp_rheo.tile_path`), or "auto": see :func:`~warp_rheo.paths.auto_path` (the measured
             crossovers).
         lattice_segment: on the lattice path, the cells along z one thread walks (a layer's corners are loaded
             once and its forces summed in registers); default: the whole column on the CPU; on a GPU 8 where the
@@ -93,8 +95,9 @@ class Simulator:
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
                  path: str = "auto", lattice_segment: int | None = None, integrator: str | None = None):
-        if path not in ("auto", "fused", "scatter", "lattice", "persistent"):
-            raise ValueError(f"path must be 'auto', 'fused', 'scatter', 'lattice' or 'persistent', got {path!r}")
+        if path not in ("auto", "fused", "scatter", "lattice", "persistent", "tile"):
+            raise ValueError(f"path must be 'auto', 'fused', 'scatter', 'lattice', 'persistent' or 'tile', "
+                             f"got {path!r}")
         if lattice_segment is not None and (isinstance(lattice_segment, bool) or not isinstance(lattice_segment, int)
                                             or lattice_segment < 1):
             raise ValueError(f"lattice_segment must be a positive integer, got {lattice_segment!r}")
@@ -140,6 +143,8 @@ class Simulator:
             base = LatticePath(self, self.lattice_segment)
         elif path == "persistent":
             base = PersistentPath(self)
+        elif path == "tile":
+            base = TilePath(self)
         else:
             base = PATHS[path](self)
         return RungeKuttaPath(self, integrator, base) if rk else base

@@ -71,7 +71,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     v.add_argument("--device", help="Warp device: cpu, cuda:0, ... (default: Warp's default)")
     v.add_argument("--dt", type=float, help="time step [s] (default simulation.dt)")
     v.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key, e.g. material.kv=500")
-    v.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice", "persistent"),
+    v.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice", "persistent", "tile"),
                    help="step path")
     v.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (127.0.0.1: this machine only; use SSH port forwarding)")
