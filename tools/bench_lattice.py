@@ -14,6 +14,13 @@ indices and rest volumes) and inverse masses; the lattice path (index arithmetic
 only the inverse masses.
 The achieved bandwidth divides that by the time per step and is compared with a device-to-device copy
 measured in the same run. Optional: ``--newton`` times Newton's SolverSemiImplicit on the same lattice.
+
+``--path tile`` (warp_rheo/tile_path.py; ``--tile X,Y,SEG`` its layout): the same least bytes as the lattice path.
+On the lattice and tile paths each result also carries the bytes each kernel moves, counted from its loads and
+stores (``warp_rheo.tile_path.tile_bytes``), and on a GPU with ``--kernels`` each kernel's own time (CUDA
+activity timing over direct steps) and its fraction of the copy bandwidth:
+
+    python tools/bench_lattice.py --device cuda:0 --sizes 65,129 --path tile --kernels --out OUT.json
 """
 
 from __future__ import annotations
@@ -57,7 +64,7 @@ def least_bytes(counts: dict, path: str, scalar_bytes: int = 4) -> dict:
     n, e, f, t = counts["points"], counts["edges"], counts["triangles"], counts["tets"]
     vec = 3 * scalar_bytes
     state = 2 * (2 * vec * n) + 2 * scalar_bytes * e  # x, v, a: read and written once
-    if path == "lattice":
+    if path in ("lattice", "tile"):
         constants = scalar_bytes * n
     else:
         constants = (8 + scalar_bytes) * e + (12 + scalar_bytes) * f + (16 + scalar_bytes) * t + scalar_bytes * n
@@ -94,12 +101,45 @@ def time_steps(step, sync, min_seconds: float) -> tuple[float, int]:
         k = max(2 * k, int(k * min_seconds / max(dt, 1e-6) * 1.2))
 
 
-def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None, sphere=True):
+def kernel_seconds(wp, sim, device, steps: int = 20) -> list[dict]:
+    """Each launch's own time per step on a GPU: CUDA activity timing over ``steps`` direct steps (one record per
+    launch, in launch order)."""
+    launches = sim.launches()
+    for ln in launches:
+        ln(device)
+    wp.synchronize_device(device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(steps):
+        for ln in launches:
+            ln(device)
+    wp.synchronize_device(device)
+    seconds = [0.0] * len(launches)
+    for i, r in enumerate(wp.timing_end()):
+        seconds[i % len(launches)] += 1e-3 * r.elapsed / steps
+    return [{"kernel": ln.name, "seconds": t} for ln, t in zip(launches, seconds)]
+
+
+def moved_bytes(sim, scalar_bytes: int = 4) -> dict | None:
+    """The bytes each kernel of the lattice or tile path moves (``tile_path.tile_bytes``), None on other paths."""
+    if sim.path not in ("lattice", "tile"):
+        return None
+    from warp_rheo.tile_path import TilePath, tile_bytes
+
+    f = sim.model.features
+    tile = sim.step_path.layout() if sim.path == "tile" else TilePath.GPU_TILE
+    b = tile_bytes(sim.model.counts, sim.model.lattice.dims, tile, scalar_bytes, bool(f.area or f.spheres),
+                   sim.lattice_segment)
+    return {"tile": list(tile), **b}
+
+
+def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None, sphere=True, tile=None):
     from warp_rheo.sim import Simulator
 
     t0 = time.perf_counter()
     scene = lattice_scene(n, sphere=sphere)
     sim = Simulator(scene, device=device, path=path, lattice_segment=segment)
+    if tile is not None and sim.path == "tile":
+        sim.step_path.tile = tile
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     sim.step(1)  # compile and capture
@@ -115,7 +155,8 @@ def bench_warp_rheo(wp, n, device, min_seconds, path="auto", segment=None, spher
             "path": sim.path, "lattice_segment": sim.lattice_segment if sim.path == "lattice" else None,
             "lattice_max_registers": sim.LATTICE_MAX_REGISTERS if sim.path == "lattice" else None,
             "lattice_fast_math": sim.LATTICE_FAST_MATH if sim.path == "lattice" else None,
-            **sim.model.counts}
+            "tile": list(sim.step_path.layout()) if sim.path == "tile" else None,
+            "moved_bytes_per_step": moved_bytes(sim), "_sim": sim, **sim.model.counts}
 
 
 def newton_model_from_arrays(newton, wp, lat, device, mass, k_mu=1000.0, k_lambda=1000.0):
@@ -308,7 +349,10 @@ def main(argv=None):
                         "loops: minutes at 65^3)")
     p.add_argument("--newton-timeout", type=float, default=300.0, help="seconds per Newton size, compile included")
     p.add_argument("--newton-only", type=int, metavar="N", help=argparse.SUPPRESS)
-    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice"))
+    p.add_argument("--path", default="auto", choices=("auto", "fused", "scatter", "lattice", "tile"))
+    p.add_argument("--tile", default=None, help="tile path: tile_x,tile_y,segment (default the path's GPU_TILE)")
+    p.add_argument("--kernels", action="store_true",
+                   help="GPU: each kernel's own time (CUDA activity timing) and fraction of the copy bandwidth")
     p.add_argument("--no-sphere", action="store_true",
                    help="no sphere (and so no contact kernels): the element set Newton's model has")
     p.add_argument("--segment", type=int, default=None,
@@ -354,8 +398,23 @@ def main(argv=None):
     print(f"{'n':>5} {'points':>9} {'edges':>10} {'tets':>10} {'ms/step':>9} {'steps/s':>10} {'MB/step':>8} "
           f"{'GB/s':>7} {'%copy':>6} {'build s':>7} {'newton x':>8}")
     for n in [int(s) for s in args.sizes.split(",")]:
-        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path, args.segment, sphere=not args.no_sphere)
+        tile = tuple(int(v) for v in args.tile.split(",")) if args.tile else None
+        r = bench_warp_rheo(wp, n, device, args.min_seconds, args.path, args.segment, sphere=not args.no_sphere,
+                            tile=tile)
+        sim = r.pop("_sim")
         r["sphere"] = not args.no_sphere
+        if args.kernels and device.is_cuda:
+            r["kernel_seconds"] = kernel_seconds(wp, sim, device)
+            moved = r["moved_bytes_per_step"]
+            own = (moved or {}).get(sim.path, {})
+            for k in r["kernel_seconds"]:
+                b = own.get(k["kernel"].split("[")[0])
+                if b is not None and k["seconds"] > 0:
+                    k["moved_bytes"] = b
+                    k["fraction_of_copy_bandwidth"] = b / k["seconds"] / bw
+                frac = f"{100 * k['fraction_of_copy_bandwidth']:5.1f}% copy" if "moved_bytes" in k else ""
+                print(f"      {1e3 * k['seconds']:8.4f} ms {frac:>12}  {k['kernel']}")
+        del sim
         b = least_bytes(r, r["path"])
         r["least_bytes_per_step"] = b
         r["achieved_bandwidth"] = b["total"] / r["seconds_per_step"]

@@ -2,6 +2,7 @@
 
     python tools/kernel_registers.py --n 33 --arch 90 [--path lattice] [--max-registers 128]
     python tools/kernel_registers.py --scene paper --path persistent [--lanes 256 --worlds-per-block 1]
+    python tools/kernel_registers.py --n 129 --arch 90 --path tile [--tile 16,8,16]
 
 Builds the lattice scene of tools/bench_lattice.py on the CPU, compiles each of its step's kernels for the CUDA
 architecture with Warp's NVRTC (``wp.compile_aot_module``) and reads every kernel's register count out of the
@@ -13,6 +14,10 @@ A compile-time check of a kernel change, before any GPU time is spent.
 the persistent kernel (warp_rheo/persistent.py) with the GPU layout (``--lanes``, default the path's
 ``GPU_LANES``, and ``--worlds-per-block``), built with that block's launch bounds (``--max-registers``: a cap
 instead); its row gives the blocks an SM keeps resident by registers, ``65536 // (regs * block_dim)``.
+``--path tile``: the tile path (warp_rheo/tile_path.py) with its GPU layout (``--tile``, default the path's
+``GPU_TILE``); its rows give the static shared memory a block takes (the ``.nv.shared.*`` section of the kernel)
+and the blocks an SM keeps resident by registers and by shared memory (228 KiB an SM on sm_90, 1 KiB of it
+reserved per block).
 """
 
 import argparse
@@ -58,15 +63,33 @@ def cubin_registers(path: Path) -> list[tuple[int, int]]:
     return [(r, frames.get(sym, 0)) for sym, r in regs.items()]
 
 
+def cubin_shared_bytes(path: Path) -> int:
+    """The largest static shared memory of a kernel of a cubin: the size of its ``.nv.shared.<kernel>`` section."""
+    b = path.read_bytes()
+    (shoff,) = struct.unpack_from("<Q", b, 0x28)
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", b, 0x3A)
+    secs = [struct.unpack_from("<IIQQQQIIQQ", b, shoff + i * shentsize) for i in range(shnum)]
+    stroff = secs[shstrndx][4]
+    out = 0
+    for name_off, _, _, _, _, size, *_ in secs:
+        if b[stroff + name_off:b.index(b"\0", stroff + name_off)].startswith(b".nv.shared."):
+            out = max(out, size)
+    return out
+
+
+SM90_SHARED = 228 * 1024  # shared memory of an sm_90 SM, bytes (1 KiB of it reserved per resident block)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=33, help="points per side of the lattice scene")
-    p.add_argument("--path", default="lattice", choices=("lattice", "fused", "scatter", "persistent"))
+    p.add_argument("--path", default="lattice", choices=("lattice", "fused", "scatter", "persistent", "tile"))
     p.add_argument("--scene", default="lattice", choices=("lattice", "paper"))
     p.add_argument("--untextured", action="store_true", help="the paper scene without its texture")
     p.add_argument("--lanes", type=int, default=None, help="persistent path: threads a world")
     p.add_argument("--worlds-per-block", type=int, default=1, help="persistent path: worlds a block")
     p.add_argument("--shared-forces", action="store_true", help="persistent path: accumulators in shared memory")
+    p.add_argument("--tile", default=None, help="tile path: tile_x,tile_y,segment (default the path's GPU_TILE)")
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--max-registers", type=int, default=None, help="cap the cell kernel (Simulator attribute)")
     p.add_argument("--fast-math", action="store_true", help="the cell kernel with CUDA's fast math")
@@ -99,6 +122,10 @@ def main(argv=None):
         sp.max_registers = args.max_registers
         sp.shared_forces = args.shared_forces
         block_dim = sp.lanes * sp.worlds_per_block
+    if args.path == "tile":  # the GPU layout, not the CPU's
+        sp = sim.step_path
+        sp.tile = tuple(int(v) for v in args.tile.split(",")) if args.tile else sp.GPU_TILE
+        sp.MAX_REGISTERS = args.max_registers
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, ln in enumerate(sim.launches()):
@@ -108,13 +135,21 @@ def main(argv=None):
             r, frame = max(regs) if regs else (None, None)
             rows.append({"kernel": ln.name, "registers": r, "frame_bytes": frame,
                          "warps_per_sm": 65536 // (r * 32) if r else None})
-            if block_dim and r:
-                rows[-1].update(block_dim=block_dim, blocks_per_sm=65536 // (r * block_dim))
+            shared = max((cubin_shared_bytes(c) for c in sorted(d.glob("*.cubin"))), default=0)
+            rows[-1]["shared_bytes"] = shared
+            bd = block_dim or (ln.block_dim if getattr(ln, "fixed_block", False) else None)
+            if bd and r:
+                rows[-1].update(block_dim=bd, blocks_per_sm=65536 // (r * bd))
+                if shared:
+                    rows[-1]["blocks_per_sm_by_shared"] = SM90_SHARED // (shared + 1024)
     print(f"sm_{args.arch}, {args.path} path, {where}")
-    print(f"{'registers':>9} {'spill B':>8} {'warps/SM':>9}  kernel")
+    print(f"{'registers':>9} {'spill B':>8} {'warps/SM':>9} {'shared B':>8}  kernel")
     for r in rows:
         blocks = f"  ({r['blocks_per_sm']} blocks of {r['block_dim']} a SM)" if "block_dim" in r else ""
-        print(f"{r['registers']!s:>9} {r['frame_bytes']!s:>8} {r['warps_per_sm']!s:>9}  {r['kernel']}{blocks}")
+        if "blocks_per_sm_by_shared" in r:
+            blocks = blocks[:-1] + f"; {r['blocks_per_sm_by_shared']} by shared memory)"
+        print(f"{r['registers']!s:>9} {r['frame_bytes']!s:>8} {r['warps_per_sm']!s:>9} {r['shared_bytes']!s:>8}  "
+              f"{r['kernel']}{blocks}")
     if args.out:
         Path(args.out).write_text(json.dumps({"arch": args.arch, "path": args.path, "scene": where, "n": args.n,
                                               "kernels": rows}, indent=1))

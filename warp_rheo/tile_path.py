@@ -131,13 +131,15 @@ class TilePath(FusedPath):
                 for part, dim in (("points", (W, max(1, NF))), ("spheres", (W, 1)))]
 
 
-def tile_bytes(counts: dict, dims, tile, scalar_bytes: int = 4, scattered: bool = True) -> dict:
+def tile_bytes(counts: dict, dims, tile, scalar_bytes: int = 4, scattered: bool = True,
+               lattice_segment: int = 8) -> dict:
     """Bytes one (sub)step of the tile path moves to and from memory, per kernel, counted from its loads and
     stores (each array element once: the halo's and the update's re-reads of positions are taken to hit the
     caches), next to the lattice path's (kernels/lattice.py: ``lattice_forces`` then ``update_step``).
 
     ``scattered``: the points read and clear the force accumulator (the scene has surface triangles or contacts);
-    ``step_forces`` (the triangles and contacts, the same launch on both paths) is not counted."""
+    ``lattice_segment``: the lattice path's cells a thread (its seams' slots); ``step_forces`` (the triangles and
+    contacts, the same launch on both paths) is not counted."""
     from .kernels.tile_lattice import face_points
 
     n, e = counts["points"], counts["edges"]
@@ -153,7 +155,7 @@ def tile_bytes(counts: dict, dims, tile, scalar_bytes: int = 4, scattered: bool 
     seam_slots = 4 * vec * nx * ny * seams
     tile = {"tile_step": 2 * vec * n + voigt + (s + acc + 2 * vec) * (n - nf) + face_slots + seam_slots,
             "tile_faces": (2 * vec + s + acc + 2 * vec + 4) * nf + face_slots + seam_slots}
-    lat_slots = 4 * vec * n + 4 * vec * nx * ny * max(0, -(-nz // 8) - 1)  # segment 8 (a large lattice's)
+    lat_slots = 4 * vec * n + 4 * vec * nx * ny * (-(-nz // min(lattice_segment, nz)) - 1)
     lattice = {"lattice_forces": 2 * vec * n + voigt + lat_slots,
                "update_step": lat_slots + (2 * vec + s + acc + 2 * vec) * n}
     return {"tile": tile, "tile_total": sum(tile.values()), "lattice": lattice,
