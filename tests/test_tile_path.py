@@ -213,3 +213,29 @@ def test_tile_step_without_barriers_is_wrong():
         for ln in sim.launches():
             Launch.__call__(ln, sim.device)  # the plain launch
     assert np.abs(sim.points() - lattice.points()).max() > 1e-3
+
+
+def test_tile_kernel_compiles_for_cuda_ahead_of_time(tmp_path):
+    """sm_90 by Warp's NVRTC (no GPU needed; tools/kernel_registers.py): every kernel of the step compiles, and the
+    tile kernel's static shared memory is the layout's (built for its block of 8 threads)."""
+    import json
+    import sys
+
+    from warp_rheo.kernels.tile_lattice import shared_bytes
+
+    sys.path.insert(0, str(PAPER_SCENE.parent.parent / "tools"))
+    import kernel_registers
+
+    out = tmp_path / "regs.json"
+    try:
+        kernel_registers.main(["--n", "9", "--path", "tile", "--tile", "4,2,4", "--out", str(out)])
+    except Exception as e:  # pragma: no cover - a Warp build without NVRTC
+        pytest.skip(f"no ahead-of-time CUDA compile here: {e}")
+    rows = {r["kernel"].split("[")[0]: r for r in json.loads(out.read_text())["kernels"]}
+    assert set(rows) == {"step_forces", "tile_step", "tile_faces"}
+    assert all(r["registers"] for r in rows.values())
+    import warp as wp
+
+    # the kernel's buffer and 1 KiB of Warp's own (its tile runtime's, whatever the block size)
+    assert rows["tile_step"]["shared_bytes"] == shared_bytes(wp.float32, 4, 2) + 1024
+    assert rows["tile_step"]["block_dim"] == 8

@@ -15,9 +15,9 @@ the persistent kernel (warp_rheo/persistent.py) with the GPU layout (``--lanes``
 ``GPU_LANES``, and ``--worlds-per-block``), built with that block's launch bounds (``--max-registers``: a cap
 instead); its row gives the blocks an SM keeps resident by registers, ``65536 // (regs * block_dim)``.
 ``--path tile``: the tile path (warp_rheo/tile_path.py) with its GPU layout (``--tile``, default the path's
-``GPU_TILE``); its rows give the static shared memory a block takes (the ``.nv.shared.*`` section of the kernel)
-and the blocks an SM keeps resident by registers and by shared memory (228 KiB an SM on sm_90, 1 KiB of it
-reserved per block).
+``GPU_TILE``); its rows give the static shared memory a block takes (the ``.nv.shared.*`` section of the kernel:
+the kernel's own buffer and 1 KiB of Warp's tile runtime) and the blocks an SM keeps resident by
+registers and by shared memory (228 KiB an SM on sm_90, 1 KiB of it reserved per block).
 """
 
 import argparse
@@ -130,7 +130,14 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         for i, ln in enumerate(sim.launches()):
             d = Path(tmp) / str(i)
-            wp.compile_aot_module(ln.kernel.module, arch=args.arch, module_dir=str(d))
+            opts = ln.kernel.module.options
+            before = opts.get("block_dim")
+            if getattr(ln, "fixed_block", False):  # built for its block (Warp's WP_TILE_BLOCK_DIM, as it launches)
+                opts["block_dim"] = ln.block_dim
+            try:
+                wp.compile_aot_module(ln.kernel.module, arch=args.arch, module_dir=str(d))
+            finally:
+                opts["block_dim"] = before
             regs = [r for c in sorted(d.glob("*.cubin")) for r in cubin_registers(c)]
             r, frame = max(regs) if regs else (None, None)
             rows.append({"kernel": ln.name, "registers": r, "frame_bytes": frame,
