@@ -358,7 +358,7 @@ def main(argv=None):
     p.add_argument("--segment", type=int, default=None,
                    help="lattice path: cells a thread walks along z (default: the Simulator's)")
     p.add_argument("--max-registers", type=int, default=None,
-                   help="lattice path: CUDA register cap of the cell kernel (default: the Simulator's)")
+                   help="lattice and tile paths: CUDA register cap of the cell kernel (default: the Simulator's)")
     p.add_argument("--fast-math", action="store_true",
                    help="lattice path: compile the cell kernel with CUDA's approximate division and sqrt")
     p.add_argument("--plot-only", metavar="JSON[,JSON...]",

@@ -32,7 +32,9 @@ class TilePath(FusedPath):
     GPU_TILE = (16, 8, 16)  # 128 threads a block, 16 layers: 23 % of the points on a brick face
     CPU_TILE = (4, 4, 4)
     MAX_BLOCK = 1024  # CUDA's threads a block (and Warp's CPU blocks')
-    MAX_REGISTERS = None  # CUDA register cap of tile_step (None: the block's launch bounds)
+    # CUDA register cap of tile_step (None: Simulator.LATTICE_MAX_REGISTERS, the cell kernel's; None there too: the
+    # block's launch bounds)
+    MAX_REGISTERS = None
 
     def __init__(self, sim):
         super().__init__(sim)
@@ -108,8 +110,9 @@ class TilePath(FusedPath):
         tx, ty, seg = self.layout()
         scattered = bool(self.element_counts()[1] or f.spheres)
         out = super().force_launches(env)  # step_forces first: the tile launch moves the points
+        cap = self.MAX_REGISTERS if self.MAX_REGISTERS is not None else sim.LATTICE_MAX_REGISTERS
         k = tile_kernel(f, watchdog=sim.watchdog, tile_x=tx, tile_y=ty, snapshot=not scattered,
-                        scattered=scattered, max_registers=self.MAX_REGISTERS)
+                        scattered=scattered, max_registers=cap)
         scratch = wp.uint64(self._scratch.ptr if self._scratch is not None else 0)
         inputs = bind(k, env, grid=self.grid, tiles_x=self.tiles[0], tiles_y=self.tiles[1], scratch=scratch)
         name = (f"tile_step[tile={tx}x{ty}x{self.segment},blocks={self.blocks},faces={self._faces.shape[0]}]")
