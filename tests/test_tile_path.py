@@ -66,8 +66,9 @@ def _acted(sim):
     assert np.abs(s.edge_voigt_fraction.numpy() - 0.5).max() > 1e-4
 
 
-@pytest.mark.parametrize("n,tile", [(5, (2, 1, 1)), (6, (4, 2, 3)), (7, (4, 4, 4)), (9, (4, 2, 4)), (9, (6, 3, 5))],
-                         ids=["5^3 2x1x1", "6^3 4x2x3", "7^3 4x4x4", "9^3 4x2x4", "9^3 6x3x5"])
+@pytest.mark.parametrize("n,tile", [(5, (2, 1, 1)), (6, (4, 2, 3)), (7, (4, 4, 4)), (9, (4, 2, 4)), (9, (6, 3, 5)),
+                                    (6, (6, 6, 6))],
+                         ids=["5^3 2x1x1", "6^3 4x2x3", "7^3 4x4x4", "9^3 4x2x4", "9^3 6x3x5", "6^3 one brick"])
 def test_tile_step_matches_the_lattice_path_float64(device, n, tile):
     scene = _scene(n)
     lattice = _run(scene, device, "lattice")
