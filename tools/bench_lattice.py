@@ -408,7 +408,7 @@ def main(argv=None):
             moved = r["moved_bytes_per_step"]
             own = (moved or {}).get(sim.path, {})
             for k in r["kernel_seconds"]:
-                b = own.get(k["kernel"].split("[")[0])
+                b = None if "[spheres]" in k["kernel"] else own.get(k["kernel"].split("[")[0])
                 if b is not None and k["seconds"] > 0:
                     k["moved_bytes"] = b
                     k["fraction_of_copy_bandwidth"] = b / k["seconds"] / bw
