@@ -25,18 +25,30 @@ bl() {  # version path sizes
      --min-seconds 0.3 --out $R/bl_$2_$1.json > /tmp/bl_$2_$1.txt 2>&1); echo "$1 $2 rc $?"
   grep -v "^Module\|^Warp" /tmp/bl_$2_$1.txt | tail -3; save
 }
+tile() {  # sizes extra-args...: the tile path's per-kernel times and bytes next to the lattice path's (issue 19)
+  [ $(left) -gt 60 ] || { echo "skip tile $1"; return; }
+  local sizes=$1 tag=$2; shift 2
+  for p in lattice tile; do
+    PYTHONPATH=$NEW:/tmp/site timeout 55 python3 tools/bench_lattice.py --device cuda:0 --path $p --sizes $sizes \
+      --kernels --min-seconds 0.3 "$@" --out $R/blk_${p}_$tag.json > /tmp/blk_${p}_$tag.txt 2>&1
+    echo "kernels $p $tag rc $?"; grep -v "^Module\|^Warp" /tmp/blk_${p}_$tag.txt | tail -4
+  done; save
+}
 if [ -n "${QUICK:-}" ]; then  # a short call: what closes issues 16 and 14 first, then the other CUDA tests
   t props 110 tests/test_contact_properties.py -k "cuda or CUDA or gpu"
   bl new lattice 65,129; bl base lattice 65,129
+  tile 65,129 default
   t rest 150 tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py tests/test_cutting.py \
-    tests/test_cut_surface.py tests/test_box_tool.py tests/test_mask_lattice.py -k "cuda or CUDA or gpu"
+    tests/test_cut_surface.py tests/test_box_tool.py tests/test_mask_lattice.py tests/test_tile_path.py \
+    -k "cuda or CUDA or gpu"
   exit 0
 fi
-NEWTESTS=$(ls tests/test_box_tool.py tests/test_mask_lattice.py tests/test_blade_keys.py tests/test_haptic_cut.py \
+NEWTESTS=$(ls tests/test_tile_path.py tests/test_box_tool.py tests/test_mask_lattice.py tests/test_blade_keys.py tests/test_haptic_cut.py \
   tests/test_cut_surface.py tests/test_persistent.py 2>/dev/null)
 t contact 150 tests/test_contact_properties.py tests/test_tools.py tests/test_mesh_objects.py tests/test_objects.py \
   tests/test_shapes.py tests/test_cutting.py $NEWTESTS -k "cuda or CUDA or gpu"
 bl new lattice 65,129; bl base lattice 65,129
+tile 65,129 default
 if [ $(left) -gt 80 ]; then
   PYTHONPATH=$NEW:/tmp/site timeout $(( $(left) - 10 )) python3 tools/bench_shapes.py --device cuda:0 \
     --organ-cells ${ORGAN_CELLS:-210} --out $R/bench_shapes_gpu.json > $R/bench_shapes.txt 2>&1
@@ -55,3 +67,4 @@ if [ $(left) -gt 70 ]; then
 fi
 bl new fused 65,129; bl base fused 65,129
 t paths 120 tests/test_step_paths.py -k cuda
+tile 129 r168 --max-registers 168; tile 129 8x8 --tile 8,8,16
