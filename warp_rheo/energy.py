@@ -51,16 +51,16 @@ class EnergyMonitor:
         self.scene = scene = m.scenes[self.world]
 
         def row(a):
-            a = a.numpy()
+            a = m.element_rest(a) if isinstance(a, str) else a.numpy()  # a lean model's per-element rest: on demand
             return a[self.world % a.shape[0]].astype(np.float64)
 
         lat = m.lattice
         self.edges, self.tris, self.tets = (lat.edges.astype(np.int64), lat.tris.astype(np.int64),
                                             lat.tets.astype(np.int64))
         self.mass = 1.0 / row(m.particle_inv_mass)
-        self.rest_length = row(m.edge_rest_voigt_length)
+        self.rest_length = row("edge_rest_voigt_length")
         self.a0, self.ga0 = row(m.tri_rest_area), row(m.tri_rest_grad)
-        self.v0, self.gv0 = row(m.tet_rest_volume), row(m.tet_rest_grad)
+        self.v0, self.gv0 = row("tet_rest_volume"), row("tet_rest_grad")
         # the elements' constants: the world's, or each object's own (several objects with their own materials)
         self.kv, self.k_area, self.k_volume = m.element_constants(self.world)
         self.g = np.asarray(scene.simulation.gravity, dtype=np.float64)

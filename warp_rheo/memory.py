@@ -7,8 +7,11 @@ scene's precision, and the host's NumPy arrays of the build (the lattice topolog
 ``os.sysconf``; a CUDA device's free memory) and raises :class:`MemoryLimitError` with both figures, so a
 lattice that cannot fit is refused in one line instead of ending in a NumPy or CUDA allocation traceback.
 
-The figures follow ``model.build_model`` and ``sim.Simulator`` as they allocate today; the test
-``tests/test_safety_runs.py`` holds them to within 30 % of the arrays a small lattice really allocates.
+The figures follow ``model.build_model`` and ``sim.Simulator`` as they allocate today, path-aware: the lattice
+path's force slots only where the step path is the lattice's (in the Simulator's column segment), and the lean
+box lattice (:func:`lean_planned`, docs/performance.md "Memory") without the per-element arrays its step does not
+read. The tests ``tests/test_safety_runs.py`` and ``tests/test_memory_lean.py`` hold them to within 30 % of the
+arrays a small lattice really allocates.
 """
 
 from __future__ import annotations
@@ -20,9 +23,12 @@ from .errors import UserError
 from .scene import Scene
 
 __all__ = ["MemoryLimitError", "lattice_counts", "estimate_bytes", "available_bytes", "check_memory",
-           "format_bytes", "HEADROOM"]
+           "format_bytes", "HEADROOM", "LEAN_MIN_POINTS", "lean_applies", "planned_path", "lean_planned"]
 
 HEADROOM = 0.9  # of the available memory a run may plan to use (the OS, Python and Warp need the rest)
+# points of a world from which a box lattice on the lattice path is lean by default (Simulator(lean=None)): below,
+# its per-element arrays take less than 200 MB and every reader finds them as it always did
+LEAN_MIN_POINTS = 1_000_000
 
 
 class MemoryLimitError(UserError):
@@ -41,6 +47,75 @@ def lattice_counts(dims) -> dict[str, int]:
     inner = max(nx - 2, 0) * max(ny - 2, 0) * max(nz - 2, 0)
     return {"points": nx * ny * nz, "edges": axis_edges + diagonals, "tets": 5 * cells, "triangles": tris,
             "cells": cells, "surface_points": nx * ny * nz - inner, "surface_edges": 3 * tris // 2}
+
+
+def lean_applies(scene: Scene) -> str | None:
+    """Why the lean box lattice does not apply to ``scene`` (None: it does): one box object, no mesh, no fracture
+    (a mesh object's masked kernel and fracture read the per-element arrays)."""
+    if len(scene.objects) > 1:
+        return "the scene has several objects ([[objects]])"
+    if scene.object.mesh is not None:
+        return "the object is a mesh (object.mesh)"
+    from .fracture import fracture_enabled
+
+    if fracture_enabled(scene):
+        return "the scene has fracture or a blade (docs/cutting.md)"
+    if min(int(d) for d in scene.object.points_per_side) < 2:
+        return "the lattice has fewer than 2 points along an axis"
+    return None
+
+
+def planned_path(scene: Scene, worlds: int = 1, device=None, path: str | None = "auto",
+                 integrator: str | None = None) -> str | None:
+    """The step path ``Simulator(scene, path=path)`` takes where it is known before the build (a box lattice):
+    ``path`` itself, or the rule of ``paths.auto_path``; None where only the built Simulator can tell (the CPU's
+    measured choice below ``autotune.MAX_POINTS``, a mesh object)."""
+    if path not in (None, "auto"):
+        return path
+    integrator = integrator or scene.simulation.integrator
+    if scene.simulation.edge_state_update == "end_of_step":
+        return "scatter"
+    if integrator != "euler":
+        return "fused"
+    from . import autotune
+    from .paths import AUTO_LATTICE_MIN_POINTS, AUTO_PERSISTENT_MAX_POINTS
+
+    N = lattice_counts(scene.object.points_per_side)["points"]
+    points = max(int(worlds), 1) * N
+    cuda = device is not None and str(device).startswith("cuda")
+    if cuda and points < AUTO_LATTICE_MIN_POINTS:
+        return "fused"
+    if lean_applies(scene) is not None or (cuda and N <= AUTO_PERSISTENT_MAX_POINTS):
+        return None
+    if cuda or points > autotune.MAX_POINTS:
+        return "lattice"
+    return None
+
+
+def lean_planned(scene: Scene, worlds: int = 1, device=None, path: str | None = "auto",
+                 integrator: str | None = None, lean: bool | None = None) -> bool:
+    """Whether ``Simulator(scene, path=path, lean=lean)`` builds the lean box lattice from the start: the lattice
+    path (:func:`planned_path`) on a box (:func:`lean_applies`), and ``lean`` True, or None with at least
+    :data:`LEAN_MIN_POINTS` points a world. (A Simulator whose path only its build decides may still drop the
+    arrays after it: ``Model.release_elements``.)"""
+    if lean is False or lean_applies(scene) is not None:
+        return False
+    if planned_path(scene, worlds, device, path, integrator) != "lattice":
+        return False
+    return lean is True or lattice_counts(scene.object.points_per_side)["points"] >= LEAN_MIN_POINTS
+
+
+def lattice_segment_of(dims, device=None, segment: int | None = None) -> int:
+    """The cells along z a lattice-path thread walks: ``Simulator``'s default (the whole column on the CPU; on a
+    GPU ``GPU_SEGMENT`` from ``GPU_SEGMENT_MIN_POINTS`` points, else 1), or ``segment`` (at most nz)."""
+    from .sim import Simulator
+
+    nx, ny, nz = (int(d) for d in dims)
+    if segment is None:
+        cpu = device is None or str(device).startswith("cpu")
+        big = nx * ny * nz >= Simulator.GPU_SEGMENT_MIN_POINTS
+        segment = nz if cpu else (Simulator.GPU_SEGMENT if big else 1)
+    return max(1, min(int(segment), nz))
 
 
 def _texture_bytes(scene: Scene, real: int) -> int:
@@ -64,7 +139,8 @@ def _texture_bytes(scene: Scene, real: int) -> int:
 
 
 def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worlds_differ: bool = False,
-                   device=None) -> dict:
+                   device=None, path: str | None = None, lean: bool | None = None,
+                   lattice_segment: int | None = None) -> dict:
     """Bytes the simulation of ``scene`` needs, by part.
 
     Args:
@@ -74,10 +150,16 @@ def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worl
         worlds_differ: the worlds differ in geometry (spacing, centre, mass, a0), so the rest-state arrays are
             [W, ...] instead of one broadcast row.
         device: the Warp device (a CPU's lattice path keeps one force slot per column, a GPU's one per cell).
+        path: the Simulator's ``path`` (None: "auto"); the lattice path's force slots are counted where it is the
+            lattice's or only the build can tell (:func:`planned_path` None: counted, as the larger).
+        lean: the Simulator's ``lean`` (None: its default); the lean box lattice is counted where
+            :func:`lean_planned` says the build makes it.
+        lattice_segment: the Simulator's ``lattice_segment`` (None: its default, :func:`lattice_segment_of`).
 
     Returns:
         ``{"device": bytes of the Warp arrays, "host": peak bytes of the host's NumPy arrays, "counts": the
-        lattice counts, "real_bytes": 4 or 8}``. On the CPU device the Warp arrays are host memory too.
+        lattice counts, "real_bytes": 4 or 8, "worlds": W, "path": the planned path or None, "lean": bool,
+        "parts": device bytes by part}``. On the CPU device the Warp arrays are host memory too.
     """
     c = lattice_counts(scene.object.points_per_side)
     real = 8 if scene.simulation.precision == "float64" else 4
@@ -88,20 +170,34 @@ def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worl
     S = int(scene.sphere.enabled) + int(scene.pointer.enabled)
     steps = scene.simulation.steps if steps is None else int(steps)
     vec = 3 * real
+    planned = planned_path(scene, W, device, path)
+    lean = lean_planned(scene, W, device, path, lean=lean)
     # ---- device (Warp arrays): Model, State, the Simulator's cell slots and the run's sphere history
-    topology = 4 * (2 * E + 3 * F + 4 * T)  # int32 edge, triangle, tet indices
-    rest = real * G * (E + 2 * F + 2 * T + N)  # rest lengths, areas and grads, volumes and grads, inverse masses
+    if lean:  # only the surface triangles' topology and rest data, the inverse masses (docs/performance.md)
+        topology = 4 * 3 * F
+        rest = real * G * (2 * F + N)
+    else:
+        topology = 4 * (2 * E + 3 * F + 4 * T)  # int32 edge, triangle, tet indices
+        rest = real * G * (E + 2 * F + 2 * T + N)  # rest lengths, areas and grads, volumes and grads, inverse masses
     surface = 4 * (2 * SE + 2 * SE + SV + SV + 1 + 3 * F + F + 1 + 7 * F + F)  # sedge(_tris), svert CSR, tri_nbr, flags
     uv = F * 3 * 2 * real
     state = W * (3 * N * vec + E * real) + 6 * W * S * vec
     build_temp = G * N * (vec + real)  # rest-state kernel input points and lumped volumes
+    if lean:  # and the chunk buffers of the lean build's rest kernels: tet indices, two outputs
+        from .model import REST_CHUNK
+
+        build_temp += min(REST_CHUNK, T) * (16 + 2 * real * G)
     nx, ny, nz = (int(d) for d in scene.object.points_per_side)
-    cpu = device is None or str(device).startswith("cpu")
     row = 2 * ((nx + 1) // 2) * ny
-    cells = 4 * W * row * (nz + (1 if cpu else nz)) * vec  # lattice-path force slots: [W, 4, row nz], [W, 4, row seg]
+    cells = 0
+    if planned in (None, "lattice", "persistent"):  # lattice-path force slots: [W, 4, row nz], [W, 4, row segments]
+        segments = -(-nz // lattice_segment_of((nx, ny, nz), device, lattice_segment))
+        cells = 4 * W * row * (nz + segments) * vec
     history = 2 * (steps + 1) * W * S * vec
     images = _texture_bytes(scene, real)
-    device = topology + rest + surface + uv + state + build_temp + cells + history + images
+    parts = {"topology": topology, "rest": rest, "surface": surface + uv, "state": state, "build_temp": build_temp,
+             "cells": cells, "history": history, "images": images}
+    device = sum(parts.values())
     # ---- host (NumPy): the lattice (float64 points, int32 topology, uv), surface adjacency temporaries, and
     # the largest transient of the build: the tets made in int64 before their int32 copy
     lattice = 24 * N + 8 * E + 16 * T + F * (12 + 1 + 48)
@@ -110,7 +206,8 @@ def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worl
     initial = W * N * (24 + vec) + G * N * vec  # q0 (float64 and its cast) and the rest-state input points
     records = 2 * (steps + 1) * W * S * 3 * (8 + real)  # RunResult copies of the history
     host = lattice + adjacency + max(tets_transient, initial + 8 * E) + records
-    return {"device": int(device), "host": int(host), "counts": c, "real_bytes": real, "worlds": W}
+    return {"device": int(device), "host": int(host), "counts": c, "real_bytes": real, "worlds": W,
+            "path": planned, "lean": bool(lean), "parts": {k: int(v) for k, v in parts.items()}}
 
 
 def available_bytes(device=None) -> dict:
@@ -149,17 +246,19 @@ def format_bytes(n: float) -> str:
 
 
 def check_memory(scene: Scene, worlds: int = 1, device=None, steps: int | None = None,
-                 worlds_differ: bool = False, available: dict | None = None) -> dict:
+                 worlds_differ: bool = False, available: dict | None = None, path: str | None = None,
+                 lean: bool | None = None) -> dict:
     """Raise :class:`MemoryLimitError` if ``scene`` (``worlds`` worlds) cannot fit; return the estimate.
 
     On the CPU device host and device arrays share the host's RAM; on a CUDA device the Warp arrays must fit
     its free memory and the host's NumPy arrays the host's RAM. A limit that cannot be read is not checked.
     ``available``: the figures to check against (default :func:`available_bytes`; tests pass their own).
+    ``path``, ``lean``: the Simulator's (:func:`estimate_bytes`).
     """
     from ._warp import wp
 
     d = wp.get_device(device)
-    est = estimate_bytes(scene, worlds, steps, worlds_differ, d)
+    est = estimate_bytes(scene, worlds, steps, worlds_differ, d, path=path, lean=lean)
     avail = available_bytes(d) if available is None else available
     n = "x".join(str(int(v)) for v in scene.object.points_per_side)
     what = f"object.points_per_side = {n} ({est['counts']['points']:,} points" + (

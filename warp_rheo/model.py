@@ -92,6 +92,11 @@ class Model:
     # [W or 1, S, 8] the box frame rows (Features.boxes, docs/model.md §5.11b: sphere_params then holds [W * S]
     # rows and these after them); None without a box
     sphere_frames_np: np.ndarray | None = None
+    # the lean box lattice (docs/performance.md, "Memory"): the per-element device arrays the lattice step does
+    # not read (edge and tet indices, edge rest lengths, tet rest volumes and gradients) are [0, ...] placeholders;
+    # :meth:`element_rest` and :meth:`edge_indices_array` give them on demand, :meth:`restore_elements` for good
+    lean: bool = False
+    lean_deviation: float | None = None  # the lean build's largest rest deviation from the class constants
 
     def __post_init__(self):
         R = roles(self.scalar)
@@ -116,6 +121,61 @@ class Model:
     @property
     def scene(self) -> Scene:
         return self.scenes[0]
+
+    # ---- the lean box lattice ----------------------------------------------------------------------------
+    LEAN_ARRAYS = ("edge_indices", "tet_indices", "edge_rest_voigt_length", "tet_rest_volume", "tet_rest_grad")
+
+    def element_rest(self, name: str) -> np.ndarray:
+        """[G, E or T] the per-element rest array ``name`` (``edge_rest_voigt_length``, ``tet_rest_volume``,
+        ``tet_rest_grad``) on the host, in the model's precision. A lean model recomputes it on the device chunk
+        by chunk with the build's kernels (the same values, bit for bit, as the array it did not keep)."""
+        if name not in self.LEAN_ARRAYS[2:]:
+            raise ValueError(f"element_rest: no per-element rest array {name!r}")
+        if not self.lean:
+            return getattr(self, name).numpy()
+        kind = "edges" if name.startswith("edge") else "tets"
+        n = len(self.lattice.edges) if kind == "edges" else len(self.lattice.tets)
+        np_scalar = np.float64 if self.scalar == wp.float64 else np.float32
+        out = np.empty((len(self.geometry_rows), n), dtype=np_scalar)
+        column = 1 if name == "tet_rest_grad" else 0
+        for a, b, arrays in _rest_chunks(self.lattice, self.geometry_rows, self.scalar, self.device, kind):
+            out[:, a:b] = arrays[column]
+        return out
+
+    def edge_indices_array(self) -> wp.array:
+        """[E, 2] int32 the edge indices on the device: the model's, or (lean) a fresh upload the caller holds."""
+        if not self.lean:
+            return self.edge_indices
+        return wp.array(self.lattice.edges, dtype=wp.int32, device=self.device)
+
+    def restore_elements(self) -> None:
+        """Give a lean model back its per-element device arrays (a step path other than the box lattice's
+        reads them); the same values as a full build's."""
+        if not self.lean:
+            return
+        lat, dev = self.lattice, self.device
+        full = {"edge_indices": wp.array(lat.edges, dtype=wp.int32, device=dev),
+                "tet_indices": wp.array(lat.tets, dtype=wp.int32, device=dev)}
+        for name in self.LEAN_ARRAYS[2:]:
+            full[name] = wp.array(self.element_rest(name), dtype=self.scalar, device=dev)
+        self._set_element_arrays(full)
+        self.lean = False
+
+    def release_elements(self) -> None:
+        """Drop the per-element device arrays the box lattice's step does not read (:attr:`lean`). Only for a box
+        lattice the lattice path applies to (its rest table is checked first, while the arrays are there)."""
+        if self.lean:
+            return
+        _, why_not = self.lattice_rest_table()
+        if why_not or self.lattice_masked:
+            raise ValueError(f"the lean lattice does not apply: {why_not or 'a cell-masked lattice'}")
+        self._set_element_arrays(_lean_placeholders(len(self.geometry_rows), self.scalar, self.device))
+        self.lean = True
+
+    def _set_element_arrays(self, arrays: dict) -> None:
+        for name, value in arrays.items():
+            setattr(self, name, value)
+            setattr(self.elements if name.endswith("indices") else self.rest, name, value)
 
     def element_constants(self, world: int = 0) -> tuple:
         """(kv per edge, k_area per surface triangle, k_volume per tet) of world ``world``: float64 arrays where the
@@ -177,7 +237,7 @@ class Model:
             # lattice): the nominal rows are there for the Grid struct only
             self._lattice_rest = wp.array(rows, dtype=self.scalar, device=self.device)
             return self._lattice_rest, None
-        dev = self._lattice_rest_deviation(rows)
+        dev = self.lean_deviation if self.lean else self._lattice_rest_deviation(rows)
         tol = 1e-12 if self.scalar == wp.float64 else 1e-4
         if dev > tol:
             return None, f"its rest state is not a uniform lattice (relative deviation {dev:.1e} > {tol:.0e})"
@@ -467,37 +527,151 @@ def texture_atlas(scene: Scene, lat: Lattice) -> tuple[np.ndarray, np.ndarray, n
     return height, normal, uv
 
 
-def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar, device) -> dict:
-    """Topology uploads and the rest state of each geometry row (spacing, centre, mass, a0), computed on device."""
+REST_CHUNK = 1 << 22  # elements a launch of the lean build's rest kernels takes (its index and output buffers)
+
+
+def _rest_points(lat: Lattice, rows: list[tuple], scalar, device) -> wp.array:
+    """[G, N] the rest positions of each geometry row on the device."""
+    _, vec3 = types(scalar)
+    np_scalar = np.float64 if scalar == wp.float64 else np.float32
+    pts = np.empty((len(rows), lat.point_count, 3), dtype=np_scalar)
+    for g, (spacing, center, _, _) in enumerate(rows):
+        pts[g] = world_points(lat, spacing, center)
+    return wp.array(pts, dtype=vec3, device=device)
+
+
+def _row_inputs(lat: Lattice, rows: list[tuple], scalar, device) -> tuple[wp.array, wp.array]:
+    """(a0 [G, 1 or E], total masses [G]) of the rest kernels."""
+    a0 = wp.array(np.stack([row_edge_a0(r[3], lat) for r in rows]), dtype=scalar, device=device)
+    masses = wp.array(np.array([r[2] if np.isscalar(r[2]) else 1.0 for r in rows]), dtype=scalar, device=device)
+    return a0, masses
+
+
+def _lean_placeholders(G: int, scalar, device) -> dict:
+    """The [0, ...] arrays a lean model holds in place of its per-element arrays (the Elements and Rest structs
+    need an array in every field; the lattice step reads none of these)."""
+    return {"edge_indices": wp.empty((0, 2), dtype=wp.int32, device=device),
+            "tet_indices": wp.empty((0, 4), dtype=wp.int32, device=device),
+            **{k: wp.empty((G, 0), dtype=scalar, device=device)
+               for k in ("edge_rest_voigt_length", "tet_rest_volume", "tet_rest_grad")}}
+
+
+def _rest_chunks(lat: Lattice, rows: list[tuple], scalar, device, kind: str, lumped: wp.array | None = None,
+                 points: wp.array | None = None, chunk: int = REST_CHUNK):
+    """Yield ``(start, stop, arrays)``: the rest data of the edges (``kind="edges"``: ([G, n] rest Voigt lengths,))
+    or the tets (``"tets"``: ([G, n] signed volumes, [G, n] mean |dV/dx|), their |V| / 4 added into ``lumped``
+    [G, N]) ``start:stop`` as host arrays, computed on the device ``chunk`` elements at a time by the kernels of
+    kernels/rest.py: element by element the values of one launch over all (the lean build, docs/performance.md)."""
+    from .kernels.rest import rest_kernels
+
+    G = len(rows)
+    points = _rest_points(lat, rows, scalar, device) if points is None else points
+    a0, masses = _row_inputs(lat, rows, scalar, device)
+    k_edge, _, k_tet = rest_kernels(scalar)
+    if kind == "edges":
+        src = lat.edges
+    elif kind == "tets":
+        src = lat.tets
+        if lumped is None:
+            lumped = wp.zeros((G, lat.point_count), dtype=scalar, device=device)
+    else:
+        raise ValueError(f"kind must be 'edges' or 'tets', got {kind!r}")
+    for start in range(0, len(src), chunk):
+        stop = min(start + chunk, len(src))
+        idx = wp.array(np.ascontiguousarray(src[start:stop], dtype=np.int32), dtype=wp.int32, device=device)
+        n = stop - start
+        if kind == "edges":
+            a0_part = a0 if a0.shape[1] == 1 else wp.array(a0.numpy()[:, start:stop], dtype=scalar, device=device)
+            out = wp.empty((G, n), dtype=scalar, device=device)
+            wp.launch(k_edge, (G, n), [idx, points, a0_part, out], device=device)
+            yield start, stop, (out.numpy(),)
+        else:
+            vol, grad = wp.empty((G, n), dtype=scalar, device=device), wp.empty((G, n), dtype=scalar, device=device)
+            wp.launch(k_tet, (G, n), [idx, points, masses, vol, grad, lumped], device=device)
+            yield start, stop, (vol.numpy(), grad.numpy())
+
+
+def _lean_deviation(lat: Lattice, rows: list[tuple], chunks) -> float:
+    """Largest relative difference of an element's rest constant from its class's (``Model.lattice_rest_table``
+    on the full arrays), from the edge and tet chunks of :func:`_rest_chunks` as they come."""
+    from .kernels.lattice import REST_AXIS, REST_DIAG, REST_TET_G0, REST_TET_V0, cell_rest_constants
+
+    table = np.array([cell_rest_constants(spacing, a0) for spacing, _, _, a0 in rows])
+    nx, ny, nz = lat.dims
+    n_axis = (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
+    worst = 0.0
+
+    def check(values, expected):
+        nonlocal worst
+        values = np.asarray(values, dtype=np.float64)
+        rel = np.abs(values - expected) / np.maximum(np.abs(expected), 1e-300)
+        worst = max(worst, float(rel.max()) if rel.size else 0.0)
+
+    for kind, start, stop, arrays in chunks:
+        if kind == "edges":
+            axis = np.arange(start, stop) < n_axis
+            for g in range(len(table)):
+                check(arrays[0][g], np.where(axis, table[g, REST_AXIS], table[g, REST_DIAG]))
+        else:
+            t = np.arange(start, stop)
+            cells = t // 5
+            cx, cy, cz = cells % (nx - 1), (cells // (nx - 1)) % (ny - 1), cells // ((nx - 1) * (ny - 1))
+            col = 5 * ((cx + cy + cz) & 1) + t % 5
+            for g in range(len(table)):
+                check(arrays[0][g], table[g, REST_TET_V0 + col])
+                check(arrays[1][g], table[g, REST_TET_G0 + col])
+    return worst
+
+
+def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar, device, lean: bool = False) -> dict:
+    """Topology uploads and the rest state of each geometry row (spacing, centre, mass, a0), computed on device.
+
+    ``lean``: the edges' and tets' rest data are computed chunk by chunk (:func:`_rest_chunks`) and only checked
+    against the class constants (``deviation``) and summed into the lumped volumes; their arrays are not kept."""
     from .kernels.rest import rest_kernels
 
     _, vec3 = types(scalar)
     np_scalar = np.float64 if scalar == wp.float64 else np.float32
     G, N = len(rows), lat.point_count
     E, F, T = len(lat.edges), len(lat.tris), len(lat.tets)
-    pts = np.empty((G, N, 3), dtype=np_scalar)
-    for g, (spacing, center, _, _) in enumerate(rows):
-        pts[g] = world_points(lat, spacing, center)
-    out = {
-        "edge_indices": wp.array(lat.edges, dtype=wp.int32, device=device),
-        "tri_indices": wp.array(lat.tris, dtype=wp.int32, device=device),
-        "tet_indices": wp.array(lat.tets, dtype=wp.int32, device=device),
-        "edge_rest_voigt_length": wp.empty((G, E), dtype=scalar, device=device),
-        "tri_rest_area": wp.empty((G, F), dtype=scalar, device=device),
-        "tri_rest_grad": wp.empty((G, F), dtype=scalar, device=device),
-        "tet_rest_volume": wp.empty((G, T), dtype=scalar, device=device),
-        "tet_rest_grad": wp.empty((G, T), dtype=scalar, device=device),
-    }
-    points = wp.array(pts, dtype=vec3, device=device)
-    # [G, 1] (one a0 for every edge) or [G, E] (several objects: each edge its object's); the worlds share the form
-    a0 = wp.array(np.stack([row_edge_a0(r[3], lat) for r in rows]), dtype=scalar, device=device)
-    masses = wp.array(np.array([r[2] if np.isscalar(r[2]) else 1.0 for r in rows]), dtype=scalar, device=device)
-    lumped = wp.zeros((G, N), dtype=scalar, device=device)
     k_edge, k_tri, k_tet = rest_kernels(scalar)
-    wp.launch(k_edge, (G, E), [out["edge_indices"], points, a0, out["edge_rest_voigt_length"]], device=device)
-    wp.launch(k_tri, (G, F), [out["tri_indices"], points, out["tri_rest_area"], out["tri_rest_grad"]], device=device)
-    wp.launch(k_tet, (G, T), [out["tet_indices"], points, masses, out["tet_rest_volume"], out["tet_rest_grad"],
-                              lumped], device=device)
+    if lean:
+        points = _rest_points(lat, rows, scalar, device)
+        lumped = wp.zeros((G, N), dtype=scalar, device=device)
+        out = {"tri_indices": wp.array(lat.tris, dtype=wp.int32, device=device),
+               "tri_rest_area": wp.empty((G, F), dtype=scalar, device=device),
+               "tri_rest_grad": wp.empty((G, F), dtype=scalar, device=device), **_lean_placeholders(G, scalar, device)}
+        wp.launch(k_tri, (G, F), [out["tri_indices"], points, out["tri_rest_area"], out["tri_rest_grad"]],
+                  device=device)
+        # streamed: a chunk's host copy is checked and dropped before the next is computed
+        chunks = ((kind, a, b, arrays) for kind in ("edges", "tets")
+                  for a, b, arrays in _rest_chunks(lat, rows, scalar, device, kind, lumped=lumped, points=points))
+        out["deviation"] = _lean_deviation(lat, rows, chunks)
+        del points
+    else:
+        pts = np.empty((G, N, 3), dtype=np_scalar)
+        for g, (spacing, center, _, _) in enumerate(rows):
+            pts[g] = world_points(lat, spacing, center)
+        out = {
+            "edge_indices": wp.array(lat.edges, dtype=wp.int32, device=device),
+            "tri_indices": wp.array(lat.tris, dtype=wp.int32, device=device),
+            "tet_indices": wp.array(lat.tets, dtype=wp.int32, device=device),
+            "edge_rest_voigt_length": wp.empty((G, E), dtype=scalar, device=device),
+            "tri_rest_area": wp.empty((G, F), dtype=scalar, device=device),
+            "tri_rest_grad": wp.empty((G, F), dtype=scalar, device=device),
+            "tet_rest_volume": wp.empty((G, T), dtype=scalar, device=device),
+            "tet_rest_grad": wp.empty((G, T), dtype=scalar, device=device),
+        }
+        points = wp.array(pts, dtype=vec3, device=device)
+        # [G, 1] (one a0 for every edge) or [G, E] (several objects: each edge its object's); the worlds share the
+        # form
+        a0, masses = _row_inputs(lat, rows, scalar, device)
+        lumped = wp.zeros((G, N), dtype=scalar, device=device)
+        wp.launch(k_edge, (G, E), [out["edge_indices"], points, a0, out["edge_rest_voigt_length"]], device=device)
+        wp.launch(k_tri, (G, F), [out["tri_indices"], points, out["tri_rest_area"], out["tri_rest_grad"]],
+                  device=device)
+        wp.launch(k_tet, (G, T), [out["tet_indices"], points, masses, out["tet_rest_volume"], out["tet_rest_grad"],
+                                  lumped], device=device)
     ranges = getattr(lat, "object_points", None)
     if ranges is None:  # one object: (total mass, the scene's distribution)
         shares = [[(r[2], mass_distribution)] for r in rows]
@@ -740,20 +914,26 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
                for k, v in _fracture_initial(model.scenes, model.lattice).items()}}
 
 
-def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]:
-    """Build the Model and the initial State of one or more worlds (one Scene per world, same structure)."""
+def build_model(scenes: Scene | list[Scene], device=None, lean: bool = False) -> tuple[Model, State]:
+    """Build the Model and the initial State of one or more worlds (one Scene per world, same structure).
+
+    ``lean``: a box lattice (one object without a mesh, no fracture) keeps only the device arrays the lattice
+    step reads (:attr:`Model.lean`; ignored where it does not apply)."""
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     if not scenes:
         raise SceneError("no worlds to build")
     _structure_check(scenes)
     device = wp.get_device(device)
-    from .memory import check_memory
+    from .memory import check_memory, lean_applies
+
+    lean = bool(lean) and lean_applies(scenes[0]) is None
 
     # before anything is allocated: a lattice that cannot fit is one line with the bytes it needs (a mesh object's
     # voxeliser checks its own lattice, warp_rheo.shapes)
     geometry = {(x.object.spacing, x.object.center, x.object.mass, x.material.a0) for x in scenes}
     if scenes[0].object.mesh is None and len(scenes[0].objects) == 1:
-        check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1)
+        check_memory(scenes[0], len(scenes), device, worlds_differ=len(geometry) > 1,
+                     path="lattice" if lean else None, lean=lean)
     elif len(scenes[0].objects) > 1:  # each box entry as if alone (a mesh entry is checked by its voxeliser)
         from .scene import scene_from_dict
 
@@ -775,7 +955,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
     # each distinct geometry is computed on the device (one row, broadcast, when every world shares it)
     geom_keys = [_geometry_key(x, lat) for x in scenes]
     rows = [geom_keys[0]] if len(set(geom_keys)) == 1 else geom_keys
-    rest = _rest_state(lat, rows, s0.objects[0].mass_distribution, scalar, device)
+    rest = _rest_state(lat, rows, s0.objects[0].mass_distribution, scalar, device, lean=lean)
 
     arr = {}
 
@@ -846,7 +1026,7 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
 
     model = Model(device=device, features=feat, worlds=W, lattice=lat, scenes=scenes, dt=s0.dt,
                   sphere_names=names, world_params_np=wparams, sphere_params_np=sparams, geometry_rows=rows,
-                  sphere_frames_np=frames_np, **arr)
+                  sphere_frames_np=frames_np, lean=lean, lean_deviation=rest.get("deviation"), **arr)
     if feat.fracture:  # the edges' breaking limits, in the Rest struct the edge kernel reads (docs/cutting.md)
         from .fracture import edge_limits
 

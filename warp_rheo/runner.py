@@ -60,7 +60,7 @@ def _stderr(line: str) -> None:
 
 
 def validate_scene(scene: Scene, device=None, worlds: int = 1, force: bool | None = False,
-                   steps: int | None = None) -> dict:
+                   steps: int | None = None, path: str | None = None) -> dict:
     """The checks a run makes before it allocates anything; raises a UserError with one line if one fails.
 
     * memory (:func:`warp_rheo.memory.check_memory`), always;
@@ -73,7 +73,7 @@ def validate_scene(scene: Scene, device=None, worlds: int = 1, force: bool | Non
     from .memory import check_memory
     from .stability import StabilityError, check_dt, estimate_dt
 
-    mem = check_memory(scene, worlds, device, steps=steps)
+    mem = check_memory(scene, worlds, device, steps=steps, path=path)  # path: the Simulator's (lean lattice)
     out = {"memory": {"device_bytes": mem["device"], "host_bytes": mem["host"]}, "stability": None,
            "forced": None}  # None: the caller checked the time step (or did not)
     if force is None:
@@ -161,7 +161,7 @@ def run_scene(scene: Scene, out_dir: str | Path | None = None, device=None, step
     steps = scene.simulation.steps if steps is None else int(steps)
     notify = notify or (lambda line: None)
     # refused before the folder is touched: an earlier run's results stay where a run never started
-    checks = validate_scene(scene, device, 1, force, steps=min(steps, 1_000_000))
+    checks = validate_scene(scene, device, 1, force, steps=min(steps, 1_000_000), path=path)
     folder = OutputFolder(out_dir) if out_dir is not None else None
     with Interrupts() as irq:
         if folder is None:

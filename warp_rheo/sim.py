@@ -75,6 +75,11 @@ class Simulator:
             default the scene's ``simulation.integrator``. A Runge-Kutta step runs around the force launches of the
             fused path (``path="scatter"``: the scatter path's); the lattice path and the end-of-step edge state
             are refused with it.
+        lean: the lean box lattice (docs/performance.md, "Memory"): on the lattice path, a box lattice keeps none of
+            the per-element device arrays its step does not read (edge and tet indices, edge rest lengths, tet rest
+            volumes and gradients; ``model.lean``), the same trajectory bit for bit. None (default): from
+            ``memory.LEAN_MIN_POINTS`` points a world; True: at any size (a ValueError with a path other than
+            "lattice" or "auto"); False: never.
     """
 
     # beyond these a world is a runaway (docs/model.md §9). A distance is not an instability: the position limit only
@@ -92,7 +97,8 @@ class Simulator:
     LATTICE_FAST_MATH = False  # CUDA approximate division and sqrt in the cell kernel (an experiment: off)
 
     def __init__(self, scenes: Scene | list[Scene], device=None, use_graph: bool = True, watchdog: bool = True,
-                 path: str = "auto", lattice_segment: int | None = None, integrator: str | None = None):
+                 path: str = "auto", lattice_segment: int | None = None, integrator: str | None = None,
+                 lean: bool | None = None):
         if path not in ("auto", "fused", "scatter", "lattice", "persistent"):
             raise ValueError(f"path must be 'auto', 'fused', 'scatter', 'lattice' or 'persistent', got {path!r}")
         if lattice_segment is not None and (isinstance(lattice_segment, bool) or not isinstance(lattice_segment, int)
@@ -102,9 +108,18 @@ class Simulator:
         integrator = integrator or (first.simulation.integrator if first is not None else "euler")
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
+        if lean not in (None, True, False):
+            raise ValueError(f"lean must be None, True or False, got {lean!r}")
+        if lean is True and path not in ("auto", "lattice"):
+            raise ValueError(f"lean=True keeps only what the lattice step reads: use path='lattice' (got {path!r})")
+        self._lean = lean
         self.model: Model
         self.state: State
-        self.model, self.state = build_model(scenes, device)
+        from .memory import lean_planned
+
+        planned = first is not None and lean_planned(first, 1 if isinstance(scenes, Scene) else len(scenes),
+                                                     wp.get_device(device), path, integrator, lean)
+        self.model, self.state = build_model(scenes, device, lean=planned)
         self.device = self.model.device
         self.use_graph = use_graph
         self.watchdog = watchdog
@@ -136,13 +151,31 @@ class Simulator:
                 path = "fused"  # not a uniform box lattice
             if rk and not fused_ok:
                 path = "scatter"  # refused below, with the reason
+        if path != "lattice":
+            self.model.restore_elements()  # a lean build whose path turned out another (auto's fallback)
         if path == "lattice":
             base = LatticePath(self, self.lattice_segment)
+            if self._wants_lean():
+                self.model.release_elements()
         elif path == "persistent":
             base = PersistentPath(self)
         else:
             base = PATHS[path](self)
         return RungeKuttaPath(self, integrator, base) if rk else base
+
+    def _wants_lean(self) -> bool:
+        """On the lattice path: whether the model drops its per-element device arrays (``lean``, a box lattice)."""
+        from .memory import LEAN_MIN_POINTS, lean_applies
+
+        m = self.model
+        if self._lean is False or m.lattice_masked or lean_applies(m.scene) is not None:
+            return False
+        return self._lean is True or m.lattice.point_count >= LEAN_MIN_POINTS
+
+    @property
+    def lean(self) -> bool:
+        """Whether the model is the lean box lattice (``model.lean``)."""
+        return bool(self.model.lean)
 
     @property
     def serial(self) -> bool:

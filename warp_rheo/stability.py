@@ -586,7 +586,8 @@ def mechanical_energy(sim, world: int = 0) -> dict:
     a = sim.voigt_fraction(world)
     e = lat.edges
     length = np.linalg.norm(x[e[:, 1]] - x[e[:, 0]], axis=1)
-    rest = m.edge_rest_voigt_length.numpy()[world % m.edge_rest_voigt_length.shape[0]].astype(np.float64)
+    rest = m.element_rest("edge_rest_voigt_length")  # a lean model's: recomputed on demand
+    rest = rest[world % rest.shape[0]].astype(np.float64)
     out["edges"] = 0.5 * mat.kv * float(np.sum((a * length - rest) ** 2))
     fl = scene.floor
     out["floor"] = 0.0
@@ -601,8 +602,8 @@ def mechanical_energy(sim, world: int = 0) -> dict:
     from .builder import tet_signed_volumes
 
     vol = tet_signed_volumes(x, lat.tets)
-    v0 = m.tet_rest_volume.numpy()[world % m.tet_rest_volume.shape[0]].astype(np.float64)
-    gv0 = m.tet_rest_grad.numpy()[world % m.tet_rest_grad.shape[0]].astype(np.float64)
+    v0, gv0 = (m.element_rest(k) for k in ("tet_rest_volume", "tet_rest_grad"))
+    v0, gv0 = v0[world % v0.shape[0]].astype(np.float64), gv0[world % gv0.shape[0]].astype(np.float64)
     out["volume"] = 0.5 * mat.k_volume * float(np.sum((vol - v0) ** 2 / (np.abs(v0) * gv0)))
     near = False
     if m.sphere_names:

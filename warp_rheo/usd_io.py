@@ -275,7 +275,7 @@ class _RecordSource:
         vec2 = wp.types.vector(2, sc)
         rest = _rest_points(sim, world)
         dev = sim.device
-        self._edges = m.edge_indices
+        self._edges = m.edge_indices_array()  # a lean model's: this recorder's own upload
         self._rest = wp.array(np.linalg.norm(rest[lat.edges[:, 1]] - rest[lat.edges[:, 0]], axis=1).astype(np_scalar),
                               dtype=sc, device=dev)
         count = np.maximum(np.bincount(lat.edges.ravel(), minlength=lat.point_count), 1)

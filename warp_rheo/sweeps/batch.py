@@ -162,7 +162,7 @@ class BatchRunner:
         f64 = functools.partial(wp.array, dtype=wp.float64, device=self.device)
         out = wp.zeros(self.worlds, dtype=wp.float64, device=self.device)
         wp.launch(_residual_kernel(m.scalar), dim=self.worlds, device=self.device, inputs=[
-            m.edge_indices, f64(unit_len), f64([sc.object.spacing for sc in m.scenes]),
+            m.edge_indices_array(), f64(unit_len), f64([sc.object.spacing for sc in m.scenes]),
             f64([sc.material.a0 for sc in m.scenes]), s.particle_q, s.edge_voigt_fraction, out])
         return out.numpy()
 
