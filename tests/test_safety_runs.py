@@ -254,8 +254,9 @@ def test_an_earlier_runs_results_are_removed_with_one_line(tmp_path):
 
 # ---- 5: memory -------------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("lean", [None, True])
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_memory_estimate_matches_what_a_lattice_allocates(precision):
+def test_memory_estimate_matches_what_a_lattice_allocates(precision, lean):
     import tracemalloc
 
     from warp_rheo.memory import estimate_bytes, lattice_counts
@@ -265,12 +266,15 @@ def test_memory_estimate_matches_what_a_lattice_allocates(precision):
     scene = wr.load_scene(PAPER, {"object.points_per_side": [n, n, n], "texture.enabled": False,
                                   "simulation.precision": precision, "simulation.steps": 10})
     tracemalloc.start()
-    sim = Simulator(scene, device="cpu")
+    # lean=True: the lean box lattice on the lattice path (docs/performance.md, "Memory")
+    sim = Simulator(scene, device="cpu", **({} if lean is None else {"path": "lattice", "lean": lean}))
+    assert sim.lean == bool(lean)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert lattice_counts([n, n, n]) | sim.model.counts == lattice_counts([n, n, n])  # the closed-form counts
     device = sum(a.capacity for a in sim.device_arrays())
-    est = estimate_bytes(scene, device="cpu")
+    est = estimate_bytes(scene, device="cpu", **({} if lean is None else {"path": "lattice", "lean": lean}))
+    assert est["lean"] == bool(lean)
     # the estimate counts what the arrays hold, plus the build's transients: within 0.9x - 1.5x of the arrays
     assert 0.9 * device <= est["device"] <= 1.5 * device
     assert 0.6 * peak <= est["host"] <= 1.6 * peak  # NumPy's peak during the build (tracemalloc)

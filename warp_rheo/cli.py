@@ -49,7 +49,7 @@ def cmd_run(args) -> int:
     if args.explain:
         from .memory import check_memory
 
-        check_memory(scene, 1, get_device(args.device))
+        check_memory(scene, 1, get_device(args.device), path=args.path)
         sim = _simulator(scene, args)
         print(f"{scene.name}: {sim.model.counts} (path {sim.path})")
         for line in sim.explain():

@@ -29,6 +29,9 @@ HEADROOM = 0.9  # of the available memory a run may plan to use (the OS, Python 
 # points of a world from which a box lattice on the lattice path is lean by default (Simulator(lean=None)): below,
 # its per-element arrays take less than 200 MB and every reader finds them as it always did
 LEAN_MIN_POINTS = 1_000_000
+# elements of one kind a lattice may have: the kernels index edges, tets and points with 32-bit integers (the
+# lattice step computes edge ids by index arithmetic), so a 711^3 box (2.15 G edges) cannot run on any path
+MAX_ELEMENTS = 2**31 - 1
 
 
 class MemoryLimitError(UserError):
@@ -197,7 +200,8 @@ def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worl
     images = _texture_bytes(scene, real)
     parts = {"topology": topology, "rest": rest, "surface": surface + uv, "state": state, "build_temp": build_temp,
              "cells": cells, "history": history, "images": images}
-    device = sum(parts.values())
+    # the peak: the build's transients are freed before the State, the force slots and the history are allocated
+    device = topology + rest + surface + uv + images + max(build_temp, state + cells + history)
     # ---- host (NumPy): the lattice (float64 points, int32 topology, uv), surface adjacency temporaries, and
     # the largest transient of the build: the tets made in int64 before their int32 copy
     lattice = 24 * N + 8 * E + 16 * T + F * (12 + 1 + 48)
@@ -274,4 +278,9 @@ def check_memory(scene: Scene, worlds: int = 1, device=None, steps: int | None =
     if need_dev and avail.get("device") is not None and need_dev > HEADROOM * avail["device"]:
         raise MemoryLimitError(f"{what} needs about {format_bytes(need_dev)} of memory on {d}, more than its "
                                f"{format_bytes(avail['device'])} free{hint}")
+    c = est["counts"]
+    kind, count = max(((k, c[k]) for k in ("points", "edges", "tets")), key=lambda kc: kc[1])
+    if count > MAX_ELEMENTS:
+        raise MemoryLimitError(f"{what} has {count:,} {kind}, more than the {MAX_ELEMENTS:,} a 32-bit index of "
+                               f"the kernels reaches{hint}")
     return est

@@ -527,7 +527,7 @@ def texture_atlas(scene: Scene, lat: Lattice) -> tuple[np.ndarray, np.ndarray, n
     return height, normal, uv
 
 
-REST_CHUNK = 1 << 22  # elements a launch of the lean build's rest kernels takes (its index and output buffers)
+REST_CHUNK = 1 << 20  # elements a launch of the lean build's rest kernels takes (its index and output buffers)
 
 
 def _rest_points(lat: Lattice, rows: list[tuple], scalar, device) -> wp.array:

@@ -1,0 +1,209 @@
+"""The lean box lattice (docs/performance.md, "Memory"): the lattice path without the per-element device arrays
+its step does not read computes the same trajectory, its readers the same values, and holds the bytes its counts
+say (the arrays it dropped, exactly)."""
+
+import numpy as np
+import pytest
+
+import warp_rheo as wr
+from warp_rheo import memory
+from warp_rheo.paper import PAPER_SCENE
+from warp_rheo.sim import Simulator
+
+LEAN_ARRAYS = ("edge_indices", "tet_indices", "edge_rest_voigt_length", "tet_rest_volume", "tet_rest_grad")
+
+
+def _pair(scenes, **options):
+    full = Simulator(scenes, device="cpu", lean=False, **options)
+    lean = Simulator(scenes, device="cpu", lean=True, **options)
+    return full, lean
+
+
+def _trajectory(sim, steps):
+    res = sim.run(steps)
+    return res.sphere_q, res.sphere_qd, sim.points(), sim.velocities(), sim.voigt_fraction()
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("over", [{}, {"object.points_per_side": [5, 6, 7], "pointer.enabled": True,
+                                       "material.shape_forces": "gradient", "floor.friction": 0.3}])
+def test_lean_lattice_trajectory_is_the_full_lattices_bit_for_bit(precision, over):
+    # the paper scene: the textured sphere lands on the box; the second adds the pointer, friction, gradient forms
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.precision": precision, **over})
+    full, lean = _pair(scene, path="lattice")
+    assert (full.path, lean.path, full.lean, lean.lean) == ("lattice", "lattice", False, True)
+    for name in LEAN_ARRAYS:
+        assert getattr(lean.model, name).size == 0 and getattr(full.model, name).size > 0
+    # what the step reads is the same, bit for bit: the inverse masses (lumped from the chunked tet kernel), the
+    # class rest table, the surface triangles' rest data
+    for name in ("particle_inv_mass", "tri_rest_area", "tri_rest_grad"):
+        np.testing.assert_array_equal(getattr(lean.model, name).numpy(), getattr(full.model, name).numpy())
+    np.testing.assert_array_equal(lean.model.lattice_rest_table()[0].numpy(),
+                                  full.model.lattice_rest_table()[0].numpy())
+    for a, b in zip(_trajectory(full, 150), _trajectory(lean, 150)):
+        assert np.isfinite(a).all()
+        np.testing.assert_array_equal(a, b)
+
+
+def test_lean_batched_worlds_of_different_geometry():
+    # two geometry rows (spacing and a0 differ): the chunked rest kernels take each row
+    base = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"})
+    other = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64", "object.spacing": 0.55,
+                                        "material.a0": 0.9})
+    full, lean = _pair([base, other], path="lattice")
+    assert lean.lean and len(lean.model.geometry_rows) == 2
+    for name in LEAN_ARRAYS[2:]:
+        np.testing.assert_array_equal(lean.model.element_rest(name), getattr(full.model, name).numpy())
+    for a, b in zip(_trajectory(full, 80), _trajectory(lean, 80)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_readers_give_the_values_they_gave_before():
+    from warp_rheo.energy import EnergyMonitor
+    from warp_rheo.stability import mechanical_energy
+    from warp_rheo.sweeps.batch import BatchRunner
+    from warp_rheo.usd_io import _RecordSource
+
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"})
+    full, lean = _pair(scene, path="lattice")
+    monitors = EnergyMonitor(full), EnergyMonitor(lean)
+    assert monitors[0].initial == monitors[1].initial
+    for sim in (full, lean):
+        sim.run(120)
+    a, b = (m.parts() for m in monitors)
+    assert a == b and a["edges"] > 0 and a["volume"] > 0  # deformed: the per-element rest data count
+    assert mechanical_energy(full) == mechanical_energy(lean)
+    # the USD recorder's per-point deformation (its own upload of the edge indices on a lean model)
+    sources = [_RecordSource(sim, 0) for sim in (full, lean)]
+    for s in sources:
+        s.update()
+    np.testing.assert_array_equal(sources[0].point_deformation.numpy(), sources[1].point_deformation.numpy())
+    assert sources[1]._edges.shape == (len(lean.model.lattice.edges), 2)
+    # the sweep observer's residual deformation
+    runs = [BatchRunner([scene, scene], device="cpu", path="lattice", lean=lean) for lean in (False, True)]
+    assert runs[1].sim.lean and not runs[0].sim.lean
+    for r in runs:
+        r.sim.run(60)
+    np.testing.assert_array_equal(runs[0].residual_deformation(), runs[1].residual_deformation())
+
+
+def test_restore_gives_back_the_full_builds_arrays():
+    scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [4, 5, 6]})
+    full, lean = _pair(scene, path="lattice")
+    lean.model.restore_elements()
+    assert not lean.model.lean
+    for name in LEAN_ARRAYS:
+        np.testing.assert_array_equal(getattr(lean.model, name).numpy(), getattr(full.model, name).numpy())
+        assert getattr(lean.model.elements if name.endswith("indices") else lean.model.rest, name).shape == \
+            getattr(full.model, name).shape
+    lean.model.release_elements()
+    assert lean.model.lean and lean.model.edge_indices.size == 0
+
+
+def test_lean_bytes_are_the_counts_without_the_per_element_arrays():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    from bench_memory import reachable_arrays
+
+    n = 33
+    scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [n, n, n]})  # float32
+    full, lean = _pair(scene, path="lattice")
+    c = memory.lattice_counts([n, n, n])
+    N, E, T, F, SE, SV = (c[k] for k in ("points", "edges", "tets", "triangles", "surface_edges",
+                                         "surface_points"))
+    real, vec = 4, 12
+
+    def held(sim):
+        walked = sum(cap for cap, _ in reachable_arrays(sim)[0].values())
+        listed = sum(a.capacity for a in sim.device_arrays())
+        assert walked == listed  # device_arrays() is every array the Simulator holds
+        return walked
+
+    full_bytes, lean_bytes = held(full), held(lean)
+    # what the lean lattice dropped: int32 edge and tet indices, the edges' rest lengths, the tets' rest volumes
+    # and gradients; nothing else
+    assert full_bytes - lean_bytes == 4 * (2 * E + 4 * T) + real * (E + 2 * T)
+    m = lean.model
+    images = m.height_map.capacity + m.normal_map.capacity
+    row = 2 * ((n + 1) // 2) * n
+    bound = (images + real * N  # inverse masses
+             + 3 * N * vec + E * real  # points, velocities, forces, Voigt fractions
+             + 4 * row * (n + 1) * vec  # the CPU's cell slots (one segment a column)
+             + F * (3 * 4 + 2 * real + 6 * real + 4 + 4)  # triangles: indices, rest area and gradient, uv, flags
+             + 4 * (4 * SE + 2 * SV + N + 12 * F + 4)  # surface edges, points, maps, CSR
+             + 64_000)  # spheres, parameters, rest table, placeholders, counters
+    assert lean_bytes <= bound
+    assert (lean_bytes - images) / N < 170  # 163 B a point at 33^3, images apart (tools/bench_memory.py)
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_lean_estimate_within_30_percent_of_what_is_allocated(precision):
+    import tracemalloc
+
+    n = 30
+    scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [n, n, n], "texture.enabled": False,
+                                        "simulation.precision": precision, "simulation.steps": 10})
+    tracemalloc.start()
+    sim = Simulator(scene, device="cpu", path="lattice", lean=True)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    device = sum(a.capacity for a in sim.device_arrays())
+    est = memory.estimate_bytes(scene, device="cpu", path="lattice", lean=True)
+    assert est["lean"] and est["path"] == "lattice"
+    assert 0.9 * device <= est["device"] <= 1.3 * device
+    assert 0.6 * peak <= est["host"] <= 1.6 * peak
+    full = memory.estimate_bytes(scene, device="cpu", path="lattice", lean=False)
+    assert not full["lean"] and full["device"] > 1.5 * est["device"]
+
+
+def test_the_gpu_estimate_of_a_large_lean_lattice_is_under_200_bytes_a_point():
+    for n in (129, 257):
+        scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [n, n, n]})
+        est = memory.estimate_bytes(scene, device="cuda:0")  # auto: the lattice path, lean by default
+        assert est["path"] == "lattice" and est["lean"]
+        assert est["device"] / est["counts"]["points"] < 200
+        fused = memory.estimate_bytes(scene, device="cuda:0", path="fused")
+        assert not fused["lean"] and fused["parts"]["cells"] == 0
+    small = wr.load_scene(PAPER_SCENE)
+    assert not memory.estimate_bytes(small, device="cuda:0")["lean"]  # the fused path below 20k points
+
+
+def test_who_is_lean():
+    scene = wr.load_scene(PAPER_SCENE)
+    assert not Simulator(scene, device="cpu", path="lattice").lean  # below LEAN_MIN_POINTS: as it always was
+    with pytest.raises(ValueError, match="lean=True"):
+        Simulator(scene, device="cpu", path="fused", lean=True)
+    with pytest.raises(ValueError, match="lean must be"):
+        Simulator(scene, device="cpu", path="lattice", lean="yes")
+    cut = wr.load_scene(PAPER_SCENE, {"fracture.enabled": True, "fracture.max_strain": 0.5})
+    assert memory.lean_applies(cut) is not None
+    assert memory.lean_applies(scene) is None
+
+
+def test_the_default_follows_lean_min_points(monkeypatch):
+    monkeypatch.setattr(memory, "LEAN_MIN_POINTS", 100)
+    scene = wr.load_scene(PAPER_SCENE)
+    assert Simulator(scene, device="cpu", path="lattice").lean
+    assert not Simulator(scene, device="cpu", path="fused").lean
+    assert not Simulator(scene, device="cpu", path="lattice", lean=False).lean
+
+
+def test_auto_releases_after_the_rule_and_restores_for_a_fallback(monkeypatch):
+    monkeypatch.setenv("WARP_RHEO_AUTOTUNE", "0")  # the CPU's rule: the lattice path
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"})
+    auto = Simulator(scene, device="cpu", lean=True)
+    assert auto.path == "lattice" and auto.lean  # built full (only the build could tell the path), then released
+    ref = Simulator(scene, device="cpu", path="lattice", lean=False)
+    for a, b in zip(_trajectory(ref, 60), _trajectory(auto, 60)):
+        np.testing.assert_array_equal(a, b)
+    # a float32 lattice far from the origin is not uniform: auto falls back to fused, which reads every array
+    far = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [30, 30, 30], "object.center": [2.0e4, 0.0, 0.0],
+                                      "sphere.enabled": False, "floor.enabled": False})
+    assert memory.lean_planned(far, 1, "cpu", "auto", lean=True)  # above autotune.MAX_POINTS: the rule's lattice
+    sim = Simulator(far, device="cpu", lean=True)
+    assert sim.path == "fused" and not sim.lean
+    ref = Simulator(far, device="cpu", path="fused")
+    for name in LEAN_ARRAYS:
+        np.testing.assert_array_equal(getattr(sim.model, name).numpy(), getattr(ref.model, name).numpy())
