@@ -207,3 +207,23 @@ def test_auto_releases_after_the_rule_and_restores_for_a_fallback(monkeypatch):
     ref = Simulator(far, device="cpu", path="fused")
     for name in LEAN_ARRAYS:
         np.testing.assert_array_equal(getattr(sim.model, name).numpy(), getattr(ref.model, name).numpy())
+
+
+@pytest.mark.parametrize("segment", [None, 2])
+def test_interleaved_force_slots_give_the_same_trajectory(monkeypatch, segment):
+    # a lattice whose corner stride would pass Warp's 32-bit strides (from 564^3 in float32) takes its force slots
+    # [W, M, 4] viewed [W, 4, M]: forced here at a small size, the same trajectory bit for bit
+    from warp_rheo.paths import LatticePath
+
+    scene = wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64", "object.points_per_side": [5, 6, 7]})
+    ref = Simulator(scene, device="cpu", path="lattice", lattice_segment=segment)
+    monkeypatch.setattr(LatticePath, "SLOT_STRIDE_LIMIT", 1)
+    sim = Simulator(scene, device="cpu", path="lattice", lattice_segment=segment, lean=True)
+    g = sim.step_path.grid
+    assert not g.cell_forces.is_contiguous and g.cell_forces.strides[1] == 24
+    assert g.cell_forces.shape == ref.step_path.grid.cell_forces.shape
+    for a, b in zip(_trajectory(ref, 100), _trajectory(sim, 100)):
+        np.testing.assert_array_equal(a, b)
+    # batched worlds: the world stride of interleaved slots must pass too (never allocated: refused first)
+    with pytest.raises(ValueError, match="32-bit strides"):
+        sim.step_path._slots(None, 2, 2**28, g.cell_forces.dtype)

@@ -283,4 +283,9 @@ def check_memory(scene: Scene, worlds: int = 1, device=None, steps: int | None =
     if count > MAX_ELEMENTS:
         raise MemoryLimitError(f"{what} has {count:,} {kind}, more than the {MAX_ELEMENTS:,} a 32-bit index of "
                                f"the kernels reaches{hint}")
+    real = est["real_bytes"]
+    row = max(c["points"] * 3 * real, c["edges"] * real)  # a world's row of the [W, N] and [W, E] state arrays
+    if est["worlds"] > 1 and row >= 2**31:
+        raise MemoryLimitError(f"{what}: a world's row of the state arrays is {row:,} bytes, more than Warp's "
+                               f"32-bit array strides reach{hint}")
     return est

@@ -321,6 +321,21 @@ class LatticePath(FusedPath):
 
     name = "lattice"
     lattice = True
+    # Warp keeps array strides in 32 bits: force slots [W, 4, M] whose corner stride M x 12 (float32; 24 float64)
+    # bytes reaches this (M ~ points: from 564^3 in float32, 447^3 in float64) are allocated [W, M, 4] and viewed
+    # [W, 4, M] (corner stride 12 bytes): the kernels index them as before, the same values
+    SLOT_STRIDE_LIMIT = 2**31
+
+    def _slots(self, alloc, worlds: int, count: int, vec3):
+        """The force slots [worlds, 4, count] (``cell_forces``, ``segment_forces``)."""
+        itemsize = wp.types.type_size_in_bytes(vec3)
+        if count * itemsize < self.SLOT_STRIDE_LIMIT:
+            return alloc((worlds, 4, count), dtype=vec3, device=self.sim.device)
+        if worlds > 1 and 4 * count * itemsize >= 2**31:
+            raise ValueError(f"the lattice step's force slots of {worlds} worlds of {count:,} columns need a stride "
+                             f"of {4 * count * itemsize:,} bytes, more than Warp's 32-bit strides reach: use fewer "
+                             "worlds or fewer points per side")
+        return alloc((worlds, count, 4), dtype=vec3, device=self.sim.device).transpose((0, 2, 1))
 
     def __init__(self, sim, lattice_segment: int):
         super().__init__(sim)
@@ -356,8 +371,8 @@ class LatticePath(FusedPath):
             alloc = wp.zeros
         self.grid = fill(roles(m.scalar).Grid, nx=nx, ny=ny, nz=nz, row_width=(nx + 1) // 2, segment=self.segment,
                          rest=table,
-                         cell_forces=alloc((m.worlds, 4, row * nz), dtype=vec3, device=sim.device),
-                         segment_forces=alloc((m.worlds, 4, row * segments), dtype=vec3, device=sim.device),
+                         cell_forces=self._slots(alloc, m.worlds, row * nz, vec3),
+                         segment_forces=self._slots(alloc, m.worlds, row * segments, vec3),
                          **extra)
 
     def buffers(self):
