@@ -286,7 +286,8 @@ def test_a_huge_lattice_is_refused_in_one_line_naming_the_bytes(tmp_path):
 
     scene = wr.load_scene(PAPER, {"object.points_per_side": [2000, 2000, 2000]})
     est = estimate_bytes(scene)
-    assert est["counts"]["points"] == 8_000_000_000 and est["device"] > 1e12
+    assert est["counts"]["points"] == 8_000_000_000 and est["device"] > 5e11  # lean: 112 B a point
+    assert est["lean"] and estimate_bytes(scene, lean=False)["device"] > 2e12  # 304 B a point
     with pytest.raises(MemoryLimitError) as e:
         run_scene(scene, tmp_path / "huge", device="cpu", force=True, notify=None)
     msg = str(e.value)
