@@ -4,6 +4,7 @@ say (the arrays it dropped, exactly)."""
 
 import numpy as np
 import pytest
+from warp_rheo.kernels.lattice import cell_rest_constants
 
 import warp_rheo as wr
 from warp_rheo import memory
@@ -227,3 +228,27 @@ def test_interleaved_force_slots_give_the_same_trajectory(monkeypatch, segment):
     # batched worlds: the world stride of interleaved slots must pass too (never allocated: refused first)
     with pytest.raises(ValueError, match="32-bit strides"):
         sim.step_path._slots(None, 2, 2**28, g.cell_forces.dtype)
+
+
+def test_chunk_boundaries_change_nothing(monkeypatch):
+    # the tests' lattices fit one chunk of 2^20 elements: cut them into many (an odd size, chunks ending
+    # mid-cell) and the lean build's masses, rest values and trajectory stay the full build's
+    monkeypatch.setattr(memory, "REST_CHUNK", 97)
+    scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [5, 6, 7]})  # float32: 5 x 4 x 5 x 6 tets
+    full, lean = _pair(scene, path="lattice")
+    assert len(lean.model.lattice.tets) > 5 * 97
+    np.testing.assert_array_equal(lean.model.particle_inv_mass.numpy(), full.model.particle_inv_mass.numpy())
+    for name in LEAN_ARRAYS[2:]:
+        np.testing.assert_array_equal(lean.model.element_rest(name), getattr(full.model, name).numpy())
+    rows = np.array([cell_rest_constants(h, a0) for h, _, _, a0 in full.model.geometry_rows])
+    assert lean.model.lean_deviation == full.model._lattice_rest_deviation(rows)  # the streamed check's figure
+    for a, b in zip(_trajectory(full, 60), _trajectory(lean, 60)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_estimates_segment_rule_is_the_simulators():
+    assert (memory.GPU_SEGMENT, memory.GPU_SEGMENT_MIN_POINTS) == (Simulator.GPU_SEGMENT,
+                                                                    Simulator.GPU_SEGMENT_MIN_POINTS)
+    assert memory.lattice_segment_of((129, 129, 129), "cuda:0") == 8
+    assert memory.lattice_segment_of((65, 65, 65), "cuda:0") == 1
+    assert memory.lattice_segment_of((65, 65, 65), "cpu") == 65

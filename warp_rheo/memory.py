@@ -108,16 +108,22 @@ def lean_planned(scene: Scene, worlds: int = 1, device=None, path: str | None = 
     return lean is True or lattice_counts(scene.object.points_per_side)["points"] >= LEAN_MIN_POINTS
 
 
+# the Simulator's default lattice segment on a GPU (Simulator.GPU_SEGMENT, GPU_SEGMENT_MIN_POINTS; sim imports
+# this module's importers, so the figures are repeated here and a test holds them equal)
+GPU_SEGMENT = 8
+GPU_SEGMENT_MIN_POINTS = 1_000_000
+# elements a launch of the lean build's rest kernels takes (model._rest_chunks: its index and output buffers)
+REST_CHUNK = 1 << 20
+
+
 def lattice_segment_of(dims, device=None, segment: int | None = None) -> int:
     """The cells along z a lattice-path thread walks: ``Simulator``'s default (the whole column on the CPU; on a
     GPU ``GPU_SEGMENT`` from ``GPU_SEGMENT_MIN_POINTS`` points, else 1), or ``segment`` (at most nz)."""
-    from .sim import Simulator
-
     nx, ny, nz = (int(d) for d in dims)
     if segment is None:
         cpu = device is None or str(device).startswith("cpu")
-        big = nx * ny * nz >= Simulator.GPU_SEGMENT_MIN_POINTS
-        segment = nz if cpu else (Simulator.GPU_SEGMENT if big else 1)
+        big = nx * ny * nz >= GPU_SEGMENT_MIN_POINTS
+        segment = nz if cpu else (GPU_SEGMENT if big else 1)
     return max(1, min(int(segment), nz))
 
 
@@ -187,8 +193,6 @@ def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worl
     state = W * (3 * N * vec + E * real) + 6 * W * S * vec
     build_temp = G * N * (vec + real)  # rest-state kernel input points and lumped volumes
     if lean:  # and the chunk buffers of the lean build's rest kernels: tet indices, two outputs
-        from .model import REST_CHUNK
-
         build_temp += min(REST_CHUNK, T) * (16 + 2 * real * G)
     nx, ny, nz = (int(d) for d in scene.object.points_per_side)
     row = 2 * ((nx + 1) // 2) * ny

@@ -527,9 +527,6 @@ def texture_atlas(scene: Scene, lat: Lattice) -> tuple[np.ndarray, np.ndarray, n
     return height, normal, uv
 
 
-REST_CHUNK = 1 << 20  # elements a launch of the lean build's rest kernels takes (its index and output buffers)
-
-
 def _rest_points(lat: Lattice, rows: list[tuple], scalar, device) -> wp.array:
     """[G, N] the rest positions of each geometry row on the device."""
     _, vec3 = types(scalar)
@@ -557,13 +554,15 @@ def _lean_placeholders(G: int, scalar, device) -> dict:
 
 
 def _rest_chunks(lat: Lattice, rows: list[tuple], scalar, device, kind: str, lumped: wp.array | None = None,
-                 points: wp.array | None = None, chunk: int = REST_CHUNK):
+                 points: wp.array | None = None, chunk: int | None = None):
     """Yield ``(start, stop, arrays)``: the rest data of the edges (``kind="edges"``: ([G, n] rest Voigt lengths,))
     or the tets (``"tets"``: ([G, n] signed volumes, [G, n] mean |dV/dx|), their |V| / 4 added into ``lumped``
     [G, N]) ``start:stop`` as host arrays, computed on the device ``chunk`` elements at a time by the kernels of
     kernels/rest.py: element by element the values of one launch over all (the lean build, docs/performance.md)."""
     from .kernels.rest import rest_kernels
+    from .memory import REST_CHUNK
 
+    chunk = REST_CHUNK if chunk is None else int(chunk)
     G = len(rows)
     points = _rest_points(lat, rows, scalar, device) if points is None else points
     a0, masses = _row_inputs(lat, rows, scalar, device)
