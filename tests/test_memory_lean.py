@@ -252,3 +252,14 @@ def test_the_estimates_segment_rule_is_the_simulators():
     assert memory.lattice_segment_of((129, 129, 129), "cuda:0") == 8
     assert memory.lattice_segment_of((65, 65, 65), "cuda:0") == 1
     assert memory.lattice_segment_of((65, 65, 65), "cpu") == 65
+
+
+def test_a_mesh_object_keeps_every_array():
+    # the masked kernel reads the per-element rest data: lean=True leaves a mesh object as it was
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    scene = wr.load_scene(root / "scenes" / "pudding_drop.toml", {"object.spacing": 0.4})
+    assert memory.lean_applies(scene) is not None
+    sim = Simulator(scene, device="cpu", path="lattice", lean=True)
+    assert sim.model.lattice_masked and not sim.lean and sim.model.edge_indices.size > 0
