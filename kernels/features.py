@@ -51,6 +51,9 @@ class Features:
     #                         kernels skip gone elements, a fracture pass runs at each step's start (docs/cutting.md)
     cut_textured: bool = False  # with fracture, the cut faces carry a texture of their own (fracture.cut_height_map
     #                             or cut_normal_map): the face contact picks their maps (docs/cutting.md §4)
+    self_contact: bool = False  # with fracture, the pieces of one object contact each other (fracture.self_contact):
+    #                             component labels on the device, the object-object contact between labels
+    #                             (kernels/components.py, docs/cutting.md §4)
     feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
     damping_model: str = DAMPING_MODELS[0]  # penalty damping of the sphere, pointer and floor contacts
     textured_contact: str = TEXTURED_CONTACTS[0]  # the textured contact rule (docs/model.md §5.7)

@@ -7,6 +7,12 @@ feature's pseudo-normal (the sphere contacts' rule, docs/model.md §5.6) -> the 
 (``contact.stiffness``, ``contact.damping``, ``contact.damping_model``) along the way out, the point's force, and
 its reaction on the triangle's three points by the closest point's weights (momentum conserved). Every object's
 points meet every other's triangles, so food rests on food either way round.
+
+With ``Features.self_contact`` (docs/cutting.md §5) "another object" is another *piece*: a triangle whose first
+corner's published label (``Proximity.point_label``, kernels/components.py) differs from the point's (pieces of
+one object, and the objects, whose tets never join, are pieces apart); a world whose labelling has one piece
+(``Proximity.pieces`` 0) skips the pass. The CPU takes ``object_contacts_serial`` then: a thread a world over its
+list of active faces (the GPU's three launches of a thread a (world, point, face) would cost the CPU a call each).
 """
 
 import functools
@@ -23,12 +29,21 @@ def object_contact_kernels(features, *, watchdog: bool):
     """``object_nearest_distance``, ``object_nearest_triangle`` (a thread per (world, surface point, triangle))
     and ``object_contacts`` (a thread per (world, surface point)) of a feature set."""
     return _object_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
-                                   features.hunt_crossley, features.fracture)
+                                   features.hunt_crossley, features.fracture,
+                                   features.fracture and features.self_contact)
+
+
+def object_contact_serial_kernel(features, *, watchdog: bool):
+    """``object_contacts_serial`` (the CPU with ``Features.self_contact``): a thread a world, the same contacts."""
+    return _object_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
+                                   features.hunt_crossley, True, True, True)[0]
 
 
 @functools.cache
-def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool, fracture: bool = False):
-    # fracture (docs/cutting.md §4): every point against every active declared face of the other objects
+def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool, fracture: bool = False,
+                            pieces: bool = False, serial: bool = False):
+    # fracture (docs/cutting.md §4): every point against every active declared face of the other objects;
+    # pieces (self_contact, §5): of the other pieces, by the published labels
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)
@@ -46,7 +61,10 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
         """|x - q|^2 of surface point k to triangle t of another object; -1 where t is its own object's or too
         far to matter (more than about three triangle sizes: a point that deep inside is a failed run anyway)."""
         d2 = scalar(-1.0)
-        other = surface.tri_object[t] != surface.svert_object[k]
+        if wp.static(pieces):
+            other = True  # the caller compared the labels
+        else:
+            other = surface.tri_object[t] != surface.svert_object[k]
         if wp.static(fracture):
             other = other and surface.face_side[w, t] != 0
         if other:
@@ -64,32 +82,16 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
                 d2 = wp.dot(g, g)
         return d2
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def object_nearest_distance(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
-                                proximity: R.Proximity):
-        w, k, t = wp.tid()
-        d2 = candidate(w, k, t, elements, surface, obj)
-        if d2 >= scalar(0.0):
-            wp.atomic_min(proximity.svert_nearest_d2, w, k, d2)
+    @wp.func(inline=True)
+    def another_piece(w: int, k: int, t: int, surface: R.Surface, proximity: R.Proximity):
+        """Face t is of another piece than surface point k (self_contact; declared faces, every point)."""
+        return (proximity.point_label[w, surface.svert[k]] != proximity.point_label[w, surface.face_indices[t, 0]]
+                and surface.face_side[w, t] != 0)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def object_nearest_triangle(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
-                                proximity: R.Proximity):
-        w, k, t = wp.tid()
-        d2 = candidate(w, k, t, elements, surface, obj)
-        least = proximity.svert_nearest_d2[w, k]
-        if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
-            wp.atomic_min(proximity.svert_nearest_tri, w, k, t)
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def object_contacts(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
-                        proximity: R.Proximity, watchdog: R.Watchdog):
-        w, k = wp.tid()
-        t = proximity.svert_nearest_tri[w, k]
-        proximity.svert_nearest_d2[w, k] = scalar(NEAREST_NONE_D2)
-        proximity.svert_nearest_tri[w, k] = NEAREST_NONE_TRI
-        if t == NEAREST_NONE_TRI:
-            return
+    @wp.func(inline=True)
+    def push_out(w: int, k: int, t: int, elements: R.Elements, surface: R.Surface, params: R.Params,
+                 obj: R.ObjectState, watchdog: R.Watchdog):
+        """Surface point k against its nearest triangle t of the others: the penalty where it is inside."""
         i = surface.svert[k]
         p = obj.particle_q[w, i]
         if wp.static(fracture):
@@ -122,5 +124,76 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
         wp.atomic_sub(obj.particle_f, w, i0, force * b[0])
         wp.atomic_sub(obj.particle_f, w, i1, force * b[1])
         wp.atomic_sub(obj.particle_f, w, i2, force * b[2])
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def object_nearest_distance(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
+                                proximity: R.Proximity):
+        w, k, t = wp.tid()
+        if wp.static(pieces):
+            if proximity.pieces[w] == 0 or not another_piece(w, k, t, surface, proximity):
+                return
+        d2 = candidate(w, k, t, elements, surface, obj)
+        if d2 >= scalar(0.0):
+            wp.atomic_min(proximity.svert_nearest_d2, w, k, d2)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def object_nearest_triangle(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
+                                proximity: R.Proximity):
+        w, k, t = wp.tid()
+        if wp.static(pieces):
+            if proximity.pieces[w] == 0 or not another_piece(w, k, t, surface, proximity):
+                return
+        d2 = candidate(w, k, t, elements, surface, obj)
+        least = proximity.svert_nearest_d2[w, k]
+        if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
+            wp.atomic_min(proximity.svert_nearest_tri, w, k, t)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def object_contacts(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                        proximity: R.Proximity, watchdog: R.Watchdog):
+        w, k = wp.tid()
+        t = proximity.svert_nearest_tri[w, k]
+        proximity.svert_nearest_d2[w, k] = scalar(NEAREST_NONE_D2)
+        proximity.svert_nearest_tri[w, k] = NEAREST_NONE_TRI
+        if t == NEAREST_NONE_TRI:
+            return
+        push_out(w, k, t, elements, surface, params, obj, watchdog)
+
+    if serial:
+        @wp.kernel(module="unique", enable_backward=False)
+        def object_contacts_serial(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                                   proximity: R.Proximity, watchdog: R.Watchdog, active_faces: wp.array2d(dtype=int)):
+            """The three launches' contacts, a thread a world: the nearest triangle of another piece of each point
+            on the active surface (the least distance, then the lowest index within the tie), in point order."""
+            w = wp.tid()
+            if proximity.pieces[w] == 0:
+                return
+            count = int(0)  # noqa: UP018 (a Warp loop variable needs its type)
+            for t in range(surface.face_indices.shape[0]):
+                if surface.face_side[w, t] != 0:
+                    active_faces[w, count] = t
+                    count += 1
+            for k in range(surface.svert.shape[0]):
+                if not cut.on_surface(surface, w, surface.svert[k]):
+                    continue
+                least = scalar(NEAREST_NONE_D2)
+                for j in range(count):
+                    t = active_faces[w, j]
+                    if another_piece(w, k, t, surface, proximity):
+                        d2 = candidate(w, k, t, elements, surface, obj)
+                        if d2 >= scalar(0.0) and d2 < least:
+                            least = d2
+                if least == scalar(NEAREST_NONE_D2):
+                    continue
+                nearest = int(NEAREST_NONE_TRI)  # noqa: UP018
+                for j in range(count):
+                    t = active_faces[w, j]
+                    if nearest == NEAREST_NONE_TRI and another_piece(w, k, t, surface, proximity):
+                        d2 = candidate(w, k, t, elements, surface, obj)
+                        if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
+                            nearest = t
+                push_out(w, k, nearest, elements, surface, params, obj, watchdog)
+
+        return (object_contacts_serial,)
 
     return object_nearest_distance, object_nearest_triangle, object_contacts

@@ -208,6 +208,10 @@ def roles(scalar) -> SimpleNamespace:
 
         svert_nearest_d2: wp.array2d(dtype=scalar)  # [W, SV] least |x - q_t|^2 over the other objects' triangles
         svert_nearest_tri: wp.array2d(dtype=wp.int32)  # [W, SV] the lowest triangle index that has it
+        # the pieces' contact (Features.self_contact, kernels/components.py; unset without): the published
+        # component label of each point, and whether a world's labelling has two pieces or more
+        point_label: wp.array2d(dtype=wp.int32)  # [W, N]
+        pieces: wp.array(dtype=wp.int32)  # [W]
 
     @wp.struct
     class Watchdog:
@@ -288,6 +292,7 @@ def roles(scalar) -> SimpleNamespace:
 # flags and limits; Features.materials: the per-object materials and the elements' objects; the Grid of the box
 # lattice: the cell-masked lattice's tables)
 OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
+                   "Proximity": ("point_label", "pieces"),
                    "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object"),
                    "Surface": ("face_indices", "face_side", "edge_face_offsets", "edge_faces", "cut_height_map",
                                "cut_normal_map", "cut_height_scale", "cut_normal_on"),

@@ -1343,7 +1343,7 @@ SCENE_DEFAULTS = {
                 "use_normal": True},
     # fracture and cutting (issue 21; docs/cutting.md)
     "fracture": {"enabled": False, "max_strain": 0.0, "max_plastic": 0.0, "cut_height_map": None,
-                 "cut_normal_map": None, "cut_height_scale": 0.05},
+                 "cut_normal_map": None, "cut_height_scale": 0.05, "self_contact": True},
     "blade": {"enabled": False, "a": [0.0, 3.0, -3.0], "b": [0.0, 3.0, 3.0], "velocity": [0.0, 0.0, 0.0],
               "start": 0.0, "stop": 0.0},
 }
@@ -1433,7 +1433,15 @@ def fracture_pass(x, a, edges, rest_x0, rest_d0, edge_on, tet_on, tet_edge_ids, 
     cut = np.zeros(len(edges), dtype=bool)  # the blade's (an edge at its limit too counts: the kernels cut first)
     if blade_poses is not None:
         a0, b0, a1, b1 = blade_poses
-        for e in np.nonzero(edge_on)[0]:
+        # a blade that did not move cuts nothing; an edge whose box misses the swept quad's box (by more than a
+        # rounding margin) cannot cross it
+        corners = np.stack(blade_poses)
+        moved = not (np.array_equal(a0, a1) and np.array_equal(b0, b1))
+        ends = x[edges]
+        margin = 1e-9 * (1.0 + np.abs(corners).max())
+        near = edge_on & np.all(ends.min(1) <= corners.max(0) + margin, axis=1) & np.all(
+            ends.max(1) >= corners.min(0) - margin, axis=1)
+        for e in np.nonzero(near & moved)[0]:
             p, q = x[edges[e, 0]], x[edges[e, 1]]
             if segment_crosses_triangle(p, q, a0, b0, b1) or segment_crosses_triangle(p, q, a0, b1, a1):
                 broken[e] = cut[e] = True
@@ -1494,6 +1502,39 @@ def active_surface(faces, face_tets, tet_on):
     flip = on1[ids]
     tris[flip] = tris[flip][:, [0, 2, 1]]
     return tris, ids, flip
+
+
+def piece_labels(tets, tet_on, n):
+    """(n,) the piece of each point (docs/cutting.md §5): two points are in one piece when a chain of active tets
+    joins them (a tet joins its four corners); a piece is named by its least point index, a point in no active tet
+    by its own. Union-find over the active tets."""
+    parent = list(range(n))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for t in np.asarray(tets)[np.asarray(tet_on, bool)]:
+        for v in t[1:]:
+            a, b = root(int(t[0])), root(int(v))
+            if a != b:
+                parent[max(a, b)] = min(a, b)  # the lesser index stays the root: the root is the piece's least
+    return np.array([root(i) for i in range(n)], dtype=np.int64)
+
+
+def fragment_contact(x, v, faces, face_tets, tets, tet_on, k_contact, c_contact, contact_damping="linear",
+                     damping_depth=DAMPING_DEPTH_CONTACT, point_object=None):
+    """The pieces' contact (docs/cutting.md §5): :func:`object_contact` on the active surface with "another object"
+    read as "another piece" (:func:`piece_labels`): every point of the active surface against the active faces of
+    the other pieces (an edge in other than two active faces takes the face's own normal). ``point_object``
+    (several objects) changes nothing: objects share no tet, so they are pieces apart. Returns the forces (N, 3)."""
+    labels = piece_labels(tets, tet_on, len(x))
+    if point_object is not None:
+        assert all(len(set(np.asarray(point_object)[labels == p])) == 1 for p in np.unique(labels))
+    tris, _, _ = active_surface(faces, face_tets, tet_on)
+    lat = {"tris": tris, "tri_object": labels[tris[:, 0]], "point_object": labels, "topology": surface_topology(tris)}
+    return object_contact(x, v, lat, k_contact, c_contact, contact_damping, damping_depth, manifold_edges=True)
 
 
 def load_scene(scene_path, overrides=None):
@@ -1676,7 +1717,8 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     # the contacts on the active surface (docs/cutting.md §4): the declared tet faces, a boundary face with its
     # triangle's uv and texture flag, a cut face with its box-projected uv and the cut texture
     cut_tex = None
-    active_contacts = fracturing and (sphere_on or "tri_object" in lat)
+    pieces = fracturing and bool(fra["self_contact"])  # the pieces' contact (docs/cutting.md §5)
+    active_contacts = fracturing and (sphere_on or "tri_object" in lat or pieces)
     if active_contacts:
         d_faces, d_face_tets, d_face_tri = declared_faces(x, tets, tris)
         d_uv = box_projection_uv(x, d_faces)
@@ -1729,7 +1771,10 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
                                  rest_g0=None if g0_area is None else g0_area[ts])
                 f += volume_forces(x, tets[vs], rest_vol[vs], mo["k_volume"], mode,
                                    rest_g0=None if g0_vol is None else g0_vol[vs])
-            if "tri_object" in lat:
+            if pieces:  # another piece, of this object or another (objects share no tet)
+                f += fragment_contact(x, vel, d_faces, d_face_tets, tets, tet_on, con["stiffness"], con["damping"],
+                                      damping_model, con["damping_depth"], lat.get("point_object"))
+            elif "tri_object" in lat:
                 f += object_contact(x, vel, contact_lat, con["stiffness"], con["damping"], damping_model,
                                     con["damping_depth"], manifold_edges=manifold)
             fs = np.zeros(3)

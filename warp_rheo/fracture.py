@@ -15,6 +15,8 @@ from .launch import launch
 
 __all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "initial_fracture_state",
            "cutting_struct", "fracture_launches", "active_surface", "components", "contact_surface",
+           "self_contact_enabled", "least_index_labels", "initial_labels", "components_of", "label_launches",
+           "active_face_scratch",
            "contact_sizes", "cut_face_uv", "declared_face_uv", "surface_topology_arrays"]
 
 # the faces of a tet (a, b, c, d), each with its opposite vertex (MODEL.md's order)
@@ -124,22 +126,69 @@ def topology(lat) -> dict:
     return cached
 
 
+def self_contact_enabled(scene) -> bool:
+    """The pieces of one object contact each other (``fracture.self_contact``, with fracture or a blade)."""
+    return fracture_enabled(scene) and bool(scene.fracture.self_contact)
+
+
 def initial_fracture_state(scenes, lat, on: bool) -> dict[str, np.ndarray]:
-    """The fracture arrays of State at the start (every element active; [1, 1] placeholders without fracture)."""
+    """The fracture arrays of State at the start (every element active; [1, 1] placeholders without fracture),
+    and the pieces' labelling (``fracture.self_contact``: :func:`initial_labels`; placeholders without)."""
     W = len(scenes)
+    labels = initial_labels(lat, W, on and self_contact_enabled(scenes[0]))
     if not on:
         one = np.ones((1, 1), np.int32)
         return {"edge_active": one, "tri_active": one.copy(), "tet_active": one.copy(),
                 "face_side": np.zeros((1, 1), np.int32), "last_break": np.full(1, -1, np.int32),
                 "blade_mode": np.zeros(1, np.int32), "blade_set": np.zeros((1, 2, 3)),
-                "blade_last": np.zeros((1, 2, 3)), "blade_used": np.zeros((1, 2, 3)), "cut_energy": np.zeros((1, 2))}
+                "blade_last": np.zeros((1, 2, 3)), "blade_used": np.zeros((1, 2, 3)), "cut_energy": np.zeros((1, 2)),
+                **labels}
     top = topology(lat)
     side = (top["face_tets"][:, 1] < 0).astype(np.int32)  # every tet active: the boundary faces, as declared
     pose = np.stack([np.stack(blade_pose(s, 0.0)) for s in scenes])
     return {"edge_active": np.ones((W, len(lat.edges)), np.int32), "tri_active": np.ones((W, len(lat.tris)), np.int32),
             "tet_active": np.ones((W, len(lat.tets)), np.int32), "face_side": np.repeat(side[None], W, 0),
             "last_break": np.full(W, -1, np.int32), "blade_mode": np.array([blade_mode(scenes[0])], np.int32),
-            "blade_set": pose.copy(), "blade_last": pose.copy(), "blade_used": pose, "cut_energy": np.zeros((W, 2))}
+            "blade_set": pose.copy(), "blade_last": pose.copy(), "blade_used": pose, "cut_energy": np.zeros((W, 2)),
+            **labels}
+
+
+def least_index_labels(tets: np.ndarray, active: np.ndarray, n: int) -> np.ndarray:
+    """[N] each point's piece (the points a chain of active tets joins) by its least point index; a point in no
+    active tet is its own (the labels a complete device labelling publishes, kernels/components.py)."""
+    label = np.arange(n)
+    t = np.asarray(tets, np.int64)[np.asarray(active, bool)]
+    while len(t):
+        m = label[t].min(axis=1)
+        new = label.copy()
+        np.minimum.at(new, t, m[:, None])
+        np.minimum.at(new, label[t], m[:, None])
+        new = new[new]
+        while not np.array_equal(new, new[new]):
+            new = new[new]
+        if np.array_equal(new, label):
+            break
+        label = new
+    return label.astype(np.int32)
+
+
+def initial_labels(lat, worlds: int, on: bool) -> dict[str, np.ndarray]:
+    """The State arrays of the pieces' labelling (kernels/components.py) at the start: the published labels those of
+    the lattice's tets (every one active), nothing in progress; [1, 1] placeholders without ``self_contact``."""
+    from .kernels.components import FLAG_COUNT, LABEL_ROUNDS, ROUND_COLUMNS
+
+    W, N = (worlds, lat.point_count) if on else (1, 1)
+    label = least_index_labels(lat.tets, np.ones(len(lat.tets), bool), N) if on else np.zeros(1, np.int32)
+    used = np.zeros(N, bool)
+    if on:
+        used[np.asarray(lat.tets).ravel()] = True
+    pieces = int(len(np.unique(label[used])) > 1) if on else 0
+    return {"point_label": np.repeat(label[None], W, 0).astype(np.int32),
+            "label_work": np.repeat(np.arange(N, dtype=np.int32)[None], W, 0),
+            "label_hooked": np.repeat(np.arange(N, dtype=np.int32)[None], W, 0),
+            "label_flags": np.zeros((W, FLAG_COUNT), np.int32),
+            "label_rounds": np.zeros((W, ROUND_COLUMNS * LABEL_ROUNDS), np.int32),
+            "pieces": np.full(W, pieces, np.int32)}
 
 
 def edge_limits(model) -> np.ndarray:
@@ -186,9 +235,51 @@ def cutting_struct(model, state):
                 blade_start=sc(s.blade.start), blade_stop=sc(s.blade.stop), step_dt=sc(model.dt))
 
 
+def components_of(model, state):
+    """The ``Components`` role struct (kernels/components.py) of a State; None without ``Features.self_contact``."""
+    if not model.features.self_contact:
+        return None
+    from .kernels.components import components_struct
+
+    return fill(components_struct(), label=state.point_label, work=state.label_work, hooked=state.label_hooked,
+                flags=state.label_flags, rounds=state.label_rounds, pieces=state.pieces)
+
+
+def active_face_scratch(model):
+    """[W, FF] int32, the CPU pieces' contact's list of each world's active faces (kernels/objects.py
+    ``object_contacts_serial``; rewritten every step, allocated once per Model)."""
+    cached = getattr(model, "_active_face_scratch", None)
+    if cached is None:
+        cached = wp.zeros((model.worlds, len(topology(model.lattice)["faces"])), dtype=wp.int32, device=model.device)
+        model._active_face_scratch = cached
+    return cached
+
+
+def label_launches(sim, env, serial: bool) -> list:
+    """The pieces' labelling after the fracture pass (kernels/components.py): nothing without
+    ``Features.self_contact``; ``serial`` (the CPU): one launch, a thread a world."""
+    m = sim.model
+    if not m.features.self_contact:
+        return []
+    from .kernels.components import LABEL_ROUNDS, label_kernels
+
+    env = {**env, "components": components_of(m, sim.state)}
+    W, N, T = m.worlds, m.lattice.point_count, len(m.lattice.tets)
+    if serial:
+        (k,) = label_kernels(m.scalar, serial=True)
+        return [launch("label_step", k, (W,), env)]
+    kc, kr, kh, kj = label_kernels(m.scalar)
+    out = [launch("label_control", kc, (W,), env), launch("label_reset", kr, (W, N), env)]
+    for r in range(LABEL_ROUNDS):
+        out += [launch(f"label_hook[{r}]", kh, (W, T), env, label_round=r),
+                launch(f"label_jump[{r}]", kj, (W, N), env, label_round=r)]
+    return out
+
+
 def fracture_launches(sim, env, serial: bool) -> list:
-    """The fracture pass at the start of a step (kernels/fracture.py): nothing without ``Features.fracture``;
-    ``serial`` (the CPU): one launch, a thread a world."""
+    """The fracture pass at the start of a step (kernels/fracture.py), then the pieces' labelling
+    (:func:`label_launches`): nothing without ``Features.fracture``; ``serial`` (the CPU): one launch (each), a
+    thread a world."""
     m = sim.model
     if not m.features.fracture:
         return []
@@ -199,13 +290,13 @@ def fracture_launches(sim, env, serial: bool) -> list:
     materials = bool(m.features.materials)
     if serial:
         (k,) = fracture_kernels(m.scalar, serial=True, materials=materials)
-        return [launch("fracture_step", k, (W,), env)]
+        return [launch("fracture_step", k, (W,), env)] + label_launches(sim, env, serial)
     kt, kb = fracture_kernels(m.scalar, materials=materials)
     FF = len(topology(m.lattice)["faces"])
     out = [launch("break_tets", kt, (W, len(m.lattice.tets) + FF), env)]
     if m.scene.blade.enabled:
         out.append(launch("blade_edges", kb, (W, len(m.lattice.edges)), env))
-    return out
+    return out + label_launches(sim, env, serial)
 
 
 def active_surface(sim, world: int = 0) -> np.ndarray:

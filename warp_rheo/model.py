@@ -33,7 +33,7 @@ STRUCTURAL_KEYS = (
     "texture.height_map", "texture.normal_map", "blade.keys",
     "fracture.enabled", "fracture.max_strain", "fracture.max_plastic", "blade.enabled", "blade.a", "blade.b",
     "blade.velocity", "blade.start", "blade.stop", "fracture.cut_height_map", "fracture.cut_normal_map",
-    "fracture.cut_height_scale",
+    "fracture.cut_height_scale", "fracture.self_contact",
 )
 
 
@@ -257,6 +257,13 @@ class State:
     blade_last: wp.array  # [W, 2] vec3 the blade's pose at the start of the step [m]
     blade_used: wp.array  # [W, 2] vec3 its pose at the end of the last step [m]
     cut_energy: wp.array  # [W, 2] the energy of the elements cut in step n, in slot n % 2 [J] (docs/cutting.md)
+    # the pieces' labelling (Features.self_contact, kernels/components.py; [1, 1] placeholders without it)
+    point_label: wp.array  # [W, N] int32 the published piece of each point (its least point index)
+    label_work: wp.array  # [W, N] int32 the labelling in progress
+    label_hooked: wp.array  # [W, N] int32 its hook launch's minima
+    label_flags: wp.array  # [W, 4] int32 busy, pending, restart, published
+    label_rounds: wp.array  # [W, 3 LABEL_ROUNDS] int32 each round's dirty flag, least and greatest label
+    pieces: wp.array  # [W] int32 1 where the published labelling has two pieces or more
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)
@@ -265,7 +272,8 @@ class State:
                         edge_active=self.edge_active, tri_active=self.tri_active, tet_active=self.tet_active,
                         last_break=self.last_break)
         self.proximity = fill(R.Proximity, svert_nearest_d2=self.svert_nearest_d2,
-                              svert_nearest_tri=self.svert_nearest_tri)
+                              svert_nearest_tri=self.svert_nearest_tri, point_label=self.point_label,
+                              pieces=self.pieces)
         self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
                            sphere_target_q=self.sphere_target_q, sphere_target_qd=self.sphere_target_qd,
                            sphere_depth_max=self.sphere_depth_max, sphere_nearest_d2=self.sphere_nearest_d2,
@@ -672,6 +680,7 @@ def features_of(scenes: list[Scene]) -> Features:
         textured_contact=s.contact.textured_contact,
         fracture=_fracture_on(s),
         cut_textured=spheres > 0 and _cut_textured(s),
+        self_contact=_self_contact(s),
     )
 
 
@@ -692,6 +701,12 @@ def _fracture_on(scene: Scene) -> bool:
     return fracture_enabled(scene)
 
 
+def _self_contact(scene: Scene) -> bool:
+    from .fracture import self_contact_enabled
+
+    return self_contact_enabled(scene)
+
+
 def _fracture_initial(scenes: list[Scene], lat: Lattice) -> dict[str, np.ndarray]:
     from .fracture import initial_fracture_state
 
@@ -709,9 +724,12 @@ def _initial_values(scenes: list[Scene], lat: Lattice):
     return q0, a0, sq, sqd
 
 
-def _proximity_count(lat: Lattice, fracture: bool = False) -> int:
+def _proximity_count(lat: Lattice, fracture: bool = False, self_contact: bool = False) -> int:
     """Surface points the object-object contact tracks: all of them with several objects, else 1 (unused); with
-    fracture every point (the active surface's points change, docs/cutting.md §4)."""
+    fracture every point (the active surface's points change, docs/cutting.md §4); every point with the pieces'
+    contact (``self_contact``)."""
+    if self_contact:
+        return lat.point_count
     if getattr(lat, "point_object", None) is None:
         return 1
     return lat.point_count if fracture else len(surface_adjacency(lat)["svert"])
@@ -723,7 +741,7 @@ def initial_state(model: Model) -> dict[str, np.ndarray]:
     q0, a0, sq, sqd = _initial_values(model.scenes, model.lattice)
     W, N, S = q0.shape[0], q0.shape[1], sq.shape[1]
     np_scalar = np.float64 if model.scalar == wp.float64 else np.float32
-    proximity = _proximity_count(model.lattice, model.features.fracture)
+    proximity = _proximity_count(model.lattice, model.features.fracture, model.features.self_contact)
     zeros = lambda *shape: np.zeros(shape, dtype=np_scalar)  # noqa: E731
     return {"particle_q": q0.astype(np_scalar), "particle_qd": zeros(W, N, 3), "particle_f": zeros(W, N, 3),
             "edge_voigt_fraction": a0.astype(np_scalar), "sphere_q": sq.astype(np_scalar),
@@ -873,10 +891,10 @@ def build_model(scenes: Scene | list[Scene], device=None) -> tuple[Model, State]
         sphere_nearest_d2=wp.full((W, S), NEAREST_NONE_D2, dtype=scalar, device=device),
         sphere_nearest_tri=wp.full((W, S), NEAREST_NONE_TRI, dtype=wp.int32, device=device),
         sphere_inside=wp.zeros((W, S), dtype=wp.int32, device=device),
-        svert_nearest_d2=wp.full((W, _proximity_count(lat, feat.fracture)), NEAREST_NONE_D2, dtype=scalar,
-                                 device=device),
-        svert_nearest_tri=wp.full((W, _proximity_count(lat, feat.fracture)), NEAREST_NONE_TRI, dtype=wp.int32,
-                                  device=device),
+        svert_nearest_d2=wp.full((W, _proximity_count(lat, feat.fracture, feat.self_contact)), NEAREST_NONE_D2,
+                                 dtype=scalar, device=device),
+        svert_nearest_tri=wp.full((W, _proximity_count(lat, feat.fracture, feat.self_contact)), NEAREST_NONE_TRI,
+                                  dtype=wp.int32, device=device),
         world_step=wp.zeros(W, dtype=wp.int32, device=device),
         step_now=wp.zeros(W, dtype=wp.int32, device=device),
         fail_step=wp.full(W, NO_FAILURE, dtype=wp.int32, device=device),

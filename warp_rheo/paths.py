@@ -152,16 +152,23 @@ class StepPath:
                 launch("nearest_inside", ki, (W, S), env)]
 
     def object_launches(self, env) -> list[Launch]:
-        """The object-object contact of several ``[[objects]]`` (kernels/objects.py, docs/model.md §5.12), before
-        the element forces: its forces go into the points' accumulator like theirs."""
+        """The object-object contact of several ``[[objects]]`` (kernels/objects.py, docs/model.md §5.12), and of
+        the pieces of a cut object (``Features.self_contact``, docs/cutting.md §5), before the element forces: its
+        forces go into the points' accumulator like theirs."""
         f, m = self.features, self.model
-        if f.objects < 2:
+        if f.objects < 2 and not f.self_contact:
             return []
         from .kernels.objects import object_contact_kernels
 
-        kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
         F, _, SV = m.contact_sizes()
         W = m.worlds
+        if f.self_contact and self.serial:  # the pieces' contact on the CPU: a thread a world (kernels/objects.py)
+            from .fracture import active_face_scratch
+            from .kernels.objects import object_contact_serial_kernel
+
+            k = object_contact_serial_kernel(f, watchdog=self.sim.watchdog)
+            return [launch("object_contacts_serial", k, (W,), env, active_faces=active_face_scratch(m))]
+        kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
         return [launch("object_nearest_distance", kd, (W, SV, F), env),
                 launch("object_nearest_triangle", kt, (W, SV, F), env), launch("object_contacts", kc, (W, SV), env)]
 
