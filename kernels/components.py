@@ -28,9 +28,12 @@ labelling completes; with a fixed tet set its labels are each piece's least poin
 connected components after random cuts). The shipped scenes publish within the step that cut them
 (tests/test_fragment_contact.py).
 
+Last, a world of pieces lists its active faces (``faces``, ``face_count``: an atomic append, any order) for the
+pieces' contact of the step's substeps (kernels/objects.py ``object_contacts_pieces``).
+
 Nothing is allocated in a step: the arrays are State's (``point_label``, ``label_work``, ``label_hooked``,
-``label_flags``, ``label_rounds``, ``pieces``), the launches are fixed and captured; a world with nothing to label
-returns after a flag read.
+``label_flags``, ``label_rounds``, ``pieces``, ``piece_faces``, ``piece_face_count``), the launches are fixed and
+captured; a world with nothing to label returns after a flag read.
 """
 
 import functools
@@ -65,14 +68,19 @@ def components_struct():
         flags: wp.array2d(dtype=wp.int32)  # [W, FLAG_COUNT] BUSY, PENDING, RESTART, PUBLISHED
         rounds: wp.array2d(dtype=wp.int32)  # [W, ROUND_COLUMNS * LABEL_ROUNDS] dirty, least, greatest
         pieces: wp.array(dtype=wp.int32)  # [W] 1 where the published labelling has two labels or more
+        faces: wp.array2d(dtype=wp.int32)  # [W, FF] the active declared faces (a world of pieces; any order)
+        face_count: wp.array(dtype=wp.int32)  # [W] how many
+        roots: wp.array2d(dtype=wp.int32)  # [W, N] the labels of the pieces with a surface (any order)
+        root_count: wp.array(dtype=wp.int32)  # [W] how many
+        listed: wp.array2d(dtype=wp.int32)  # [W, N] a label is in roots (its box's first point lists it)
 
     return Components
 
 
 @functools.cache
 def label_kernels(scalar, serial: bool = False):
-    """(label_control, label_reset, label_hook, label_jump) of one scalar type (the ObjectState's); ``serial`` (the
-    CPU): ``(label_step,)``, a thread a world running the same rounds."""
+    """(label_control, label_reset, label_hook, label_jump, label_faces) of one scalar type (the ObjectState's);
+    ``serial`` (the CPU): ``(label_step,)``, a thread a world running the same rounds, then listing the faces."""
     R = roles(scalar)
     C = components_struct()
 
@@ -95,6 +103,7 @@ def label_kernels(scalar, serial: bool = False):
         comp.flags[w, PENDING] = pending
         comp.flags[w, RESTART] = restart
         comp.flags[w, PUBLISHED] = 0
+        comp.face_count[w] = 0
         for r in range(LABEL_ROUNDS):
             comp.rounds[w, ROUND_COLUMNS * r] = 0
             comp.rounds[w, ROUND_COLUMNS * r + 1] = LABEL_NONE
@@ -153,12 +162,20 @@ def label_kernels(scalar, serial: bool = False):
         comp.work[w, i] = v
 
     @wp.func
+    def list_face(comp: C, surface: R.Surface, w: int, f: int):
+        """A world of pieces lists its active faces for the pieces' contact (kernels/objects.py)."""
+        if comp.pieces[w] != 0 and surface.face_side[w, f] != 0:
+            slot = wp.atomic_add(comp.face_count, w, 1)
+            comp.faces[w, slot] = f
+
+    @wp.func
     def live(comp: C, watchdog: R.Watchdog, w: int):
         return watchdog.fail_step[w] == NO_FAILURE and comp.flags[w, BUSY] != 0
 
     if serial:
         @wp.kernel(module="unique", enable_backward=False)
-        def label_step(elements: R.Elements, obj: R.ObjectState, watchdog: R.Watchdog, components: C):
+        def label_step(elements: R.Elements, surface: R.Surface, obj: R.ObjectState, watchdog: R.Watchdog,
+                       components: C):
             w = wp.tid()
             if watchdog.fail_step[w] != NO_FAILURE:
                 return
@@ -167,13 +184,14 @@ def label_kernels(scalar, serial: bool = False):
                 for i in range(n):
                     components.work[w, i] = i
                     components.hooked[w, i] = i
-            if components.flags[w, BUSY] == 0:
-                return
-            for r in range(LABEL_ROUNDS):
-                for t in range(elements.tet_indices.shape[0]):
-                    hook(components, elements, obj, w, t, r)
-                for i in range(n):
-                    jump(components, w, i, r)
+            if components.flags[w, BUSY] != 0:
+                for r in range(LABEL_ROUNDS):
+                    for t in range(elements.tet_indices.shape[0]):
+                        hook(components, elements, obj, w, t, r)
+                    for i in range(n):
+                        jump(components, w, i, r)
+            for f in range(surface.face_indices.shape[0]):
+                list_face(components, surface, w, f)
 
         return (label_step,)
 
@@ -202,4 +220,10 @@ def label_kernels(scalar, serial: bool = False):
         if live(components, watchdog, w):
             jump(components, w, i, label_round)
 
-    return label_control, label_reset, label_hook, label_jump
+    @wp.kernel(module="unique", enable_backward=False)
+    def label_faces(surface: R.Surface, watchdog: R.Watchdog, components: C):
+        w, f = wp.tid()
+        if watchdog.fail_step[w] == NO_FAILURE:
+            list_face(components, surface, w, f)
+
+    return label_control, label_reset, label_hook, label_jump, label_faces

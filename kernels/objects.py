@@ -10,9 +10,10 @@ points meet every other's triangles, so food rests on food either way round.
 
 With ``Features.self_contact`` (docs/cutting.md §5) "another object" is another *piece*: a triangle whose first
 corner's published label (``Proximity.point_label``, kernels/components.py) differs from the point's (pieces of
-one object, and the objects, whose tets never join, are pieces apart); a world whose labelling has one piece
-(``Proximity.pieces`` 0) skips the pass. The CPU takes ``object_contacts_serial`` then: a thread a world over its
-list of active faces (the GPU's three launches of a thread a (world, point, face) would cost the CPU a call each).
+one object, and the objects, whose tets never join, are pieces apart). It is one launch, ``object_contacts_pieces``,
+a thread a (world, point) over its world's list of active faces (``Components.faces``, made once a step by the
+labelling pass): a world in one piece (``Proximity.pieces`` 0) returns at once, where the three launches of a thread
+a (world, point, declared face) would still start ``W N FF`` threads every step.
 """
 
 import functools
@@ -20,6 +21,7 @@ import functools
 import warp as wp
 
 from .common import FAIL_CONTACT, NEAREST_NONE_D2, NEAREST_NONE_TRI, helpers, penalty_func, types
+from .components import components_struct
 from .contact import closest_feature_func, contact_tolerances
 from .cut_surface import active_funcs, closest_feature_active_func
 from .roles import roles
@@ -27,21 +29,20 @@ from .roles import roles
 
 def object_contact_kernels(features, *, watchdog: bool):
     """``object_nearest_distance``, ``object_nearest_triangle`` (a thread per (world, surface point, triangle))
-    and ``object_contacts`` (a thread per (world, surface point)) of a feature set."""
+    and ``object_contacts`` (a thread per (world, surface point)) of a feature set (without self_contact)."""
     return _object_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
-                                   features.hunt_crossley, features.fracture,
-                                   features.fracture and features.self_contact)
+                                   features.hunt_crossley, features.fracture)
 
 
-def object_contact_serial_kernel(features, *, watchdog: bool):
-    """``object_contacts_serial`` (the CPU with ``Features.self_contact``): a thread a world, the same contacts."""
+def object_contact_pieces_kernel(features, *, watchdog: bool):
+    """``object_contacts_pieces`` (``Features.self_contact``, a thread per (world, point), every device)."""
     return _object_contact_kernels(features.scalar, contact_tolerances(features.scalar)[0], watchdog,
-                                   features.hunt_crossley, True, True, True)[0]
+                                   features.hunt_crossley, True, True)
 
 
 @functools.cache
 def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool, fracture: bool = False,
-                            pieces: bool = False, serial: bool = False):
+                            pieces: bool = False):
     # fracture (docs/cutting.md §4): every point against every active declared face of the other objects;
     # pieces (self_contact, §5): of the other pieces, by the published labels
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
@@ -129,9 +130,6 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
     def object_nearest_distance(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
                                 proximity: R.Proximity):
         w, k, t = wp.tid()
-        if wp.static(pieces):
-            if proximity.pieces[w] == 0 or not another_piece(w, k, t, surface, proximity):
-                return
         d2 = candidate(w, k, t, elements, surface, obj)
         if d2 >= scalar(0.0):
             wp.atomic_min(proximity.svert_nearest_d2, w, k, d2)
@@ -140,9 +138,6 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
     def object_nearest_triangle(elements: R.Elements, surface: R.Surface, obj: R.ObjectState,
                                 proximity: R.Proximity):
         w, k, t = wp.tid()
-        if wp.static(pieces):
-            if proximity.pieces[w] == 0 or not another_piece(w, k, t, surface, proximity):
-                return
         d2 = candidate(w, k, t, elements, surface, obj)
         least = proximity.svert_nearest_d2[w, k]
         if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
@@ -159,41 +154,82 @@ def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossl
             return
         push_out(w, k, t, elements, surface, params, obj, watchdog)
 
-    if serial:
+    if pieces:
+        C = components_struct()
+        big = 1.0e30
+
         @wp.kernel(module="unique", enable_backward=False)
-        def object_contacts_serial(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
-                                   proximity: R.Proximity, watchdog: R.Watchdog, active_faces: wp.array2d(dtype=int)):
-            """The three launches' contacts, a thread a world: the nearest triangle of another piece of each point
-            on the active surface (the least distance, then the lowest index within the tie), in point order."""
-            w = wp.tid()
+        def piece_boxes_reset(proximity: R.Proximity, components: C):
+            w, i = wp.tid()
             if proximity.pieces[w] == 0:
                 return
-            count = int(0)  # noqa: UP018 (a Warp loop variable needs its type)
-            for t in range(surface.face_indices.shape[0]):
-                if surface.face_side[w, t] != 0:
-                    active_faces[w, count] = t
-                    count += 1
-            for k in range(surface.svert.shape[0]):
-                if not cut.on_surface(surface, w, surface.svert[k]):
-                    continue
-                least = scalar(NEAREST_NONE_D2)
-                for j in range(count):
-                    t = active_faces[w, j]
-                    if another_piece(w, k, t, surface, proximity):
-                        d2 = candidate(w, k, t, elements, surface, obj)
-                        if d2 >= scalar(0.0) and d2 < least:
-                            least = d2
-                if least == scalar(NEAREST_NONE_D2):
-                    continue
-                nearest = int(NEAREST_NONE_TRI)  # noqa: UP018
-                for j in range(count):
-                    t = active_faces[w, j]
-                    if nearest == NEAREST_NONE_TRI and another_piece(w, k, t, surface, proximity):
-                        d2 = candidate(w, k, t, elements, surface, obj)
-                        if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
-                            nearest = t
-                push_out(w, k, nearest, elements, surface, params, obj, watchdog)
+            proximity.piece_lo[w, i] = vec3(scalar(big))
+            proximity.piece_hi[w, i] = vec3(scalar(-big))
+            components.listed[w, i] = 0
+            if i == 0:
+                components.root_count[w] = 0
 
-        return (object_contacts_serial,)
+        @wp.kernel(module="unique", enable_backward=False)
+        def piece_boxes(surface: R.Surface, obj: R.ObjectState, proximity: R.Proximity, components: C):
+            """Each piece's box of its active surface points, at its label; the labels listed once."""
+            w, i = wp.tid()
+            if proximity.pieces[w] == 0 or not cut.on_surface(surface, w, i):
+                return
+            label = proximity.point_label[w, i]
+            p = obj.particle_q[w, i]
+            wp.atomic_min(proximity.piece_lo, w, label, p)
+            wp.atomic_max(proximity.piece_hi, w, label, p)
+            if wp.atomic_add(components.listed, w, label, 1) == 0:
+                slot = wp.atomic_add(components.root_count, w, 1)
+                components.roots[w, slot] = label
+
+        @wp.func
+        def in_another_box(w: int, p: vec3, own: int, proximity: R.Proximity, components: C):
+            """A point outside every other piece's box is inside none of them (its contact would find nothing)."""
+            found = bool(False)  # noqa: UP018 (a Warp loop variable needs its type)
+            for j in range(components.root_count[w]):
+                label = components.roots[w, j]
+                if label != own:
+                    lo = proximity.piece_lo[w, label]
+                    hi = proximity.piece_hi[w, label]
+                    if (p[0] >= lo[0] and p[1] >= lo[1] and p[2] >= lo[2] and p[0] <= hi[0] and p[1] <= hi[1]
+                            and p[2] <= hi[2]):
+                        found = True
+            return found
+
+        @wp.kernel(module="unique", enable_backward=False)
+        def object_contacts_pieces(elements: R.Elements, surface: R.Surface, params: R.Params, obj: R.ObjectState,
+                                   proximity: R.Proximity, watchdog: R.Watchdog, components: C):
+            """A thread a (world, point): the nearest active face of another piece (the least distance, then the
+            lowest face index within the tie, over the world's list of active faces: any order gives the same),
+            then the contact of ``object_contacts``."""
+            w, k = wp.tid()
+            if proximity.pieces[w] == 0:
+                return
+            i = surface.svert[k]
+            if not cut.on_surface(surface, w, i):
+                return
+            if not in_another_box(w, obj.particle_q[w, i], proximity.point_label[w, i], proximity, components):
+                return
+            count = components.face_count[w]
+            least = scalar(NEAREST_NONE_D2)
+            for j in range(count):
+                t = components.faces[w, j]
+                if another_piece(w, k, t, surface, proximity):
+                    d2 = candidate(w, k, t, elements, surface, obj)
+                    if d2 >= scalar(0.0) and d2 < least:
+                        least = d2
+            if least == scalar(NEAREST_NONE_D2):
+                return
+            nearest = int(NEAREST_NONE_TRI)  # noqa: UP018 (a Warp loop variable needs its type)
+            for j in range(count):
+                t = components.faces[w, j]
+                if t < nearest and another_piece(w, k, t, surface, proximity):
+                    d2 = candidate(w, k, t, elements, surface, obj)
+                    if d2 >= scalar(0.0) and d2 <= least + scalar(tie) * least:
+                        nearest = t
+            push_out(w, k, nearest, elements, surface, params, obj, watchdog)
+
+        return object_contacts_pieces, piece_boxes_reset, piece_boxes
 
     return object_nearest_distance, object_nearest_triangle, object_contacts

@@ -212,6 +212,8 @@ def roles(scalar) -> SimpleNamespace:
         # component label of each point, and whether a world's labelling has two pieces or more
         point_label: wp.array2d(dtype=wp.int32)  # [W, N]
         pieces: wp.array(dtype=wp.int32)  # [W]
+        piece_lo: wp.array2d(dtype=vec3)  # [W, N] the box of each piece's surface points, at its label [m]
+        piece_hi: wp.array2d(dtype=vec3)  # [W, N]
 
     @wp.struct
     class Watchdog:
@@ -292,7 +294,7 @@ def roles(scalar) -> SimpleNamespace:
 # flags and limits; Features.materials: the per-object materials and the elements' objects; the Grid of the box
 # lattice: the cell-masked lattice's tables)
 OPTIONAL_FIELDS = {"ObjectState": ("edge_active", "tri_active", "tet_active", "last_break"),
-                   "Proximity": ("point_label", "pieces"),
+                   "Proximity": ("point_label", "pieces", "piece_lo", "piece_hi"),
                    "Rest": ("edge_limits", "material"), "Elements": ("edge_object", "tri_object", "tet_object"),
                    "Surface": ("face_indices", "face_side", "edge_face_offsets", "edge_faces", "cut_height_map",
                                "cut_normal_map", "cut_height_scale", "cut_normal_on"),

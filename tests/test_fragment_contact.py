@@ -258,7 +258,7 @@ def test_the_key_off_launches_todays_kernels(tmp_path):
     assert not sim.model.features.self_contact
     assert not any(n.startswith(("label_", "object_")) for n in names)
     on = wr.Simulator(wr.load_scene(ROOT / "scenes" / "cut_box.toml"), device="cpu")
-    assert on.model.features.self_contact and {"label_step", "object_contacts_serial"} <= {
+    assert on.model.features.self_contact and {"label_step", "object_contacts_pieces"} <= {
         ln.name for ln in on.launches()}
     from test_cut_surface import TWO_OBJECTS
 

@@ -16,7 +16,6 @@ from .launch import launch
 __all__ = ["tet_faces", "tet_edges", "fracture_enabled", "blade_mode", "blade_pose", "initial_fracture_state",
            "cutting_struct", "fracture_launches", "active_surface", "components", "contact_surface",
            "self_contact_enabled", "least_index_labels", "initial_labels", "components_of", "label_launches",
-           "active_face_scratch",
            "contact_sizes", "cut_face_uv", "declared_face_uv", "surface_topology_arrays"]
 
 # the faces of a tet (a, b, c, d), each with its opposite vertex (MODEL.md's order)
@@ -183,12 +182,16 @@ def initial_labels(lat, worlds: int, on: bool) -> dict[str, np.ndarray]:
     if on:
         used[np.asarray(lat.tets).ravel()] = True
     pieces = int(len(np.unique(label[used])) > 1) if on else 0
+    FF = len(topology(lat)["faces"]) if on else 1
     return {"point_label": np.repeat(label[None], W, 0).astype(np.int32),
             "label_work": np.repeat(np.arange(N, dtype=np.int32)[None], W, 0),
             "label_hooked": np.repeat(np.arange(N, dtype=np.int32)[None], W, 0),
             "label_flags": np.zeros((W, FLAG_COUNT), np.int32),
             "label_rounds": np.zeros((W, ROUND_COLUMNS * LABEL_ROUNDS), np.int32),
-            "pieces": np.full(W, pieces, np.int32)}
+            "pieces": np.full(W, pieces, np.int32), "piece_faces": np.zeros((W, FF), np.int32),
+            "piece_face_count": np.zeros(W, np.int32), "piece_roots": np.zeros((W, N), np.int32),
+            "piece_root_count": np.zeros(W, np.int32), "piece_listed": np.zeros((W, N), np.int32),
+            "piece_lo": np.zeros((W, N, 3)), "piece_hi": np.zeros((W, N, 3))}
 
 
 def edge_limits(model) -> np.ndarray:
@@ -242,17 +245,9 @@ def components_of(model, state):
     from .kernels.components import components_struct
 
     return fill(components_struct(), label=state.point_label, work=state.label_work, hooked=state.label_hooked,
-                flags=state.label_flags, rounds=state.label_rounds, pieces=state.pieces)
-
-
-def active_face_scratch(model):
-    """[W, FF] int32, the CPU pieces' contact's list of each world's active faces (kernels/objects.py
-    ``object_contacts_serial``; rewritten every step, allocated once per Model)."""
-    cached = getattr(model, "_active_face_scratch", None)
-    if cached is None:
-        cached = wp.zeros((model.worlds, len(topology(model.lattice)["faces"])), dtype=wp.int32, device=model.device)
-        model._active_face_scratch = cached
-    return cached
+                flags=state.label_flags, rounds=state.label_rounds, pieces=state.pieces, faces=state.piece_faces,
+                face_count=state.piece_face_count, roots=state.piece_roots, root_count=state.piece_root_count,
+                listed=state.piece_listed)
 
 
 def label_launches(sim, env, serial: bool) -> list:
@@ -268,12 +263,12 @@ def label_launches(sim, env, serial: bool) -> list:
     if serial:
         (k,) = label_kernels(m.scalar, serial=True)
         return [launch("label_step", k, (W,), env)]
-    kc, kr, kh, kj = label_kernels(m.scalar)
+    kc, kr, kh, kj, kf = label_kernels(m.scalar)
     out = [launch("label_control", kc, (W,), env), launch("label_reset", kr, (W, N), env)]
     for r in range(LABEL_ROUNDS):
         out += [launch(f"label_hook[{r}]", kh, (W, T), env, label_round=r),
                 launch(f"label_jump[{r}]", kj, (W, N), env, label_round=r)]
-    return out
+    return out + [launch("label_faces", kf, (W, len(topology(m.lattice)["faces"])), env)]
 
 
 def fracture_launches(sim, env, serial: bool) -> list:

@@ -264,6 +264,13 @@ class State:
     label_flags: wp.array  # [W, 4] int32 busy, pending, restart, published
     label_rounds: wp.array  # [W, 3 LABEL_ROUNDS] int32 each round's dirty flag, least and greatest label
     pieces: wp.array  # [W] int32 1 where the published labelling has two pieces or more
+    piece_faces: wp.array  # [W, FF] int32 a world of pieces' active faces, listed each step for their contact
+    piece_face_count: wp.array  # [W] int32 how many
+    piece_roots: wp.array  # [W, N] int32 the labels of the pieces with a surface, listed each substep
+    piece_root_count: wp.array  # [W] int32 how many
+    piece_listed: wp.array  # [W, N] int32 a label is listed
+    piece_lo: wp.array  # [W, N] vec3 the box of each piece's surface points, at its label [m]
+    piece_hi: wp.array  # [W, N] vec3
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)
@@ -273,7 +280,7 @@ class State:
                         last_break=self.last_break)
         self.proximity = fill(R.Proximity, svert_nearest_d2=self.svert_nearest_d2,
                               svert_nearest_tri=self.svert_nearest_tri, point_label=self.point_label,
-                              pieces=self.pieces)
+                              pieces=self.pieces, piece_lo=self.piece_lo, piece_hi=self.piece_hi)
         self.bodies = fill(R.Bodies, sphere_q=self.sphere_q, sphere_qd=self.sphere_qd, sphere_f=self.sphere_f,
                            sphere_target_q=self.sphere_target_q, sphere_target_qd=self.sphere_target_qd,
                            sphere_depth_max=self.sphere_depth_max, sphere_nearest_d2=self.sphere_nearest_d2,

@@ -162,12 +162,16 @@ class StepPath:
 
         F, _, SV = m.contact_sizes()
         W = m.worlds
-        if f.self_contact and self.serial:  # the pieces' contact on the CPU: a thread a world (kernels/objects.py)
-            from .fracture import active_face_scratch
-            from .kernels.objects import object_contact_serial_kernel
+        if f.self_contact:  # the pieces' contact: a thread a (world, point) (kernels/objects.py)
+            from .fracture import components_of
+            from .kernels.objects import object_contact_pieces_kernel
 
-            k = object_contact_serial_kernel(f, watchdog=self.sim.watchdog)
-            return [launch("object_contacts_serial", k, (W,), env, active_faces=active_face_scratch(m))]
+            kc, kr, kb = object_contact_pieces_kernel(f, watchdog=self.sim.watchdog)
+            comp = components_of(m, self.sim.state)
+            N = m.lattice.point_count
+            return [launch("piece_boxes_reset", kr, (W, N), env, components=comp),
+                    launch("piece_boxes", kb, (W, N), env, components=comp),
+                    launch("object_contacts_pieces", kc, (W, SV), env, components=comp)]
         kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
         return [launch("object_nearest_distance", kd, (W, SV, F), env),
                 launch("object_nearest_triangle", kt, (W, SV, F), env), launch("object_contacts", kc, (W, SV), env)]
