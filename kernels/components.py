@@ -1,4 +1,4 @@
-"""The pieces of a cut or broken object (Features.self_contact, docs/cutting.md §5): a component label per point,
+"""The pieces of a cut or broken object (Features.self_contact, docs/cutting.md §9): a component label per point,
 computed on the device from the active tets, that the object-object contact (kernels/objects.py) takes as "the other
 object".
 
@@ -60,7 +60,7 @@ def components_struct():
 
     @wp.struct
     class Components:
-        """The pieces' labelling of each world (docs/cutting.md §5)."""
+        """The pieces' labelling of each world (docs/cutting.md §9)."""
 
         label: wp.array2d(dtype=wp.int32)  # [W, N] the published labelling (Proximity.point_label)
         work: wp.array2d(dtype=wp.int32)  # [W, N] the labelling in progress

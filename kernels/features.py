@@ -53,7 +53,7 @@ class Features:
     #                             or cut_normal_map): the face contact picks their maps (docs/cutting.md §4)
     self_contact: bool = False  # with fracture, the pieces of one object contact each other (fracture.self_contact):
     #                             component labels on the device, the object-object contact between labels
-    #                             (kernels/components.py, docs/cutting.md §4)
+    #                             (kernels/components.py, docs/cutting.md §9)
     feature_test: str = FEATURE_TESTS[0]  # the outer-side test of edge and vertex contacts
     damping_model: str = DAMPING_MODELS[0]  # penalty damping of the sphere, pointer and floor contacts
     textured_contact: str = TEXTURED_CONTACTS[0]  # the textured contact rule (docs/model.md §5.7)

@@ -8,7 +8,7 @@ feature's pseudo-normal (the sphere contacts' rule, docs/model.md §5.6) -> the 
 its reaction on the triangle's three points by the closest point's weights (momentum conserved). Every object's
 points meet every other's triangles, so food rests on food either way round.
 
-With ``Features.self_contact`` (docs/cutting.md §5) "another object" is another *piece*: a triangle whose first
+With ``Features.self_contact`` (docs/cutting.md §9) "another object" is another *piece*: a triangle whose first
 corner's published label (``Proximity.point_label``, kernels/components.py) differs from the point's (pieces of
 one object, and the objects, whose tets never join, are pieces apart). It is one launch, ``object_contacts_pieces``,
 a thread a (world, point) over its world's list of active faces (``Components.faces``, made once a step by the
@@ -44,7 +44,7 @@ def object_contact_pieces_kernel(features, *, watchdog: bool):
 def _object_contact_kernels(scalar, bary_tol: float, watchdog: bool, hunt_crossley: bool, fracture: bool = False,
                             pieces: bool = False):
     # fracture (docs/cutting.md §4): every point against every active declared face of the other objects;
-    # pieces (self_contact, §5): of the other pieces, by the published labels
+    # pieces (self_contact, docs/cutting.md §9): of the other pieces, by the published labels
     guarded = watchdog  # the static flag: kernel arguments named watchdog are the Watchdog struct
     _, vec3 = types(scalar)
     h = helpers(scalar)

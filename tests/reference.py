@@ -1505,7 +1505,7 @@ def active_surface(faces, face_tets, tet_on):
 
 
 def piece_labels(tets, tet_on, n):
-    """(n,) the piece of each point (docs/cutting.md §5): two points are in one piece when a chain of active tets
+    """(n,) the piece of each point (docs/cutting.md §9): two points are in one piece when a chain of active tets
     joins them (a tet joins its four corners); a piece is named by its least point index, a point in no active tet
     by its own. Union-find over the active tets."""
     parent = list(range(n))
@@ -1525,7 +1525,7 @@ def piece_labels(tets, tet_on, n):
 
 def fragment_contact(x, v, faces, face_tets, tets, tet_on, k_contact, c_contact, contact_damping="linear",
                      damping_depth=DAMPING_DEPTH_CONTACT, point_object=None):
-    """The pieces' contact (docs/cutting.md §5): :func:`object_contact` on the active surface with "another object"
+    """The pieces' contact (docs/cutting.md §9): :func:`object_contact` on the active surface with "another object"
     read as "another piece" (:func:`piece_labels`): every point of the active surface against the active faces of
     the other pieces (an edge in other than two active faces takes the face's own normal). ``point_object``
     (several objects) changes nothing: objects share no tet, so they are pieces apart. Returns the forces (N, 3)."""
@@ -1717,7 +1717,7 @@ def simulate(scene_path, overrides=None, steps=None, dt=None, textures=None, on_
     # the contacts on the active surface (docs/cutting.md §4): the declared tet faces, a boundary face with its
     # triangle's uv and texture flag, a cut face with its box-projected uv and the cut texture
     cut_tex = None
-    pieces = fracturing and bool(fra["self_contact"])  # the pieces' contact (docs/cutting.md §5)
+    pieces = fracturing and bool(fra["self_contact"])  # the pieces' contact (docs/cutting.md §9)
     active_contacts = fracturing and (sphere_on or "tri_object" in lat or pieces)
     if active_contacts:
         d_faces, d_face_tets, d_face_tri = declared_faces(x, tets, tris)

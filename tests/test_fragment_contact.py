@@ -1,4 +1,4 @@
-"""The pieces of one object contact each other (``fracture.self_contact``, docs/cutting.md §5): the device's piece
+"""The pieces of one object contact each other (``fracture.self_contact``, docs/cutting.md §9): the device's piece
 labels equal a NumPy connected components of the active tets after random cuts (on the CPU's serial layout and the
 GPU's, the same labels the same step); a cut column's upper piece lands on its lower one (with the key off it falls
 through) and agrees with the float64 reference (tests/reference.py ``fragment_contact``) to 1e-9 m; the pieces'

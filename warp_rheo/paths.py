@@ -153,7 +153,7 @@ class StepPath:
 
     def object_launches(self, env) -> list[Launch]:
         """The object-object contact of several ``[[objects]]`` (kernels/objects.py, docs/model.md §5.12), and of
-        the pieces of a cut object (``Features.self_contact``, docs/cutting.md §5), before the element forces: its
+        the pieces of a cut object (``Features.self_contact``, docs/cutting.md §9), before the element forces: its
         forces go into the points' accumulator like theirs."""
         f, m = self.features, self.model
         if f.objects < 2 and not f.self_contact:

@@ -144,7 +144,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "cut_height_map": Field("path", None, doc="8-bit grey height map of the cut faces (none: untextured)"),
         "cut_normal_map": Field("path", None, doc="8-bit RGB tangent-space normal map of the cut faces"),
         "cut_height_scale": Field("float", 0.05, "nonneg", doc="h_max [m] of the cut faces' height map"),
-        # the pieces of one object contact each other (docs/cutting.md §5): with [fracture] or [blade] only
+        # the pieces of one object contact each other (docs/cutting.md §9): with [fracture] or [blade] only
         "self_contact": Field("bool", True, doc="the pieces a cut or a break makes of one object contact each "
                               "other (with [fracture] or [blade]; false: they pass through each other)"),
     },
