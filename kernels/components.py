@@ -32,7 +32,8 @@ Last, a world of pieces lists its active faces (``faces``, ``face_count``: an at
 pieces' contact of the step's substeps (kernels/objects.py ``object_contacts_pieces``).
 
 Nothing is allocated in a step: the arrays are State's (``point_label``, ``label_work``, ``label_hooked``,
-``label_flags``, ``label_rounds``, ``pieces``, ``piece_faces``, ``piece_face_count``), the launches are fixed and
+``label_flags``, ``label_rounds``, ``pieces``, ``piece_faces``, ``piece_face_count``, and the contact's
+``piece_roots``, ``piece_root_count``, ``piece_listed``, ``piece_lo``, ``piece_hi``), the launches are fixed and
 captured; a world with nothing to label returns after a flag read.
 """
 
