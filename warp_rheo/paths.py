@@ -152,16 +152,27 @@ class StepPath:
                 launch("nearest_inside", ki, (W, S), env)]
 
     def object_launches(self, env) -> list[Launch]:
-        """The object-object contact of several ``[[objects]]`` (kernels/objects.py, docs/model.md §5.12), before
-        the element forces: its forces go into the points' accumulator like theirs."""
+        """The object-object contact of several ``[[objects]]`` (kernels/objects.py, docs/model.md §5.12), and of
+        the pieces of a cut object (``Features.self_contact``, docs/cutting.md §9), before the element forces: its
+        forces go into the points' accumulator like theirs."""
         f, m = self.features, self.model
-        if f.objects < 2:
+        if f.objects < 2 and not f.self_contact:
             return []
         from .kernels.objects import object_contact_kernels
 
-        kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
         F, _, SV = m.contact_sizes()
         W = m.worlds
+        if f.self_contact:  # the pieces' contact: a thread a (world, point) (kernels/objects.py)
+            from .fracture import components_of
+            from .kernels.objects import object_contact_pieces_kernel
+
+            kc, kr, kb = object_contact_pieces_kernel(f, watchdog=self.sim.watchdog)
+            comp = components_of(m, self.sim.state)
+            N = m.lattice.point_count
+            return [launch("piece_boxes_reset", kr, (W, N), env, components=comp),
+                    launch("piece_boxes", kb, (W, N), env, components=comp),
+                    launch("object_contacts_pieces", kc, (W, SV), env, components=comp)]
+        kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
         return [launch("object_nearest_distance", kd, (W, SV, F), env),
                 launch("object_nearest_triangle", kt, (W, SV, F), env), launch("object_contacts", kc, (W, SV), env)]
 
