@@ -1,7 +1,10 @@
 """Vectorised lattice builder (docs/model.md §1): points, edges, tets, surface triangles, uv, masses.
 
 Everything is closed-form index arithmetic on NumPy arrays, so a 129^3 lattice (2.1 M points, 10.5 M tets)
-builds in seconds; no Python loop runs per element.
+builds in seconds; no Python loop runs per element. The edges and tets are made int32 a chunk of elements at a
+time (:func:`box_edges`, :func:`box_tets`: any index range, in the lattice's global order), so no full-size int64
+temporary is ever held; the lean box lattice (:class:`BoxLattice`, docs/performance.md "Memory") holds none of them
+on the host and makes them only when a reader asks.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Lattice", "build_lattice", "point_masses", "world_points", "row_edge_a0", "FACE_NAMES"]
+__all__ = ["Lattice", "BoxLattice", "build_lattice", "box_edges", "box_tets", "box_element_counts", "point_masses", "world_points", "row_edge_a0", "FACE_NAMES"]
 
 FACE_NAMES = ("-x", "+x", "-y", "+y", "-z", "+z")  # face id = 2 * axis + (1 if + else 0)
 
@@ -34,9 +37,69 @@ class Lattice:
         return len(self.points)
 
     @property
+    def edge_count(self) -> int:
+        return len(self.edges)
+
+    @property
+    def tet_count(self) -> int:
+        return len(self.tets)
+
+    def edge_chunk(self, start: int, stop: int) -> np.ndarray:
+        """[stop - start, 2] int32 the edges ``start:stop`` (a :class:`BoxLattice` makes them, others slice)."""
+        return self.edges[start:stop]
+
+    def tet_chunk(self, start: int, stop: int) -> np.ndarray:
+        """[stop - start, 4] int32 the tets ``start:stop``."""
+        return self.tets[start:stop]
+
+    @property
     def counts(self) -> dict[str, int]:
-        return {"points": len(self.points), "edges": len(self.edges), "tets": len(self.tets),
+        return {"points": len(self.points), "edges": self.edge_count, "tets": self.tet_count,
                 "triangles": len(self.tris)}
+
+
+class BoxLattice(Lattice):
+    """A box lattice (:func:`build_lattice` with ``lean=True``) that does not hold its edges and tets on the host.
+
+    ``edges`` and ``tets`` are properties: each read makes the full [E, 2] / [T, 4] int32 array afresh
+    (:func:`box_edges`, :func:`box_tets`; 28 and 20 bytes a point, the reader's to drop), the same values as
+    :func:`build_lattice` without ``lean``. The build itself reads them a chunk at a time only
+    (:meth:`edge_chunk`, :meth:`tet_chunk`), and ``edge_count``, ``tet_count``, ``counts`` are closed form.
+    Readers that make the full arrays: ``Model.restore_elements`` and ``Model.edge_indices_array`` (uploaded a
+    chunk at a time: no full host array), ``Model.element_rest`` (chunked, but its [G, E or T] output is full),
+    and every reader of ``lattice.edges`` / ``lattice.tets`` themselves: the energy monitor, the stability
+    estimate, the USD writer's edge indices and rest lengths, the viewer's sampler, the batch sweeps.
+    """
+
+    @property
+    def edges(self) -> np.ndarray:
+        return box_edges(self.dims) if self._edges is None else self._edges
+
+    @edges.setter
+    def edges(self, value) -> None:
+        self._edges = value
+
+    @property
+    def tets(self) -> np.ndarray:
+        return box_tets(self.dims) if self._tets is None else self._tets
+
+    @tets.setter
+    def tets(self, value) -> None:
+        self._tets = value
+
+    @property
+    def edge_count(self) -> int:
+        return box_element_counts(self.dims)[0] if self._edges is None else len(self._edges)
+
+    @property
+    def tet_count(self) -> int:
+        return box_element_counts(self.dims)[1] if self._tets is None else len(self._tets)
+
+    def edge_chunk(self, start: int, stop: int) -> np.ndarray:
+        return box_edges(self.dims, start, stop) if self._edges is None else self._edges[start:stop]
+
+    def tet_chunk(self, start: int, stop: int) -> np.ndarray:
+        return box_tets(self.dims, start, stop) if self._tets is None else self._tets[start:stop]
 
 
 def _grid_index(nx, ny, x, y, z):
@@ -59,23 +122,92 @@ _EVEN_SPLIT = ((1, 2, 5, 0), (3, 0, 7, 2), (4, 7, 0, 5), (6, 5, 2, 7), (5, 2, 7,
 _CORNERS = ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1), (0, 1, 0), (1, 1, 0), (1, 1, 1), (0, 1, 1))  # v0..v7
 
 
-def _tets(nx, ny, nz) -> np.ndarray:
-    base, odd = _cell_bases(nx, ny, nz, (nx - 1, ny - 1, nz - 1))
-    offset = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in _CORNERS], dtype=np.int64)
-    odd_off, even_off = offset[np.array(_ODD_SPLIT)], offset[np.array(_EVEN_SPLIT)]  # [5, 4] each
-    tets = base[:, None, None].astype(np.int32) + np.where(odd[:, None, None], odd_off, even_off).astype(np.int32)
-    return tets.reshape(-1, 4)
+# elements one step of box_edges / box_tets makes (its int64 index temporaries are this long: a few MB)
+GEN_CHUNK = 1 << 16
 
 
-def _axis_edges(nx, ny, nz) -> list[np.ndarray]:
-    out = []
+def _edge_blocks(nx, ny, nz):
+    """The six blocks of the box lattice's edge order: (count per axis, the block's two end offsets or None for a
+    face diagonal normal to ``axis``, axis): the axis edges along x, y, z, then the face diagonals normal to x, y, z
+    (each block x fastest over its min corners)."""
     n = (nx, ny, nz)
-    stride = (1, nx, nx * ny)
+    out = []
     for axis in range(3):
-        counts = tuple(n[a] - (1 if a == axis else 0) for a in range(3))
-        base, _ = _cell_bases(nx, ny, nz, counts)
-        base = base.astype(np.int32)
-        out.append(np.stack([base, base + stride[axis]], 1))
+        out.append((tuple(n[a] - (1 if a == axis else 0) for a in range(3)), "axis", axis))
+    for axis in range(3):
+        out.append((tuple(n[a] - (0 if a == axis else 1) for a in range(3)), "diag", axis))
+    return out
+
+
+def box_element_counts(dims) -> tuple[int, int]:
+    """(edges, tets) of the box lattice of ``dims`` points per side, closed form."""
+    nx, ny, nz = (int(d) for d in dims)
+    edges = sum(c[0] * c[1] * c[2] for c, _, _ in _edge_blocks(nx, ny, nz))
+    return edges, 5 * (nx - 1) * (ny - 1) * (nz - 1)
+
+
+def _range(dims, start, stop, count) -> tuple[int, int]:
+    start = 0 if start is None else int(start)
+    stop = count if stop is None else int(stop)
+    if not 0 <= start <= stop <= count:
+        raise ValueError(f"element range {start}:{stop} is outside 0:{count} of the {tuple(dims)} lattice")
+    return start, stop
+
+
+def box_edges(dims, start: int | None = None, stop: int | None = None) -> np.ndarray:
+    """[stop - start, 2] int32 the edges ``start:stop`` (default all) of the box lattice of ``dims`` points per
+    side, by index arithmetic: the axis edges along x, y, z, then the face diagonals normal to x, y, z (the one
+    the alternating 5-tet split puts in each face square, :func:`_face_squares`), every pair (lower, higher).
+    Made :data:`GEN_CHUNK` edges at a time: no int64 temporary is longer than that."""
+    nx, ny, nz = (int(d) for d in dims)
+    start, stop = _range(dims, start, stop, box_element_counts(dims)[0])
+    out = np.empty((stop - start, 2), dtype=np.int32)
+    stride = (1, nx, nx * ny)
+    offset = 0  # the block's first global edge index
+    for counts, kind, axis in _edge_blocks(nx, ny, nz):
+        size = counts[0] * counts[1] * counts[2]
+        lo, hi = max(start, offset), min(stop, offset + size)
+        for a0 in range(lo, hi, GEN_CHUNK):
+            a1 = min(a0 + GEN_CHUNK, hi)
+            i = np.arange(a0 - offset, a1 - offset, dtype=np.int64)
+            x = i % counts[0]
+            i //= counts[0]
+            y = i % counts[1]
+            z = i // counts[1]
+            base = (z * ny + y) * nx + x
+            dst = out[a0 - start:a1 - start]
+            if kind == "axis":
+                dst[:, 0] = base
+                dst[:, 1] = base + stride[axis]
+                continue
+            a, b = [ax for ax in range(3) if ax != axis]
+            odd = ((x ^ y ^ z) & 1).astype(bool)  # the square's diagonal crosses (see _face_squares)
+            dst[:, 0] = np.where(odd, base + stride[a], base)
+            dst[:, 1] = np.where(odd, base + stride[b], base + stride[a] + stride[b])
+        offset += size
+    return out
+
+
+def box_tets(dims, start: int | None = None, stop: int | None = None) -> np.ndarray:
+    """[stop - start, 4] int32 the tets ``start:stop`` (default all) of the box lattice: 5 a cell, cells x fastest,
+    each cell split by its parity (MODEL.md vertex order). Made :data:`GEN_CHUNK` tets at a time."""
+    nx, ny, nz = (int(d) for d in dims)
+    start, stop = _range(dims, start, stop, box_element_counts(dims)[1])
+    out = np.empty((stop - start, 4), dtype=np.int32)
+    offset = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in _CORNERS], dtype=np.int64)
+    table = np.stack([offset[np.array(_EVEN_SPLIT)], offset[np.array(_ODD_SPLIT)]])  # [parity, 5, 4]
+    cx, cy = nx - 1, ny - 1
+    for a0 in range(start, stop, GEN_CHUNK):
+        a1 = min(a0 + GEN_CHUNK, stop)
+        t = np.arange(a0, a1, dtype=np.int64)
+        k = t % 5
+        cell = t // 5
+        x = cell % cx
+        cell //= cx
+        y = cell % cy
+        z = cell // cy
+        base = (z * ny + y) * nx + x
+        out[a0 - start:a1 - start] = base[:, None] + table[(x ^ y ^ z) & 1, k]
     return out
 
 
@@ -122,13 +254,14 @@ def _uv(points: np.ndarray, tri_face_axis: np.ndarray, tris: np.ndarray) -> np.n
     return np.stack([u, v], axis=-1)
 
 
-def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
+def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0), lean: bool = False) -> Lattice:
     """Build the 5-tets-per-cell box lattice of docs/model.md §1.
 
     Args:
         dims: points per side (nx, ny, nz), each >= 2.
         spacing: point spacing h [m].
         center: bounding-box centre [m].
+        lean: a :class:`BoxLattice` that holds no edges or tets on the host (made on demand, the same values).
     """
     nx, ny, nz = (int(d) for d in dims)
     if min(nx, ny, nz) < 2:
@@ -139,12 +272,7 @@ def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
     points.reshape(nz, ny, nx, 3)[..., 2] = np.arange(nz)[:, None, None] * spacing
     points += np.asarray(center, dtype=np.float64) - 0.5 * spacing * (np.array([nx, ny, nz]) - 1.0)
 
-    tets = _tets(nx, ny, nz)
-    edge_parts = _axis_edges(nx, ny, nz)
-    for axis in range(3):
-        _, d0, d1, _, _ = _face_squares(nx, ny, nz, axis)
-        edge_parts.append(np.stack([d0, d1], 1))
-    edges = np.concatenate(edge_parts)  # every pair is already (lower, higher)
+    edges, tets = (None, None) if lean else (box_edges((nx, ny, nz)), box_tets((nx, ny, nz)))
 
     tris, face_ids = [], []
     for axis in range(3):
@@ -160,17 +288,37 @@ def build_lattice(dims, spacing: float, center=(0.0, 0.0, 0.0)) -> Lattice:
     tris = np.concatenate(tris)
     tri_face = np.concatenate(face_ids)
     tri_uv = _uv(points, tri_face // 2, tris)
-    return Lattice((nx, ny, nz), float(spacing), points, edges.astype(np.int32, copy=False),
-                   tets.astype(np.int32, copy=False), tris.astype(np.int32), tri_face, tri_uv)
+    return (BoxLattice if lean else Lattice)((nx, ny, nz), float(spacing), points, edges, tets,
+                                             tris.astype(np.int32), tri_face, tri_uv)
 
 
-def world_points(lat: Lattice, spacing: float, center) -> np.ndarray:
+# points a slab of world_points(out=...) takes (its float64 temporary: 6 MB)
+POINT_CHUNK = 1 << 18
+
+
+def world_points(lat: Lattice, spacing: float, center, out: np.ndarray | None = None) -> np.ndarray:
     """The points of a rest-state (geometry) row: a box's unit lattice scaled to ``spacing`` and centred at
-    ``center``, or, with ``center`` None (a mesh object, several objects), the lattice's own points."""
+    ``center``, or, with ``center`` None (a mesh object, several objects), the lattice's own points.
+
+    ``out``: an [N, 3] array (any float dtype) to write them into, :data:`POINT_CHUNK` points at a time (the same
+    operations element by element, so the same values, then cast as ``out.astype`` would), without the full
+    float64 temporaries; returned."""
+    if out is None:
+        if center is None:
+            return lat.points
+        unit = (lat.points - lat.points.mean(0)) / lat.spacing
+        return unit * spacing + np.asarray(center)
     if center is None:
-        return lat.points
-    unit = (lat.points - lat.points.mean(0)) / lat.spacing
-    return unit * spacing + np.asarray(center)
+        out[...] = lat.points
+        return out
+    mean, center = lat.points.mean(0), np.asarray(center)
+    for a in range(0, len(out), POINT_CHUNK):
+        unit = lat.points[a:a + POINT_CHUNK] - mean
+        unit /= lat.spacing
+        unit *= spacing
+        unit += center
+        out[a:a + POINT_CHUNK] = unit
+    return out
 
 
 def row_edge_a0(a0, lat: Lattice) -> np.ndarray:

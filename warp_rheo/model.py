@@ -134,7 +134,7 @@ class Model:
         if not self.lean:
             return getattr(self, name).numpy()
         kind = "edges" if name.startswith("edge") else "tets"
-        n = len(self.lattice.edges) if kind == "edges" else len(self.lattice.tets)
+        n = self.lattice.edge_count if kind == "edges" else self.lattice.tet_count
         np_scalar = np.float64 if self.scalar == wp.float64 else np.float32
         out = np.empty((len(self.geometry_rows), n), dtype=np_scalar)
         column = 1 if name == "tet_rest_grad" else 0
@@ -143,10 +143,11 @@ class Model:
         return out
 
     def edge_indices_array(self) -> wp.array:
-        """[E, 2] int32 the edge indices on the device: the model's, or (lean) a fresh upload the caller holds."""
+        """[E, 2] int32 the edge indices on the device: the model's, or (lean) a fresh upload the caller holds
+        (made and uploaded a chunk at a time: the host never holds them all)."""
         if not self.lean:
             return self.edge_indices
-        return wp.array(self.lattice.edges, dtype=wp.int32, device=self.device)
+        return _index_upload(self.lattice, "edges", self.device)
 
     def restore_elements(self) -> None:
         """Give a lean model back its per-element device arrays (a step path other than the box lattice's
@@ -154,8 +155,7 @@ class Model:
         if not self.lean:
             return
         lat, dev = self.lattice, self.device
-        full = {"edge_indices": wp.array(lat.edges, dtype=wp.int32, device=dev),
-                "tet_indices": wp.array(lat.tets, dtype=wp.int32, device=dev)}
+        full = {"edge_indices": _index_upload(lat, "edges", dev), "tet_indices": _index_upload(lat, "tets", dev)}
         for name in self.LEAN_ARRAYS[2:]:
             full[name] = wp.array(self.element_rest(name), dtype=self.scalar, device=dev)
         self._set_element_arrays(full)
@@ -533,7 +533,7 @@ def _rest_points(lat: Lattice, rows: list[tuple], scalar, device) -> wp.array:
     np_scalar = np.float64 if scalar == wp.float64 else np.float32
     pts = np.empty((len(rows), lat.point_count, 3), dtype=np_scalar)
     for g, (spacing, center, _, _) in enumerate(rows):
-        pts[g] = world_points(lat, spacing, center)
+        world_points(lat, spacing, center, out=pts[g])  # in slabs: no [N, 3] float64 temporary
     return wp.array(pts, dtype=vec3, device=device)
 
 
@@ -553,6 +553,19 @@ def _lean_placeholders(G: int, scalar, device) -> dict:
                for k in ("edge_rest_voigt_length", "tet_rest_volume", "tet_rest_grad")}}
 
 
+def _index_upload(lat: Lattice, kind: str, device) -> wp.array:
+    """[E, 2] or [T, 4] int32 the edge or tet indices on ``device``, made (a :class:`~.builder.BoxLattice`) and
+    uploaded ``memory.REST_CHUNK`` elements at a time."""
+    from .memory import REST_CHUNK
+
+    n, width, part = ((lat.edge_count, 2, lat.edge_chunk) if kind == "edges" else (lat.tet_count, 4, lat.tet_chunk))
+    out = wp.empty((n, width), dtype=wp.int32, device=device)
+    for start in range(0, n, REST_CHUNK):
+        stop = min(start + REST_CHUNK, n)
+        out[start:stop].assign(np.ascontiguousarray(part(start, stop), dtype=np.int32))
+    return out
+
+
 def _rest_chunks(lat: Lattice, rows: list[tuple], scalar, device, kind: str, lumped: wp.array | None = None,
                  points: wp.array | None = None, chunk: int | None = None):
     """Yield ``(start, stop, arrays)``: the rest data of the edges (``kind="edges"``: ([G, n] rest Voigt lengths,))
@@ -568,16 +581,16 @@ def _rest_chunks(lat: Lattice, rows: list[tuple], scalar, device, kind: str, lum
     a0, masses = _row_inputs(lat, rows, scalar, device)
     k_edge, _, k_tet = rest_kernels(scalar)
     if kind == "edges":
-        src = lat.edges
+        count, part = lat.edge_count, lat.edge_chunk
     elif kind == "tets":
-        src = lat.tets
+        count, part = lat.tet_count, lat.tet_chunk
         if lumped is None:
             lumped = wp.zeros((G, lat.point_count), dtype=scalar, device=device)
     else:
         raise ValueError(f"kind must be 'edges' or 'tets', got {kind!r}")
-    for start in range(0, len(src), chunk):
-        stop = min(start + chunk, len(src))
-        idx = wp.array(np.ascontiguousarray(src[start:stop], dtype=np.int32), dtype=wp.int32, device=device)
+    for start in range(0, count, chunk):  # a BoxLattice makes each chunk's indices here (no full host array)
+        stop = min(start + chunk, count)
+        idx = wp.array(np.ascontiguousarray(part(start, stop), dtype=np.int32), dtype=wp.int32, device=device)
         n = stop - start
         if kind == "edges":
             a0_part = a0 if a0.shape[1] == 1 else wp.array(a0.numpy()[:, start:stop], dtype=scalar, device=device)
@@ -632,7 +645,7 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
     _, vec3 = types(scalar)
     np_scalar = np.float64 if scalar == wp.float64 else np.float32
     G, N = len(rows), lat.point_count
-    E, F, T = len(lat.edges), len(lat.tris), len(lat.tets)
+    E, F, T = lat.edge_count, len(lat.tris), lat.tet_count
     k_edge, k_tri, k_tet = rest_kernels(scalar)
     if lean:
         points = _rest_points(lat, rows, scalar, device)
@@ -677,7 +690,8 @@ def _rest_state(lat: Lattice, rows: list[tuple], mass_distribution: str, scalar,
         ranges = np.array([0, N])
     else:  # several: (mass, distribution) of each
         shares = [list(r[2]) for r in rows]
-    vol = lumped.numpy().astype(np.float64)
+    lumped_used = any(d != "equal" for row in shares for _, d in row)
+    vol = lumped.numpy().astype(np.float64) if lumped_used else None
     inv_mass = np.empty((G, N))
     for g in range(G):
         for o, (total, distribution) in enumerate(shares[g]):
@@ -793,7 +807,7 @@ def own_materials(x: Scene) -> bool:
 
 def edge_a0(x: Scene, lat: Lattice) -> np.ndarray:
     """[E] the initial Voigt fraction a0 of every edge: its object's (the scene's geometry row's)."""
-    return np.broadcast_to(row_edge_a0(_geometry_key(x, lat)[3], lat), (len(lat.edges),))
+    return np.broadcast_to(row_edge_a0(_geometry_key(x, lat)[3], lat), (lat.edge_count,))
 
 
 def _geometry_key(x: Scene, lat: Lattice) -> tuple:
@@ -882,6 +896,27 @@ def _initial_values(scenes: list[Scene], lat: Lattice):
     return q0, a0, sq, sqd
 
 
+def _lean_initial_values(scenes: list[Scene], lat: Lattice, scalar, device):
+    """:func:`_initial_values` for the lean box, the points and fractions uploaded: (particle_q [W, N] vec3,
+    edge_voigt_fraction [W, E] (each world's one a0), sphere centres, velocities [W, S, 3]) with the same values
+    as ``wp.array(q0.astype(...))`` and ``wp.array(a0.astype(...))``, the host holding one world's points in the
+    model's precision at a time."""
+    _, vec3 = types(scalar)
+    np_scalar = np.float64 if scalar == wp.float64 else np.float32
+    sph = [_sphere_rows(x) for x in scenes]
+    W, S, N, E = len(scenes), len(sph[0][3]), lat.point_count, lat.edge_count
+    q0 = wp.empty((W, N), dtype=vec3, device=device)
+    a0 = wp.empty((W, E), dtype=scalar, device=device)
+    for w, x in enumerate(scenes):
+        q0[w].assign(world_points(lat, *_geometry_key(x, lat)[:2], out=np.empty((N, 3), np_scalar)))
+        value = row_edge_a0(_geometry_key(x, lat)[3], lat)
+        assert value.shape == (1,), "the lean box has one a0 a world"
+        a0[w].fill_(float(value.astype(np_scalar)[0]))  # exact: the float32 (or float64) value itself
+    sq = np.array([r[1] for r in sph], dtype=np.float64).reshape(W, S, 3)
+    sqd = np.array([r[2] for r in sph], dtype=np.float64).reshape(W, S, 3)
+    return q0, a0, sq, sqd
+
+
 def _proximity_count(lat: Lattice, fracture: bool = False) -> int:
     """Surface points the object-object contact tracks: all of them with several objects, else 1 (unused); with
     fracture every point (the active surface's points change, docs/cutting.md §4)."""
@@ -947,7 +982,9 @@ def build_model(scenes: Scene | list[Scene], device=None, lean: bool = False) ->
     np_scalar = np.float64 if scalar == wp.float64 else np.float32
     W = len(scenes)
     s0 = scenes[0]
-    lat = object_lattice(s0, device)
+    # the lean box holds no edges or tets on the host (builder.BoxLattice: made a chunk at a time as read)
+    lat = build_lattice(s0.objects[0].points_per_side, s0.objects[0].spacing, s0.objects[0].center, lean=True) if lean \
+        else object_lattice(s0, device)
     surf = surface_adjacency(lat)
 
     # per-world geometry: a box lattice only scales and translates with spacing and centre; the rest state of
@@ -1037,12 +1074,17 @@ def build_model(scenes: Scene | list[Scene], device=None, lean: bool = False) ->
         contact_arrays(model)  # the contacts' active surface, the cut faces' images loaded (a bad file: one line)
 
     N = lat.point_count
-    q0, a0, sq, sqd = _initial_values(scenes, lat)
+    if lean:  # the host holds no [W, N, 3] float64 points nor [W, E] fractions (docs/performance.md, "Memory")
+        q0_dev, a0_dev, sq, sqd = _lean_initial_values(scenes, lat, scalar, device)
+    else:
+        q0, a0, sq, sqd = _initial_values(scenes, lat)
+        q0_dev = wp.array(q0.astype(np_scalar), dtype=vec3, device=device)
+        a0_dev = wp.array(a0.astype(np_scalar), dtype=scalar, device=device)
     state = State(
-        particle_q=wp.array(q0.astype(np_scalar), dtype=vec3, device=device),
+        particle_q=q0_dev,
         particle_qd=wp.zeros((W, N), dtype=vec3, device=device),
         particle_f=wp.zeros((W, N), dtype=vec3, device=device),
-        edge_voigt_fraction=wp.array(a0.astype(np_scalar), dtype=scalar, device=device),
+        edge_voigt_fraction=a0_dev,
         sphere_q=wp.array(sq.astype(np_scalar), dtype=vec3, device=device),
         sphere_qd=wp.array(sqd.astype(np_scalar), dtype=vec3, device=device),
         sphere_f=wp.zeros((W, S), dtype=vec3, device=device),
