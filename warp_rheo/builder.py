@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Lattice", "BoxLattice", "build_lattice", "box_edges", "box_tets", "box_element_counts", "point_masses", "world_points", "row_edge_a0", "FACE_NAMES"]
+__all__ = ["Lattice", "BoxLattice", "build_lattice", "box_edges", "box_tets", "box_element_counts", "point_masses",
+           "world_points", "row_edge_a0", "FACE_NAMES"]
 
 FACE_NAMES = ("-x", "+x", "-y", "+y", "-z", "+z")  # face id = 2 * axis + (1 if + else 0)
 

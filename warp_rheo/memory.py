@@ -2,7 +2,8 @@
 
 :func:`estimate_bytes` counts the arrays of the Model, the State and the Simulator from the lattice counts
 (points ``N = nx ny nz``, edges, surface triangles, tets; per world where they differ between worlds) in the
-scene's precision, and the host's NumPy arrays of the build (the lattice topology and its largest temporaries).
+scene's precision, and the host's NumPy arrays of the build (the lattice and its largest transient; the lean box
+holds no edges or tets on the host).
 :func:`check_memory` compares them with what is available (``MemAvailable`` of ``/proc/meminfo``, else
 ``os.sysconf``; a CUDA device's free memory) and raises :class:`MemoryLimitError` with both figures, so a
 lattice that cannot fit is refused in one line instead of ending in a NumPy or CUDA allocation traceback.
@@ -206,14 +207,27 @@ def estimate_bytes(scene: Scene, worlds: int = 1, steps: int | None = None, worl
              "cells": cells, "history": history, "images": images}
     # the peak: the build's transients are freed before the State, the force slots and the history are allocated
     device = topology + rest + surface + uv + images + max(build_temp, state + cells + history)
-    # ---- host (NumPy): the lattice (float64 points, int32 topology, uv), surface adjacency temporaries, and
-    # the largest transient of the build: the tets made in int64 before their int32 copy
-    lattice = 24 * N + 8 * E + 16 * T + F * (12 + 1 + 48)
-    adjacency = 120 * F + 16 * SV
-    tets_transient = 200 * C
-    initial = W * N * (24 + vec) + G * N * vec  # q0 (float64 and its cast) and the rest-state input points
+    # ---- host (NumPy, docs/performance.md "Memory"): what the build holds (float64 points, the surface
+    # triangles, their uv and adjacency; int32 edges and tets but for the lean box, builder.BoxLattice) plus its
+    # largest transient: the surface adjacency's sort keys, the rest-state input points, the masses, the initial
+    # state (the lean build's in slabs of builder.POINT_CHUNK points and chunks of REST_CHUNK elements), the
+    # lattice path's rest check of a full build
+    from .builder import POINT_CHUNK
+
+    held = 28 * N + 145 * F + (0 if lean else 8 * E + 16 * T)
+    slab = 48 * min(POINT_CHUNK, N)  # world_points' float64 slab and its cast
+    volume = scene.objects[0].mass_distribution == "volume"
+    transients = [890 * F, G * N * (8 + real) * (2 if volume else 1)]
+    if lean:
+        chunk = max(60 * min(REST_CHUNK, E), 90 * min(REST_CHUNK, T))  # a chunk's indices, values and check
+        transients += [G * N * vec + slab + chunk, N * vec + slab]
+    else:
+        transients += [G * N * vec + 48 * N, W * N * (24 + vec) + 48 * N + W * E * (8 + real)]
+        if planned in (None, "lattice"):  # Model.lattice_rest_table's check of every element's rest constant
+            cuda = device is not None and str(device).startswith("cuda")
+            transients.append(40 * C + 48 * T + (real * G * (E + 2 * T) if cuda else 0))
     records = 2 * (steps + 1) * W * S * 3 * (8 + real)  # RunResult copies of the history
-    host = lattice + adjacency + max(tets_transient, initial + 8 * E) + records
+    host = held + max(transients) + records
     return {"device": int(device), "host": int(host), "counts": c, "real_bytes": real, "worlds": W,
             "path": planned, "lean": bool(lean), "parts": {k: int(v) for k, v in parts.items()}}
 
