@@ -263,3 +263,130 @@ def test_a_mesh_object_keeps_every_array():
     assert memory.lean_applies(scene) is not None
     sim = Simulator(scene, device="cpu", path="lattice", lean=True)
     assert sim.model.lattice_masked and not sim.lean and sim.model.edge_indices.size > 0
+
+
+# ---- the host side of the lean box: no edges or tets held (builder.BoxLattice) ---------------------------------
+
+def _reference_topology(nx, ny, nz):
+    """The box lattice's edges and tets as the vectorised builder made them before (the whole grid at once, int64
+    then cast): the reference the chunked index arithmetic must equal."""
+    from warp_rheo.builder import _CORNERS, _EVEN_SPLIT, _ODD_SPLIT, _cell_bases, _face_squares
+
+    base, odd = _cell_bases(nx, ny, nz, (nx - 1, ny - 1, nz - 1))
+    offset = np.array([dx + nx * (dy + ny * dz) for dx, dy, dz in _CORNERS], dtype=np.int64)
+    tets = (base[:, None, None] + np.where(odd[:, None, None], offset[np.array(_ODD_SPLIT)],
+                                           offset[np.array(_EVEN_SPLIT)])).reshape(-1, 4)
+    parts, n, stride = [], (nx, ny, nz), (1, nx, nx * ny)
+    for axis in range(3):
+        b, _ = _cell_bases(nx, ny, nz, tuple(n[a] - (a == axis) for a in range(3)))
+        parts.append(np.stack([b, b + stride[axis]], 1))
+    for axis in range(3):
+        _, d0, d1, _, _ = _face_squares(nx, ny, nz, axis)
+        parts.append(np.stack([d0, d1], 1))
+    return np.concatenate(parts).astype(np.int32), tets.astype(np.int32)
+
+
+@pytest.mark.parametrize("dims", [(2, 2, 2), (3, 4, 5), (7, 6, 5), (9, 2, 4)])
+def test_chunked_edges_and_tets_are_the_full_arrays_exactly(dims, monkeypatch):
+    from warp_rheo import builder
+
+    edges, tets = _reference_topology(*dims)
+    # independent of the reference: the edges are exactly the union of the tets' edges, each (lower, higher)
+    pairs = np.sort(tets[:, [0, 0, 0, 1, 1, 2, 1, 2, 3, 2, 3, 3]].reshape(-1, 2, 6).transpose(0, 2, 1)
+                    .reshape(-1, 2), axis=1)
+    assert {tuple(p) for p in pairs} == {tuple(e) for e in edges} and np.all(edges[:, 0] < edges[:, 1])
+    nx, ny, nz = dims
+    lean = builder.build_lattice(dims, 0.01, lean=True)
+    assert isinstance(lean, builder.BoxLattice) and lean._edges is None and lean._tets is None
+    assert (lean.edge_count, lean.tet_count) == (len(edges), len(tets)) == builder.box_element_counts(dims)
+    assert lean.counts == builder.build_lattice(dims, 0.01).counts
+    slab = 5 * (nx - 1) * (ny - 1)  # the tets of one z-slab of cells
+    for chunk in (1, 7, slab, slab + 3, 1 << 16):  # one element, a non-divisor, one slab, a slab and a bit, all
+        monkeypatch.setattr(builder, "GEN_CHUNK", chunk)
+        full = builder.build_lattice(dims, 0.01)
+        for got, want in ((full.edges, edges), (full.tets, tets), (lean.edges, edges), (lean.tets, tets)):
+            assert got.dtype == np.int32 and got.flags.c_contiguous
+            np.testing.assert_array_equal(got, want)
+        for step in (1, 5, slab, 11):  # chunk reads as the build makes them: ranges across block and cell ends
+            for a in range(0, len(edges), step):
+                np.testing.assert_array_equal(lean.edge_chunk(a, min(a + step, len(edges))), edges[a:a + step])
+            for a in range(0, len(tets), step):
+                np.testing.assert_array_equal(lean.tet_chunk(a, min(a + step, len(tets))), tets[a:a + step])
+    with pytest.raises(ValueError, match="outside"):
+        builder.box_edges(dims, 0, len(edges) + 1)
+
+
+def test_world_points_in_slabs_are_the_full_arrays_bit_for_bit(monkeypatch):
+    from warp_rheo import builder
+
+    lat = builder.build_lattice((7, 5, 9), 0.013, (0.1, -0.2, 0.3))
+    monkeypatch.setattr(builder, "POINT_CHUNK", 17)  # a non-divisor of 315 points
+    for spacing, center in ((0.01, (0.5, 0.25, -1 / 3)), (0.0217, (0.0, 0.0, 0.1)), (0.01, None)):
+        want = builder.world_points(lat, spacing, center)
+        for dtype in (np.float32, np.float64):
+            got = builder.world_points(lat, spacing, center, out=np.empty(want.shape, dtype))
+            assert got.tobytes() == want.astype(dtype).tobytes()
+
+
+def test_the_lean_build_never_makes_the_full_edges_or_tets(monkeypatch):
+    # every edge and tet the lean build reads comes a chunk at a time; a reader that asks for the whole array
+    # (restore_elements, the energy monitor) makes it then, the same as a full build's
+    from warp_rheo import builder
+
+    monkeypatch.setattr(memory, "REST_CHUNK", 101)
+    made = []
+    for name in ("box_edges", "box_tets"):
+        real = getattr(builder, name)
+
+        def spy(dims, start=None, stop=None, _real=real, _name=name):
+            out = _real(dims, start, stop)
+            made.append((_name, len(out)))
+            return out
+
+        monkeypatch.setattr(builder, name, spy)
+    scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [6, 7, 8]})
+    lean = Simulator(scene, device="cpu", path="lattice", lean=True)
+    lat = lean.model.lattice
+    assert isinstance(lat, builder.BoxLattice) and lat._edges is None and lat._tets is None
+    assert {k for k, _ in made} == {"box_edges", "box_tets"} and max(n for _, n in made) <= 101  # chunks only
+    full = Simulator(scene, device="cpu", path="lattice", lean=False)  # (makes them whole, once)
+    assert lean.model.counts == full.model.counts
+    made.clear()
+    np.testing.assert_array_equal(lean.model.edge_indices_array().numpy(), full.model.edge_indices.numpy())
+    lean.model.restore_elements()
+    for name in LEAN_ARRAYS:
+        np.testing.assert_array_equal(getattr(lean.model, name).numpy(), getattr(full.model, name).numpy())
+    assert max(n for _, n in made) <= 101  # uploaded chunk by chunk too
+    np.testing.assert_array_equal(lat.edges, full.model.lattice.edges)  # a reader of the whole: made on demand
+    np.testing.assert_array_equal(lat.tets, full.model.lattice.tets)
+    for a, b in zip(_trajectory(full, 40), _trajectory(lean, 40)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_lean_65_cubed_builds_host_peak_is_bounded_by_its_counts(monkeypatch):
+    import tracemalloc
+
+    from warp_rheo import builder
+
+    # the chunk sizes small, so that what is left is what scales with the lattice
+    monkeypatch.setattr(memory, "REST_CHUNK", 4096)
+    monkeypatch.setattr(builder, "POINT_CHUNK", 4096)
+    monkeypatch.setattr(builder, "GEN_CHUNK", 4096)
+    n = 65
+    scene = wr.load_scene(PAPER_SCENE, {"object.points_per_side": [n, n, n], "texture.enabled": False})
+    Simulator(wr.load_scene(PAPER_SCENE, {"object.points_per_side": [5, 5, 5], "texture.enabled": False}),
+              device="cpu", path="lattice", lean=True)  # kernels loaded first
+    tracemalloc.start()
+    sim = Simulator(scene, device="cpu", path="lattice", lean=True)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert sim.lean
+    c = memory.lattice_counts([n, n, n])
+    N, E, T, F = c["points"], c["edges"], c["tets"], c["triangles"]
+    # held: float64 points, the surface triangles (indices, face ids, float64 uv) and their adjacency; the largest
+    # transient: the adjacency's sort (under 1000 B a triangle) or the float32 rest-state points; 2 MB of Python
+    bound = 24 * N + 4 * N + 145 * F + max(1000 * F, 12 * N + 200 * 4096) + 2_000_000
+    assert peak <= bound, (peak / N, bound / N)
+    print(f"lean {n}^3 host peak {peak / N:.1f} B a point, bound {bound / N:.1f}")
+    # the full lattice's int32 edges and tets (130 B a point here) would not fit in what is left under the bound
+    assert peak + 8 * E + 16 * T > bound, (peak / N, bound / N)
