@@ -3,7 +3,7 @@
 :func:`estimate_bytes` counts the arrays of the Model, the State and the Simulator from the lattice counts
 (points ``N = nx ny nz``, edges, surface triangles, tets; per world where they differ between worlds) in the
 scene's precision, and the host's NumPy arrays of the build (the lattice and its largest transient; the lean box
-holds no edges or tets on the host).
+holds no edges or tets on the host, ``builder.BoxLattice``).
 :func:`check_memory` compares them with what is available (``MemAvailable`` of ``/proc/meminfo``, else
 ``os.sysconf``; a CUDA device's free memory) and raises :class:`MemoryLimitError` with both figures, so a
 lattice that cannot fit is refused in one line instead of ending in a NumPy or CUDA allocation traceback.
@@ -12,7 +12,7 @@ The figures follow ``model.build_model`` and ``sim.Simulator`` as they allocate 
 path's force slots only where the step path is the lattice's (in the Simulator's column segment), and the lean
 box lattice (:func:`lean_planned`, docs/performance.md "Memory") without the per-element arrays its step does not
 read. The tests ``tests/test_safety_runs.py`` and ``tests/test_memory_lean.py`` hold them to within 30 % of the
-arrays a small lattice really allocates.
+arrays a small lattice really allocates, and the host figure to within 0.6x - 1.6x of its ``tracemalloc`` peak.
 """
 
 from __future__ import annotations
