@@ -34,3 +34,9 @@ step newton 200 python3 tools/bench_lattice.py --device cuda:0 --path lattice --
   --newton-timeout 120 --min-seconds 0.3 --out $R/bench_lattice_newton_gpu.json
 step shapes_lattice 120 python3 tools/bench_shapes.py --device cuda:0 --organ-cells ${ORGAN_CELLS:-210} \
   --out $R/bench_shapes_gpu3.json
+# the lean box lattice (issue 19, docs/performance.md "Memory"): bytes a point and step time of large lattices, then
+# the largest cube that fits an 80 GB card (705^3 float32, 350 M points: ~43 GB on the card, ~16 GB of host)
+step lean257 120 python3 tools/bench_lattice.py --device cuda:0 --path lattice --sizes 257,513 --min-seconds 0.3 \
+  --out $R/bench_lattice_lean.json
+step largest 300 python3 tools/bench_lattice.py --device cuda:0 --path lattice --sizes 705 --min-seconds 0.3 \
+  --out $R/bench_lattice_largest.json
