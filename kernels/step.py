@@ -137,6 +137,26 @@ def forces_kernel(features, *, watchdog: bool, serial: bool, elements: bool = Tr
 
 
 @functools.cache
+def world_end_func(features, *, watchdog: bool, last_substep: bool):
+    """``finish(w, params, bodies, record, watchdog, dt)``: a world's spheres integrated (and recorded on a step's
+    last substep), then, on that substep, its step counter advanced unless it failed: the end of every point
+    update (``update_step``, the tile path's ``tile_faces``)."""
+    scalar = features.scalar
+    R = roles(scalar)
+    sphere_el = sphere_kernel(features, watchdog=watchdog, records=last_substep, snapshot=True).element
+
+    @wp.func(inline=True)
+    def finish(w: int, params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog, dt: scalar):
+        for s in range(bodies.sphere_q.shape[1]):
+            sphere_el(w, s, params, bodies, record, watchdog, dt)
+        if wp.static(last_substep):
+            if watchdog.fail_step[w] == NO_FAILURE:
+                watchdog.world_step[w] = watchdog.step_now[w] + 1
+
+    return finish
+
+
+@functools.cache
 def update_kernel(features, *, watchdog: bool, last_substep: bool, serial: bool, lattice: bool | str,
                   scattered: bool = True, part: str = "all"):
     """Points and spheres of a step in one launch: thread k < N of a world integrates point k (on the lattice
@@ -161,18 +181,10 @@ def update_kernel(features, *, watchdog: bool, last_substep: bool, serial: bool,
     R = roles(scalar)
     points = point_kernel(features, watchdog=watchdog, snapshot=True)
     point_el, advance_point, advance_accumulated = points.element, points.advance, points.advance_accumulated
-    sphere_el = sphere_kernel(features, watchdog=watchdog, records=last_substep, snapshot=True).element
+    finish = world_end_func(features, watchdog=watchdog, last_substep=last_substep)
     # lattice="masked": a cell-masked lattice's points (their grid points through grid.point_grid)
     gather_point = lattice_gather_func(scalar, masked=lattice == "masked")
     lattice = bool(lattice)
-
-    @wp.func(inline=True)
-    def finish(w: int, params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog, dt: scalar):
-        for s in range(bodies.sphere_q.shape[1]):
-            sphere_el(w, s, params, bodies, record, watchdog, dt)
-        if wp.static(last_substep):
-            if watchdog.fail_step[w] == NO_FAILURE:
-                watchdog.world_step[w] = watchdog.step_now[w] + 1
 
     @wp.func(inline=True)
     def one_point(w: int, k: int, grid: R.Grid, rest: R.Rest, params: R.Params, obj: R.ObjectState,

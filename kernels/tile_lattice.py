@@ -38,10 +38,11 @@ import functools
 import warp as wp
 
 from .common import NO_FAILURE, helpers, types
-from .integrate import point_kernel, sphere_kernel
+from .integrate import point_kernel
 from .lattice import column_slot, lattice_forces_kernel, lattice_gather_func
 from .persistent import _kernel_options, block_sync
 from .roles import roles
+from .step import world_end_func
 
 
 def shared_bytes(scalar, tile_x: int, tile_y: int) -> int:
@@ -259,16 +260,8 @@ def _faces_kernel(features, watchdog, last_substep, scattered, part):
     R = roles(scalar)
     points = point_kernel(features, watchdog=watchdog, snapshot=True)
     advance_point, advance_accumulated = points.advance, points.advance_accumulated
-    sphere_el = sphere_kernel(features, watchdog=watchdog, records=last_substep, snapshot=True).element
+    finish = world_end_func(features, watchdog=watchdog, last_substep=last_substep)
     gather_point = lattice_gather_func(scalar)
-
-    @wp.func(inline=True)
-    def finish(w: int, params: R.Params, bodies: R.Bodies, record: R.Record, watchdog: R.Watchdog, dt: scalar):
-        for s in range(bodies.sphere_q.shape[1]):
-            sphere_el(w, s, params, bodies, record, watchdog, dt)
-        if wp.static(last_substep):
-            if watchdog.fail_step[w] == NO_FAILURE:
-                watchdog.world_step[w] = watchdog.step_now[w] + 1
 
     @wp.kernel(module="unique", enable_backward=False)
     def tile_faces(grid: R.Grid, rest: R.Rest, params: R.Params, obj: R.ObjectState, bodies: R.Bodies,
