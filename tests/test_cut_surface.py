@@ -101,15 +101,20 @@ def test_the_reference_sphere_lands_on_cut_faces_pushed_outward():
     assert whole["sphere"][:, 1].min() > -0.45  # the same fall on the uncut box stops on its top face
 
 
+def assert_matches_reference(sim, r):
+    """The run's last sphere state and points equal the float64 reference run ``r`` to 1e-9."""
+    q, qd = sim.sphere_state()
+    np.testing.assert_allclose(q, r["sphere"][-1, :3], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(qd, r["sphere"][-1, 3:], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("step_path", ["scatter", "fused"])
 def test_sphere_in_a_notch_matches_the_float64_reference(device, step_path):
     r, _ = reference_run()
     sim = run(scene_file(), device, step_path)
-    q, qd = sim.sphere_state()
-    np.testing.assert_allclose(q, r["sphere"][-1, :3], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(qd, r["sphere"][-1, 3:], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
+    assert_matches_reference(sim, r)
     np.testing.assert_array_equal(sim.state.tet_active.numpy()[0].astype(bool), r["tet_active"])
 
 
@@ -130,10 +135,7 @@ def test_capsule_in_a_notch_matches_the_float64_reference(device):
     r, _ = reference_run(CAPSULE)
     assert r["sphere"][:, 1].min() < -0.8  # down in the notch
     sim = run(scene_file(CAPSULE), device, "fused")
-    q, qd = sim.sphere_state()
-    np.testing.assert_allclose(q, r["sphere"][-1, :3], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(qd, r["sphere"][-1, 3:], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
+    assert_matches_reference(sim, r)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -145,10 +147,7 @@ def test_textured_cut_faces_match_the_float64_reference(device):
     assert np.abs(r["sphere"][-1] - plain["sphere"][-1]).max() > 1e-3
     for step_path in ("scatter", "fused"):
         sim = run(scene_file("", CUT_TEXTURE), device, step_path)
-        q, qd = sim.sphere_state()
-        np.testing.assert_allclose(q, r["sphere"][-1, :3], atol=1e-9, rtol=0)
-        np.testing.assert_allclose(qd, r["sphere"][-1, 3:], atol=1e-9, rtol=0)
-        np.testing.assert_allclose(sim.points(), r["points"], atol=1e-9, rtol=0)
+        assert_matches_reference(sim, r)
 
 
 @pytest.mark.parametrize("device", DEVICES)
