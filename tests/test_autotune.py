@@ -15,7 +15,8 @@ from conftest import PAPER_SCENE
 from warp_rheo import autotune, load_scene
 from warp_rheo.sim import Simulator
 
-CANDIDATES = ["scatter", "fused", "lattice"]
+CANDIDATES = ["scatter", "fused", "lattice", "persistent"]  # the paper scene's
+SLOW = 9e-4  # a path a fake timing does not name
 
 
 @pytest.fixture
@@ -27,12 +28,13 @@ def cache(tmp_path, monkeypatch):
 
 
 def fake_timing(monkeypatch, seconds: dict):
-    """Every trial's time a step from ``seconds`` by its path; the calls are counted."""
+    """Every trial's time a step from ``seconds`` by its path (``SLOW`` for one it does not name); the calls are
+    counted."""
     calls = []
 
     def step_seconds(trial, slot):
         calls.append(trial.path)
-        return seconds[trial.path]
+        return seconds.get(trial.path, SLOW)
 
     monkeypatch.setattr(autotune, "step_seconds", step_seconds)
     return calls
@@ -109,7 +111,26 @@ def test_the_lattice_is_no_candidate_where_it_does_not_apply(cache, monkeypatch)
     monkeypatch.setattr(Model, "lattice_rest_table", lambda self: (None, "not a uniform lattice (test)"))
     calls = fake_timing(monkeypatch, {"scatter": 2e-4, "fused": 1e-4, "lattice": 0.0})
     assert Simulator(scene(), device="cpu").path == "fused"
-    assert "lattice" not in calls and set(calls) == {"scatter", "fused"}
+    assert "lattice" not in calls and set(calls) == {"scatter", "fused", "persistent"}
+
+
+def test_the_persistent_step_is_no_candidate_where_it_does_not_apply(cache, monkeypatch):
+    calls = fake_timing(monkeypatch, {"scatter": 2e-4, "fused": 1e-4, "lattice": 3e-4, "persistent": 0.0})
+    sim = Simulator(scene(**{"contact.textured_contact": "nearest"}), device="cpu")
+    assert sim.path == "fused" and "persistent" not in calls and set(calls) == {"scatter", "fused", "lattice"}
+
+
+def test_a_measured_persistent_choice_is_the_fused_step_bitwise(cache, monkeypatch):
+    """On the CPU the persistent step runs one lane a world, the fused step's serial order: choosing it changes
+    no figure of a run."""
+    fake_timing(monkeypatch, {"scatter": 3e-4, "fused": 2e-4, "lattice": 3e-4, "persistent": 1e-4})
+    sc = scene(**{"simulation.precision": "float64"})
+    auto = Simulator(sc, device="cpu")
+    assert auto.path == "persistent"
+    fused = Simulator(sc, device="cpu", path="fused")
+    a, b = auto.run(150), fused.run(150)
+    np.testing.assert_array_equal(a.sphere_q, b.sphere_q)
+    np.testing.assert_array_equal(auto.points(), fused.points())
 
 
 def test_autotune_off_keeps_the_rule(cache, monkeypatch):

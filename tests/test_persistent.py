@@ -204,7 +204,7 @@ def test_auto_takes_the_persistent_step_only_on_a_gpu_below_its_threshold(monkey
     assert paths.auto_path(True, True, 216, sim=sim) == "fused"
     monkeypatch.setattr(paths, "AUTO_PERSISTENT_MAX_POINTS", 4096)
     assert paths.auto_path(True, True, 216, sim=sim) == "persistent"
-    assert paths.auto_path(True, False, 216) != "persistent"  # the CPU: the fused path is its fallback
+    assert paths.auto_path(True, False, 216) != "persistent"  # the CPU's rule (nothing measured): never it
     nearest = wr.Simulator(wr.load_scene(PAPER_SCENE, {"contact.textured_contact": "nearest"}), device="cpu",
                            path="fused")
     assert paths.auto_path(True, True, 216, sim=nearest) == "fused"

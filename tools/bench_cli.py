@@ -20,7 +20,10 @@ For the paper scene textured and untextured, ``--rounds`` interleaved rounds (be
 The CLI's reported rate over the loop's on the same path and in the same round (the median over the rounds) is
 the CLI's overhead (the target: within 10 %); the
 commands' CPU seconds (``command_cpu_seconds``, start-up included) compare two trees.
-Newton (``SolverSemiImplicit``) is timed only where ``newton`` imports (it is not installed here).
+Where ``newton`` imports, each command round also times Newton's ``SolverSemiImplicit`` on the paper scene's lattice
+(``newton 6^3``: tools/bench_lattice.py's model from arrays, the object alone: its tets and a spring an edge, no sphere
+and no area term, graph-captured 2-step replays, in a child process), and ``cli auto`` over it in the same round
+is the issue-19 figure (target 1.5).
 The machine is shared: the figures are the best round, and the rounds interleave the variants.
 """
 
@@ -37,6 +40,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
 SCENE = ROOT / "scenes" / "paper_sphere_drop.toml"
 
 
@@ -44,6 +48,8 @@ def path_of(kernels: list[str]) -> str:
     """The step path of a summary's kernel list."""
     if any(k.startswith("lattice_forces") for k in kernels):
         return "lattice"
+    if any(k.startswith("persistent_step") for k in kernels):
+        return "persistent"
     return "fused" if any(k.startswith("step_forces") for k in kernels) else "scatter"
 
 
@@ -142,9 +148,12 @@ def main(argv=None):
 
     try:
         import newton  # noqa: F401
-        newton_note = "newton imports, but no paper-scene Newton model is built by this tool"
+        newton_note = (f"newton {newton.__version__}: SolverSemiImplicit on the paper lattice (6^3, object alone), "
+                       "tools/bench_lattice.py's model from arrays")
     except ImportError:
+        newton = None
         newton_note = "newton is not importable here: no Newton comparison"
+    vs_newton = {}  # per round: cli auto's rate over Newton's
     best: dict = {}
     ratios: dict = {}  # per round: the CLI's reported rate over the loop's of the same path, same round
     t_start = time.perf_counter()
@@ -172,6 +181,16 @@ def main(argv=None):
                     for path in ("auto", "fused"):
                         rows[f"base cli {path}"] = cli_run(textured, path, args.steps, tmp, args.baseline.resolve())
                 rows.update(loop_rows(textured, {"fused"} | {v["path"] for v in rows.values()}))
+                if newton is not None and textured:  # Newton has no texture: one figure a round
+                    from bench_lattice import newton_in_subprocess
+
+                    nr = newton_in_subprocess(6, "cpu", 1.0, 600)
+                    if nr.get("seconds_per_step"):
+                        rows["newton 6^3"] = {"steps_per_second": 1.0 / nr["seconds_per_step"], "path": "newton"}
+                        ratio = rows["cli auto"]["steps_per_second"] / rows["newton 6^3"]["steps_per_second"]
+                        vs_newton.setdefault(True, []).append(ratio)
+                    else:
+                        print(f"newton: {nr}", flush=True)
                 collect(best, textured, rows)
                 for name in [k for k in rows if "cli" in k]:
                     ratios.setdefault((textured, name), []).append(
@@ -210,13 +229,18 @@ def main(argv=None):
     print("vs loop: best round over the loop's best round (same path); median: the median over the rounds of the "
           "ratio to the loop of the same round")
     print(newton_note)
+    if vs_newton.get(True):
+        print(f"cli auto (textured) over Newton, same round: {', '.join(f'{v:.2f}' for v in vs_newton[True])} "
+              f"(median {statistics.median(vs_newton[True]):.2f}; target 1.5)")
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"benchmark": "bench_cli", "machine": machine_info("cpu"), "steps": args.steps,
                                    "rounds": args.rounds, "inproc_rounds": args.inproc_rounds,
                                    "baseline": str(args.baseline) if args.baseline else None,
-                                   "load_average": os.getloadavg(), "newton": newton_note, "results": results},
+                                   "load_average": os.getloadavg(), "newton": newton_note,
+                                   "cli_auto_textured_over_newton_per_round": vs_newton.get(True, []),
+                                   "results": results},
                                   indent=2) + "\n")
         print(f"wrote {out}")
 

@@ -4,7 +4,8 @@ On a GPU the crossovers of :func:`warp_rheo.paths.auto_path` were measured once 
 lattice path from ``AUTO_LATTICE_MIN_POINTS`` points): a GPU keeps that rule. On the CPU the paths of a small
 scene differ by a few tens of percent, and which one wins depends on the machine (the paper scene: the lattice
 path 3 % ahead on one 2-core machine, the fused path 30 % ahead on another). There :func:`choose` times the
-candidate paths (scatter, fused, and lattice where it applies) for a few steps each and takes the fastest:
+candidate paths (scatter, fused, and lattice and persistent where they apply) for a few steps each and takes the
+fastest:
 
 * every candidate is a Simulator of its own, built from the same scenes and options with that path; the
   Simulator being built is not stepped, so the decision changes no result beyond what choosing that path by

@@ -45,10 +45,10 @@ def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
     apply (not a uniform box lattice).
 
     - ``scatter`` where the fused paths do not apply (``edge_state_update = "end_of_step"``);
-    - on the CPU, given the Simulator being built (``sim``): the fastest of the paths that apply, measured on this
-      machine for this scene shape and cached (:func:`warp_rheo.autotune.choose`; ``WARP_RHEO_AUTOTUNE=0`` turns
-      it off). The rule below where nothing is measured (turned off, no ``sim``, a lattice above
-      ``autotune.MAX_POINTS`` points);
+    - on the CPU, given the Simulator being built (``sim``): the fastest of the paths that apply (scatter, fused,
+      lattice, persistent), measured on this machine for this scene shape and cached
+      (:func:`warp_rheo.autotune.choose`; ``WARP_RHEO_AUTOTUNE=0`` turns it off). The rule below where nothing is
+      measured (turned off, no ``sim``, a lattice above ``autotune.MAX_POINTS`` points);
     - the CPU's rule, ``lattice``: measured on one 2-core machine, the paper scene 20.0k-20.7k vs 19.4k-20.1k
       steps/s (six paired runs), sweeps 20.0k vs 18.9k world-steps/s, 33^3 9.9 vs 14.4 ms a step, 41^3 within noise
       (21.2 vs 20.8 ms); on another (an AMD EPYC, 2 cores) the paper scene's fused path is 30 % ahead, hence the
@@ -72,6 +72,8 @@ def auto_path(fused_ok: bool, cuda: bool, points: int, sim=None) -> str:
         from . import autotune
 
         candidates = ["scatter", "fused"] + (["lattice"] if sim.model.lattice_rest_table()[1] is None else [])
+        if why_not_persistent(sim) is None:
+            candidates.append("persistent")  # one launch a chunk (one lane a world): no update launch a step
         chosen = autotune.choose(sim, candidates)
         if chosen is not None:
             return chosen

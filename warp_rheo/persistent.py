@@ -5,9 +5,10 @@ the world's lanes separated by block barriers between the force phase and the up
 with the element, contact, point and sphere functions of the fused path (the same model, the same item order,
 the same recording and watchdog). For small scenes and sweeps of them on a GPU, where the fused path's step is
 the latency of its two dependent launches; large lattices keep the lattice and fused paths' graph-captured
-chunks. The CPU's fallback is the fused path (``auto`` never takes this one there); an explicit
-``path="persistent"`` on the CPU runs the same kernel (Warp's cooperative CPU blocks where it has several lanes),
-which tests/test_persistent.py compares with the fused path.
+chunks. On the CPU the same kernel runs one lane a world (bitwise the fused path's serial order; Warp's
+cooperative CPU blocks where it is given several lanes), which tests/test_persistent.py compares with the fused
+path; there it is one of the candidates ``auto`` times (warp_rheo/autotune.py): one launch a chunk instead of two a
+step (0-9 % ahead of the fused path on the paper scene, one 2-core AMD EPYC).
 
 It does not implement what needs a pass of its own between the phases (refused, with the reason): fracture and
 cutting, the ``nearest`` textured contact, the object-object contact of several objects, the end-of-step edge
