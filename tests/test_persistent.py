@@ -263,3 +263,38 @@ def test_shared_force_accumulators_need_room():
     assert sp.shared_points() == 216
     sp.worlds_per_block = fits + 1
     assert sp.shared_points() == 0
+
+
+def test_profile_parts_add_up_to_the_fused_step_forces():
+    """tools/profile_step.py --parts: the step_forces launch cut to its edges, triangles, tets and contacts, each
+    from the same state, scatters forces that sum to the whole launch's (so the parts' times tell where a step goes)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("profile_step", PAPER_SCENE.parent.parent / "tools" /
+                                                  "profile_step.py")
+    prof = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prof)
+    sim = wr.Simulator(wr.load_scene(PAPER_SCENE, {"simulation.precision": "float64"}), device="cpu", path="fused")
+
+    def forces_of(ln):
+        for k, v in saved.items():
+            getattr(sim.state, k).assign(v)
+        sim.state.particle_f.zero_()
+        ln(sim.device)
+        return sim.state.particle_f.numpy().copy()
+
+    for _ in range(80):  # on to a step where the sphere presses on the object (the launches bind the state now)
+        sim.step(10)
+        launches = sim.launches()
+        parts = prof.part_launches(sim, launches)
+        saved = prof.state_arrays(sim)
+        if np.abs(forces_of(parts["contacts"])).max() > 0.0:
+            break
+    assert list(parts) == ["edges", "triangles", "tets", "contacts", "none"]
+    whole = forces_of(launches[0])
+    np.testing.assert_array_equal(forces_of(launches[0]), whole)  # the reset puts back every input
+    each = {k: forces_of(ln) for k, ln in parts.items()}
+    assert np.abs(each["none"]).max() == 0.0
+    for k in ("edges", "triangles", "tets", "contacts"):
+        assert np.abs(each[k]).max() > 0.0, k
+    np.testing.assert_allclose(sum(each.values()), whole, rtol=0, atol=1e-9 * np.abs(whole).max())

@@ -44,7 +44,7 @@ def main(argv=None):
     dev, m, s, f = sim.device, sim.model, sim.state, sim.model.features
     launches = sim.launches()
     sim.step(2)
-    saved = {k: getattr(s, k).numpy() for k in ("particle_q", "particle_qd", "edge_voigt_fraction", "fail_step")}
+    saved = {k: getattr(s, k).numpy().copy() for k in ("particle_q", "particle_qd", "edge_voigt_fraction", "fail_step")}
 
     def restore():
         for k, v in saved.items():
