@@ -5,11 +5,11 @@
 # 560) have gone, most wanted first; the results are saved after every step.
 #
 #     CALL=a bash tools/gpu_round4.sh   # carry .devx2 and .whl: unpacks Warp (+ trimesh, newton) into /tmp/site;
-#                                       # CUDA tests of 21/18/19, tile vs lattice at 129^3 per kernel, the cutting
+#                                       # CUDA tests of cutting, tile vs lattice at 129^3 per kernel, the cutting
 #                                       # overhead, the 2 M-cell organ, every example scene through the CLI
 #     CALL=b bash tools/gpu_round4.sh   # no carry (the machine warm): the persistent path (float64 equality, the
-#                                       # paper scene, 16,384 worlds), Newton from arrays at 65^3/129^3, haptics at
-#                                       # 33^3, the lean 257^3/513^3, the largest cube
+#                                       # paper scene, 16,384 worlds), CUDA tests of shapes and tools, Newton from
+#                                       # arrays at 65^3/129^3, haptics at 33^3, the lean 257^3/513^3, the largest
 #
 # Results: $OUT/res_a.tgz or $OUT/res_b.tgz (a folder of logs and JSON).
 set -u
@@ -40,8 +40,6 @@ if [ "$CALL" = a ]; then
   # CPU/GPU agreement of cutting (21), shapes and tools (18), the tile path (19)
   tests cut 150 tests/test_cutting.py tests/test_fragment_contact.py tests/test_cut_surface.py \
     tests/test_blade_keys.py tests/test_haptic_cut.py
-  tests shapes 120 tests/test_shapes.py tests/test_mesh_objects.py tests/test_objects.py tests/test_box_tool.py \
-    tests/test_mask_lattice.py
   # issue 19's first row: the lattice and tile paths at 129^3, per kernel, with the bytes they move
   for p in lattice tile; do
     step kernels_$p 60 python3 tools/bench_lattice.py --device cuda:0 --path $p --sizes 65,129 --kernels \
@@ -67,6 +65,8 @@ if [ "$CALL" = a ]; then
 else
   # the persistent path (19): float64 equality with the fused path on the GPU, the paper scene, 16,384 worlds
   [ $(left) -gt 200 ] && { bash tools/gpu_persistent.sh $R/persist cuda:0 tests_equal paper sweep16384; save; }
+  tests shapes 120 tests/test_shapes.py tests/test_mesh_objects.py tests/test_objects.py tests/test_box_tool.py \
+    tests/test_mask_lattice.py
   step newton 200 python3 tools/bench_lattice.py --device cuda:0 --path lattice --sizes 65,129 --newton \
     --newton-timeout 120 --min-seconds 0.3 --out $R/bench_lattice_newton_gpu.json
   step haptic33 40 python3 -m warp_rheo haptic scenes/haptic_poke.toml --device cuda:0 --quiet --no-compare \
