@@ -78,11 +78,12 @@ def active_funcs(scalar, cut_textured: bool = False):
 
     @wp.func(inline=True)
     def on_surface(surface: R.Surface, w: int, v: int):
-        """Point v is a corner of an active face."""
+        """Point v is a corner of an active face (the first one found ends the walk over its declared faces)."""
         on = bool(False)  # noqa: UP018 (a Warp loop variable needs its type)
         for m in range(surface.svert_offsets[v], surface.svert_offsets[v + 1]):
             if surface.face_side[w, surface.svert_tris[m]] != 0:
                 on = True
+                break
         return on
 
     @wp.func(inline=True)
