@@ -29,7 +29,11 @@ connected components after random cuts). The shipped scenes publish within the s
 (tests/test_fragment_contact.py).
 
 Last, a world of pieces lists its active faces (``faces``, ``face_count``: an atomic append, any order) for the
-pieces' contact of the step's substeps (kernels/objects.py ``object_contacts_pieces``).
+pieces' contact of the step's substeps (kernels/objects.py ``object_contacts_pieces``), in a step where the list
+may have changed (``RELIST``): the faces change only in a step whose fracture pass removed tets, and the pieces
+only when a labelling is published, both only while one is in progress (a break makes the step's control start or
+flag one), so the list is rebuilt while ``BUSY`` (and where a world of pieces has none yet: several objects at
+the start) and kept as it is otherwise: the same faces, and the contact's result does not depend on their order.
 
 Nothing is allocated in a step: the arrays are State's (``point_label``, ``label_work``, ``label_hooked``,
 ``label_flags``, ``label_rounds``, ``pieces``, ``piece_faces``, ``piece_face_count``, and the contact's
@@ -50,7 +54,8 @@ BUSY = 0  # a working labelling is in progress
 PENDING = 1  # the tets changed since it started: restart once it is published
 RESTART = 2  # this step restarted it (the reset launch reads it)
 PUBLISHED = 3  # a round of this step published it (the next step's control ends it)
-FLAG_COUNT = 4
+RELIST = 4  # this step rebuilds the list of active faces (the list may have changed)
+FLAG_COUNT = 5
 ROUND_COLUMNS = 3  # label_rounds: dirty, least label, greatest label of each round
 LABEL_NONE = 2147483647
 
@@ -66,7 +71,7 @@ def components_struct():
         label: wp.array2d(dtype=wp.int32)  # [W, N] the published labelling (Proximity.point_label)
         work: wp.array2d(dtype=wp.int32)  # [W, N] the labelling in progress
         hooked: wp.array2d(dtype=wp.int32)  # [W, N] the hook launch's minima (hooked[v] <= v)
-        flags: wp.array2d(dtype=wp.int32)  # [W, FLAG_COUNT] BUSY, PENDING, RESTART, PUBLISHED
+        flags: wp.array2d(dtype=wp.int32)  # [W, FLAG_COUNT] BUSY, PENDING, RESTART, PUBLISHED, RELIST
         rounds: wp.array2d(dtype=wp.int32)  # [W, ROUND_COLUMNS * LABEL_ROUNDS] dirty, least, greatest
         pieces: wp.array(dtype=wp.int32)  # [W] 1 where the published labelling has two labels or more
         faces: wp.array2d(dtype=wp.int32)  # [W, FF] the active declared faces (a world of pieces; any order)
@@ -104,7 +109,12 @@ def label_kernels(scalar, serial: bool = False):
         comp.flags[w, PENDING] = pending
         comp.flags[w, RESTART] = restart
         comp.flags[w, PUBLISHED] = 0
-        comp.face_count[w] = 0
+        # the faces change (a break) and the pieces change (a publish) only while busy
+        relist = 0
+        if busy != 0 or (comp.pieces[w] != 0 and comp.face_count[w] == 0):
+            relist = 1
+            comp.face_count[w] = 0
+        comp.flags[w, RELIST] = relist
         for r in range(LABEL_ROUNDS):
             comp.rounds[w, ROUND_COLUMNS * r] = 0
             comp.rounds[w, ROUND_COLUMNS * r + 1] = LABEL_NONE
@@ -165,7 +175,7 @@ def label_kernels(scalar, serial: bool = False):
     @wp.func
     def list_face(comp: C, surface: R.Surface, w: int, f: int):
         """A world of pieces lists its active faces for the pieces' contact (kernels/objects.py)."""
-        if comp.pieces[w] != 0 and surface.face_side[w, f] != 0:
+        if comp.flags[w, RELIST] != 0 and comp.pieces[w] != 0 and surface.face_side[w, f] != 0:
             slot = wp.atomic_add(comp.face_count, w, 1)
             comp.faces[w, slot] = f
 
@@ -191,8 +201,9 @@ def label_kernels(scalar, serial: bool = False):
                         hook(components, elements, obj, w, t, r)
                     for i in range(n):
                         jump(components, w, i, r)
-            for f in range(surface.face_indices.shape[0]):
-                list_face(components, surface, w, f)
+            if components.flags[w, RELIST] != 0:
+                for f in range(surface.face_indices.shape[0]):
+                    list_face(components, surface, w, f)
 
         return (label_step,)
 

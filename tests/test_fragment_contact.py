@@ -118,6 +118,29 @@ def test_shipped_scenes_publish_the_labels_in_the_step_that_cut_them(name):
     assert changes > 5 and len(np.unique(exact[sim.model.lattice.tets[tets.astype(bool)]])) >= 1
 
 
+@pytest.mark.parametrize("serial", [True, False])
+def test_the_face_list_is_rebuilt_only_while_labelling_and_is_always_the_active_faces(tmp_path, serial):
+    """The pieces' list of active faces is rebuilt in a step where it may change (a labelling in progress) and kept
+    otherwise: after every step of the cut column (the cut, the fall, the landing) it holds exactly the active
+    faces, on the CPU's serial layout and the GPU's run on the CPU; once the column lies in two pieces most steps
+    keep it."""
+    from warp_rheo.kernels.components import RELIST
+
+    path = tmp_path / "column.toml"
+    path.write_text(COLUMN)
+    sim = wr.Simulator(wr.load_scene(path), device="cpu", path="fused")
+    sim.serial = serial
+    kept = 0
+    for _ in range(300):
+        sim.step(1)
+        if sim.state.pieces.numpy()[0]:
+            count = int(sim.state.piece_face_count.numpy()[0])
+            listed = np.sort(sim.state.piece_faces.numpy()[0, :count])
+            np.testing.assert_array_equal(listed, np.flatnonzero(sim.state.face_side.numpy()[0]))
+            kept += int(sim.state.label_flags.numpy()[0, RELIST] == 0)
+    assert sim.state.pieces.numpy()[0] == 1 and kept > 200
+
+
 # ---- the contact ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("device", DEVICES)
 def test_the_upper_piece_of_a_cut_column_lands_on_the_lower_one(tmp_path, device):

@@ -321,7 +321,7 @@ class State:
     point_label: wp.array  # [W, N] int32 the published piece of each point (its least point index)
     label_work: wp.array  # [W, N] int32 the labelling in progress
     label_hooked: wp.array  # [W, N] int32 its hook launch's minima
-    label_flags: wp.array  # [W, 4] int32 busy, pending, restart, published
+    label_flags: wp.array  # [W, 5] int32 busy, pending, restart, published, relist
     label_rounds: wp.array  # [W, 3 LABEL_ROUNDS] int32 each round's dirty flag, least and greatest label
     pieces: wp.array  # [W] int32 1 where the published labelling has two pieces or more
     piece_faces: wp.array  # [W, FF] int32 a world of pieces' active faces, listed each step for their contact
