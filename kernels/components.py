@@ -79,6 +79,10 @@ def components_struct():
         roots: wp.array2d(dtype=wp.int32)  # [W, N] the labels of the pieces with a surface (any order)
         root_count: wp.array(dtype=wp.int32)  # [W] how many
         listed: wp.array2d(dtype=wp.int32)  # [W, N] a label is in roots (its box's first point lists it)
+        # the GPU layout's conditions (warp_rheo/launch.py ``when``): [1] a world is labelling this step (its
+        # rounds can act), [1] a world is in pieces (the pieces' boxes and contact can act)
+        busy_any: wp.array(dtype=wp.int32)
+        pieces_any: wp.array(dtype=wp.int32)
 
     return Components
 
@@ -209,9 +213,15 @@ def label_kernels(scalar, serial: bool = False):
 
     @wp.kernel(module="unique", enable_backward=False)
     def label_control(obj: R.ObjectState, watchdog: R.Watchdog, components: C):
+        """Also raises ``busy_any`` where the world labels this step (label_faces lowers it after the rounds) and
+        lowers ``pieces_any`` (label_faces raises it again from the step's published pieces)."""
         w = wp.tid()
         if watchdog.fail_step[w] == NO_FAILURE:
             control(components, obj, watchdog, w)
+            if components.flags[w, BUSY] != 0:
+                wp.atomic_max(components.busy_any, 0, 1)
+        if w == 0:
+            components.pieces_any[0] = 0
 
     @wp.kernel(module="unique", enable_backward=False)
     def label_reset(watchdog: R.Watchdog, components: C):
@@ -234,8 +244,15 @@ def label_kernels(scalar, serial: bool = False):
 
     @wp.kernel(module="unique", enable_backward=False)
     def label_faces(surface: R.Surface, watchdog: R.Watchdog, components: C):
+        """Also the conditions after the rounds: ``pieces_any`` raised where a world is in pieces (failed or not:
+        the boxes and the contact test only ``pieces``), ``busy_any`` lowered (the rounds have run)."""
         w, f = wp.tid()
         if watchdog.fail_step[w] == NO_FAILURE:
             list_face(components, surface, w, f)
+        if f == 0:
+            if components.pieces[w] != 0:
+                wp.atomic_max(components.pieces_any, 0, 1)
+            if w == 0:
+                components.busy_any[0] = 0
 
     return label_control, label_reset, label_hook, label_jump, label_faces

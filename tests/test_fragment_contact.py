@@ -300,3 +300,34 @@ def test_bad_self_contact_values_are_one_line():
         with pytest.raises(SceneError, match="fracture.self_contact") as e:
             scene_from_dict({"fracture": {"self_contact": bad}})
         assert "\n" not in str(e.value)
+
+
+def test_the_gpu_layout_skips_idle_labelling_and_pieces_in_its_graph_and_changes_nothing(tmp_path, monkeypatch):
+    """The GPU layout's captured steps hold the labelling rounds under "a world labels this step" and the pieces'
+    boxes and contact under "a world is in pieces" (conditional nodes, warp_rheo/launch.py): the cut column run on
+    the CPU's graphs with them is bitwise the run without them (``WARP_RHEO_CONDITIONAL=0``: every launch every
+    step), and the conditions are what they sum up: no piece before the cut, two pieces and no labelling once it
+    lies still."""
+    from warp_rheo.kernels.components import BUSY
+
+    path = tmp_path / "column.toml"
+    path.write_text(COLUMN)
+    runs = {}
+    for on in (True, False):
+        monkeypatch.setenv("WARP_RHEO_CONDITIONAL", "1" if on else "0")
+        sim = wr.Simulator(wr.load_scene(path), device="cpu", path="fused")
+        sim.serial = False
+        flags = []
+        for _ in range(320):
+            sim.step(2)
+            pieces_any = int(sim.state.pieces_any.numpy()[0])
+            assert pieces_any == sim.state.pieces.numpy().max()  # raised from the published pieces each step
+            assert sim.state.label_busy_any.numpy()[0] == 0  # lowered at each step's end, after the rounds
+            flags.append((int(sim.state.label_flags.numpy()[0, BUSY]), pieces_any))
+        assert sim.use_graph and sim._graphs[1].conditional is on
+        runs[on] = (sim.points(), sim.velocities(), flags)
+    np.testing.assert_array_equal(runs[True][0], runs[False][0])
+    np.testing.assert_array_equal(runs[True][1], runs[False][1])
+    flags = runs[True][2]
+    assert flags[0][1] == 0 and flags[-1] == (0, 1)  # one piece, then two lying still with nothing to label
+    assert any(busy for busy, _ in flags) and sum(not busy for busy, _ in flags) > 250  # most steps skip the rounds

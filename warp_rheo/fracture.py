@@ -191,7 +191,8 @@ def initial_labels(lat, worlds: int, on: bool) -> dict[str, np.ndarray]:
             "pieces": np.full(W, pieces, np.int32), "piece_faces": np.zeros((W, FF), np.int32),
             "piece_face_count": np.zeros(W, np.int32), "piece_roots": np.zeros((W, N), np.int32),
             "piece_root_count": np.zeros(W, np.int32), "piece_listed": np.zeros((W, N), np.int32),
-            "piece_lo": np.zeros((W, N, 3)), "piece_hi": np.zeros((W, N, 3))}
+            "piece_lo": np.zeros((W, N, 3)), "piece_hi": np.zeros((W, N, 3)),
+            "label_busy_any": np.zeros(1, np.int32), "pieces_any": np.full(1, pieces, np.int32)}
 
 
 def edge_limits(model) -> np.ndarray:
@@ -247,7 +248,7 @@ def components_of(model, state):
     return fill(components_struct(), label=state.point_label, work=state.label_work, hooked=state.label_hooked,
                 flags=state.label_flags, rounds=state.label_rounds, pieces=state.pieces, faces=state.piece_faces,
                 face_count=state.piece_face_count, roots=state.piece_roots, root_count=state.piece_root_count,
-                listed=state.piece_listed)
+                listed=state.piece_listed, busy_any=state.label_busy_any, pieces_any=state.pieces_any)
 
 
 def label_launches(sim, env, serial: bool) -> list:
@@ -268,6 +269,8 @@ def label_launches(sim, env, serial: bool) -> list:
     for r in range(LABEL_ROUNDS):
         out += [launch(f"label_hook[{r}]", kh, (W, T), env, label_round=r),
                 launch(f"label_jump[{r}]", kj, (W, N), env, label_round=r)]
+    for ln in out[1:]:  # the reset and the rounds act only where a world labels this step (a captured graph skips
+        ln.when = env["components"].busy_any  # them while none does: warp_rheo/launch.py)
     return out + [launch("label_faces", kf, (W, len(topology(m.lattice)["faces"])), env)]
 
 

@@ -331,6 +331,8 @@ class State:
     piece_listed: wp.array  # [W, N] int32 a label is listed
     piece_lo: wp.array  # [W, N] vec3 the box of each piece's surface points, at its label [m]
     piece_hi: wp.array  # [W, N] vec3
+    label_busy_any: wp.array  # [1] int32 a world labels this step (a captured graph's condition, launch.py)
+    pieces_any: wp.array  # [1] int32 a world is in pieces (the same, for the pieces' boxes and contact)
 
     def __post_init__(self):
         R = roles(self.particle_f.dtype._wp_scalar_type_)

@@ -171,9 +171,13 @@ class StepPath:
             kc, kr, kb = object_contact_pieces_kernel(f, watchdog=self.sim.watchdog)
             comp = components_of(m, self.sim.state)
             N = m.lattice.point_count
-            return [launch("piece_boxes_reset", kr, (W, N), env, components=comp),
-                    launch("piece_boxes", kb, (W, N), env, components=comp),
-                    launch("object_contacts_pieces", kc, (W, SV), env, components=comp)]
+            out = [launch("piece_boxes_reset", kr, (W, N), env, components=comp),
+                   launch("piece_boxes", kb, (W, N), env, components=comp),
+                   launch("object_contacts_pieces", kc, (W, SV), env, components=comp)]
+            if not self.serial:  # they act only in a world of pieces: a captured graph skips them while none is
+                for ln in out:
+                    ln.when = comp.pieces_any
+            return out
         kd, kt, kc = object_contact_kernels(f, watchdog=self.sim.watchdog)
         return [launch("object_nearest_distance", kd, (W, SV, F), env),
                 launch("object_nearest_triangle", kt, (W, SV, F), env), launch("object_contacts", kc, (W, SV), env)]
