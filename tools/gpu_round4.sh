@@ -45,11 +45,13 @@ if [ "$CALL" = a ]; then
     step kernels_$p 60 python3 tools/bench_lattice.py --device cuda:0 --path $p --sizes 65,129 --kernels \
       --min-seconds 0.3 --out $R/bench_lattice_kernels_$p.json
   done
-  step cut 70 python3 tools/bench_cut.py --device cuda:0 --sizes 17 33 65 --rounds 5 --out $R/bench_cut_gpu.json
-  step cut_sphere 50 python3 tools/bench_cut.py --device cuda:0 --sizes 17 33 --rounds 5 --sphere \
-    --out $R/bench_cut_sphere_gpu.json
+  step cut 70 python3 tools/bench_cut.py --device cuda:0 --sizes 6 17 33 65 --rounds 5 --out $R/bench_cut_gpu.json
+  # the persistent path on the paper scene (issue 19's second row), before the longer steps
+  [ $(left) -gt 150 ] && { bash tools/gpu_persistent.sh $R/persist cuda:0 paper; save; }
   step organ 130 python3 tools/bench_shapes.py --device cuda:0 --organ-cells ${ORGAN_CELLS:-210} \
     --out $R/bench_shapes_gpu.json
+  step cut_sphere 50 python3 tools/bench_cut.py --device cuda:0 --sizes 17 33 --rounds 5 --sphere \
+    --out $R/bench_cut_sphere_gpu.json
   tests tile 90 tests/test_tile_path.py
   # each example scene as a user runs it, on the GPU (the CLI's own line: steps, rate)
   for sc in paper_sphere_drop organ_drop torus_drop pudding_drop stack_drop capsule_drop box_drop cut_box \
@@ -64,7 +66,7 @@ if [ "$CALL" = a ]; then
     --min-seconds 0.3 --out $R/bench_lattice_kernels_tile_8x8.json
 else
   # the persistent path (19): float64 equality with the fused path on the GPU, the paper scene, 16,384 worlds
-  [ $(left) -gt 200 ] && { bash tools/gpu_persistent.sh $R/persist cuda:0 tests_equal paper sweep16384; save; }
+  [ $(left) -gt 200 ] && { bash tools/gpu_persistent.sh $R/persist cuda:0 tests_equal sweep16384; save; }
   tests shapes 120 tests/test_shapes.py tests/test_mesh_objects.py tests/test_objects.py tests/test_box_tool.py \
     tests/test_mask_lattice.py
   step newton 200 python3 tools/bench_lattice.py --device cuda:0 --path lattice --sizes 65,129 --newton \
