@@ -37,7 +37,8 @@ step() {  # name timeout command... : a benchmark or a run, its output kept
   timeout $to "$@" > $R/$name.txt 2>&1; echo "$name rc $?"; grep -v "^Module\|^Warp\|^   " $R/$name.txt | tail -4; save
 }
 if [ "$CALL" = a ]; then
-  # CPU/GPU agreement of cutting (21), shapes and tools (18), the tile path (19)
+  # issue 21's figure first (the cutting overhead from the paper box up), then CPU/GPU agreement of cutting
+  step cut 70 python3 tools/bench_cut.py --device cuda:0 --sizes 6 17 33 65 --rounds 5 --out $R/bench_cut_gpu.json
   tests cut 150 tests/test_cutting.py tests/test_fragment_contact.py tests/test_cut_surface.py \
     tests/test_blade_keys.py tests/test_haptic_cut.py
   # issue 19's first row: the lattice and tile paths at 129^3, per kernel, with the bytes they move
@@ -45,7 +46,6 @@ if [ "$CALL" = a ]; then
     step kernels_$p 60 python3 tools/bench_lattice.py --device cuda:0 --path $p --sizes 65,129 --kernels \
       --min-seconds 0.3 --out $R/bench_lattice_kernels_$p.json
   done
-  step cut 70 python3 tools/bench_cut.py --device cuda:0 --sizes 6 17 33 65 --rounds 5 --out $R/bench_cut_gpu.json
   # the persistent path on the paper scene (issue 19's second row), before the longer steps
   [ $(left) -gt 150 ] && { bash tools/gpu_persistent.sh $R/persist cuda:0 paper; save; }
   step organ 130 python3 tools/bench_shapes.py --device cuda:0 --organ-cells ${ORGAN_CELLS:-210} \
