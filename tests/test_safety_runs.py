@@ -111,6 +111,7 @@ def test_a_signal_waits_while_deferred_and_a_second_one_stops_at_once():
     """What keeps an interrupt out of the middle of a write: once deferred, the first signal is only recorded."""
     from warp_rheo.interrupts import Interrupts, RunInterrupted
 
+    before = signal.getsignal(signal.SIGINT)  # Python's default, or SIG_IGN in a shell's background job
     with pytest.raises(RunInterrupted) as e, Interrupts() as irq:
         os.kill(os.getpid(), signal.SIGINT)  # not deferred yet: raises at once
     assert e.value.exit_code == 130 and e.value.signal_name == "SIGINT"
@@ -122,7 +123,7 @@ def test_a_signal_waits_while_deferred_and_a_second_one_stops_at_once():
         with pytest.raises(RunInterrupted):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.01)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) == before  # restored
 
 
 def test_a_full_disk_is_one_line_and_leaves_no_partial_file(tmp_path, monkeypatch):
