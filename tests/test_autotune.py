@@ -120,19 +120,6 @@ def test_the_persistent_step_is_no_candidate_where_it_does_not_apply(cache, monk
     assert sim.path == "fused" and "persistent" not in calls and set(calls) == {"scatter", "fused", "lattice"}
 
 
-def test_a_measured_persistent_choice_is_the_fused_step_bitwise(cache, monkeypatch):
-    """On the CPU the persistent step runs one lane a world, the fused step's serial order: choosing it changes
-    no figure of a run."""
-    fake_timing(monkeypatch, {"scatter": 3e-4, "fused": 2e-4, "lattice": 3e-4, "persistent": 1e-4})
-    sc = scene(**{"simulation.precision": "float64"})
-    auto = Simulator(sc, device="cpu")
-    assert auto.path == "persistent"
-    fused = Simulator(sc, device="cpu", path="fused")
-    a, b = auto.run(150), fused.run(150)
-    np.testing.assert_array_equal(a.sphere_q, b.sphere_q)
-    np.testing.assert_array_equal(auto.points(), fused.points())
-
-
 def test_autotune_off_keeps_the_rule(cache, monkeypatch):
     monkeypatch.setenv(autotune.ENV_AUTOTUNE, "0")
     no_timing(monkeypatch)
@@ -214,14 +201,18 @@ def test_the_key_changes_with_the_scene_shape_only(cache):
     assert autotune.cache_key(Simulator(scene(), device="cpu", path="fused", watchdog=False)) != base
 
 
-def test_the_choice_changes_no_result(cache, monkeypatch):
-    """The auto simulator is the named path's, bit for bit (the Simulator being built is never stepped)."""
-    fake_timing(monkeypatch, {"scatter": 1e-4, "fused": 2e-4, "lattice": 3e-4})
+@pytest.mark.parametrize("fastest,twin", [("scatter", "scatter"), ("persistent", "fused")])
+def test_the_choice_changes_no_result(cache, monkeypatch, fastest, twin):
+    """The auto simulator is the named path's, bit for bit (the Simulator being built is never stepped); on the CPU
+    the persistent step runs one lane a world, the fused step's serial order: bit for bit the fused run."""
+    times = {p: 3e-4 for p in CANDIDATES}
+    times[fastest] = 1e-4
+    fake_timing(monkeypatch, times)
     sc = scene(**{"simulation.precision": "float64"})
     auto = Simulator(sc, device="cpu")
-    assert auto.path == "scatter"
-    named = Simulator(sc, device="cpu", path="scatter")
-    a, b = auto.run(120), named.run(120)
+    assert auto.path == fastest
+    named = Simulator(sc, device="cpu", path=twin)
+    a, b = auto.run(150), named.run(150)
     np.testing.assert_array_equal(a.sphere_q, b.sphere_q)
     np.testing.assert_array_equal(auto.points(), named.points())
 
