@@ -92,12 +92,12 @@ def replay_function(launches: list[Launch], device, steps: int, use_graph: bool)
     bodies = [direct]
     if any(ln.when is not None for ln in launches) and conditional_nodes(device):
         bodies.insert(0, conditional)  # and where its capture fails, the plain one
-    for bd in sorted({ln.block_dim for ln in launches}):
-        try:
+    try:
+        for bd in sorted({ln.block_dim for ln in launches}):
             wp.force_load(device=device, modules=list({id(ln.kernel.module): ln.kernel.module for ln in launches
                                                       if ln.block_dim == bd}.values()), block_dim=bd)
-        except Exception:  # pragma: no cover - the capture below loads what it needs or fails
-            pass
+    except Exception:  # pragma: no cover - graph capture unsupported here: launch directly
+        return direct, False
     cap = None
     for body in bodies:
         try:
