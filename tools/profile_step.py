@@ -45,27 +45,18 @@ def state_arrays(sim) -> dict:
 def part_launches(sim, launches) -> dict:
     """The fused path's ``step_forces`` launch cut to one part each: its edges, its triangles, its tets, its contacts,
     and none (the launch and the step snapshot alone), on the same state and arguments."""
-    from warp_rheo.kernels.step import forces_kernel
-
-    from warp_rheo.launch import launch
-
     forces = [ln for ln in launches if ln.name.startswith("step_forces")]
     if sim.path != "fused" or len(forces) != 1:
         raise SystemExit("--parts: the fused path's one step_forces launch only (--path fused)")
-    ln, path, f = forces[0], sim.step_path, sim.model.features
+    ln, path = forces[0], sim.step_path
     env = {a.label: v for a, v in zip(ln.kernel.adj.args, ln.inputs)}
     E, T, V = path.element_counts()
     out = {}
     for name, counts, contacts in (("edges", (E, 0, 0), False), ("triangles", (0, T, 0), False),
                                    ("tets", (0, 0, V), False), ("contacts", (0, 0, 0), True),
                                    ("none", (0, 0, 0), False)):
-        k = forces_kernel(f, watchdog=sim.watchdog, serial=path.serial, elements=not contacts, contacts=contacts)
-        threads = sum(counts)
-        if contacts:
-            cf, ce, cv = sim.model.contact_sizes()
-            threads = f.spheres * (cf + ce + cv)
-        dim = ln.dim if path.serial else (ln.dim[0], max(1, threads))
-        out[name] = launch(f"step_forces[{name}]", k, dim, env, counts=path._counts(*counts, contacts=contacts))
+        out[name] = path.forces_launch(env, counts, not contacts, contacts)
+        out[name].name = f"step_forces[{name}]"
     return out
 
 

@@ -282,8 +282,6 @@ class FusedPath(StepPath):
         return (len(lat.edges) if f.edges else 0, len(lat.tris) if f.area else 0, len(lat.tets) if f.volume else 0)
 
     def force_launches(self, env):
-        from .kernels.step import forces_kernel
-
         m, f, sim = self.model, self.features, self.sim
         W, N, S = m.worlds, m.lattice.point_count, f.spheres
         counts = self.element_counts()
@@ -291,23 +289,30 @@ class FusedPath(StepPath):
         out = []
         if not (n_el or S or not self.lattice):
             return out  # the lattice path's cell kernel takes the step snapshot
-        CF, CE, CV = m.contact_sizes()
-        n_feat = CF + CE + CV
         # a large scene on a GPU: the elements apart from the contacts, whose textured branch would set the
         # registers (and halve the resident warps) of every element thread
         split = not self.serial and n_el and S and W * N >= sim.SPLIT_MIN_POINTS
         out += self.object_launches(env)
         out += self.nearest_launches(env)
         for el, ct in ((True, False), (False, True)) if split else ((n_el > 0, S > 0),):
-            k = forces_kernel(f, watchdog=sim.watchdog, serial=self.serial, elements=el, contacts=ct)
-            cn = counts if el else (0, 0, 0)
-            parts = ["edges={},triangles={},tets={}".format(*cn)] if el else []
-            if ct:
-                parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={CF},edges={CE},vertices={CV})")
-            threads = sum(cn) + (S * n_feat if ct else 0)
-            out.append(launch(f"step_forces[{';'.join(parts)}]", k, (W,) if self.serial else (W, max(1, threads)),
-                              env, counts=self._counts(*cn, contacts=ct)))
+            out.append(self.forces_launch(env, counts if el else (0, 0, 0), el, ct))
         return out
+
+    def forces_launch(self, env, counts: tuple[int, int, int], elements: bool, contacts: bool) -> Launch:
+        """One ``step_forces`` launch: ``counts`` (edges, triangles, tets) of the elements where ``elements``, and
+        each sphere's contact features where ``contacts``."""
+        from .kernels.step import forces_kernel
+
+        m, f = self.model, self.features
+        S = f.spheres
+        CF, CE, CV = m.contact_sizes()
+        k = forces_kernel(f, watchdog=self.sim.watchdog, serial=self.serial, elements=elements, contacts=contacts)
+        parts = ["edges={},triangles={},tets={}".format(*counts)] if elements else []
+        if contacts:
+            parts.append(f"contacts{'_textured' if f.textured else ''}={S}x(faces={CF},edges={CE},vertices={CV})")
+        threads = sum(counts) + (S * (CF + CE + CV) if contacts else 0)
+        return launch(f"step_forces[{';'.join(parts)}]", k, (m.worlds,) if self.serial else
+                      (m.worlds, max(1, threads)), env, counts=self._counts(*counts, contacts=contacts))
 
     def update_launches(self, env, last):
         from .kernels.step import update_kernel
